@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import sharding
-from auvjax.closed_loop import State, System, initial_state
+from auvjax.closed_loop import State, System, initial_state, is_ideal
 from auvjax.kinematics import check_pose
 from auvjax.rollout import rollout
 
@@ -54,21 +54,28 @@ def rollout_batch(
     monitors: tuple = (),
     checkpoint: bool = False,
     batched_system: bool = False,
-    shard: bool = True,
+    shard: bool | str = "auto",
 ):
-    """Jitted ``vmap`` of :func:`auvjax.rollout.rollout` over the leading axis of ``x0``.
+    """:func:`auvjax.rollout.rollout` of every member of ``x0`` (leading batch axis), jitted.
+
+    The ideal closed loop (no actuator, sensor or current) with one shared system runs as one
+    batch-last rollout (every stage elementwise over the members, the fastest form on CPU);
+    everything else is a ``vmap`` of one-vehicle rollouts. Both give the same results to
+    round-off; inputs and outputs have the batch axis first either way.
 
     With ``batched_system=True`` every leaf of ``system`` also carries the leading batch axis (one
     vehicle or gain set per member: robust and model-mismatch studies). Outputs gain the same
     leading axis. Changing ``x0`` or the system's arrays (same shapes) does not recompile.
 
-    With ``shard=True`` (default) the batch is split over every local device (one mesh axis,
-    see :mod:`auvjax.sharding`): padded with copies of the last member to a multiple of the
-    device count, partitioned by XLA, and trimmed back, so results do not depend on the device
-    count beyond float round-off. On one device this is the plain ``vmap``.
+    With ``shard=True`` the batch is split over every local device (one mesh axis, see
+    :mod:`auvjax.sharding`): padded with copies of the last member to a multiple of the device
+    count, partitioned by XLA, and trimmed back, so results do not depend on the device count
+    beyond float round-off. ``shard="auto"`` (default) does the same except on CPU host devices
+    when a device would get fewer than ``sharding.MIN_MEMBERS_PER_HOST_DEVICE`` members (small
+    batches ran slower split than on one device). On one device all three are the plain batch.
     """
     n = jax.tree.leaves(x0)[0].shape[0]
-    mesh = sharding.batch_mesh() if shard else None
+    mesh = sharding.batch_mesh() if sharding.use_mesh(shard, n) else None
     if mesh is not None and mesh.size > 1:
         n_pad = sharding.padded_size(n, mesh.size)
         x0 = sharding.shard_batch(sharding.pad_batch(x0, n_pad), mesh)
@@ -77,20 +84,23 @@ def rollout_batch(
     else:
         n_pad = n
 
-    def one(sys, x):
-        return rollout(
-            sys,
-            x,
-            dt,
-            n_steps,
-            method=method,
-            save_every=save_every,
-            store=store,
-            monitors=monitors,
-            checkpoint=checkpoint,
-        )
+    kw = dict(
+        method=method,
+        save_every=save_every,
+        store=store,
+        monitors=monitors,
+        checkpoint=checkpoint,
+    )
+    if is_ideal(system) and not batched_system:
+        x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
+        out = rollout(system, x_last, dt, n_steps, **kw)
+        out = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), out)
+    else:
 
-    out = jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
+        def one(sys, x):
+            return rollout(sys, x, dt, n_steps, **kw)
+
+        out = jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
     return out if n_pad == n else sharding.trim_batch(out, n)
 
 

@@ -167,13 +167,14 @@ def _block(out):
 @dataclasses.dataclass
 class Timing:
     """One timed workload: compile, first call and median of repeated calls (s); program memory
-    (bytes, XLA's account) or None where the backend does not report it."""
+    (bytes, XLA's account) or None where the backend does not report it; the last output."""
 
     compile_s: float
     first_s: float
     median_s: float
     runs: list
     mem_bytes: int | None
+    output: object = None
 
 
 def measure(fn: Callable, args: tuple, repeats: int, n_devices: int) -> Timing:
@@ -188,10 +189,10 @@ def measure(fn: Callable, args: tuple, repeats: int, n_devices: int) -> Timing:
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        _block(compiled(*args))
+        out = _block(compiled(*args))
         runs.append(time.perf_counter() - t0)
     mem = _mem_bytes(compiled, n_devices)
-    return Timing(t_compile, t_first, statistics.median(runs), runs, mem)
+    return Timing(t_compile, t_first, statistics.median(runs), runs, mem, out)
 
 
 def compile_only(fn: Callable, args: tuple, n_devices: int) -> tuple[float, int | None]:
@@ -318,7 +319,7 @@ def run_bench(
     grads = {}
     for mode in grad_modes:
         t = measure(programs[mode], (p0, system, x0), max(2, reps - 2), n_dev)
-        grads[mode] = np.asarray(jax.jit(programs[mode])(p0, system, x0), float)
+        grads[mode] = np.asarray(t.output, float)
         _, mem = compile_only(programs[mode], (p0, system, x0m), n_dev)
         res[f"grad_{mode}_s_{tag}"] = t.median_s
         res[f"grad_ratio_{mode}_{tag}"] = t.median_s / t_cost.median_s

@@ -25,6 +25,7 @@ from auvjax import actuators, controller, currents, dynamics, kinematics
 from auvjax.actuators import Actuator
 from auvjax.controller import Controller
 from auvjax.currents import Current
+from auvjax.layout import fence
 from auvjax.sensing import Sensor
 from auvjax.vehicle import Vehicle
 
@@ -94,6 +95,11 @@ def needs_held(system: System) -> bool:
     return system.sensor is not None or system.current is not None
 
 
+def is_ideal(system: System) -> bool:
+    """True for the seed paper's closed loop: no actuator, sensor or current."""
+    return system.actuator is None and not needs_held(system)
+
+
 def initial_state(
     system: System, eta0: jax.Array, nu0: jax.Array | None = None, key: jax.Array | None = None
 ) -> State:
@@ -142,24 +148,36 @@ def with_keys(x: State, keys: jax.Array) -> State:
 
 
 def rhs(
-    system: System, x: State, terms: dynamics.InertiaTerms | None = None
+    system: System, x: State, terms: dynamics.InertiaTerms | None = None, token=None
 ) -> tuple[State, jax.Array]:
     """(x', tau): the closed loop's time derivative and the force (6,) acting at x.
 
     The controller reads the held measurement when there is a sensor (else the true state); the
     force is what the actuator delivers (the command itself when there is no actuator). The
     derivative has ``held=None``: discrete state is not integrated.
+
+    The ideal closed loop (no actuator, sensor or current) also takes a batch of states
+    (6, N) (component axis first, see ``layout``). token: a traced positive scalar (the rollout's
+    ``dt``) that lets the shared intermediates (attitude sines and cosines, control force, net
+    force, the derivative) be computed once per evaluation on CPU (:func:`auvjax.layout.fence`).
     """
     if needs_held(system) and x.held is None:
         raise ValueError("state: this closed loop needs State.held (use initial_state)")
-    eta_m, nu_m = (x.eta, x.nu) if system.sensor is None else (x.held.eta, x.held.nu)
-    tau_cmd, zf_dot = controller.update(system.ctrl, system.model, eta_m, x.zf, nu=nu_m)
-    tau, thrust_dot = actuators.apply(system.actuator, tau_cmd, x.thrust)
-    eta_dot = kinematics.eta_dot(x.eta, x.nu)
+    tr = kinematics.trig(x.eta, token)
+    if system.sensor is None:
+        eta_m, nu_m, tr_m = x.eta, x.nu, tr
+    else:
+        eta_m, nu_m = x.held.eta, x.held.nu
+        tr_m = kinematics.trig(eta_m, token)
+    tau_cmd, zf_dot = controller.update(system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m)
+    tau, thrust_dot = actuators.apply(system.actuator, fence(tau_cmd, token), x.thrust)
+    eta_dot = kinematics.eta_dot(x.eta, x.nu, tr)
     if system.current is None:
-        nu_dot = dynamics.nu_dot(system.plant, x.eta, x.nu, tau, terms=terms)
+        nu_dot = dynamics.nu_dot(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token)
     else:
         nu_c = currents.body_velocity(x.eta, x.held.current)
         force = tau + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
-        nu_dot = dynamics.nu_dot(system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms)
-    return State(eta_dot, nu_dot, zf_dot, thrust_dot), tau
+        nu_dot = dynamics.nu_dot(
+            system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token
+        )
+    return fence(State(eta_dot, nu_dot, zf_dot, thrust_dot), token), tau

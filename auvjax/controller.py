@@ -19,6 +19,7 @@ import numpy as np
 
 from auvjax import kinematics, regions
 from auvjax.dynamics import restoring
+from auvjax.layout import columns
 from auvjax.vehicle import Vehicle
 
 Law = Literal["passive", "printed", "measured"]
@@ -128,31 +129,35 @@ def paper_controller(law: Law = "passive", inner: regions.InnerForm = "printed",
 
 
 def pose_error(ctrl: Controller, eta: jax.Array) -> jax.Array:
-    """eb = eta - eta_d, (6,) m and rad; eta: (6,) NED pose, m and rad."""
-    return eta - ctrl.eta_d
+    """eb = eta - eta_d, (6, *batch) m and rad; eta: (6, *batch) NED pose, m and rad."""
+    return eta - columns(ctrl.eta_d, eta)
 
 
 def init(ctrl: Controller, eta0: jax.Array) -> jax.Array:
-    """Filter state zf(0) = -K eb(0), so that eps(0) = 0. eta0: (6,) initial NED pose, m and
-    rad. Returns (6,)."""
-    return -ctrl.gains.k_filt * pose_error(ctrl, eta0)
+    """Filter state zf(0) = -K eb(0), so that eps(0) = 0. eta0: (6, *batch) initial NED pose, m
+    and rad. Returns (6, *batch)."""
+    return -columns(ctrl.gains.k_filt, eta0) * pose_error(ctrl, eta0)
 
 
 def filtered_error(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> jax.Array:
-    """eps = zf + K eb: the high-pass-filtered pose error (seed eq. (14)), (6,). eta: (6,) NED
-    pose, m and rad; zf: (6,) filter state."""
-    return zf + ctrl.gains.k_filt * pose_error(ctrl, eta)
+    """eps = zf + K eb: the high-pass-filtered pose error (seed eq. (14)), (6, *batch). eta:
+    (6, *batch) NED pose, m and rad; zf: (6, *batch) filter state."""
+    return zf + columns(ctrl.gains.k_filt, eta) * pose_error(ctrl, eta)
 
 
 def feedback(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """The three feedback pieces in earth/Euler coordinates: (region force u_r (3,) NED, N; the
-    tanh terms K_d tanh(Lambda eb) + K_v tanh(Delta eps) (6,), N and N m). eta: (6,) NED pose,
-    m and rad; zf: (6,) filter state."""
+    """The three feedback pieces in earth/Euler coordinates: (region force u_r (3, *batch) NED,
+    N; the tanh terms K_d tanh(Lambda eb) + K_v tanh(Delta eps) (6, *batch), N and N m). eta:
+    (6, *batch) NED pose, m and rad; zf: (6, *batch) filter state."""
     g = ctrl.gains
     eb = pose_error(ctrl, eta)
     eps = filtered_error(ctrl, eta, zf)
     u_r = regions.force(ctrl.regions, eta[:3])
-    return u_r, g.k_d * jnp.tanh(g.lam * eb) + g.k_v * jnp.tanh(g.delta * eps)
+
+    def c(p):
+        return columns(p, eta)
+
+    return u_r, c(g.k_d) * jnp.tanh(c(g.lam) * eb) + c(g.k_v) * jnp.tanh(c(g.delta) * eps)
 
 
 def update(
@@ -161,29 +166,32 @@ def update(
     eta: jax.Array,
     zf: jax.Array,
     nu: jax.Array | None = None,
+    tr: kinematics.Trig | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Control force and filter derivative from the measured pose.
 
     model: the vehicle the controller believes in (its g(eta) is compensated).
-    eta: (6,) measured pose.  zf: (6,) filter state.  nu: (6,) measured velocity, used only by the
-    "measured" law.  Returns (tau (6,) body frame, N and N m; zf' (6,)).
+    eta: (6, *batch) measured pose.  zf: (6, *batch) filter state.  nu: (6, *batch) measured
+    velocity, used only by the "measured" law.  tr: ``kinematics.trig(eta)`` if already
+    computed.  Returns (tau (6, *batch) body frame, N and N m; zf' (6, *batch)).
     """
     g = ctrl.gains
+    tr = kinematics.trig(eta) if tr is None else tr
     eps = filtered_error(ctrl, eta, zf)
-    zf_dot = -g.alpha * g.k_filt * eps
+    zf_dot = -g.alpha * columns(g.k_filt, eps) * eps
     u_r, tanh_terms = feedback(ctrl, eta, zf)
-    grav = restoring(model, eta)
-    zeros3 = jnp.zeros(3, eta.dtype)
+    grav = restoring(model, eta, tr)
+    zeros3 = jnp.zeros_like(u_r)
     if ctrl.law == "passive":
         u = jnp.concatenate([u_r, zeros3]) + tanh_terms
-        tau = grav - kinematics.jacobian_transpose_apply(eta, u)
+        tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr)
     elif ctrl.law == "printed":
-        u_body = jnp.concatenate([kinematics.rotation_transpose_apply(eta, u_r), zeros3])
+        u_body = jnp.concatenate([kinematics.rotation_transpose_apply(eta, u_r, tr), zeros3])
         tau = grav - u_body - tanh_terms
     else:
         if nu is None:
             raise ValueError("law: the 'measured' law needs the measured velocity nu")
         eb = pose_error(ctrl, eta)
-        u = jnp.concatenate([u_r, zeros3]) + g.k_d * jnp.tanh(g.lam * eb)
-        tau = grav - kinematics.jacobian_transpose_apply(eta, u) - g.k_nu * nu
+        u = jnp.concatenate([u_r, zeros3]) + columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb)
+        tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr) - columns(g.k_nu, nu) * nu
     return tau, zf_dot

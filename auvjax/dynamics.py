@@ -1,6 +1,8 @@
 """Dynamics: M nu' + C(nu) nu + D(nu) nu + g(eta) = tau (seed eq. (3), Fossen (2021) eq. 7.190).
 
-All functions take one vehicle; ``vmap`` them for batches. Matrix forms (``rigid_body_mass``,
+Force forms take one vehicle's state (6,) or a batch (6, N) (component axis first, see
+``layout``); the vehicle's parameters are shared by the batch (``vmap`` for one vehicle per
+member). Matrix forms (``rigid_body_mass``,
 ``coriolis``, ``damping``) are for inspection and tests; the right-hand side uses the force forms
 (``coriolis_force``, ``damping_force``), written out component by component.
 """
@@ -12,6 +14,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from auvjax import kinematics
+from auvjax.layout import columns, fence
 from auvjax.vehicle import Vehicle
 
 
@@ -74,18 +78,20 @@ def damping(vehicle: Vehicle, nu: jax.Array) -> jax.Array:
 
 
 def damping_force(vehicle: Vehicle, nu: jax.Array) -> jax.Array:
-    """D(nu) nu, (6,) body-frame drag force and moment, N and N m; nu: (6,) m/s and rad/s."""
-    return (vehicle.d_lin + vehicle.d_quad * jnp.abs(nu)) * nu
+    """D(nu) nu, (6, *batch) body-frame drag force and moment, N and N m; nu: (6, *batch) m/s
+    and rad/s."""
+    return (columns(vehicle.d_lin, nu) + columns(vehicle.d_quad, nu) * jnp.abs(nu)) * nu
 
 
-def restoring(vehicle: Vehicle, eta: jax.Array) -> jax.Array:
-    """g(eta): gravity and buoyancy in the body frame (seed eq. (5)), (6,), N and N m.
-    eta: (6,) NED pose, m, rad (only the angles matter)."""
+def restoring(vehicle: Vehicle, eta: jax.Array, tr: kinematics.Trig | None = None) -> jax.Array:
+    """g(eta): gravity and buoyancy in the body frame (seed eq. (5)), (6, *batch), N and N m.
+    eta: (6, *batch) NED pose, m, rad (only the angles matter); tr: ``kinematics.trig(eta)`` if
+    already computed."""
     w, b = vehicle.weight, vehicle.buoyancy
     xg, yg, zg = vehicle.r_g[0], vehicle.r_g[1], vehicle.r_g[2]
     xb, yb, zb = vehicle.r_b[0], vehicle.r_b[1], vehicle.r_b[2]
-    phi, theta = eta[3], eta[4]
-    sf, cf, st, ct = jnp.sin(phi), jnp.cos(phi), jnp.sin(theta), jnp.cos(theta)
+    tr = kinematics.trig(eta) if tr is None else tr
+    sf, cf, st, ct = tr.sf, tr.cf, tr.st, tr.ct
     wb = w - b
     return jnp.stack(
         [
@@ -119,18 +125,22 @@ def nu_dot(
     tau: jax.Array,
     nu_c: jax.Array | None = None,
     terms: InertiaTerms | None = None,
+    tr: kinematics.Trig | None = None,
+    token=None,
 ) -> jax.Array:
-    """nu' = M^-1 (tau - C(nu) nu - D(nu) nu - g(eta)), (6,) body-frame acceleration.
+    """nu' = M^-1 (tau - C(nu) nu - D(nu) nu - g(eta)), (6, *batch) body-frame acceleration.
 
-    nu_c: (6,) optional body-frame current velocity; added-mass Coriolis and damping then act on
-    the relative velocity nu_r = nu - nu_c (Fossen (2021) eq. 10.13). terms: precomputed
-    :func:`inertia_terms` (computed here if omitted).
+    eta, nu, tau: (6, *batch). nu_c: (6, *batch) optional body-frame current velocity;
+    added-mass Coriolis and damping then act on the relative velocity nu_r = nu - nu_c (Fossen
+    (2021) eq. 10.13). terms: precomputed :func:`inertia_terms` (computed here if omitted).
+    tr: ``kinematics.trig(eta)`` if already computed. token: see :func:`auvjax.layout.fence`
+    (the net force is computed once, not once per row of M^-1).
     """
     terms = inertia_terms(vehicle) if terms is None else terms
     nu_r = nu if nu_c is None else nu - nu_c
     c_rb = coriolis_force(terms.m_rb, nu)
     c_a = coriolis_force(vehicle.m_a, nu_r)
     d = damping_force(vehicle, nu_r)
-    g = restoring(vehicle, eta)
-    rhs = [tau[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)]
+    g = restoring(vehicle, eta, tr)
+    rhs = fence(jnp.stack([tau[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)]), token)
     return jnp.stack(matvec(terms.m_inv, rhs))

@@ -1,27 +1,49 @@
 """Kinematics: eta' = J(eta) nu with ZYX Euler angles (seed eq. (1)-(2), Fossen (2021) eq. 2.40).
 
-Functions take one vehicle's pose; ``vmap`` them for batches. The products ``J nu`` and ``J^T u``
-are written out component by component: tiny matrix products vectorise badly on CPU, while the
-written-out form fuses into one elementwise kernel over the batch.
+Functions take one vehicle's pose (6,) or a batch (6, N) (component axis first, see ``layout``).
+The products ``J nu`` and ``J^T u`` are written out component by component: tiny matrix products
+vectorise badly on CPU, while the written-out form is elementwise over the batch. The sines and
+cosines of the attitude are computed once per evaluation (:func:`trig`) and shared by every
+consumer (J, J^T, g(eta)).
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from auvjax.layout import fence
 
 #: |theta| at or beyond this is treated as the Euler-angle singularity (T(eta) blows up as
 #: 1/cos(theta)); a rollout flags a member as diverged there, and inputs are rejected.
 PITCH_LIMIT = math.pi / 2 - 1e-2
 
 
-def _rotation_entries(phi, theta, psi):
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    cp, sp = jnp.cos(psi), jnp.sin(psi)
+class Trig(NamedTuple):
+    """Sines and cosines of the Euler angles (phi, theta, psi) of one pose or a batch."""
+
+    sf: jax.Array
+    cf: jax.Array
+    st: jax.Array
+    ct: jax.Array
+    sp: jax.Array
+    cp: jax.Array
+
+
+def trig(eta: jax.Array, token=None) -> Trig:
+    """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
+    angles = eta[3:6]
+    # one stacked array: a single stored buffer when fenced
+    both = fence(jnp.stack([jnp.sin(angles), jnp.cos(angles)]), token)
+    return Trig(both[0, 0], both[1, 0], both[0, 1], both[1, 1], both[0, 2], both[1, 2])
+
+
+def _rotation_entries(tr: Trig):
+    sf, cf, st, ct, sp, cp = tr
     return (
         (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st),
         (sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf),
@@ -29,10 +51,10 @@ def _rotation_entries(phi, theta, psi):
     )
 
 
-def _transfer_entries(phi, theta):
-    cf, sf = jnp.cos(phi), jnp.sin(phi)
-    ct, tt = jnp.cos(theta), jnp.tan(theta)
-    zero, one = jnp.zeros_like(phi), jnp.ones_like(phi)
+def _transfer_entries(tr: Trig):
+    sf, cf, st, ct = tr.sf, tr.cf, tr.st, tr.ct
+    tt = st / ct
+    zero, one = jnp.zeros_like(sf), jnp.ones_like(sf)
     return (
         (one, sf * tt, cf * tt),
         (zero, cf, -sf),
@@ -46,14 +68,14 @@ def _stack3(rows) -> jax.Array:
 
 def rotation(eta: jax.Array) -> jax.Array:
     """R(phi, theta, psi) = Rz(psi) Ry(theta) Rx(phi): body to NED. eta: (6,). Returns (3, 3)."""
-    return _stack3(_rotation_entries(eta[3], eta[4], eta[5]))
+    return _stack3(_rotation_entries(trig(eta)))
 
 
 def transfer(eta: jax.Array) -> jax.Array:
     """T(phi, theta): body angular rates (rad/s) to Euler-angle rates (rad/s). eta: (6,) NED
     pose, m, rad. Returns (3, 3); singular at theta = +-pi/2 (check with :func:`check_pose` or
     the rollout's divergence flag)."""
-    return _stack3(_transfer_entries(eta[3], eta[4]))
+    return _stack3(_transfer_entries(trig(eta)))
 
 
 def jacobian(eta: jax.Array) -> jax.Array:
@@ -70,31 +92,33 @@ def _apply_transpose(rows, v):
     return [rows[0][j] * v[0] + rows[1][j] * v[1] + rows[2][j] * v[2] for j in range(3)]
 
 
-def eta_dot(eta: jax.Array, nu: jax.Array) -> jax.Array:
-    """eta' = J(eta) nu (seed eq. (2)), (6,) m/s and rad/s. eta: (6,) NED pose, m, rad; nu: (6,)
-    body velocity, m/s and rad/s."""
-    r = _rotation_entries(eta[3], eta[4], eta[5])
-    t = _transfer_entries(eta[3], eta[4])
+def eta_dot(eta: jax.Array, nu: jax.Array, tr: Trig | None = None) -> jax.Array:
+    """eta' = J(eta) nu (seed eq. (2)), (6, *batch) m/s and rad/s. eta: (6, *batch) NED pose, m,
+    rad; nu: (6, *batch) body velocity, m/s and rad/s; tr: ``trig(eta)`` if already computed."""
+    tr = trig(eta) if tr is None else tr
+    r, t = _rotation_entries(tr), _transfer_entries(tr)
     return jnp.stack(_apply(r, nu[:3]) + _apply(t, nu[3:]))
 
 
-def jacobian_transpose_apply(eta: jax.Array, u: jax.Array) -> jax.Array:
-    """J(eta)^T u, (6,): a force/torque u (6,) in NED/Euler coordinates (N, N m) mapped to the
-    body frame. eta: (6,) NED pose, m, rad."""
-    r = _rotation_entries(eta[3], eta[4], eta[5])
-    t = _transfer_entries(eta[3], eta[4])
+def jacobian_transpose_apply(eta: jax.Array, u: jax.Array, tr: Trig | None = None) -> jax.Array:
+    """J(eta)^T u, (6, *batch): a force/torque u (6, *batch) in NED/Euler coordinates (N, N m)
+    mapped to the body frame. eta: (6, *batch) NED pose, m, rad; tr: ``trig(eta)`` if known."""
+    tr = trig(eta) if tr is None else tr
+    r, t = _rotation_entries(tr), _transfer_entries(tr)
     return jnp.stack(_apply_transpose(r, u[:3]) + _apply_transpose(t, u[3:]))
 
 
-def rotation_transpose_apply(eta: jax.Array, f: jax.Array) -> jax.Array:
-    """R(eta)^T f, (3,): an NED 3-vector f (3,) in body coordinates (same unit). eta: (6,)."""
-    return jnp.stack(_apply_transpose(_rotation_entries(eta[3], eta[4], eta[5]), f))
+def rotation_transpose_apply(eta: jax.Array, f: jax.Array, tr: Trig | None = None) -> jax.Array:
+    """R(eta)^T f, (3, *batch): an NED 3-vector f (3, *batch) in body coordinates (same unit).
+    eta: (6, *batch); tr: ``trig(eta)`` if already computed."""
+    tr = trig(eta) if tr is None else tr
+    return jnp.stack(_apply_transpose(_rotation_entries(tr), f))
 
 
 def near_singular(eta: jax.Array, pitch_limit: float = PITCH_LIMIT) -> jax.Array:
     """True where |theta| >= pitch_limit, rad (traceable; used as a divergence flag).
-    eta: (..., 6) poses; returns a bool array of shape (...)."""
-    return jnp.abs(eta[..., 4]) >= pitch_limit
+    eta: (6, *batch) poses, component axis first; returns a bool array of shape batch."""
+    return jnp.abs(eta[4]) >= pitch_limit
 
 
 def check_pose(eta, field: str = "eta0", pitch_limit: float = PITCH_LIMIT) -> np.ndarray:

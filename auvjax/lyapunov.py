@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from auvjax import controller, regions
 from auvjax.dynamics import damping_force, mass_matrix, matvec
+from auvjax.layout import columns
 from auvjax.vehicle import Vehicle
 
 _LOG2 = math.log(2.0)
@@ -39,18 +40,18 @@ def lyapunov(
     zf: jax.Array,
     m: jax.Array | None = None,
 ) -> jax.Array:
-    """V(eta, nu, zf), () in J (seed eq. (16)). eta: (6,) NED pose, m and rad; nu: (6,) body
-    velocity, m/s and rad/s; zf: (6,) filter state. m: (6, 6) precomputed M = M_RB + M_A
-    (optional)."""
-
+    """V(eta, nu, zf) in J (seed eq. (16)), shape batch. eta: (6, *batch) NED pose, m and rad;
+    nu: (6, *batch) body velocity, m/s and rad/s; zf: (6, *batch) filter state. m: (6, 6)
+    precomputed M = M_RB + M_A (optional)."""
     m = mass_matrix(vehicle) if m is None else m
     g = ctrl.gains
     eb = controller.pose_error(ctrl, eta)
     eps = controller.filtered_error(ctrl, eta, zf)
     mnu = matvec(m, nu)
     kinetic = 0.5 * sum(nu[i] * mnu[i] for i in range(6))
-    pos = jnp.sum(g.k_d / g.lam * log_cosh(g.lam * eb))
-    filt = jnp.sum(g.k_v / (g.k_filt * g.delta) * log_cosh(g.delta * eps))
+    pos = jnp.sum(columns(g.k_d / g.lam, eb) * log_cosh(columns(g.lam, eb) * eb), axis=0)
+    filt_gain = g.k_v / (g.k_filt * g.delta)
+    filt = jnp.sum(columns(filt_gain, eps) * log_cosh(columns(g.delta, eps) * eps), axis=0)
     return kinetic + pos + filt + regions.potential(ctrl.regions, eta[:3])
 
 
@@ -58,9 +59,9 @@ def lyapunov_rate(
     vehicle: Vehicle, ctrl: controller.Controller, eta: jax.Array, nu: jax.Array, zf: jax.Array
 ) -> jax.Array:
     """The passive law's V' = -nu^T D(nu) nu - alpha sum kv eps tanh(delta eps) (seed eq. (19)),
-    () in W. eta, nu, zf: (6,) as in :func:`lyapunov`."""
+    in W, shape batch. eta, nu, zf: (6, *batch) as in :func:`lyapunov`."""
     g = ctrl.gains
     eps = controller.filtered_error(ctrl, eta, zf)
-    return -jnp.dot(nu, damping_force(vehicle, nu)) - g.alpha * jnp.sum(
-        g.k_v * eps * jnp.tanh(g.delta * eps)
-    )
+    drag = jnp.sum(nu * damping_force(vehicle, nu), axis=0)
+    filt = jnp.sum(columns(g.k_v, eps) * eps * jnp.tanh(columns(g.delta, eps) * eps), axis=0)
+    return -drag - g.alpha * filt

@@ -6,6 +6,8 @@ of ``P`` with respect to the position error, is ``k max(0, f) df/dp`` (3-vector;
 are zero). Regions compose by summation: a tuple of regions is itself a valid region set.
 
 Squared distances are used throughout (no norms), so nothing is singular at the centre.
+Positions are (3,) for one vehicle or (3, *batch) for a batch (component axis first, see
+``layout``); region parameters are shared by the batch.
 ``jnp.maximum(0, f)`` splits its derivative 1/2-1/2 at ``f = 0``, which matches a central finite
 difference there.
 """
@@ -17,6 +19,8 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
+
+from auvjax.layout import columns
 
 SphereMode = Literal["attract", "repel"]
 InnerForm = Literal["printed", "repulsive"]
@@ -42,13 +46,13 @@ class Sphere:
     def f(self, p: jax.Array) -> jax.Array:
         """Region function f(p), () m^2, at the NED position p (3,) m; the desired set is
         f <= 0."""
-        d = p - self.center
+        d = p - columns(self.center, p)
         val = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - self.radius * self.radius
         return val if self.mode == "attract" else -val
 
     def grad_f(self, p: jax.Array) -> jax.Array:
         """df/dp (3,) m in NED at the position p (3,) m."""
-        g = 2.0 * (p - self.center)
+        g = 2.0 * (p - columns(self.center, p))
         return g if self.mode == "attract" else -g
 
 
@@ -131,8 +135,8 @@ def paper_regions(
 
 
 def potential(regions, p: jax.Array) -> jax.Array:
-    """Sum of k/2 max(0, f)^2 over the regions. p: (3,) NED position, m. Returns ()."""
-    total = jnp.zeros((), p.dtype)
+    """Sum of k/2 max(0, f)^2 over the regions. p: (3, *batch) NED position, m. Returns batch."""
+    total = jnp.zeros(p.shape[1:], p.dtype)
     for r in regions:
         a = jnp.maximum(0.0, r.f(p))
         total = total + 0.5 * r.k * a * a
@@ -140,8 +144,9 @@ def potential(regions, p: jax.Array) -> jax.Array:
 
 
 def force(regions, p: jax.Array) -> jax.Array:
-    """Sum of k max(0, f) df/dp over the regions (seed eqs. (10)-(11) times k): (3,), N."""
-    total = jnp.zeros(3, p.dtype)
+    """Sum of k max(0, f) df/dp over the regions (seed eqs. (10)-(11) times k): (3, *batch), N.
+    p: (3, *batch) NED position, m."""
+    total = jnp.zeros_like(p)
     for r in regions:
         total = total + r.k * jnp.maximum(0.0, r.f(p)) * r.grad_f(p)
     return total

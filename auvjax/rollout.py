@@ -14,6 +14,13 @@ draws, Gauss-Markov current increments) are updated here, between integration st
 samples at the start of step k, the integrator then sees the held values as constants, and the
 current advances to its value at step k + 1. Without a sensor or a current there is no ``held``
 and the step is the ideal closed loop's.
+
+The ideal closed loop (no actuator, sensor or current) also rolls out a whole batch at once: a
+state with component axis first and the batch last (eta (6, N), see ``layout``). Every stage is
+then elementwise over the batch, the fastest form on CPU (``batch.rollout_batch`` uses it). The
+results keep that layout (every leaf ends with the batch axis, ``t`` included) and equal those of
+one-vehicle rollouts to round-off. Monitors are still written for one vehicle: the rollout maps
+them over the batch.
 """
 
 from __future__ import annotations
@@ -25,7 +32,8 @@ import jax
 import jax.numpy as jnp
 
 from auvjax import controller, currents, dynamics, integrators, kinematics, sensing
-from auvjax.closed_loop import State, System, rhs
+from auvjax.closed_loop import State, System, is_ideal, rhs
+from auvjax.layout import batch_shape
 from auvjax.lyapunov import lyapunov
 
 
@@ -86,8 +94,22 @@ def _peak_tau_monitor() -> Monitor:
 
 
 def _finite(x: State) -> jax.Array:
-    leaves = jax.tree.leaves(x)
-    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in leaves]))
+    """Per member: every component of every leaf finite (leaves are component-first)."""
+    ok = [jnp.all(jnp.isfinite(leaf), axis=0) for leaf in jax.tree.leaves(x)]
+    out = ok[0]
+    for o in ok[1:]:
+        out = out & o
+    return out
+
+
+def _per_member(mon: Monitor, n_batch: int) -> Monitor:
+    """A one-vehicle monitor mapped over ``n_batch`` trailing batch axes of its state and
+    sample (the quadrature weight is shared)."""
+    init, update = mon.init, mon.update
+    for _ in range(n_batch):
+        init = jax.vmap(init, in_axes=-1, out_axes=-1)
+        update = jax.vmap(update, in_axes=(-1, -1, None), out_axes=-1)
+    return Monitor(init, update)
 
 
 def rollout(
@@ -110,20 +132,30 @@ def rollout(
     ``save_every``. ``checkpoint=True`` rematerialises each saved segment under reverse-mode
     differentiation, so memory grows with the number of segments, not of steps.
     ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint`` and ``monitors`` are static.
+
+    x0: one vehicle's state (eta (6,)), or for the ideal closed loop a batch with the batch axes
+    last (eta (6, N)); every output leaf then ends with the batch axes (``t`` is broadcast).
     """
     if n_steps < 1 or save_every < 1 or n_steps % save_every:
         raise ValueError(
             f"save_every: n_steps ({n_steps}) must be a positive multiple of "
             f"save_every ({save_every})"
         )
+    batch = batch_shape(x0.eta)
+    if batch and not is_ideal(system):
+        raise ValueError(
+            "state: a batch of states (6, N) needs the ideal closed loop (no actuator, sensor or "
+            "current); vmap one-vehicle rollouts instead (batch.rollout_batch does)"
+        )
     step_fn = integrators.get(method)
     terms = dynamics.inertia_terms(system.plant)
     m = terms.m_rb + system.plant.m_a
     dt = jnp.asarray(dt, x0.eta.dtype)
     all_monitors = (_v_increase_monitor(), _peak_tau_monitor()) + tuple(monitors)
+    all_monitors = tuple(_per_member(mon, len(batch)) for mon in all_monitors)
 
     def f(x):
-        return rhs(system, x, terms)
+        return rhs(system, x, terms, token=dt)
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""
@@ -136,7 +168,10 @@ def rollout(
             )
             held = held._replace(eta=eta_m, nu=nu_m)
         x_next, tau = step_fn(
-            lambda y: rhs(system, y._replace(held=held), terms), x._replace(held=None), dt, True
+            lambda y: rhs(system, y._replace(held=held), terms, token=dt),
+            x._replace(held=None),
+            dt,
+            True,
         )
         x = x._replace(held=held)
         if system.current is not None:
@@ -147,7 +182,7 @@ def rollout(
     def sample_of(k, x, tau):
         eps = controller.filtered_error(system.ctrl, x.eta, x.zf)
         v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
-        return Sample(k * dt, x.eta, x.nu, tau, eps, v)
+        return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v)
 
     def step(carry, _):
         x, k, div, div_k, ms = carry
@@ -180,7 +215,8 @@ def rollout(
     _, tau0 = f(x0)
     s0 = sample_of(jnp.zeros((), jnp.int32), x0, tau0)
     ms0 = tuple(mon.init(s0) for mon in all_monitors)
-    carry0 = (x0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.full((), -1, jnp.int32), ms0)
+    div0, div_k0 = jnp.zeros(batch, bool), jnp.full(batch, -1, jnp.int32)
+    carry0 = (x0, jnp.zeros((), jnp.int32), div0, div_k0, ms0)
     (x_f, k_f, div, div_k, ms), traj = jax.lax.scan(segment, carry0, length=n_steps // save_every)
     _, tau_f = f(x_f)
     s_f = sample_of(k_f, x_f, tau_f)

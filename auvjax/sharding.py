@@ -67,6 +67,25 @@ def configure_host_devices(n: int | None = None) -> int | None:
     return n
 
 
+#: ``shard="auto"`` splits a batch over CPU host devices only when each gets at least this many
+#: members. Measured (2-core CPU, float32, the bench workload): 1024 members on 1 device
+#: 0.9-1.3 M vehicle-steps/s, on 2 host devices 0.7-0.9; 2048 members 0.96 on 1 device, 2.2 on 2.
+MIN_MEMBERS_PER_HOST_DEVICE = 1024
+
+
+def use_mesh(shard: bool | str, n: int, devices=None) -> bool:
+    """Whether a batch of ``n`` members is split over the devices, for ``shard`` True, False or
+    "auto" (see ``batch.rollout_batch``)."""
+    if shard not in (True, False, "auto"):
+        raise ValueError(f"shard: expected True, False or 'auto', got {shard!r}")
+    devs = list(jax.local_devices() if devices is None else devices)
+    if not shard or len(devs) < 2:
+        return False
+    if shard == "auto" and devs[0].platform == "cpu":
+        return n >= MIN_MEMBERS_PER_HOST_DEVICE * len(devs)
+    return True
+
+
 @functools.cache
 def _mesh(devices: tuple) -> Mesh:
     return Mesh(np.asarray(devices, dtype=object), (BATCH_AXIS,))

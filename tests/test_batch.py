@@ -7,6 +7,7 @@ import jax
 import numpy as np
 
 import auvjax as A
+from auvjax import controller, montecarlo
 
 DT, N_STEPS, SAVE = 0.02, 200, 20
 
@@ -17,12 +18,19 @@ def _poses(n, seed=0):
 
 
 def test_batch_equals_loop_of_single_rollouts():
+    """The batch-last rollout of the ideal loop (monitors mapped over members) = one by one."""
     system = A.make_system(A.odin(), A.paper_controller())
     eta0 = _poses(8)
-    traj_b, sum_b = A.rollout_batch(
-        system, A.initial_states(system, eta0), DT, N_STEPS, save_every=SAVE
+    mons = (
+        montecarlo.settle_monitor(tuple(controller.PAPER_TARGET), 0.1, 0.05, 1.0, 1.0),
+        montecarlo.v_check_monitor(1e-9),
     )
-    single = jax.jit(lambda s, x: A.rollout.rollout(s, x, DT, N_STEPS, save_every=SAVE))
+    traj_b, sum_b = A.rollout_batch(
+        system, A.initial_states(system, eta0), DT, N_STEPS, save_every=SAVE, monitors=mons
+    )
+    single = jax.jit(
+        lambda s, x: A.rollout.rollout(s, x, DT, N_STEPS, save_every=SAVE, monitors=mons)
+    )
     for i in range(eta0.shape[0]):
         traj, summ = single(system, A.initial_state(system, eta0[i]))
         for a, b in zip(

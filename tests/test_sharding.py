@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,7 @@ SCRIPT = textwrap.dedent(
     rng = np.random.default_rng(0)
     eta0 = np.concatenate([rng.uniform(0, 12, (n, 3)), rng.uniform(-0.5, 0.5, (n, 3))], axis=1)
     traj, summ = A.rollout_batch(system, A.initial_states(system, eta0), {dt}, {steps},
-                                 save_every={save})
+                                 save_every={save}, shard=True)
     np.savez(out, eta=traj.eta, tau=traj.tau, v=traj.v, final=summ.final.eta,
              diverged=summ.diverged, v_inc=summ.v_max_increase)
     try:
@@ -107,10 +108,21 @@ def test_unsharded_and_sharded_calls_agree_in_process():
     system = A.make_system(A.odin(), A.paper_controller())
     eta0 = np.array([[1.5, 0.0, 1.0, 0.0, 0.0, 0.0], [3.0, 1.0, 2.0, 0.1, -0.1, 0.2]])
     x0 = A.initial_states(system, eta0)
-    a = A.rollout_batch(system, x0, DT, 20, save_every=10)
+    a = A.rollout_batch(system, x0, DT, 20, save_every=10, shard=True)
     b = A.rollout_batch(system, x0, DT, 20, save_every=10, shard=False)
     for u, w in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=RTOL, atol=ATOL)
+
+
+def test_auto_sharding_policy():
+    cpus = [types.SimpleNamespace(platform="cpu")] * 2
+    gpus = [types.SimpleNamespace(platform="gpu")] * 2
+    small, large = 1024, 2 * sharding.MIN_MEMBERS_PER_HOST_DEVICE
+    assert not sharding.use_mesh("auto", small, cpus) and sharding.use_mesh("auto", large, cpus)
+    assert sharding.use_mesh(True, small, cpus) and not sharding.use_mesh(False, large, cpus)
+    assert sharding.use_mesh("auto", 2, gpus) and not sharding.use_mesh(True, large, cpus[:1])
+    with pytest.raises(ValueError, match="shard"):
+        sharding.use_mesh("yes", 10, cpus)
 
 
 CONFIGURE = textwrap.dedent(

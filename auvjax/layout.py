@@ -1,0 +1,52 @@
+"""Array layout of the stage functions, and the fusion fence that keeps them fast on CPU.
+
+Layout: every per-vehicle quantity has its component axis first and any batch axes after it:
+``eta`` is (6,) for one vehicle and (6, N) for a batch of N (batch last). The stage functions
+index components (``eta[3]``) and stack them, so the same code serves one vehicle and a batch
+without ``vmap``: every operation is then elementwise over the batch, which XLA compiles into
+contiguous, vectorised loops. Per-axis parameters (a gain of shape (6,)) are broadcast against a
+batched operand with :func:`columns`.
+
+Fence: XLA:CPU fuses each elementwise result with everything it depends on and *duplicates*
+shared producers into every consumer fusion. In the RK4 step that meant 393 sines for the 12 that
+are needed, and every Coriolis term recomputed for each of the six accelerations (measured on
+the compiled program; the step ran 3-7x slower than with the intermediates computed once).
+:func:`fence` makes XLA compute a set of intermediates once and store them: it passes them
+through a conditional, a fusion boundary XLA keeps when the predicate is a runtime value.
+Both branches return the same values, so results never depend on it; off CPU, or without a
+runtime token, it is the identity.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def columns(p: jax.Array, like: jax.Array) -> jax.Array:
+    """``p`` (k,) reshaped to (k, 1, ...) so it broadcasts against ``like`` (k, *batch)."""
+    p = jnp.asarray(p)
+    return p.reshape(p.shape + (1,) * (jnp.ndim(like) - p.ndim))
+
+
+def batch_shape(x: jax.Array) -> tuple[int, ...]:
+    """The batch axes of a component-first array: () for one vehicle, (N,) for a batch."""
+    return tuple(jnp.shape(x)[1:])
+
+
+def fence(tree, token):
+    """``tree`` unchanged, computed once and stored before its consumers run (see module doc).
+
+    token: a traced positive scalar of the enclosing program (the rollout passes its step
+    ``dt``), or None for no fence. The conditional's second branch, ``x + 0 * token``, equals
+    ``x`` for any finite token and is never taken; it only keeps XLA from folding the two
+    branches into one.
+    """
+    if token is None or isinstance(token, (int, float)) or jax.default_backend() != "cpu":
+        return tree
+    return jax.lax.cond(
+        token > 0,
+        lambda t: t,
+        lambda t: jax.tree.map(lambda a: a + jnp.zeros((), a.dtype) * token.astype(a.dtype), t),
+        tree,
+    )

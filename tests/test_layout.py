@@ -1,0 +1,68 @@
+"""Layout: component-first batches, and the fence that keeps XLA:CPU from recomputing shared
+intermediates (a structural check on the compiled program, not a timing)."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import auvjax as A
+from auvjax import closed_loop, kinematics, layout
+
+#: Batched stage values equal one-vehicle values to this (same operations, float64).
+BATCH_RTOL = 1e-13
+
+
+def _states(system, n, seed=0):
+    rng = np.random.default_rng(seed)
+    eta = np.concatenate([rng.uniform(0, 12, (n, 3)), rng.uniform(-0.6, 0.6, (n, 3))], axis=1)
+    x = A.initial_states(system, eta)
+    nu = jnp.asarray(rng.normal(0, 0.5, (n, 6)))
+    zf = x.zf + jnp.asarray(rng.normal(0, 0.3, (n, 6)))
+    return x._replace(nu=nu, zf=zf)
+
+
+@pytest.mark.parametrize("law", ["passive", "printed", "measured"])
+def test_batch_last_rhs_equals_one_vehicle(law):
+    """rhs on (6, N) states = rhs on each (6,) state, for every law (fenced inside jit)."""
+    system = A.make_system(A.odin(), A.paper_controller(law))
+    x = _states(system, 16)
+    x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x)
+    dt = jnp.asarray(0.01)
+    dx_b, tau_b = jax.jit(lambda s, y, t: closed_loop.rhs(s, y, token=t))(system, x_last, dt)
+    for i in range(16):
+        xi = jax.tree.map(lambda a, i=i: a[i], x)
+        dx, tau = closed_loop.rhs(system, xi)
+        np.testing.assert_allclose(tau_b[:, i], tau, rtol=BATCH_RTOL, atol=1e-10)
+        for a, b in zip(jax.tree.leaves(dx), jax.tree.leaves(dx_b), strict=True):
+            np.testing.assert_allclose(b[:, i], a, rtol=BATCH_RTOL, atol=1e-10)
+
+
+def test_columns_broadcast_and_fence_identity():
+    p = jnp.arange(6.0)
+    assert layout.columns(p, jnp.zeros(6)).shape == (6,)
+    assert layout.columns(p, jnp.zeros((6, 5))).shape == (6, 1)
+    x = jnp.linspace(-1.0, 1.0, 12).reshape(6, 2)
+    out = jax.jit(lambda a, t: layout.fence({"a": a, "b": 2 * a}, t))(x, jnp.asarray(0.5))
+    np.testing.assert_array_equal(out["a"], x)
+    np.testing.assert_array_equal(out["b"], 2 * x)
+    assert layout.fence(x, None) is x
+
+
+def test_batch_rollout_computes_attitude_trig_once_per_stage():
+    """The compiled batch rollout has one (vectorised) sine per right-hand-side evaluation.
+
+    Without the fence XLA:CPU copies the sines into every consumer (25 sine ops in this program
+    with the fence removed); this guards it against a compiler change that would drop it.
+    """
+    if jax.default_backend() != "cpu":
+        pytest.skip("the fence is a CPU measure")
+    system = A.make_system(A.odin(jnp.float32), A.paper_controller(dtype=jnp.float32))
+    x0 = A.initial_states(system, np.tile([1.5, 0.0, 1.0, 0.0, 0.0, 0.0], (8, 1)))
+    hlo = A.rollout_batch.lower(system, x0, 0.01, 10, store=False).compile().as_text()
+    n_sine = len(re.findall(r"\bsine\(", hlo))
+    # 4 RK4 stages in the loop + the evaluations at t = 0 and at the end
+    assert 1 <= n_sine <= 8, n_sine
+    assert kinematics.trig(jnp.zeros(6)).ct == 1.0
