@@ -14,7 +14,7 @@ the compiled program; the step ran 3-7x slower than with the intermediates compu
 :func:`fence` makes XLA compute a set of intermediates once and store them: it passes them
 through a conditional, a fusion boundary XLA keeps when the predicate is a runtime value.
 Both branches return the same values, so results never depend on it; off CPU, or without a
-runtime token, it is the identity.
+token, it is the identity.
 """
 
 from __future__ import annotations
@@ -37,16 +37,20 @@ def batch_shape(x: jax.Array) -> tuple[int, ...]:
 def fence(tree, token):
     """``tree`` unchanged, computed once and stored before its consumers run (see module doc).
 
-    token: a traced positive scalar of the enclosing program (the rollout passes its step
-    ``dt``), or None for no fence. The conditional's second branch, ``x + 0 * token``, equals
-    ``x`` for any finite token and is never taken; it only keeps XLA from folding the two
-    branches into one.
+    token: None (no fence) or an array that is a runtime value of the enclosing program (the
+    state being integrated). The predicate ``t == t or t != t`` of one of its elements is always
+    true, yet XLA cannot fold it, so the conditional stays; a token known at compile time (a
+    Python float ``dt`` inside ``jit``) would be folded away and with it the fence. The second
+    branch, ``x + 0 * t``, is never taken; it only keeps XLA from merging the two branches. Under
+    ``vmap`` of a batched token the conditional becomes a select of both branches (correct, no
+    fence): fence batch-last code, not vmapped code.
     """
-    if token is None or isinstance(token, (int, float)) or jax.default_backend() != "cpu":
+    if token is None or jax.default_backend() != "cpu":
         return tree
+    t = jnp.ravel(token)[0]
     return jax.lax.cond(
-        token > 0,
-        lambda t: t,
-        lambda t: jax.tree.map(lambda a: a + jnp.zeros((), a.dtype) * token.astype(a.dtype), t),
+        (t == t) | (t != t),
+        lambda x: x,
+        lambda x: jax.tree.map(lambda a: a + jnp.zeros((), a.dtype) * t.astype(a.dtype), x),
         tree,
     )

@@ -155,7 +155,7 @@ def rollout(
     all_monitors = tuple(_per_member(mon, len(batch)) for mon in all_monitors)
 
     def f(x):
-        return rhs(system, x, terms, token=dt)
+        return rhs(system, x, terms, fenced=bool(batch))
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""
@@ -168,7 +168,7 @@ def rollout(
             )
             held = held._replace(eta=eta_m, nu=nu_m)
         x_next, tau = step_fn(
-            lambda y: rhs(system, y._replace(held=held), terms, token=dt),
+            lambda y: rhs(system, y._replace(held=held), terms),
             x._replace(held=None),
             dt,
             True,

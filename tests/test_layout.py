@@ -30,8 +30,7 @@ def test_batch_last_rhs_equals_one_vehicle(law):
     system = A.make_system(A.odin(), A.paper_controller(law))
     x = _states(system, 16)
     x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x)
-    dt = jnp.asarray(0.01)
-    dx_b, tau_b = jax.jit(lambda s, y, t: closed_loop.rhs(s, y, token=t))(system, x_last, dt)
+    dx_b, tau_b = jax.jit(lambda s, y: closed_loop.rhs(s, y, fenced=True))(system, x_last)
     for i in range(16):
         xi = jax.tree.map(lambda a, i=i: a[i], x)
         dx, tau = closed_loop.rhs(system, xi)
@@ -45,7 +44,7 @@ def test_columns_broadcast_and_fence_identity():
     assert layout.columns(p, jnp.zeros(6)).shape == (6,)
     assert layout.columns(p, jnp.zeros((6, 5))).shape == (6, 1)
     x = jnp.linspace(-1.0, 1.0, 12).reshape(6, 2)
-    out = jax.jit(lambda a, t: layout.fence({"a": a, "b": 2 * a}, t))(x, jnp.asarray(0.5))
+    out = jax.jit(lambda a: layout.fence({"a": a, "b": 2 * a}, a))(x)
     np.testing.assert_array_equal(out["a"], x)
     np.testing.assert_array_equal(out["b"], 2 * x)
     assert layout.fence(x, None) is x
@@ -61,7 +60,9 @@ def test_batch_rollout_computes_attitude_trig_once_per_stage():
         pytest.skip("the fence is a CPU measure")
     system = A.make_system(A.odin(jnp.float32), A.paper_controller(dtype=jnp.float32))
     x0 = A.initial_states(system, np.tile([1.5, 0.0, 1.0, 0.0, 0.0, 0.0], (8, 1)))
-    hlo = A.rollout_batch.lower(system, x0, 0.01, 10, store=False).compile().as_text()
+    # inside the caller's jit, with dt a compile-time constant (as in the bench and in tuning)
+    program = jax.jit(lambda s, x: A.rollout_batch(s, x, 0.01, 10, store=False))
+    hlo = program.lower(system, x0).compile().as_text()
     n_sine = len(re.findall(r"\bsine\(", hlo))
     # 4 RK4 stages in the loop + the evaluations at t = 0 and at the end
     assert 1 <= n_sine <= 8, n_sine
