@@ -69,8 +69,10 @@ def configure_host_devices(n: int | None = None) -> int | None:
 
 #: ``shard="auto"`` splits a batch over CPU host devices only when each gets at least this many
 #: members. Measured (2-core CPU, float32, the bench workload): 1024 members on 1 device
-#: 0.9-1.3 M vehicle-steps/s, on 2 host devices 0.7-0.9; 2048 members 0.96 on 1 device, 2.2 on 2.
-MIN_MEMBERS_PER_HOST_DEVICE = 1024
+#: 0.9-1.3 M vehicle-steps/s, on 2 host devices (512 each) 0.7-0.9; 2048 members 0.96 on 1
+#: device, 2.2 on 2 (1024 each). The threshold lies between 512 and 1024; 1000 lets the
+#: Monte-Carlo default chunk of 2000 poses split over 2 cores.
+MIN_MEMBERS_PER_HOST_DEVICE = 1000
 
 
 def use_mesh(shard: bool | str, n: int, devices=None) -> bool:
