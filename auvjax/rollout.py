@@ -36,6 +36,11 @@ from auvjax.closed_loop import State, System, is_ideal, rhs
 from auvjax.layout import batch_shape
 from auvjax.lyapunov import lyapunov
 
+#: The right-hand side as its own jitted function: traced once per rollout trace (not once per
+#: Runge-Kutta stage), and its transformed versions (vmap, jvp, linearisation) are cached the same
+#: way. XLA inlines the call, so the compiled program is the same.
+_rhs = jax.jit(rhs, static_argnames="fenced")
+
 
 class Sample(NamedTuple):
     """What a rollout reports at one instant: t (), eta (6,), nu (6,), tau (6,) body control force,
@@ -155,7 +160,7 @@ def rollout(
     all_monitors = tuple(_per_member(mon, len(batch)) for mon in all_monitors)
 
     def f(x):
-        return rhs(system, x, terms, fenced=bool(batch))
+        return _rhs(system, x, terms, fenced=bool(batch))
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""
@@ -168,7 +173,7 @@ def rollout(
             )
             held = held._replace(eta=eta_m, nu=nu_m)
         x_next, tau = step_fn(
-            lambda y: rhs(system, y._replace(held=held), terms),
+            lambda y: _rhs(system, y._replace(held=held), terms),
             x._replace(held=None),
             dt,
             True,
