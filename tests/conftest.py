@@ -1,8 +1,42 @@
-"""Accuracy tests run in float64: x64 is enabled before any JAX array exists.
+"""Test-session setup.
 
-Tests of float32 behaviour pass ``dtype=jnp.float32`` explicitly.
+- Accuracy tests run in float64: x64 is enabled before any JAX array exists. Tests of float32
+  behaviour pass ``dtype=jnp.float32`` explicitly.
+- One persistent XLA compilation cache per test session, in a fresh temporary directory (never a
+  user's cache, never one left from an earlier session): the same programs are compiled by many
+  tests, by the parallel test workers and by the command-line subprocesses and notebook kernels
+  (which inherit the directory through ``JAX_COMPILATION_CACHE_DIR``). Compilation dominates the
+  suite's time; a cache hit loads the same executable, so results are unchanged.
 """
+
+import os
+import shutil
+import tempfile
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+#: Programs that compile faster than this are not worth a disk round trip.
+_MIN_COMPILE_S = "0.3"
+
+
+def pytest_configure(config):
+    # The controlling process creates the directory; parallel workers and subprocesses inherit it.
+    if not hasattr(config, "workerinput") and _CACHE_ENV not in os.environ:
+        config._auvjax_cache_dir = tempfile.mkdtemp(prefix="auvjax-tests-xla-cache-")
+        os.environ[_CACHE_ENV] = config._auvjax_cache_dir
+        os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = _MIN_COMPILE_S
+    if _CACHE_ENV in os.environ:
+        jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE_ENV])
+        jax.config.update(
+            "jax_persistent_cache_min_compile_time_secs",
+            float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", _MIN_COMPILE_S)),
+        )
+
+
+def pytest_unconfigure(config):
+    cache_dir = getattr(config, "_auvjax_cache_dir", None)
+    if cache_dir is not None:
+        shutil.rmtree(cache_dir, ignore_errors=True)

@@ -51,8 +51,10 @@ def test_quick_json_has_the_required_keys(tmp_path):
 
 @pytest.mark.slow
 def test_cost_gradient_matches_a_finite_difference():
-    """The forward-mode gradient of the bench cost matches a central difference (float64, tiny
-    workload). Reverse mode is compared with it in every full bench run
+    """The forward-mode derivative of the bench cost matches a central difference (float64, tiny
+    workload), along each gain axis and along a generic direction. One program: ``jax.jvp``
+    returns the cost with its derivative, so the differences reuse it (points p0 +- h v with any
+    tangent). Reverse mode is compared with forward mode in every full bench run
     (``grad_modes_max_rel_diff_*``); compiling it here would take minutes."""
     import jax
     import jax.numpy as jnp
@@ -62,12 +64,15 @@ def test_cost_gradient_matches_a_finite_difference():
     x0 = bench.initial_batch(system, 3)
     p0 = bench.paper_log_gains(system)
     cost = bench.make_cost(20, checkpoint=False, segment=5)
-    fwd = jax.jacfwd(cost)(p0, system, x0)
+    jvp = jax.jit(lambda p, v: jax.jvp(lambda q: cost(q, system, x0), (p,), (v,)))
     h = 1e-6
-    for i in range(5):
-        e = jnp.zeros(5).at[i].set(h)
-        fd = (cost(p0 + e, system, x0) - cost(p0 - e, system, x0)) / (2 * h)
-        np.testing.assert_allclose(float(fwd[i]), float(fd), rtol=1e-5, atol=1e-9)
+    rng = np.random.default_rng(1)
+    directions = [np.eye(5)[i] for i in range(5)] + [rng.normal(size=5)]
+    for v in directions:
+        v = jnp.asarray(v)
+        _, d = jvp(p0, v)
+        fd = (jvp(p0 + h * v, v)[0] - jvp(p0 - h * v, v)[0]) / (2 * h)
+        np.testing.assert_allclose(float(d), float(fd), rtol=1e-5, atol=1e-9)
 
 
 @pytest.mark.parametrize(

@@ -515,7 +515,7 @@ def valid_paper_args(draw) -> list[str]:
     return [a for s in sets for a in ("--set", s)]
 
 
-# every gain set compiles its own rollout (the V-check tolerance depends on the gains), so few
+# gains are traced data, but every law x inner-region structure compiles its own rollout, so few
 # examples
 @pytest.mark.slow
 @settings(SETTINGS, max_examples=10)
