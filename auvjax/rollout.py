@@ -38,7 +38,7 @@ from auvjax.lyapunov import lyapunov
 
 #: The right-hand side as its own jitted function: traced once per rollout trace (not once per
 #: Runge-Kutta stage), and its transformed versions (vmap, jvp, linearisation) are cached the same
-#: way. XLA inlines the call, so the compiled program is the same.
+#: way. XLA inlines the call: the same arithmetic (its fusion may move results by round-off).
 _rhs = jax.jit(rhs, static_argnames="fenced")
 
 
