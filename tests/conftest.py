@@ -4,10 +4,10 @@
   behaviour pass ``dtype=jnp.float32`` explicitly.
 - One persistent XLA compilation cache per test session, in a fresh temporary directory removed
   at the end (none left from an earlier session; a ``JAX_COMPILATION_CACHE_DIR`` already set by
-  the user is used as it is): the same programs are compiled by many
-  tests, by the parallel test workers and by the command-line subprocesses and notebook kernels
-  (which inherit the directory through ``JAX_COMPILATION_CACHE_DIR``). Compilation dominates the
-  suite's time; a cache hit loads the same executable, so results are unchanged.
+  the user is used as it is). The same programs are compiled by many tests, by the parallel test
+  workers and by the command-line subprocesses and notebook kernels, which inherit the directory
+  through ``JAX_COMPILATION_CACHE_DIR``. Compilation dominates the suite's time; a cache hit
+  loads the same executable, so results are unchanged.
 """
 
 import os
