@@ -19,7 +19,7 @@ import numpy as np
 
 from auvjax import kinematics, regions
 from auvjax.dynamics import restoring
-from auvjax.layout import columns
+from auvjax.layout import block, columns
 from auvjax.vehicle import Vehicle
 
 Law = Literal["passive", "printed", "measured"]
@@ -152,7 +152,7 @@ def feedback(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> tuple[jax.Array
     g = ctrl.gains
     eb = pose_error(ctrl, eta)
     eps = filtered_error(ctrl, eta, zf)
-    u_r = regions.force(ctrl.regions, eta[:3])
+    u_r = regions.force(ctrl.regions, block(eta, 0, 3))
 
     def c(p):
         return columns(p, eta)

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from auvjax import kinematics
-from auvjax.layout import columns, fence
+from auvjax.layout import columns, fence, rows
 from auvjax.vehicle import Vehicle
 
 
@@ -33,6 +33,7 @@ def cross(a, b) -> list:
 def matvec(a: jax.Array, x) -> list:
     """A x for a small dense A, written out as scalar multiply-adds (list of components)."""
     n, k = a.shape
+    x = rows(x)
     return [sum(a[i, j] * x[j] for j in range(1, k)) + a[i, 0] * x[0] for i in range(n)]
 
 
@@ -65,6 +66,7 @@ def coriolis_force(inertia: jax.Array, nu) -> list:
 
     Skew-symmetric by construction, so nu^T C(nu) nu = 0.
     """
+    nu = rows(nu)
     h = matvec(inertia, nu)
     a, b, v, w = h[:3], h[3:], nu[:3], nu[3:]
     aw, av, bw = cross(a, w), cross(a, v), cross(b, w)
@@ -142,5 +144,6 @@ def nu_dot(
     c_a = coriolis_force(vehicle.m_a, nu_r)
     d = damping_force(vehicle, nu_r)
     g = restoring(vehicle, eta, tr)
+    tau, d, g = rows(tau), rows(d), rows(g)
     rhs = fence(jnp.stack([tau[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)]), token)
     return jnp.stack(matvec(terms.m_inv, rhs))

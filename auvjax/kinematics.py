@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax.layout import fence
+from auvjax.layout import block, fence, rows
 
 #: |theta| at or beyond this is treated as the Euler-angle singularity (T(eta) blows up as
 #: 1/cos(theta)); a rollout flags a member as diverged there, and inputs are rejected.
@@ -36,10 +36,11 @@ class Trig(NamedTuple):
 
 def trig(eta: jax.Array, token=None) -> Trig:
     """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
-    angles = eta[3:6]
+    angles = block(eta, 3, 6)
     # one stacked array: a single stored buffer when fenced
     both = fence(jnp.stack([jnp.sin(angles), jnp.cos(angles)]), token)
-    return Trig(both[0, 0], both[1, 0], both[0, 1], both[1, 1], both[0, 2], both[1, 2])
+    (sf, st, sp), (cf, ct, cp) = (rows(a) for a in rows(both))
+    return Trig(sf, cf, st, ct, sp, cp)
 
 
 def _rotation_entries(tr: Trig):
@@ -97,7 +98,8 @@ def eta_dot(eta: jax.Array, nu: jax.Array, tr: Trig | None = None) -> jax.Array:
     rad; nu: (6, *batch) body velocity, m/s and rad/s; tr: ``trig(eta)`` if already computed."""
     tr = trig(eta) if tr is None else tr
     r, t = _rotation_entries(tr), _transfer_entries(tr)
-    return jnp.stack(_apply(r, nu[:3]) + _apply(t, nu[3:]))
+    v = rows(nu)
+    return jnp.stack(_apply(r, v[:3]) + _apply(t, v[3:]))
 
 
 def jacobian_transpose_apply(eta: jax.Array, u: jax.Array, tr: Trig | None = None) -> jax.Array:
@@ -105,14 +107,15 @@ def jacobian_transpose_apply(eta: jax.Array, u: jax.Array, tr: Trig | None = Non
     mapped to the body frame. eta: (6, *batch) NED pose, m, rad; tr: ``trig(eta)`` if known."""
     tr = trig(eta) if tr is None else tr
     r, t = _rotation_entries(tr), _transfer_entries(tr)
-    return jnp.stack(_apply_transpose(r, u[:3]) + _apply_transpose(t, u[3:]))
+    v = rows(u)
+    return jnp.stack(_apply_transpose(r, v[:3]) + _apply_transpose(t, v[3:]))
 
 
 def rotation_transpose_apply(eta: jax.Array, f: jax.Array, tr: Trig | None = None) -> jax.Array:
     """R(eta)^T f, (3, *batch): an NED 3-vector f (3, *batch) in body coordinates (same unit).
     eta: (6, *batch); tr: ``trig(eta)`` if already computed."""
     tr = trig(eta) if tr is None else tr
-    return jnp.stack(_apply_transpose(_rotation_entries(tr), f))
+    return jnp.stack(_apply_transpose(_rotation_entries(tr), rows(f)))
 
 
 def near_singular(eta: jax.Array, pitch_limit: float = PITCH_LIMIT) -> jax.Array:

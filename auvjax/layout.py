@@ -29,6 +29,28 @@ def columns(p: jax.Array, like: jax.Array) -> jax.Array:
     return p.reshape(p.shape + (1,) * (jnp.ndim(like) - p.ndim))
 
 
+def rows(x) -> tuple:
+    """The k components of a component-first array ``x`` (k, *batch), each of shape batch.
+
+    ``jnp.unstack`` rather than ``x[i]``: under reverse-mode differentiation it transposes into
+    one stack, where k separate indexing operations would transpose into k zero-padded
+    (k, *batch) arrays added together (the largest cost of the gradient on CPU). A list or
+    tuple of components is returned as a tuple.
+    """
+    if isinstance(x, (list, tuple)):
+        return tuple(x)
+    return tuple(jnp.unstack(x))
+
+
+def block(x: jax.Array, start: int, stop: int) -> jax.Array:
+    """``x[start:stop]`` along the component axis, as one ``lax.split`` (its transpose is one
+    concatenate, not a zero-padded copy of ``x``; see :func:`rows`)."""
+    k = jnp.shape(x)[0]
+    sizes = [n for n in (start, stop - start, k - stop) if n]
+    parts = jax.lax.split(x, sizes)
+    return parts[1] if start else parts[0]
+
+
 def batch_shape(x: jax.Array) -> tuple[int, ...]:
     """The batch axes of a component-first array: () for one vehicle, (N,) for a batch."""
     return tuple(jnp.shape(x)[1:])

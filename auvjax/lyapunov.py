@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from auvjax import controller, regions
 from auvjax.dynamics import damping_force, mass_matrix, matvec
-from auvjax.layout import columns
+from auvjax.layout import block, columns, rows
 from auvjax.vehicle import Vehicle
 
 _LOG2 = math.log(2.0)
@@ -47,12 +47,13 @@ def lyapunov(
     g = ctrl.gains
     eb = controller.pose_error(ctrl, eta)
     eps = controller.filtered_error(ctrl, eta, zf)
-    mnu = matvec(m, nu)
-    kinetic = 0.5 * sum(nu[i] * mnu[i] for i in range(6))
+    v = rows(nu)
+    mnu = matvec(m, v)
+    kinetic = 0.5 * sum(v[i] * mnu[i] for i in range(6))
     pos = jnp.sum(columns(g.k_d / g.lam, eb) * log_cosh(columns(g.lam, eb) * eb), axis=0)
     filt_gain = g.k_v / (g.k_filt * g.delta)
     filt = jnp.sum(columns(filt_gain, eps) * log_cosh(columns(g.delta, eps) * eps), axis=0)
-    return kinetic + pos + filt + regions.potential(ctrl.regions, eta[:3])
+    return kinetic + pos + filt + regions.potential(ctrl.regions, block(eta, 0, 3))
 
 
 def lyapunov_rate(

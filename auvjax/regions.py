@@ -20,7 +20,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 
-from auvjax.layout import columns
+from auvjax.layout import columns, rows
 
 SphereMode = Literal["attract", "repel"]
 InnerForm = Literal["printed", "repulsive"]
@@ -46,7 +46,7 @@ class Sphere:
     def f(self, p: jax.Array) -> jax.Array:
         """Region function f(p), () m^2, at the NED position p (3,) m; the desired set is
         f <= 0."""
-        d = p - columns(self.center, p)
+        d = rows(p - columns(self.center, p))
         val = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - self.radius * self.radius
         return val if self.mode == "attract" else -val
 
@@ -73,7 +73,7 @@ class Band:
     def f(self, p: jax.Array) -> jax.Array:
         """Region function f(p), () m^2, at the NED position p (3,) m; f <= 0 inside the slab."""
         mid, half = 0.5 * (self.lo + self.hi), 0.5 * (self.hi - self.lo)
-        d = p[self.axis] - mid
+        d = rows(p)[self.axis] - mid
         return d * d - half * half
 
     def grad_f(self, p: jax.Array) -> jax.Array:

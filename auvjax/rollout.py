@@ -135,7 +135,8 @@ def rollout(
     ``n_steps // save_every + 1`` entries at t = 0, save_every*dt, ..., n_steps*dt (the final
     time is always included), or None when ``store=False``. ``n_steps`` must be a multiple of
     ``save_every``. ``checkpoint=True`` rematerialises each saved segment under reverse-mode
-    differentiation, so memory grows with the number of segments, not of steps.
+    differentiation, and within it each step, so memory grows with the number of segments plus
+    the steps of one segment, not with the steps times their intermediates.
     ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint`` and ``monitors`` are static.
 
     x0: one vehicle's state (eta (6,)), or for the ideal closed loop a batch with the batch axes
@@ -201,16 +202,22 @@ def rollout(
         div_k = jnp.where(bad & ~div, k + 1, div_k)
         return (x_next, k + 1, div | bad, div_k, ms), s
 
+    # Under reverse mode a checkpointed segment alone is recomputed with every step's
+    # intermediates stacked for the backward pass; checkpointing each step as well keeps only the
+    # steps' carries and recomputes each step in its own backward pass (gradient of the bench
+    # cost at 50-step segments: 9.95x -> 4.0x the cost without derivatives, less memory).
+    inner = jax.checkpoint(step) if checkpoint and save_every > 1 else step
+
     def segment(carry, _):
         if not store:
             # one loop over the segment: half the code of first-step-then-the-rest, which
             # roughly halves compile time under autodiff (same steps, same results)
-            carry, _ = jax.lax.scan(lambda c, u: (step(c, u)[0], None), carry, length=save_every)
+            carry, _ = jax.lax.scan(lambda c, u: (inner(c, u)[0], None), carry, length=save_every)
             return carry, None
-        carry, s = step(carry, None)
+        carry, s = inner(carry, None)
         if save_every > 1:
             carry, _ = jax.lax.scan(
-                lambda c, u: (step(c, u)[0], None), carry, length=save_every - 1
+                lambda c, u: (inner(c, u)[0], None), carry, length=save_every - 1
             )
         return carry, (s if store else None)
 
