@@ -34,11 +34,69 @@ class Trig(NamedTuple):
     cp: jax.Array
 
 
+# sincos: Cody-Waite reduction by pi/2 (pi/2 split into parts whose products with the quadrant
+# number are exact) and minimax polynomials on [-pi/4, pi/4]. float64: the constants and
+# polynomials of fdlibm's __rem_pio2 (medium range) and __kernel_sin/__kernel_cos; float32: those
+# of Cephes' sinf/cosf.
+_PIO2_F64 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624871116645580e-21)
+_SIN_F64 = (
+    -1.66666666666666324348e-01,
+    8.33333333332248946124e-03,
+    -1.98412698298579493134e-04,
+    2.75573137070700676789e-06,
+    -2.50507602534068634195e-08,
+    1.58969099521155010221e-10,
+)
+_COS_F64 = (
+    4.16666666666666019037e-02,
+    -1.38888888888741095749e-03,
+    2.48015872894767294178e-05,
+    -2.75573143513906633035e-07,
+    2.08757232129817482790e-09,
+    -1.13596475577881948265e-11,
+)
+_PIO2_F32 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+_SIN_F32 = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_COS_F32 = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+
+
+def _horner(z, coeffs):
+    out = coeffs[-1]
+    for c in coeffs[-2::-1]:
+        out = c + z * out
+    return out
+
+
+def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(sin x, cos x) elementwise, from multiply-adds only (x float32 or float64).
+
+    XLA:CPU's own sine and cosine cost ~9 ns per element in float32 and ~19 ns in float64 here,
+    against ~2 and ~3.5 ns for this (measured in a loop over 3 x 1024 angles); they were a
+    quarter of the rollout's time. Accuracy: within a few ulp of the true values for |x| up to
+    ~2^15 rad (float32) / ~2^20 rad (float64), beyond which the reduction loses bits gracefully
+    (an error of the order of |x| eps, the uncertainty of x itself); NaN and inf give NaN.
+    """
+    f64 = x.dtype == jnp.float64
+    (c1, c2, c3), ps, pc = (
+        (_PIO2_F64, _SIN_F64, _COS_F64) if f64 else (_PIO2_F32, _SIN_F32, _COS_F32)
+    )
+    k = jnp.round(x * (2.0 / math.pi))
+    r = ((x - k * c1) - k * c2) - k * c3
+    z = r * r
+    s = r + r * z * _horner(z, ps)
+    c = 1.0 - 0.5 * z + z * z * _horner(z, pc)
+    q = k - 4.0 * jnp.floor(0.25 * k)  # quadrant 0..3, exact in floating point
+    odd = (q == 1.0) | (q == 3.0)
+    sin = jnp.where(odd, c, s)
+    cos = jnp.where(odd, s, c)
+    return jnp.where(q >= 2.0, -sin, sin), jnp.where((q == 1.0) | (q == 2.0), -cos, cos)
+
+
 def trig(eta: jax.Array, token=None) -> Trig:
     """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
     angles = block(eta, 3, 6)
     # one stacked array: a single stored buffer when fenced
-    both = fence(jnp.stack([jnp.sin(angles), jnp.cos(angles)]), token)
+    both = fence(jnp.stack(sincos(angles)), token)
     (sf, st, sp), (cf, ct, cp) = (rows(a) for a in rows(both))
     return Trig(sf, cf, st, ct, sp, cp)
 

@@ -36,7 +36,12 @@ def test_batch_equals_loop_of_single_rollouts():
         for a, b in zip(
             jax.tree.leaves((traj, summ)), jax.tree.leaves((traj_b, sum_b)), strict=True
         ):
-            np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-12, atol=1e-12)
+            # round-off relative to the leaf's scale: tau is a difference of terms ~1e4 N, so
+            # a component near zero carries their absolute round-off
+            scale = max(1.0, float(np.max(np.abs(a)))) if np.size(a) else 1.0
+            np.testing.assert_allclose(
+                np.asarray(b[i]), np.asarray(a), rtol=1e-12, atol=1e-12 * scale
+            )
 
 
 def test_batch_over_systems_equals_loop():

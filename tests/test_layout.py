@@ -51,10 +51,13 @@ def test_columns_broadcast_and_fence_identity():
 
 
 def test_batch_rollout_computes_attitude_trig_once_per_stage():
-    """The compiled batch rollout has one (vectorised) sine per right-hand-side evaluation.
+    """The compiled batch rollout evaluates the attitude sines and cosines once per
+    right-hand-side evaluation.
 
-    Without the fence XLA:CPU copies the sines into every consumer (25 sine ops in this program
-    with the fence removed); this guards it against a compiler change that would drop it.
+    ``kinematics.sincos`` rounds the angles to their quadrant once per call (one
+    ``round-nearest-even`` op). Without the fence XLA:CPU copies the trig into every consumer
+    (25 sine ops in this program with the fence removed, when it still used XLA's sine); this
+    guards it against a compiler change that would drop the fence.
     """
     if jax.default_backend() != "cpu":
         pytest.skip("the fence is a CPU measure")
@@ -63,7 +66,8 @@ def test_batch_rollout_computes_attitude_trig_once_per_stage():
     # inside the caller's jit, with dt a compile-time constant (as in the bench and in tuning)
     program = jax.jit(lambda s, x: A.rollout_batch(s, x, 0.01, 10, store=False))
     hlo = program.lower(system, x0).compile().as_text()
-    n_sine = len(re.findall(r"\bsine\(", hlo))
+    n_round = len(re.findall(r"\bround-nearest-even\(", hlo))
+    assert not re.findall(r"\b(sine|cosine)\(", hlo)
     # 4 RK4 stages in the loop + the evaluations at t = 0 and at the end
-    assert 1 <= n_sine <= 8, n_sine
+    assert 1 <= n_round <= 8, n_round
     assert kinematics.trig(jnp.zeros(6)).ct == 1.0

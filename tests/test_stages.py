@@ -196,3 +196,32 @@ def test_log_cosh_does_not_overflow_in_float32():
         rtol=1e-6,
         atol=1e-7,
     )
+
+
+@pytest.mark.parametrize(
+    "dtype, limit, ulps",
+    [(np.float64, 2.0**20, 2.0), (np.float32, 2.0**15, 2.0)],
+)
+def test_sincos_is_accurate_to_a_few_ulp(dtype, limit, ulps):
+    """kinematics.sincos (polynomial, not XLA's sine) against NumPy's libm, across magnitudes;
+    float64 against long double where the platform has it. Non-finite input gives NaN."""
+    rng = np.random.default_rng(11)
+    x = np.concatenate(
+        [
+            rng.uniform(-m, m, 20000)
+            for m in (0.8, 2.0, 10.0, 1e3, limit)  # attitude range, a few turns, far out
+        ]
+        + [np.array([0.0, -0.0, np.pi / 4, np.pi / 2, -np.pi, 3 * np.pi / 2])]
+    ).astype(dtype)
+    s, c = (np.asarray(a) for a in jax.jit(kinematics.sincos)(jnp.asarray(x)))
+    assert s.dtype == dtype and c.dtype == dtype
+    wide = np.longdouble if dtype == np.float64 else np.float64
+    xw = x.astype(wide)
+    eps = np.finfo(dtype).eps
+    assert np.max(np.abs(s - np.sin(xw))) <= ulps * eps
+    assert np.max(np.abs(c - np.cos(xw))) <= ulps * eps
+    # derivative by autodiff: d sin = cos, d cos = -sin
+    ds = jax.vmap(jax.grad(lambda a: kinematics.sincos(a)[0]))(jnp.asarray(x[:2000]))
+    np.testing.assert_allclose(np.asarray(ds), np.cos(xw[:2000]), rtol=0, atol=4 * eps)
+    bad = np.asarray(kinematics.sincos(jnp.asarray([np.nan, np.inf, -np.inf], dtype)))
+    assert np.all(np.isnan(bad))
