@@ -35,6 +35,7 @@ import numpy as np
 
 from auvjax import batch, sharding
 from auvjax.controller import PAPER_TARGET
+from auvjax.layout import sum_rows
 from auvjax.rollout import Monitor
 
 DT = 0.01
@@ -67,7 +68,7 @@ QUICK_GRAD_MODES = ("forward",)
 
 def _cost_update(acc, s, w):
     eb = s.eta - jnp.asarray(PAPER_TARGET, s.eta.dtype)
-    return acc + w * (jnp.sum(eb * eb) + TORQUE_WEIGHT * jnp.sum(s.tau * s.tau))
+    return acc + w * (sum_rows(eb * eb) + TORQUE_WEIGHT * sum_rows(s.tau * s.tau))
 
 
 #: Running time integral of the bench cost's integrand (module level: a static argument of the

@@ -42,6 +42,20 @@ def rows(x) -> tuple:
     return tuple(jnp.unstack(x))
 
 
+def sum_rows(x) -> jax.Array:
+    """The sum over the component axis of ``x`` (k, *batch), as k - 1 explicit adds.
+
+    XLA:CPU hands a reduction over the short leading axis to a library kernel (YNNPACK) that cost
+    ~50 us per (6, 1024) array here, as much as a whole right-hand-side evaluation; adds of the
+    rows fuse with their producers.
+    """
+    r = rows(x)
+    out = r[0]
+    for a in r[1:]:
+        out = out + a
+    return out
+
+
 def block(x: jax.Array, start: int, stop: int) -> jax.Array:
     """``x[start:stop]`` along the component axis, as one ``lax.split`` (its transpose is one
     concatenate, not a zero-padded copy of ``x``; see :func:`rows`)."""

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from auvjax import controller, regions
 from auvjax.dynamics import damping_force, mass_matrix, matvec
-from auvjax.layout import block, columns, rows
+from auvjax.layout import block, columns, rows, sum_rows
 from auvjax.vehicle import Vehicle
 
 _LOG2 = math.log(2.0)
@@ -50,9 +50,9 @@ def lyapunov(
     v = rows(nu)
     mnu = matvec(m, v)
     kinetic = 0.5 * sum(v[i] * mnu[i] for i in range(6))
-    pos = jnp.sum(columns(g.k_d / g.lam, eb) * log_cosh(columns(g.lam, eb) * eb), axis=0)
+    pos = sum_rows(columns(g.k_d / g.lam, eb) * log_cosh(columns(g.lam, eb) * eb))
     filt_gain = g.k_v / (g.k_filt * g.delta)
-    filt = jnp.sum(columns(filt_gain, eps) * log_cosh(columns(g.delta, eps) * eps), axis=0)
+    filt = sum_rows(columns(filt_gain, eps) * log_cosh(columns(g.delta, eps) * eps))
     return kinetic + pos + filt + regions.potential(ctrl.regions, block(eta, 0, 3))
 
 
@@ -63,6 +63,6 @@ def lyapunov_rate(
     in W, shape batch. eta, nu, zf: (6, *batch) as in :func:`lyapunov`."""
     g = ctrl.gains
     eps = controller.filtered_error(ctrl, eta, zf)
-    drag = jnp.sum(nu * damping_force(vehicle, nu), axis=0)
-    filt = jnp.sum(columns(g.k_v, eps) * eps * jnp.tanh(columns(g.delta, eps) * eps), axis=0)
+    drag = sum_rows(nu * damping_force(vehicle, nu))
+    filt = sum_rows(columns(g.k_v, eps) * eps * jnp.tanh(columns(g.delta, eps) * eps))
     return -drag - g.alpha * filt

@@ -38,7 +38,8 @@ def test_batch_equals_loop_of_single_rollouts():
         ):
             # round-off relative to the leaf's scale: tau is a difference of terms ~1e4 N, so
             # a component near zero carries their absolute round-off
-            scale = max(1.0, float(np.max(np.abs(a)))) if np.size(a) else 1.0
+            fin = np.abs(np.asarray(a, float))[np.isfinite(np.asarray(a, float))]
+            scale = max(1.0, float(np.max(fin))) if fin.size else 1.0
             np.testing.assert_allclose(
                 np.asarray(b[i]), np.asarray(a), rtol=1e-12, atol=1e-12 * scale
             )

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 
 from auvjax.closed_loop import System, initial_state
 from auvjax.dynamics import restoring
+from auvjax.layout import sum_rows
 from auvjax.rollout import Monitor, Sample, rollout
 
 
@@ -103,7 +104,7 @@ def cost_monitor(eta_d: jax.Array, model, cs: CostSettings) -> Monitor:
     def update(state: Terms, s: Sample, w: jax.Array) -> Terms:
         e = (s.eta - eta_d) * inv_e
         u = (s.tau - restoring(model, s.eta)) * inv_t
-        return Terms(state.error + w * s.t * jnp.sum(e * e), state.torque + w * jnp.sum(u * u))
+        return Terms(state.error + w * s.t * sum_rows(e * e), state.torque + w * sum_rows(u * u))
 
     return Monitor(init, update)
 
