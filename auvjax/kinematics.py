@@ -67,6 +67,7 @@ def _horner(z, coeffs):
     return out
 
 
+@jax.custom_jvp
 def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(sin x, cos x) elementwise, from multiply-adds only (x float32 or float64).
 
@@ -75,6 +76,7 @@ def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     quarter of the rollout's time. Accuracy: within a few ulp of the true values for |x| up to
     ~2^15 rad (float32) / ~2^20 rad (float64), beyond which the reduction loses bits gracefully
     (an error of the order of |x| eps, the uncertainty of x itself); NaN and inf give NaN.
+    Derivatives use the identities (d sin = cos dx), not the polynomial.
     """
     f64 = x.dtype == jnp.float64
     (c1, c2, c3), ps, pc = (
@@ -90,6 +92,15 @@ def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     sin = jnp.where(odd, c, s)
     cos = jnp.where(odd, s, c)
     return jnp.where(q >= 2.0, -sin, sin), jnp.where((q == 1.0) | (q == 2.0), -cos, cos)
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    # d sin = cos dx, d cos = -sin dx from the values already computed: differentiating the
+    # polynomial instead would add its Horner chain to every tangent and cotangent
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
 
 
 def trig(eta: jax.Array, token=None) -> Trig:
