@@ -10,8 +10,9 @@ runs in one process, after a separate first call.
 - compile: ahead-of-time ``lower(...).compile()`` of the jitted program (tracing included).
 - gradient: d/d(K_d, K_v, alpha, lambda, delta) of a Monte-Carlo cost, the mean over members of
   the time integral of ``|eta - eta_d|^2 + TORQUE_WEIGHT |tau|^2`` (a rollout monitor), divided by
-  the horizon. Reverse mode checkpoints segments of ``SEGMENT`` steps (memory grows with the
-  number of segments, not of steps); forward mode is ``jax.jacfwd`` over the five parameters.
+  the horizon. Reverse mode checkpoints segments of ``SEGMENT`` steps and each step within them
+  (memory grows with the number of segments plus one segment's steps); forward mode is
+  ``jax.jacfwd`` over the five parameters.
   Reported as time / the time of the same cost evaluated without derivatives.
 - memory: XLA's own account of the compiled program (arguments + outputs + temporaries - aliased,
   summed over devices): what the program needs at its peak, independent of other processes.
@@ -61,8 +62,8 @@ GRAD_MODES = ("reverse", "forward")
 #: ``--quick`` keeps N = 1024 and both dtypes of the forward rollout (float64 only to give its
 #: headline key), the gradient in float32.
 QUICK_DTYPES = DTYPES
-#: ``--quick`` times forward mode only: compiling the checkpointed reverse-mode program alone
-#: takes about a minute on a 2-core CPU.
+#: ``--quick`` times forward mode only: it compiles in less time than the checkpointed
+#: reverse-mode program (18-22 s against 24-30 s on a 2-core CPU) and ran about as fast.
 QUICK_GRAD_MODES = ("forward",)
 
 
