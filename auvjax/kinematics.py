@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax.layout import block, fence, rows
+from auvjax.layout import block, fence, fences, rows
 
 #: |theta| at or beyond this is treated as the Euler-angle singularity (T(eta) blows up as
 #: 1/cos(theta)); a rollout flags a member as diverged there, and inputs are rejected.
@@ -106,8 +106,13 @@ def _sincos_jvp(primals, tangents):
 def trig(eta: jax.Array, token=None) -> Trig:
     """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
     angles = block(eta, 3, 6)
+    # The polynomial where the trig is fenced (computed once). Unfenced (one vehicle, vmapped
+    # batches) XLA copies the trig into each consumer fusion, and the polynomial's ~25
+    # operations only lengthened compiles (a vmapped sensing rollout: 17-19 s against 14.6 s,
+    # the same run time), so XLA's own functions are used there.
+    sc = sincos(angles) if fences(token) else (jnp.sin(angles), jnp.cos(angles))
     # one stacked array: a single stored buffer when fenced
-    both = fence(jnp.stack(sincos(angles)), token)
+    both = fence(jnp.stack(sc), token)
     (sf, st, sp), (cf, ct, cp) = (rows(a) for a in rows(both))
     return Trig(sf, cf, st, ct, sp, cp)
 

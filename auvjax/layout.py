@@ -70,6 +70,11 @@ def batch_shape(x: jax.Array) -> tuple[int, ...]:
     return tuple(jnp.shape(x)[1:])
 
 
+def fences(token) -> bool:
+    """True where :func:`fence` with this token is a real fence (a token, on CPU)."""
+    return token is not None and jax.default_backend() == "cpu"
+
+
 def fence(tree, token):
     """``tree`` unchanged, computed once and stored before its consumers run (see module doc).
 
@@ -81,7 +86,7 @@ def fence(tree, token):
     ``vmap`` of a batched token the conditional becomes a select of both branches (correct, no
     fence): fence batch-last code, not vmapped code.
     """
-    if token is None or jax.default_backend() != "cpu":
+    if not fences(token):
         return tree
     t = jnp.ravel(token)[0]
     return jax.lax.cond(
