@@ -205,7 +205,8 @@ def rollout(
     # Under reverse mode a checkpointed segment alone is recomputed with every step's
     # intermediates stacked for the backward pass; checkpointing each step as well keeps only the
     # steps' carries and recomputes each step in its own backward pass (gradient of the bench
-    # cost at 50-step segments: 9.95x -> 4.0x the cost without derivatives, less memory).
+    # cost at 50-step segments: 9.95x -> 4.0x the cost without derivatives, less memory;
+    # measured before the forward rollout itself got faster).
     inner = jax.checkpoint(step) if checkpoint and save_every > 1 else step
 
     def segment(carry, _):
