@@ -148,7 +148,7 @@ def with_keys(x: State, keys: jax.Array) -> State:
 
 
 def rhs(
-    system: System, x: State, terms: dynamics.InertiaTerms | None = None, fenced: bool = False
+    system: System, x: State, terms: dynamics.InertiaTerms | None = None, token=None
 ) -> tuple[State, jax.Array]:
     """(x', tau): the closed loop's time derivative and the force (6,) acting at x.
 
@@ -157,13 +157,13 @@ def rhs(
     derivative has ``held=None``: discrete state is not integrated.
 
     The ideal closed loop (no actuator, sensor or current) also takes a batch of states
-    (6, N) (component axis first, see ``layout``). ``fenced=True`` (batch-last code, not under
-    ``vmap``) has the shared intermediates (attitude sines and cosines, control force, net force,
-    the derivative) computed once per evaluation on CPU (:func:`auvjax.layout.fence`).
+    (6, N) (component axis first, see ``layout``). ``token`` (a runtime scalar that is not
+    batched under ``vmap``; the rollout passes the step's time) has the shared intermediates
+    (attitude sines and cosines, control force, net force, the derivative) computed once per
+    evaluation on CPU (:func:`auvjax.layout.fence`); None leaves the fusion to XLA.
     """
     if needs_held(system) and x.held is None:
         raise ValueError("state: this closed loop needs State.held (use initial_state)")
-    token = x.eta if fenced else None
     tr = kinematics.trig(x.eta, token)
     if system.sensor is None:
         eta_m, nu_m, tr_m = x.eta, x.nu, tr

@@ -106,10 +106,10 @@ def _sincos_jvp(primals, tangents):
 def trig(eta: jax.Array, token=None) -> Trig:
     """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
     angles = block(eta, 3, 6)
-    # The polynomial where the trig is fenced (computed once). Unfenced (one vehicle, vmapped
-    # batches) XLA copies the trig into each consumer fusion, and the polynomial's ~25
-    # operations only lengthened compiles (a vmapped sensing rollout: 17-19 s against 14.6 s,
-    # the same run time), so XLA's own functions are used there.
+    # The polynomial where the trig is fenced (computed once). Unfenced, XLA copies the trig
+    # into each consumer fusion, and the polynomial's ~25 operations only lengthened compiles
+    # (a vmapped sensing rollout, before it was fenced: 17-19 s against 14.6 s, the same run
+    # time), so XLA's own functions are used there.
     sc = sincos(angles) if fences(token) else (jnp.sin(angles), jnp.cos(angles))
     # one stacked array: a single stored buffer when fenced
     both = fence(jnp.stack(sc), token)

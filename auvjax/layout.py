@@ -14,7 +14,9 @@ the compiled program; the step ran 3-7x slower than with the intermediates compu
 :func:`fence` makes XLA compute a set of intermediates once and store them: it passes them
 through a conditional, a fusion boundary XLA keeps when the predicate is a runtime value.
 Both branches return the same values, so results never depend on it; off CPU, or without a
-token, it is the identity.
+token, it is the identity. The rollout's token is the step's time ``k dt`` (``k`` the loop
+counter): a runtime value, and not batched when one-vehicle rollouts are ``vmap``ped, so the
+same fences serve one vehicle, a vmapped batch and a batch-last batch.
 """
 
 from __future__ import annotations
@@ -78,13 +80,14 @@ def fences(token) -> bool:
 def fence(tree, token):
     """``tree`` unchanged, computed once and stored before its consumers run (see module doc).
 
-    token: None (no fence) or an array that is a runtime value of the enclosing program (the
-    state being integrated). The predicate ``t == t or t != t`` of one of its elements is always
-    true, yet XLA cannot fold it, so the conditional stays; a token known at compile time (a
-    Python float ``dt`` inside ``jit``) would be folded away and with it the fence. The second
-    branch, ``x + 0 * t``, is never taken; it only keeps XLA from merging the two branches. Under
-    ``vmap`` of a batched token the conditional becomes a select of both branches (correct, no
-    fence): fence batch-last code, not vmapped code.
+    token: None (no fence) or a floating-point array that is a runtime value of the enclosing
+    program (the rollout passes the step's time). The predicate ``t == t or t != t`` of its
+    first element is always true, yet XLA cannot fold it (NaN compares unequal), so the
+    conditional stays; a token known at compile time (a Python float ``dt`` inside ``jit``)
+    would be folded away and with it the fence. The second branch, ``x + 0 * t``, is never
+    taken; it only keeps XLA from merging the two branches. Under ``vmap`` the token must not be
+    batched: with a batched predicate the conditional becomes a select of both branches
+    (correct, but no fence).
     """
     if not fences(token):
         return tree

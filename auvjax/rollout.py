@@ -39,7 +39,7 @@ from auvjax.lyapunov import lyapunov
 #: The right-hand side as its own jitted function: traced once per rollout trace (not once per
 #: Runge-Kutta stage), and its transformed versions (vmap, jvp, linearisation) are cached the same
 #: way. XLA inlines the call: the same arithmetic (its fusion may move results by round-off).
-_rhs = jax.jit(rhs, static_argnames="fenced")
+_rhs = jax.jit(rhs)
 
 
 class Sample(NamedTuple):
@@ -160,13 +160,15 @@ def rollout(
     all_monitors = (_v_increase_monitor(), _peak_tau_monitor()) + tuple(monitors)
     all_monitors = tuple(_per_member(mon, len(batch)) for mon in all_monitors)
 
-    def f(x):
-        return _rhs(system, x, terms, fenced=bool(batch))
+    def f(x, k):
+        # the fence token (layout.fence): the step's time, a runtime scalar that stays unbatched
+        # when one-vehicle rollouts are vmapped, so every layout is fenced alike
+        return _rhs(system, x, terms, token=k.astype(dt.dtype) * dt)
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""
         if x.held is None:
-            return (x, *step_fn(f, x, dt, has_aux=True))
+            return (x, *step_fn(lambda y: f(y, k), x, dt, has_aux=True))
         held = x.held
         if system.sensor is not None:
             eta_m, nu_m = sensing.sample(
@@ -174,7 +176,7 @@ def rollout(
             )
             held = held._replace(eta=eta_m, nu=nu_m)
         x_next, tau = step_fn(
-            lambda y: _rhs(system, y._replace(held=held), terms),
+            lambda y: f(y._replace(held=held), k),
             x._replace(held=None),
             dt,
             True,
@@ -225,13 +227,14 @@ def rollout(
     if checkpoint:
         segment = jax.checkpoint(segment)
 
-    _, tau0 = f(x0)
-    s0 = sample_of(jnp.zeros((), jnp.int32), x0, tau0)
+    k0 = jnp.zeros((), jnp.int32)
+    _, tau0 = f(x0, k0)
+    s0 = sample_of(k0, x0, tau0)
     ms0 = tuple(mon.init(s0) for mon in all_monitors)
     div0, div_k0 = jnp.zeros(batch, bool), jnp.full(batch, -1, jnp.int32)
-    carry0 = (x0, jnp.zeros((), jnp.int32), div0, div_k0, ms0)
+    carry0 = (x0, k0, div0, div_k0, ms0)
     (x_f, k_f, div, div_k, ms), traj = jax.lax.scan(segment, carry0, length=n_steps // save_every)
-    _, tau_f = f(x_f)
+    _, tau_f = f(x_f, k_f)
     s_f = sample_of(k_f, x_f, tau_f)
     ms = tuple(mon.update(st, s_f, 0.5 * dt) for mon, st in zip(all_monitors, ms, strict=True))
     if store:

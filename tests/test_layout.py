@@ -26,11 +26,14 @@ def _states(system, n, seed=0):
 
 @pytest.mark.parametrize("law", ["passive", "printed", "measured"])
 def test_batch_last_rhs_equals_one_vehicle(law):
-    """rhs on (6, N) states = rhs on each (6,) state, for every law (fenced inside jit)."""
+    """rhs on (6, N) states = rhs on each (6,) state, for every law (fenced inside jit: the
+    token is a runtime scalar, as in the rollout)."""
     system = A.make_system(A.odin(), A.paper_controller(law))
     x = _states(system, 16)
     x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x)
-    dx_b, tau_b = jax.jit(lambda s, y: closed_loop.rhs(s, y, fenced=True))(system, x_last)
+    dx_b, tau_b = jax.jit(lambda s, y, t: closed_loop.rhs(s, y, token=t))(
+        system, x_last, jnp.zeros(())
+    )
     for i in range(16):
         xi = jax.tree.map(lambda a, i=i: a[i], x)
         dx, tau = closed_loop.rhs(system, xi)
@@ -50,24 +53,33 @@ def test_columns_broadcast_and_fence_identity():
     assert layout.fence(x, None) is x
 
 
-def test_batch_rollout_computes_attitude_trig_once_per_stage():
+@pytest.mark.parametrize("kind, most", [("ideal", 8), ("sensing", 12)])
+def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, most):
     """The compiled batch rollout evaluates the attitude sines and cosines once per
-    right-hand-side evaluation.
+    right-hand-side evaluation: the batch-last ideal loop and a vmapped one with a sensor
+    (fenced alike, the token being the step's time).
 
     ``kinematics.sincos`` rounds the angles to their quadrant once per call (one
     ``round-nearest-even`` op). Without the fence XLA:CPU copies the trig into every consumer
-    (25 sine ops in this program with the fence removed, when it still used XLA's sine); this
-    guards it against a compiler change that would drop the fence.
+    (25 sine ops in the ideal program with the fence removed, when it still used XLA's sine,
+    24 in the vmapped sensing one); this guards it against a compiler change that would drop
+    the fence.
     """
     if jax.default_backend() != "cpu":
         pytest.skip("the fence is a CPU measure")
-    system = A.make_system(A.odin(jnp.float32), A.paper_controller(dtype=jnp.float32))
+    from auvjax import config
+
+    cfg = config.load_config(
+        {"sensing": {"position_std": 0.05, "period": 2}} if kind == "sensing" else {}
+    )
+    system = config.build_system(cfg, jnp.float32)
     x0 = A.initial_states(system, np.tile([1.5, 0.0, 1.0, 0.0, 0.0, 0.0], (8, 1)))
     # inside the caller's jit, with dt a compile-time constant (as in the bench and in tuning)
     program = jax.jit(lambda s, x: A.rollout_batch(s, x, 0.01, 10, store=False))
     hlo = program.lower(system, x0).compile().as_text()
     n_round = len(re.findall(r"\bround-nearest-even\(", hlo))
     assert not re.findall(r"\b(sine|cosine)\(", hlo)
-    # 4 RK4 stages in the loop + the evaluations at t = 0 and at the end
-    assert 1 <= n_round <= 8, n_round
+    # 4 RK4 stages in the loop (plus the measured pose's trig with a sensor, constant within a
+    # step) + the evaluation at the end
+    assert 1 <= n_round <= most, n_round
     assert kinematics.trig(jnp.zeros(6)).ct == 1.0
