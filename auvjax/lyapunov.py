@@ -18,18 +18,23 @@ from auvjax.layout import block, columns, rows, sum_rows
 from auvjax.vehicle import Vehicle
 
 _LOG2 = math.log(2.0)
+#: Beyond this |x|, ln cosh x = |x| - ln 2 to within 1e-19 relative (exp(-2|x|) < 5e-18).
+_LOG_COSH_LINEAR = 20.0
 
 
 def log_cosh(x: jax.Array) -> jax.Array:
     """ln cosh(x), cannot overflow and keeps full relative accuracy near 0 (also in float32).
 
-    Large |x|: |x| + log1p(exp(-2|x|)) - ln 2 (no overflow). Small |x|: 1/2 log1p(sinh(x)^2), which
-    avoids the cancellation of the first form (its absolute error ~eps would be amplified by K_d).
+    With a = |x| and e = expm1(a): cosh(a) - 1 = e^2 / (2 (e + 1)), so ln cosh x =
+    log1p(e^2 / (2 (e + 1))), a sum of positive terms (no cancellation near 0, where the form
+    a + log1p(exp(-2a)) - ln 2 would lose all relative accuracy, amplified by K_d in V). For
+    a >= 20 it is a - ln 2 to full precision, and e^2 would overflow float32 past a ~ 44.
+    One expm1 and one log1p per element (the step's V is evaluated at every step).
     """
     a = jnp.abs(x)
-    small = 0.5 * jnp.log1p(jnp.sinh(jnp.minimum(a, 1.0)) ** 2)
-    large = a + jnp.log1p(jnp.exp(-2.0 * a)) - _LOG2
-    return jnp.where(a < 1.0, small, large)
+    e = jnp.expm1(jnp.minimum(a, _LOG_COSH_LINEAR))
+    small = jnp.log1p(e * e / (2.0 * (e + 1.0)))
+    return jnp.where(a < _LOG_COSH_LINEAR, small, a - _LOG2)
 
 
 def lyapunov(

@@ -185,6 +185,40 @@ def test_region_force_is_gradient_of_potential():
         _close(regions.force(rs, jnp.asarray(p)), jax.grad(lambda q: regions.potential(rs, q))(p))
 
 
+@pytest.mark.parametrize("dtype, ulps", [(np.float64, 8.0), (np.float32, 8.0)])
+def test_log_cosh_is_accurate_to_a_few_ulp(dtype, ulps):
+    """lyapunov.log_cosh against 200-digit decimal arithmetic (an independent reference), in
+    relative terms across magnitudes from 1e-30 to 1e4 (full relative accuracy near 0 matters:
+    V multiplies it by K_d / lambda), and its derivative against tanh."""
+    import decimal
+
+    # 200 digits: cosh(1e-30) - 1 = 5e-61 must survive the rounding of cosh
+    ctx = decimal.Context(prec=200, Emax=10**6, Emin=-(10**6))
+
+    def ref(v):
+        d = ctx.create_decimal(abs(float(v)))
+        return float(ctx.ln(ctx.divide(ctx.add(ctx.exp(d), ctx.exp(ctx.minus(d))), 2)))
+
+    rng = np.random.default_rng(5)
+    x = np.concatenate(
+        [rng.uniform(-m, m, 400) for m in (1e-30, 1e-6, 1e-3, 0.1, 1.0, 3.0, 19.0, 21.0, 1e4)]
+        + [np.array([0.0, 1.0, -1.0, 19.999, 20.0, 20.001])]
+    ).astype(dtype)
+    want = np.array([ref(v) for v in x])
+    got = np.asarray(jax.jit(lyapunov.log_cosh)(jnp.asarray(x)), np.float64)
+    assert np.all(np.isfinite(got))
+    tiny = np.finfo(dtype).tiny
+    err = np.abs(got - want) / np.maximum(np.abs(want), tiny)
+    assert np.max(err) <= ulps * np.finfo(dtype).eps, (x[np.argmax(err)], np.max(err))
+    slope = np.asarray(jax.jit(jax.vmap(jax.grad(lyapunov.log_cosh)))(jnp.asarray(x)))
+    np.testing.assert_allclose(
+        slope,
+        np.tanh(x.astype(np.float64)),
+        rtol=16 * np.finfo(dtype).eps,
+        atol=np.finfo(dtype).tiny,
+    )
+
+
 def test_log_cosh_does_not_overflow_in_float32():
     x = jnp.array([-1e4, -90.0, -0.99, -1e-3, 0.0, 1e-3, 1.01, 90.0, 1e4], jnp.float32)
     got = lyapunov.log_cosh(x)
