@@ -170,7 +170,9 @@ def rhs(
     else:
         eta_m, nu_m = x.held.eta, x.held.nu
         tr_m = kinematics.trig(eta_m, token)
-    tau_cmd, zf_dot = controller.update(system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m)
+    tau_cmd, zf_dot = controller.update(
+        system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token
+    )
     tau, thrust_dot = actuators.apply(system.actuator, fence(tau_cmd, token), x.thrust)
     eta_dot = kinematics.eta_dot(x.eta, x.nu, tr)
     if system.current is None:

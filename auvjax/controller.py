@@ -19,7 +19,7 @@ import numpy as np
 
 from auvjax import kinematics, regions
 from auvjax.dynamics import restoring
-from auvjax.layout import block, columns
+from auvjax.layout import block, columns, fence, rows
 from auvjax.vehicle import Vehicle
 
 Law = Literal["passive", "printed", "measured"]
@@ -167,13 +167,15 @@ def update(
     zf: jax.Array,
     nu: jax.Array | None = None,
     tr: kinematics.Trig | None = None,
+    token=None,
 ) -> tuple[jax.Array, jax.Array]:
     """Control force and filter derivative from the measured pose.
 
     model: the vehicle the controller believes in (its g(eta) is compensated).
     eta: (6, *batch) measured pose.  zf: (6, *batch) filter state.  nu: (6, *batch) measured
     velocity, used only by the "measured" law.  tr: ``kinematics.trig(eta)`` if already
-    computed.  Returns (tau (6, *batch) body frame, N and N m; zf' (6, *batch)).
+    computed.  token: see :func:`auvjax.layout.fence` (the feedback force is computed once).
+    Returns (tau (6, *batch) body frame, N and N m; zf' (6, *batch)).
     """
     g = ctrl.gains
     tr = kinematics.trig(eta) if tr is None else tr
@@ -181,17 +183,33 @@ def update(
     zf_dot = -g.alpha * columns(g.k_filt, eps) * eps
     u_r, tanh_terms = feedback(ctrl, eta, zf)
     grav = restoring(model, eta, tr)
-    zeros3 = jnp.zeros_like(u_r)
+    # The region force acts on the three position rows only. Assembled row by row and fenced
+    # (computed once, before J^T): a concatenate with zero rows is a pad in XLA, and fused into
+    # the forward-mode tangents' consumers it made three of the slowest kernels of the bench
+    # gradient; unfenced, the rows (with their tanh) were copied into each row of J^T u.
     if ctrl.law == "passive":
-        u = jnp.concatenate([u_r, zeros3]) + tanh_terms
+        u = fence(jnp.stack(_add_to_position_rows(u_r, tanh_terms)), token)
         tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr)
     elif ctrl.law == "printed":
-        u_body = jnp.concatenate([kinematics.rotation_transpose_apply(eta, u_r, tr), zeros3])
-        tau = grav - u_body - tanh_terms
+        ub, gr, tt = (
+            rows(kinematics.rotation_transpose_apply(eta, u_r, tr)),
+            rows(grav),
+            rows(tanh_terms),
+        )
+        tau = jnp.stack(
+            [gr[i] - ub[i] - tt[i] for i in range(3)] + [gr[i] - tt[i] for i in range(3, 6)]
+        )
     else:
         if nu is None:
             raise ValueError("law: the 'measured' law needs the measured velocity nu")
         eb = pose_error(ctrl, eta)
-        u = jnp.concatenate([u_r, zeros3]) + columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb)
+        u = _add_to_position_rows(u_r, columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb))
+        u = fence(jnp.stack(u), token)
         tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr) - columns(g.k_nu, nu) * nu
     return tau, zf_dot
+
+
+def _add_to_position_rows(f3: jax.Array, u6: jax.Array) -> tuple:
+    """The six rows of ``u6`` (6, *batch) with ``f3`` (3, *batch) added to the first three."""
+    f, u = rows(f3), rows(u6)
+    return (f[0] + u[0], f[1] + u[1], f[2] + u[2], u[3], u[4], u[5])
