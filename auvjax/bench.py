@@ -63,7 +63,7 @@ GRAD_MODES = ("reverse", "forward")
 #: headline key), the gradient in float32.
 QUICK_DTYPES = DTYPES
 #: ``--quick`` times forward mode only: it compiles in less time than the checkpointed
-#: reverse-mode program (18-22 s against 24-30 s on a 2-core CPU) and ran about as fast.
+#: reverse-mode program (17.9 s against 28.4 s on a 2-core CPU) and ran faster (6.8 vs 8.4 s).
 QUICK_GRAD_MODES = ("forward",)
 
 
