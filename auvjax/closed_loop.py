@@ -159,8 +159,9 @@ def rhs(
     The ideal closed loop (no actuator, sensor or current) also takes a batch of states
     (6, N) (component axis first, see ``layout``). ``token`` (a runtime scalar that is not
     batched under ``vmap``; the rollout passes the step's time) has the shared intermediates
-    (attitude sines and cosines, control force, net force, the derivative) computed once per
-    evaluation on CPU (:func:`auvjax.layout.fence`); None leaves the fusion to XLA.
+    (attitude sines and cosines, feedback and control forces, net force, the derivative)
+    computed once per evaluation on CPU (:func:`auvjax.layout.fence`); None leaves the fusion
+    to XLA.
     """
     if needs_held(system) and x.held is None:
         raise ValueError("state: this closed loop needs State.held (use initial_state)")
