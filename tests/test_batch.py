@@ -36,14 +36,7 @@ def test_batch_equals_loop_of_single_rollouts():
         for a, b in zip(
             jax.tree.leaves((traj, summ)), jax.tree.leaves((traj_b, sum_b)), strict=True
         ):
-            # round-off relative to the leaf's scale: tau is a difference of terms ~1e4 N, so
-            # a component near zero carries their absolute round-off (and the two paths differ
-            # in arithmetic: the batch path's trig is kinematics.sincos, one vehicle XLA's sin)
-            fin = np.abs(np.asarray(a, float))[np.isfinite(np.asarray(a, float))]
-            scale = max(1.0, float(np.max(fin))) if fin.size else 1.0
-            np.testing.assert_allclose(
-                np.asarray(b[i]), np.asarray(a), rtol=1e-12, atol=1e-12 * scale
-            )
+            np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-12, atol=1e-12)
 
 
 def test_batch_over_systems_equals_loop():
