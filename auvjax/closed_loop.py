@@ -171,17 +171,28 @@ def rhs(
     else:
         eta_m, nu_m = x.held.eta, x.held.nu
         tr_m = kinematics.trig(eta_m, token)
-    tau_cmd, zf_dot = controller.update(
-        system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token
+    tau_cmd, zf_dot = fence(
+        lambda: controller.update(
+            system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token
+        ),
+        token,
     )
-    tau, thrust_dot = actuators.apply(system.actuator, fence(tau_cmd, token), x.thrust)
-    eta_dot = kinematics.eta_dot(x.eta, x.nu, tr)
-    if system.current is None:
-        nu_dot = dynamics.nu_dot(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token)
-    else:
+    tau, thrust_dot = actuators.apply(system.actuator, tau_cmd, x.thrust)
+
+    def derivative():
+        eta_dot = kinematics.eta_dot(x.eta, x.nu, tr)
+        if system.current is None:
+            return State(
+                eta_dot,
+                dynamics.nu_dot(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token),
+                zf_dot,
+                thrust_dot,
+            )
         nu_c = currents.body_velocity(x.eta, x.held.current)
         force = tau + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
         nu_dot = dynamics.nu_dot(
             system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token
         )
-    return fence(State(eta_dot, nu_dot, zf_dot, thrust_dot), token), tau
+        return State(eta_dot, nu_dot, zf_dot, thrust_dot)
+
+    return fence(derivative, token), tau

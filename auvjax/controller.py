@@ -181,16 +181,16 @@ def update(
     tr = kinematics.trig(eta) if tr is None else tr
     eps = filtered_error(ctrl, eta, zf)
     zf_dot = -g.alpha * columns(g.k_filt, eps) * eps
-    u_r, tanh_terms = feedback(ctrl, eta, zf)
     grav = restoring(model, eta, tr)
     # The region force acts on the three position rows only. Assembled row by row and fenced
     # (computed once, before J^T): a concatenate with zero rows is a pad in XLA, and fused into
     # the forward-mode tangents' consumers it made three of the slowest kernels of the bench
     # gradient; unfenced, the rows (with their tanh) were copied into each row of J^T u.
     if ctrl.law == "passive":
-        u = fence(jnp.stack(_add_to_position_rows(u_r, tanh_terms)), token)
+        u = fence(lambda: jnp.stack(_add_to_position_rows(*feedback(ctrl, eta, zf))), token)
         tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr)
     elif ctrl.law == "printed":
+        u_r, tanh_terms = feedback(ctrl, eta, zf)
         ub, gr, tt = (
             rows(kinematics.rotation_transpose_apply(eta, u_r, tr)),
             rows(grav),
@@ -202,9 +202,14 @@ def update(
     else:
         if nu is None:
             raise ValueError("law: the 'measured' law needs the measured velocity nu")
-        eb = pose_error(ctrl, eta)
-        u = _add_to_position_rows(u_r, columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb))
-        u = fence(jnp.stack(u), token)
+
+        def u_fn():
+            eb = pose_error(ctrl, eta)
+            u_r = regions.force(ctrl.regions, block(eta, 0, 3))
+            tanh_terms = columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb)
+            return jnp.stack(_add_to_position_rows(u_r, tanh_terms))
+
+        u = fence(u_fn, token)
         tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr) - columns(g.k_nu, nu) * nu
     return tau, zf_dot
 

@@ -93,7 +93,7 @@ def restoring(vehicle: Vehicle, eta: jax.Array, tr: kinematics.Trig | None = Non
     xg, yg, zg = vehicle.r_g[0], vehicle.r_g[1], vehicle.r_g[2]
     xb, yb, zb = vehicle.r_b[0], vehicle.r_b[1], vehicle.r_b[2]
     tr = kinematics.trig(eta) if tr is None else tr
-    sf, cf, st, ct = tr.sf, tr.cf, tr.st, tr.ct
+    sf, cf, st, ct, _, _ = tr.entries()
     wb = w - b
     return jnp.stack(
         [
@@ -139,11 +139,13 @@ def nu_dot(
     (the net force is computed once, not once per row of M^-1).
     """
     terms = inertia_terms(vehicle) if terms is None else terms
-    nu_r = nu if nu_c is None else nu - nu_c
-    c_rb = coriolis_force(terms.m_rb, nu)
-    c_a = coriolis_force(vehicle.m_a, nu_r)
-    d = damping_force(vehicle, nu_r)
-    g = restoring(vehicle, eta, tr)
-    tau, d, g = rows(tau), rows(d), rows(g)
-    rhs = fence(jnp.stack([tau[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)]), token)
+
+    def net_force():
+        nu_r = nu if nu_c is None else nu - nu_c
+        c_rb = coriolis_force(terms.m_rb, nu)
+        c_a = coriolis_force(vehicle.m_a, nu_r)
+        d, g, t = rows(damping_force(vehicle, nu_r)), rows(restoring(vehicle, eta, tr)), rows(tau)
+        return jnp.stack([t[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)])
+
+    rhs = fence(net_force, token)
     return jnp.stack(matvec(terms.m_inv, rhs))

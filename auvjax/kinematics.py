@@ -24,14 +24,19 @@ PITCH_LIMIT = math.pi / 2 - 1e-2
 
 
 class Trig(NamedTuple):
-    """Sines and cosines of the Euler angles (phi, theta, psi) of one pose or a batch."""
+    """Sines and cosines of the Euler angles (phi, theta, psi) of one pose or a batch.
 
-    sf: jax.Array
-    cf: jax.Array
-    st: jax.Array
-    ct: jax.Array
-    sp: jax.Array
-    cp: jax.Array
+    sc: (2, 3, *batch), sines in row 0 and cosines in row 1. One array, read by
+    :meth:`entries` where it is used: a fence that closes over it then takes one operand, where
+    six separate rows would each be copied into a buffer of their own.
+    """
+
+    sc: jax.Array
+
+    def entries(self) -> tuple:
+        """(sin phi, cos phi, sin theta, cos theta, sin psi, cos psi), each of shape batch."""
+        (sf, st, sp), (cf, ct, cp) = (rows(a) for a in rows(self.sc))
+        return sf, cf, st, ct, sp, cp
 
 
 # sincos: Cody-Waite reduction by pi/2 (pi/2 split into parts whose products with the quadrant
@@ -105,20 +110,16 @@ def _sincos_jvp(primals, tangents):
 
 def trig(eta: jax.Array, token=None) -> Trig:
     """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
-    angles = block(eta, 3, 6)
     # The polynomial where the trig is fenced (computed once). Unfenced, XLA copies the trig
     # into each consumer fusion, and the polynomial's ~25 operations only lengthened compiles
     # (a vmapped sensing rollout, before it was fenced: 17-19 s against 14.6 s, the same run
     # time), so XLA's own functions are used there.
-    sc = sincos(angles) if fences(token) else (jnp.sin(angles), jnp.cos(angles))
-    # one stacked array: a single stored buffer when fenced
-    both = fence(jnp.stack(sc), token)
-    (sf, st, sp), (cf, ct, cp) = (rows(a) for a in rows(both))
-    return Trig(sf, cf, st, ct, sp, cp)
+    fn = sincos if fences(token) else (lambda a: (jnp.sin(a), jnp.cos(a)))
+    return Trig(fence(lambda: jnp.stack(fn(block(eta, 3, 6))), token))
 
 
 def _rotation_entries(tr: Trig):
-    sf, cf, st, ct, sp, cp = tr
+    sf, cf, st, ct, sp, cp = tr.entries()
     return (
         (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st),
         (sp * ct, cp * cf + sf * st * sp, -cp * sf + st * sp * cf),
@@ -127,7 +128,7 @@ def _rotation_entries(tr: Trig):
 
 
 def _transfer_entries(tr: Trig):
-    sf, cf, st, ct = tr.sf, tr.cf, tr.st, tr.ct
+    sf, cf, st, ct, _, _ = tr.entries()
     tt = st / ct
     zero, one = jnp.zeros_like(sf), jnp.ones_like(sf)
     return (

@@ -11,10 +11,10 @@ Fence: XLA:CPU fuses each elementwise result with everything it depends on and *
 shared producers into every consumer fusion. In the RK4 step that meant 393 sines for the 12 that
 are needed, and every Coriolis term recomputed for each of the six accelerations (measured on
 the compiled program; the step ran 3-7x slower than with the intermediates computed once).
-:func:`fence` makes XLA compute a set of intermediates once and store them: it passes them
-through a conditional, a fusion boundary XLA keeps when the predicate is a runtime value.
-Both branches return the same values, so results never depend on it; off CPU, or without a
-token, it is the identity. The rollout's token is the step's time ``k dt`` (``k`` the loop
+:func:`fence` makes XLA compute a set of intermediates once and store them: it computes them
+inside a conditional, a fusion boundary XLA keeps when the predicate is a runtime value. The
+taken branch is always the same, so results never depend on it; off CPU, or without a token,
+it is a plain call. The rollout's token is the step's time ``k dt`` (``k`` the loop
 counter): a runtime value, and not batched when one-vehicle rollouts are ``vmap``ped, so the
 same fences serve one vehicle, a vmapped batch and a batch-last batch.
 """
@@ -77,24 +77,29 @@ def fences(token) -> bool:
     return token is not None and jax.default_backend() == "cpu"
 
 
-def fence(tree, token):
-    """``tree`` unchanged, computed once and stored before its consumers run (see module doc).
+def fence(fn, token):
+    """``fn()``, computed once and stored before its consumers run (see module doc).
 
-    token: None (no fence) or a floating-point array that is a runtime value of the enclosing
-    program (the rollout passes the step's time). The predicate ``t == t or t != t`` of its
-    first element is always true, yet XLA cannot fold it (NaN compares unequal), so the
-    conditional stays; a token known at compile time (a Python float ``dt`` inside ``jit``)
-    would be folded away and with it the fence. The second branch, ``x + 0 * t``, is never
-    taken; it only keeps XLA from merging the two branches. Under ``vmap`` the token must not be
-    batched: with a batched predicate the conditional becomes a select of both branches
-    (correct, but no fence).
+    fn: a function of no arguments (it closes over its inputs); its result is any pytree of
+    arrays. The fence is a conditional whose taken branch computes ``fn()``: what ``fn`` traces
+    is fused inside the branch and written straight into the conditional's result, while the
+    values it closes over are the conditional's operands (computed before it). Fencing a value
+    computed outside (a branch that returns its operand) would cost a copy of it per fence.
+    token: None (no fence: plain ``fn()``) or a floating-point array that is a runtime value of
+    the enclosing program (the rollout passes the step's time). The predicate
+    ``t == t or t != t`` of its first element is always true, yet XLA cannot fold it (NaN
+    compares unequal), so the conditional stays; a token known at compile time (a Python float
+    ``dt`` inside ``jit``) would be folded away and with it the fence. The other branch, never
+    taken, returns zeros of the same shapes: it only keeps XLA from merging the two. Under
+    ``vmap`` the token must not be batched: with a batched predicate the conditional becomes a
+    select of both branches (correct, but no fence).
     """
     if not fences(token):
-        return tree
+        return fn()
     t = jnp.ravel(token)[0]
-    return jax.lax.cond(
-        (t == t) | (t != t),
-        lambda x: x,
-        lambda x: jax.tree.map(lambda a: a + jnp.zeros((), a.dtype) * t.astype(a.dtype), x),
-        tree,
-    )
+    shapes = jax.eval_shape(fn)
+
+    def never():
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    return jax.lax.cond((t == t) | (t != t), fn, never)

@@ -47,23 +47,23 @@ def test_columns_broadcast_and_fence_identity():
     assert layout.columns(p, jnp.zeros(6)).shape == (6,)
     assert layout.columns(p, jnp.zeros((6, 5))).shape == (6, 1)
     x = jnp.linspace(-1.0, 1.0, 12).reshape(6, 2)
-    out = jax.jit(lambda a: layout.fence({"a": a, "b": 2 * a}, a))(x)
+    out = jax.jit(lambda a: layout.fence(lambda: {"a": a, "b": 2 * a}, a))(x)
     np.testing.assert_array_equal(out["a"], x)
     np.testing.assert_array_equal(out["b"], 2 * x)
-    assert layout.fence(x, None) is x
+    assert layout.fence(lambda: x, None) is x
 
 
-@pytest.mark.parametrize("kind, most", [("ideal", 8), ("sensing", 12)])
+@pytest.mark.parametrize("kind, most", [("ideal", 4), ("sensing", 6)])
 def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, most):
     """The compiled batch rollout evaluates the attitude sines and cosines once per
     right-hand-side evaluation: the batch-last ideal loop and a vmapped one with a sensor
     (fenced alike, the token being the step's time).
 
     ``kinematics.sincos`` rounds the angles to their quadrant once per call (one
-    ``round-nearest-even`` op). Without the fence XLA:CPU copies the trig into every consumer
-    (25 sine ops in the ideal program with the fence removed, when it still used XLA's sine,
-    24 in the vmapped sensing one); this guards it against a compiler change that would drop
-    the fence.
+    ``round-nearest-even`` op). Without the fence XLA:CPU copies the trig into every consumer:
+    with every fence removed and the polynomial kept, 18 round ops in the ideal program and 30
+    in the vmapped sensing one, against 2 and 3 fenced; this guards it against a compiler change
+    that would drop the fence.
     """
     if jax.default_backend() != "cpu":
         pytest.skip("the fence is a CPU measure")
@@ -79,7 +79,7 @@ def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, most):
     hlo = program.lower(system, x0).compile().as_text()
     n_round = len(re.findall(r"\bround-nearest-even\(", hlo))
     assert not re.findall(r"\b(sine|cosine)\(", hlo)
-    # 4 RK4 stages in the loop (plus the measured pose's trig with a sensor, constant within a
-    # step) + the evaluation at the end
+    # one right-hand side in the RK4 stage loop (plus the measured pose's trig with a sensor,
+    # constant within a step) + the evaluation at the end
     assert 1 <= n_round <= most, n_round
-    assert kinematics.trig(jnp.zeros(6)).ct == 1.0
+    assert kinematics.trig(jnp.zeros(6)).entries()[3] == 1.0
