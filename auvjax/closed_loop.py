@@ -165,34 +165,34 @@ def rhs(
     """
     if needs_held(system) and x.held is None:
         raise ValueError("state: this closed loop needs State.held (use initial_state)")
+    terms = dynamics.inertia_terms(system.plant) if terms is None else terms
     tr = kinematics.trig(x.eta, token)
     if system.sensor is None:
         eta_m, nu_m, tr_m = x.eta, x.nu, tr
     else:
         eta_m, nu_m = x.held.eta, x.held.nu
         tr_m = kinematics.trig(eta_m, token)
-    tau_cmd, zf_dot = fence(
-        lambda: controller.update(
-            system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token
-        ),
-        token,
+    tau_cmd, _ = controller.update(
+        system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token
     )
     tau, thrust_dot = actuators.apply(system.actuator, tau_cmd, x.thrust)
-
-    def derivative():
-        eta_dot = kinematics.eta_dot(x.eta, x.nu, tr)
-        if system.current is None:
-            return State(
-                eta_dot,
-                dynamics.nu_dot(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token),
-                zf_dot,
-                thrust_dot,
-            )
+    if system.current is None:
+        net = dynamics.net_force(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token)
+    else:
         nu_c = currents.body_velocity(x.eta, x.held.current)
         force = tau + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
-        nu_dot = dynamics.nu_dot(
+        net = dynamics.net_force(
             system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token
         )
-        return State(eta_dot, nu_dot, zf_dot, thrust_dot)
+
+    # every fence above stands alone (none inside another's function): nested conditionals
+    # multiplied the work of tracing and differentiating the program
+    def derivative():
+        return State(
+            kinematics.eta_dot(x.eta, x.nu, tr),
+            dynamics.acceleration(terms, net),
+            controller.filter_rate(system.ctrl, eta_m, x.zf),
+            thrust_dot,
+        )
 
     return fence(derivative, token), tau

@@ -179,26 +179,31 @@ def update(
     """
     g = ctrl.gains
     tr = kinematics.trig(eta) if tr is None else tr
-    eps = filtered_error(ctrl, eta, zf)
-    zf_dot = -g.alpha * columns(g.k_filt, eps) * eps
-    grav = restoring(model, eta, tr)
+
+    def grav():
+        return restoring(model, eta, tr)
+
     # The region force acts on the three position rows only. Assembled row by row and fenced
     # (computed once, before J^T): a concatenate with zero rows is a pad in XLA, and fused into
     # the forward-mode tangents' consumers it made three of the slowest kernels of the bench
     # gradient; unfenced, the rows (with their tanh) were copied into each row of J^T u.
     if ctrl.law == "passive":
         u = fence(lambda: jnp.stack(_add_to_position_rows(*feedback(ctrl, eta, zf))), token)
-        tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr)
+        tau = fence(lambda: grav() - kinematics.jacobian_transpose_apply(eta, u, tr), token)
     elif ctrl.law == "printed":
-        u_r, tanh_terms = feedback(ctrl, eta, zf)
-        ub, gr, tt = (
-            rows(kinematics.rotation_transpose_apply(eta, u_r, tr)),
-            rows(grav),
-            rows(tanh_terms),
-        )
-        tau = jnp.stack(
-            [gr[i] - ub[i] - tt[i] for i in range(3)] + [gr[i] - tt[i] for i in range(3, 6)]
-        )
+
+        def printed():
+            u_r, tanh_terms = feedback(ctrl, eta, zf)
+            ub, gr, tt = (
+                rows(kinematics.rotation_transpose_apply(eta, u_r, tr)),
+                rows(grav()),
+                rows(tanh_terms),
+            )
+            return jnp.stack(
+                [gr[i] - ub[i] - tt[i] for i in range(3)] + [gr[i] - tt[i] for i in range(3, 6)]
+            )
+
+        tau = fence(printed, token)
     else:
         if nu is None:
             raise ValueError("law: the 'measured' law needs the measured velocity nu")
@@ -210,8 +215,21 @@ def update(
             return jnp.stack(_add_to_position_rows(u_r, tanh_terms))
 
         u = fence(u_fn, token)
-        tau = grav - kinematics.jacobian_transpose_apply(eta, u, tr) - columns(g.k_nu, nu) * nu
-    return tau, zf_dot
+        tau = fence(
+            lambda: (
+                grav() - kinematics.jacobian_transpose_apply(eta, u, tr) - columns(g.k_nu, nu) * nu
+            ),
+            token,
+        )
+    return tau, filter_rate(ctrl, eta, zf)
+
+
+def filter_rate(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> jax.Array:
+    """zf' = -alpha K_filt eps, (6, *batch): the filter state's derivative (eta the measured
+    pose)."""
+    g = ctrl.gains
+    eps = filtered_error(ctrl, eta, zf)
+    return -g.alpha * columns(g.k_filt, eps) * eps
 
 
 def _add_to_position_rows(f3: jax.Array, u6: jax.Array) -> tuple:

@@ -120,6 +120,38 @@ def inertia_terms(vehicle: Vehicle) -> InertiaTerms:
     return InertiaTerms(m_rb=m_rb, m_inv=jnp.linalg.inv(m_rb + vehicle.m_a))
 
 
+def net_force(
+    vehicle: Vehicle,
+    eta: jax.Array,
+    nu: jax.Array,
+    tau: jax.Array,
+    nu_c: jax.Array | None = None,
+    terms: InertiaTerms | None = None,
+    tr: kinematics.Trig | None = None,
+    token=None,
+) -> jax.Array:
+    """tau - C(nu) nu - D(nu) nu - g(eta), (6, *batch): the force that M accelerates.
+
+    Arguments as in :func:`nu_dot`. token: see :func:`auvjax.layout.fence` (computed once, not
+    once per row of M^-1).
+    """
+    terms = inertia_terms(vehicle) if terms is None else terms
+
+    def net():
+        nu_r = nu if nu_c is None else nu - nu_c
+        c_rb = coriolis_force(terms.m_rb, nu)
+        c_a = coriolis_force(vehicle.m_a, nu_r)
+        d, g, t = rows(damping_force(vehicle, nu_r)), rows(restoring(vehicle, eta, tr)), rows(tau)
+        return jnp.stack([t[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)])
+
+    return fence(net, token)
+
+
+def acceleration(terms: InertiaTerms, force: jax.Array) -> jax.Array:
+    """M^-1 force, (6, *batch), from :func:`net_force`."""
+    return jnp.stack(matvec(terms.m_inv, force))
+
+
 def nu_dot(
     vehicle: Vehicle,
     eta: jax.Array,
@@ -135,17 +167,7 @@ def nu_dot(
     eta, nu, tau: (6, *batch). nu_c: (6, *batch) optional body-frame current velocity;
     added-mass Coriolis and damping then act on the relative velocity nu_r = nu - nu_c (Fossen
     (2021) eq. 10.13). terms: precomputed :func:`inertia_terms` (computed here if omitted).
-    tr: ``kinematics.trig(eta)`` if already computed. token: see :func:`auvjax.layout.fence`
-    (the net force is computed once, not once per row of M^-1).
+    tr: ``kinematics.trig(eta)`` if already computed. token: see :func:`auvjax.layout.fence`.
     """
     terms = inertia_terms(vehicle) if terms is None else terms
-
-    def net_force():
-        nu_r = nu if nu_c is None else nu - nu_c
-        c_rb = coriolis_force(terms.m_rb, nu)
-        c_a = coriolis_force(vehicle.m_a, nu_r)
-        d, g, t = rows(damping_force(vehicle, nu_r)), rows(restoring(vehicle, eta, tr)), rows(tau)
-        return jnp.stack([t[i] - c_rb[i] - c_a[i] - d[i] - g[i] for i in range(6)])
-
-    rhs = fence(net_force, token)
-    return jnp.stack(matvec(terms.m_inv, rhs))
+    return acceleration(terms, net_force(vehicle, eta, nu, tau, nu_c, terms, tr, token))

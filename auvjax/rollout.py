@@ -212,6 +212,9 @@ def rollout(
     inner = jax.checkpoint(step) if checkpoint and save_every > 1 else step
 
     def segment(carry, _):
+        if save_every == 1:
+            carry, s = inner(carry, None)
+            return carry, (s if store else None)
         if not store:
             # one loop over the segment: half the code of first-step-then-the-rest, which
             # roughly halves compile time under autodiff (same steps, same results)
