@@ -75,9 +75,26 @@ def rk4(f: Callable, x, dt, has_aux: bool = False):
     return (x_next, aux) if has_aux else x_next
 
 
-def get(method: str) -> Callable:
-    """The integrator for a method name; ValueError for an unknown one."""
-    table = {"euler": euler, "rk4": rk4}
+def rk4_unrolled(f: Callable, x, dt, has_aux: bool = False):
+    """:func:`rk4` with its four stages written out: the same values, four copies of ``f`` in
+    the program. Under reverse mode through a checkpointed rollout it ran 2-3x faster than the
+    stage loop (whose scan stacks every stage's residuals for the backward pass), so the
+    rollout uses it there."""
+    fx = (lambda y: f(y)[0]) if has_aux else f
+    k1, aux = f(x) if has_aux else (f(x), None)
+    k2 = fx(_axpy(0.5 * dt, k1, x))
+    k3 = fx(_axpy(0.5 * dt, k2, x))
+    k4 = fx(_axpy(dt, k3, x))
+    x_next = jax.tree.map(
+        lambda xi, a, b, c, d: xi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4
+    )
+    return (x_next, aux) if has_aux else x_next
+
+
+def get(method: str, unrolled: bool = False) -> Callable:
+    """The integrator for a method name (``unrolled``: RK4's stages written out, see
+    :func:`rk4_unrolled`); ValueError for an unknown one."""
+    table = {"euler": euler, "rk4": rk4_unrolled if unrolled else rk4}
     if method not in table:
         raise ValueError(f"integrator: unknown method {method!r} (expected one of {METHODS})")
     return table[method]

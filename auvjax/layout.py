@@ -21,6 +21,8 @@ same fences serve one vehicle, a vmapped batch and a batch-last batch.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
@@ -72,6 +74,25 @@ def batch_shape(x: jax.Array) -> tuple[int, ...]:
     return tuple(jnp.shape(x)[1:])
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Token:
+    """A fence token (see :func:`fence`): ``t`` the runtime scalar, ``by_value`` (static) whether
+    the fences pass values computed before them through the conditional (a copy per fence)
+    instead of computing them inside it.
+
+    Computed inside is faster for evaluation and forward mode (no copies). Under reverse mode
+    JAX has to carry every intermediate the backward pass needs out of each conditional: with
+    the RK4 stage loop and fences computing inside, the checkpointed bench gradient (500 steps)
+    took 2.9-3.2 s against 1.4-1.6 s before. The rollout therefore fences by value, with the
+    stages written out, where it checkpoints for reverse mode (1.67 s against 1.66 s,
+    alternating processes).
+    """
+
+    t: jax.Array
+    by_value: bool = dataclasses.field(default=False, metadata=dict(static=True))
+
+
 def fences(token) -> bool:
     """True where :func:`fence` with this token is a real fence (a token, on CPU)."""
     return token is not None and jax.default_backend() == "cpu"
@@ -84,22 +105,32 @@ def fence(fn, token):
     arrays. The fence is a conditional whose taken branch computes ``fn()``: what ``fn`` traces
     is fused inside the branch and written straight into the conditional's result, while the
     values it closes over are the conditional's operands (computed before it). Fencing a value
-    computed outside (a branch that returns its operand) would cost a copy of it per fence.
-    token: None (no fence: plain ``fn()``) or a floating-point array that is a runtime value of
-    the enclosing program (the rollout passes the step's time). The predicate
-    ``t == t or t != t`` of its first element is always true, yet XLA cannot fold it (NaN
-    compares unequal), so the conditional stays; a token known at compile time (a Python float
-    ``dt`` inside ``jit``) would be folded away and with it the fence. The other branch, never
-    taken, returns zeros of the same shapes: it only keeps XLA from merging the two. Under
-    ``vmap`` the token must not be batched: with a batched predicate the conditional becomes a
-    select of both branches (correct, but no fence).
+    computed outside (a branch that returns its operand) costs a copy of it per fence; a
+    :class:`Token` with ``by_value=True`` asks for that form (see there).
+    token: None (no fence: plain ``fn()``), a :class:`Token`, or a floating-point array that
+    is a runtime value of the enclosing program (the rollout passes the step's time). The
+    predicate ``t == t or t != t`` of its first element is always true, yet XLA cannot fold it
+    (NaN compares unequal), so the conditional stays; a token known at compile time (a Python
+    float ``dt`` inside ``jit``) would be folded away and with it the fence. The other branch,
+    never taken, returns zeros of the same shapes (``x + 0 t`` by value): it only keeps XLA
+    from merging the two. Under ``vmap`` the token must not be batched: with a batched
+    predicate the conditional becomes a select of both branches (correct, but no fence).
     """
     if not fences(token):
         return fn()
-    t = jnp.ravel(token)[0]
+    by_value = isinstance(token, Token) and token.by_value
+    t = jnp.ravel(token.t if isinstance(token, Token) else token)[0]
+    pred = (t == t) | (t != t)
+    if by_value:
+        return jax.lax.cond(
+            pred,
+            lambda x: x,
+            lambda x: jax.tree.map(lambda a: a + jnp.zeros((), a.dtype) * t.astype(a.dtype), x),
+            fn(),
+        )
     shapes = jax.eval_shape(fn)
 
     def never():
         return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
-    return jax.lax.cond((t == t) | (t != t), fn, never)
+    return jax.lax.cond(pred, fn, never)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from auvjax import controller, currents, dynamics, integrators, kinematics, sensing
 from auvjax.closed_loop import State, System, is_ideal, rhs
-from auvjax.layout import batch_shape
+from auvjax.layout import Token, batch_shape
 from auvjax.lyapunov import lyapunov
 
 #: The right-hand side as its own jitted function: traced once per rollout trace (not once per
@@ -153,7 +153,9 @@ def rollout(
             "state: a batch of states (6, N) needs the ideal closed loop (no actuator, sensor or "
             "current); vmap one-vehicle rollouts instead (batch.rollout_batch does)"
         )
-    step_fn = integrators.get(method)
+    # checkpointed (reverse mode): the stages written out and the fences by value, the fast
+    # form under reverse mode (integrators.rk4_unrolled, layout.Token)
+    step_fn = integrators.get(method, unrolled=checkpoint)
     terms = dynamics.inertia_terms(system.plant)
     m = terms.m_rb + system.plant.m_a
     dt = jnp.asarray(dt, x0.eta.dtype)
@@ -162,8 +164,9 @@ def rollout(
 
     def f(x, k):
         # the fence token (layout.fence): the step's time, a runtime scalar that stays unbatched
-        # when one-vehicle rollouts are vmapped, so every layout is fenced alike
-        return _rhs(system, x, terms, token=k.astype(dt.dtype) * dt)
+        # when one-vehicle rollouts are vmapped, so every layout is fenced alike; by value where
+        # the rollout is checkpointed for reverse mode (layout.Token)
+        return _rhs(system, x, terms, token=Token(k.astype(dt.dtype) * dt, checkpoint))
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""
