@@ -62,8 +62,9 @@ GRAD_MODES = ("reverse", "forward")
 #: ``--quick`` keeps N = 1024 and both dtypes of the forward rollout (float64 only to give its
 #: headline key), the gradient in float32.
 QUICK_DTYPES = DTYPES
-#: ``--quick`` times forward mode only: it compiles in less time than the checkpointed
-#: reverse-mode program (17.9 s against 28.4 s on a 2-core CPU) and ran faster (6.8 vs 8.4 s).
+#: ``--quick`` times forward mode only: it compiles in half the time of the checkpointed
+#: reverse-mode program (10.3 s against 20.2 s on a 2-core CPU), which ran faster there (6.3 vs
+#: 7.5 s); ``--quick``'s ``grad_ratio_f32_n1024`` is then forward mode's.
 QUICK_GRAD_MODES = ("forward",)
 
 
@@ -423,7 +424,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="N = 1024 only, forward-mode gradient only (a few minutes on 2 cores)",
+        help="N = 1024 only, forward-mode gradient only (about 1.5 min on 2 cores)",
     )
     p.add_argument("--json", metavar="FILE", help="write the results as one flat JSON object")
     p.set_defaults(func=run)
