@@ -39,6 +39,7 @@ def initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None = None
         "store",
         "monitors",
         "checkpoint",
+        "for_gradient",
         "batched_system",
         "shard",
     ),
@@ -53,6 +54,7 @@ def rollout_batch(
     store: bool = True,
     monitors: tuple = (),
     checkpoint: bool = False,
+    for_gradient: bool | None = None,
     batched_system: bool = False,
     shard: bool | str = "auto",
 ):
@@ -90,6 +92,7 @@ def rollout_batch(
         store=store,
         monitors=monitors,
         checkpoint=checkpoint,
+        for_gradient=for_gradient,
     )
     if is_ideal(system) and not batched_system:
         x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)

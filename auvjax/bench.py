@@ -12,7 +12,9 @@ runs in one process, after a separate first call.
   the time integral of ``|eta - eta_d|^2 + TORQUE_WEIGHT |tau|^2`` (a rollout monitor), divided by
   the horizon. Reverse mode checkpoints segments of ``SEGMENT`` steps and each step within them
   (memory grows with the number of segments plus one segment's steps); forward mode is
-  ``jax.jacfwd`` over the five parameters.
+  ``jax.jacfwd`` over the five parameters. Both differentiate the rollout's form for gradients
+  (``for_gradient=True``: RK4 stages written out, fences by value); the cost without
+  derivatives runs the evaluation form (stage loop), the faster one to evaluate.
   Reported as time / the time of the same cost evaluated without derivatives.
 - memory: XLA's own account of the compiled program (arguments + outputs + temporaries - aliased,
   summed over devices): what the program needs at its peak, independent of other processes.
@@ -118,8 +120,13 @@ def paper_log_gains(system) -> jax.Array:
     return jnp.log(jnp.stack([g.k_d[0], g.k_v[0], g.alpha, g.lam[0], g.delta[0]]))
 
 
-def make_cost(n_steps: int, checkpoint: bool, segment: int) -> Callable:
-    """cost(log_gains (5,), system, x0) -> () Monte-Carlo mean of the integrated cost / horizon."""
+def make_cost(
+    n_steps: int, checkpoint: bool, segment: int, for_gradient: bool | None = None
+) -> Callable:
+    """cost(log_gains (5,), system, x0) -> () Monte-Carlo mean of the integrated cost / horizon.
+
+    for_gradient: the rollout's program form (``auvjax.rollout.rollout``; None: as
+    ``checkpoint``)."""
     save_every = segment if checkpoint else 1
 
     def cost(log_gains, system, x0):
@@ -133,6 +140,7 @@ def make_cost(n_steps: int, checkpoint: bool, segment: int) -> Callable:
             store=False,
             monitors=(COST_MONITOR,),
             checkpoint=checkpoint,
+            for_gradient=for_gradient,
         )
         return jnp.mean(summ.monitors[0]) / (n_steps * DT)
 
@@ -313,7 +321,7 @@ def run_bench(
     cost_plain = make_cost(n_steps, checkpoint=False, segment=segment)
     programs = {
         "reverse": jax.grad(make_cost(n_steps, checkpoint=True, segment=segment)),
-        "forward": jax.jacfwd(cost_plain),
+        "forward": jax.jacfwd(make_cost(n_steps, False, segment, for_gradient=True)),
     }
     tag, tag_m = f"f32_n{grad_n}", f"f32_n{grad_mem_n}"
     t_cost = measure(cost_plain, (p0, system, x0), reps, n_dev)

@@ -128,6 +128,7 @@ def rollout(
     store: bool = True,
     monitors: tuple[Monitor, ...] = (),
     checkpoint: bool = False,
+    for_gradient: bool | None = None,
 ) -> tuple[Sample | None, Summary]:
     """Simulate one closed loop for ``n_steps`` steps of ``dt`` seconds from ``x0``.
 
@@ -137,7 +138,12 @@ def rollout(
     ``save_every``. ``checkpoint=True`` rematerialises each saved segment under reverse-mode
     differentiation, and within it each step, so memory grows with the number of segments plus
     the steps of one segment, not with the steps times their intermediates.
-    ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint`` and ``monitors`` are static.
+    ``for_gradient`` (None: as ``checkpoint``) picks the program's form: True writes RK4's
+    stages out and fences by value (``integrators.rk4_unrolled``, ``layout.Token``), which
+    compiles more slowly but differentiates faster in either mode; False runs the stages as a
+    loop with fences that compute inside, which compiles faster and evaluates faster.
+    ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint``, ``for_gradient`` and
+    ``monitors`` are static.
 
     x0: one vehicle's state (eta (6,)), or for the ideal closed loop a batch with the batch axes
     last (eta (6, N)); every output leaf then ends with the batch axes (``t`` is broadcast).
@@ -153,9 +159,10 @@ def rollout(
             "state: a batch of states (6, N) needs the ideal closed loop (no actuator, sensor or "
             "current); vmap one-vehicle rollouts instead (batch.rollout_batch does)"
         )
-    # checkpointed (reverse mode): the stages written out and the fences by value, the fast
-    # form under reverse mode (integrators.rk4_unrolled, layout.Token)
-    step_fn = integrators.get(method, unrolled=checkpoint)
+    # for gradients: the stages written out and the fences by value, the fast form to
+    # differentiate (integrators.rk4_unrolled, layout.Token)
+    grad_form = checkpoint if for_gradient is None else bool(for_gradient)
+    step_fn = integrators.get(method, unrolled=grad_form)
     terms = dynamics.inertia_terms(system.plant)
     m = terms.m_rb + system.plant.m_a
     dt = jnp.asarray(dt, x0.eta.dtype)
@@ -164,9 +171,9 @@ def rollout(
 
     def f(x, k):
         # the fence token (layout.fence): the step's time, a runtime scalar that stays unbatched
-        # when one-vehicle rollouts are vmapped, so every layout is fenced alike; by value where
-        # the rollout is checkpointed for reverse mode (layout.Token)
-        return _rhs(system, x, terms, token=Token(k.astype(dt.dtype) * dt, checkpoint))
+        # when one-vehicle rollouts are vmapped, so every layout is fenced alike; by value in
+        # the form for gradients (layout.Token)
+        return _rhs(system, x, terms, token=Token(k.astype(dt.dtype) * dt, grad_form))
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""

@@ -173,6 +173,9 @@ def member(
         store=False,
         monitors=(cost_mon, settle_mon),
         checkpoint=checkpoint,
+        # the form that differentiates faster (auvjax.rollout); tuning evaluates this
+        # function mostly under a gradient
+        for_gradient=True,
     )
     terms, last_out = summ.monitors
     t_final = cs.n_steps * cs.dt
