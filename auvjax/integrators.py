@@ -45,8 +45,9 @@ def rk4(f: Callable, x, dt, has_aux: bool = False):
     the step's start (the first stage).
 
     The four stages run as a loop of four iterations over the tableau, so the compiled program
-    holds one copy of ``f`` instead of four: compile time of a batch rollout -30 %, of its
-    forward-mode gradient -28 %, run time unchanged within 3 % (in-process A/B, 2-core CPU).
+    holds one copy of ``f`` instead of four: compile time of a batch rollout -25 to -30 %, run
+    time +3 to +15 % (two in-process A/Bs, 2-core CPU). Differentiated, the unrolled form is
+    faster (:func:`rk4_unrolled`).
     Stage i evaluates ``f(x + c_i dt k_{i-1})`` (c_1 = 0, k_0 = 0, so the first stage sees
     ``x`` itself) and adds ``b_i k_i`` to the sum; the result is ``x + dt/6 sum`` with the
     additions in the order of the textbook formula, so the values are those of the unrolled
@@ -77,9 +78,9 @@ def rk4(f: Callable, x, dt, has_aux: bool = False):
 
 def rk4_unrolled(f: Callable, x, dt, has_aux: bool = False):
     """:func:`rk4` with its four stages written out: the same values, four copies of ``f`` in
-    the program. Under reverse mode through a checkpointed rollout it ran 2-3x faster than the
-    stage loop (whose scan stacks every stage's residuals for the backward pass), so the
-    rollout uses it there."""
+    the program. Differentiated it ran faster than the stage loop: 2-3x under reverse mode
+    through a checkpointed rollout (the loop's scan stacks every stage's residuals for the
+    backward pass), ~20 % in forward mode; the rollout's form for gradients uses it."""
     fx = (lambda y: f(y)[0]) if has_aux else f
     k1, aux = f(x) if has_aux else (f(x), None)
     k2 = fx(_axpy(0.5 * dt, k1, x))

@@ -84,9 +84,9 @@ class Token:
     Computed inside is faster for evaluation and forward mode (no copies). Under reverse mode
     JAX has to carry every intermediate the backward pass needs out of each conditional: with
     the RK4 stage loop and fences computing inside, the checkpointed bench gradient (500 steps)
-    took 2.9-3.2 s against 1.4-1.6 s before. The rollout therefore fences by value, with the
-    stages written out, where it checkpoints for reverse mode (1.67 s against 1.66 s,
-    alternating processes).
+    took 2.9-3.2 s against 1.4-1.6 s before, and forward mode was slower too. The rollout's
+    form for gradients (``rollout(..., for_gradient=True)``) therefore fences by value, with the
+    stages written out (reverse mode 1.67 s against 1.66 s, alternating processes).
     """
 
     t: jax.Array
