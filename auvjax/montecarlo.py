@@ -25,9 +25,12 @@ Definitions (also in the README):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import math
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -591,6 +594,28 @@ def resume_command(args: argparse.Namespace) -> str:
     return "auvjax " + shlex.join(argv)
 
 
+@contextlib.contextmanager
+def _remember_sigint(flag: list):
+    """Within the block, Ctrl-C (SIGINT) raises KeyboardInterrupt as usual and also appends to
+    ``flag``. Python drops an exception raised while it runs a garbage-collection callback
+    (JAX registers one), so a Ctrl-C landing there was lost and the run went on to the end;
+    the flag lets the chunk loop raise it again once the chunk in hand is saved. Only in the
+    main thread (elsewhere signal handlers cannot be set): a no-op there."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        flag.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def run(args: argparse.Namespace) -> int:
     """``auvjax montecarlo``."""
     import shutil
@@ -616,16 +641,24 @@ def run(args: argparse.Namespace) -> int:
     done = [sum(chunk_path(partial, i).exists() for i in range(n_chunks))]
     resumed = done[0]  # chunks loaded, not run: wall_time_s covers only the others
     t0 = time.perf_counter()
+    interrupted: list = []
+
+    def on_chunk(i, k):
+        done[0] = i + 1
+        if interrupted:  # a Ctrl-C whose KeyboardInterrupt Python swallowed (see below)
+            raise KeyboardInterrupt
+
     try:
-        res = simulate_batch(
-            system,
-            eta0,
-            cfg,
-            dtype,
-            progress=not args.quiet,
-            partial=partial,
-            on_chunk=lambda i, k: done.__setitem__(0, i + 1),
-        )
+        with _remember_sigint(interrupted):
+            res = simulate_batch(
+                system,
+                eta0,
+                cfg,
+                dtype,
+                progress=not args.quiet,
+                partial=partial,
+                on_chunk=on_chunk,
+            )
     except KeyboardInterrupt:
         print(
             f"auvjax montecarlo: interrupted; {done[0]} of {n_chunks} chunks are done and kept "

@@ -7,6 +7,7 @@ Ctrl-C raises) on its second call. (Gain tuning has its own resume test in test_
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -145,7 +146,9 @@ def test_sigint_in_a_real_process_then_resume(tmp_path):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     line = err.strip().splitlines()[-1]
-    assert "1 of 2 chunks are done" in line and line.endswith("--resume"), line
+    # normally mid-way through the second chunk; a Ctrl-C that lands in a garbage-collection
+    # callback (where Python drops the exception) takes effect once that chunk is saved
+    assert re.search(r"\b[12] of 2 chunks are done", line) and line.endswith("--resume"), line
     argv = line.split("resume with: ", 1)[1].split()
     assert argv[0] == "auvjax"
     subprocess.run([exe, *argv[1:]], check=True, capture_output=True, timeout=120)
@@ -171,3 +174,41 @@ def test_damaged_chunk_is_one_line_error(tmp_path, monkeypatch, capsys, damage):
     assert cli.main(_args(out, "--resume")) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "chunk_00000.npz" in err[0] and "remove it" in err[0], err
+
+
+def test_ctrl_c_swallowed_in_a_gc_callback_still_interrupts(tmp_path, monkeypatch, capsys):
+    """A SIGINT whose KeyboardInterrupt is raised inside a garbage-collection callback (where
+    Python drops the exception) stops the run once the chunk in hand is saved, instead of being
+    lost."""
+    import gc
+    import signal
+    import sys
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be set in the main thread")
+    real = montecarlo._run_chunk
+    calls = []
+
+    def runner(*a, **k):
+        calls.append(1)
+        out = real(*a, **k)
+        if len(calls) == 1:
+
+            def callback(phase, info):
+                gc.callbacks.remove(callback)
+                signal.raise_signal(signal.SIGINT)
+
+            gc.callbacks.append(callback)
+            gc.collect()  # the handler's KeyboardInterrupt is raised, and dropped, in there
+        return out
+
+    monkeypatch.setattr(montecarlo, "_run_chunk", runner)
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+    out = tmp_path / "cut"
+    assert cli.main(_args(out)) == 130
+    assert KeyboardInterrupt in dropped  # Python did drop it
+    err = capsys.readouterr().err
+    assert f"1 of {N // CHUNK} chunks are done" in err.strip().splitlines()[-1]
+    assert len(calls) == 1
