@@ -64,9 +64,10 @@ GRAD_MODES = ("reverse", "forward")
 #: ``--quick`` keeps N = 1024 and both dtypes of the forward rollout (float64 only to give its
 #: headline key), the gradient in float32.
 QUICK_DTYPES = DTYPES
-#: ``--quick`` times forward mode only: it compiles in half the time of the checkpointed
-#: reverse-mode program (10.3 s against 20.2 s on a 2-core CPU), which ran faster there (6.3 vs
-#: 7.5 s); ``--quick``'s ``grad_ratio_f32_n1024`` is then forward mode's.
+#: ``--quick`` times forward mode only: it compiles in less time than the checkpointed
+#: reverse-mode program (17.0 s against 29.2 s on a 2-core CPU) and ran faster (7.8 vs 8.2 s;
+#: in other runs reverse mode was the faster one, and ``--quick``'s ``grad_ratio_f32_n1024``
+#: is forward mode's either way).
 QUICK_GRAD_MODES = ("forward",)
 
 

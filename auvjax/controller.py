@@ -174,7 +174,8 @@ def update(
     model: the vehicle the controller believes in (its g(eta) is compensated).
     eta: (6, *batch) measured pose.  zf: (6, *batch) filter state.  nu: (6, *batch) measured
     velocity, used only by the "measured" law.  tr: ``kinematics.trig(eta)`` if already
-    computed.  token: see :func:`auvjax.layout.fence` (the feedback force is computed once).
+    computed.  token: see :func:`auvjax.layout.fence` (the feedback and control forces are
+    computed once).
     Returns (tau (6, *batch) body frame, N and N m; zf' (6, *batch)).
     """
     g = ctrl.gains
