@@ -81,12 +81,14 @@ class Token:
     the fences pass values computed before them through the conditional (a copy per fence)
     instead of computing them inside it.
 
-    Computed inside is faster for evaluation and forward mode (no copies). Under reverse mode
-    JAX has to carry every intermediate the backward pass needs out of each conditional: with
-    the RK4 stage loop and fences computing inside, the checkpointed bench gradient (500 steps)
-    took 2.9-3.2 s against 1.4-1.6 s before, and forward mode was slower too. The rollout's
-    form for gradients (``rollout(..., for_gradient=True)``) therefore fences by value, with the
-    stages written out (reverse mode 1.67 s against 1.66 s, alternating processes).
+    Computed inside is faster to evaluate (no copies). Differentiated it is slower: under
+    reverse mode JAX has to carry every intermediate the backward pass needs out of each
+    conditional (with the RK4 stage loop as well, the checkpointed bench gradient, 500 steps,
+    took 2.9-3.2 s against 1.4-1.6 s before), and forward mode (jacfwd of the bench cost, one
+    process) took 1.88 s against 1.65 s by value, both with the stages written out. The
+    rollout's form for gradients (``rollout(..., for_gradient=True)``) therefore fences by
+    value, with the stages written out (reverse mode 1.67 s against 1.66 s, alternating
+    processes).
     """
 
     t: jax.Array
