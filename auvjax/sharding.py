@@ -4,9 +4,10 @@ A batch of rollouts is embarrassingly parallel, so the only layout needed is a o
 mesh over the batch (member) axis: ``NamedSharding(Mesh(devices, ("batch",)), P("batch"))``.
 The same code runs on one CPU, on many host "devices" (one per core), on one GPU or on several.
 
-On CPU, XLA runs each fused kernel on one thread; the cores are used by splitting the batch over
-several host devices, which XLA only creates if ``--xla_force_host_platform_device_count`` is in
-``XLA_FLAGS`` *before* JAX initialises its backend. :func:`configure_host_devices` does that (the
+On CPU, XLA may split a large fused kernel over threads of one device, but the cores are used far
+better by splitting the batch over several host devices (one per core), which XLA only creates if
+``--xla_force_host_platform_device_count`` is in ``XLA_FLAGS`` *before* JAX initialises its
+backend. :func:`configure_host_devices` does that (the
 command line calls it first thing); a user's own ``XLA_FLAGS`` always win.
 
 Batch sizes that do not divide the device count are padded with copies of the last member and
@@ -68,11 +69,12 @@ def configure_host_devices(n: int | None = None) -> int | None:
 
 
 #: ``shard="auto"`` splits a batch over CPU host devices only when each gets at least this many
-#: members. Measured (2-core CPU, float32, the bench workload): 1024 members on 1 device
-#: 0.9-1.3 M vehicle-steps/s, on 2 host devices (512 each) 0.7-0.9; 2048 members 0.96 on 1
-#: device, 2.2 on 2 (1024 each). The threshold lies between 512 and 1024; 1000 lets the
-#: Monte-Carlo default chunk of 2000 poses split over 2 cores.
-MIN_MEMBERS_PER_HOST_DEVICE = 1000
+#: members. Measured (2-core AMD EPYC KVM guest, float32, the bench workload, one process, 1 vs
+#: 2 host devices, M vehicle-steps/s): N = 16 1.61 vs 1.22, N = 32 1.95 vs 2.83, N = 64 3.29 vs
+#: 3.64, N = 128 1.71 vs 5.80, N = 1024 5.48 vs 9.16 (XLA's own threading of a kernel on one
+#: device helps far less than a device per core). An earlier 2-core Xeon guest (AVX-512, older
+#: code) measured the opposite below N = 8192 (N = 64 1.07 vs 0.26, N = 1024 1.43 vs 1.08).
+MIN_MEMBERS_PER_HOST_DEVICE = 16
 
 
 def use_mesh(shard: bool | str, n: int, devices=None) -> bool:

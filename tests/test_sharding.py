@@ -117,7 +117,7 @@ def test_unsharded_and_sharded_calls_agree_in_process():
 def test_auto_sharding_policy():
     cpus = [types.SimpleNamespace(platform="cpu")] * 2
     gpus = [types.SimpleNamespace(platform="gpu")] * 2
-    small, large = 1024, 2 * sharding.MIN_MEMBERS_PER_HOST_DEVICE
+    small, large = sharding.MIN_MEMBERS_PER_HOST_DEVICE, 2 * sharding.MIN_MEMBERS_PER_HOST_DEVICE
     assert not sharding.use_mesh("auto", small, cpus) and sharding.use_mesh("auto", large, cpus)
     assert sharding.use_mesh(True, small, cpus) and not sharding.use_mesh(False, large, cpus)
     assert sharding.use_mesh("auto", 2, gpus) and not sharding.use_mesh(True, large, cpus[:1])
