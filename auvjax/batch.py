@@ -78,14 +78,6 @@ def rollout_batch(
     """
     n = jax.tree.leaves(x0)[0].shape[0]
     mesh = sharding.batch_mesh() if sharding.use_mesh(shard, n) else None
-    if mesh is not None and mesh.size > 1:
-        n_pad = sharding.padded_size(n, mesh.size)
-        x0 = sharding.shard_batch(sharding.pad_batch(x0, n_pad), mesh)
-        if batched_system:
-            system = sharding.shard_batch(sharding.pad_batch(system, n_pad), mesh)
-    else:
-        n_pad = n
-
     kw = dict(
         method=method,
         save_every=save_every,
@@ -94,16 +86,40 @@ def rollout_batch(
         checkpoint=checkpoint,
         for_gradient=for_gradient,
     )
-    if is_ideal(system) and not batched_system:
-        x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
-        out = rollout(system, x_last, dt, n_steps, **kw)
-        out = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), out)
-    else:
+
+    def members(system, x0, dt):
+        if is_ideal(system) and not batched_system:
+            x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
+            out = rollout(system, x_last, dt, n_steps, **kw)
+            return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), out)
 
         def one(sys, x):
             return rollout(sys, x, dt, n_steps, **kw)
 
-        out = jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
+        return jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
+
+    if mesh is None or mesh.size == 1:
+        return members(system, x0, dt)
+    # Each device rolls out its own members as a program of its own (shard_map): nothing
+    # crosses devices inside the time loop. Under reverse mode the cotangent of the shared
+    # system (the gains) is then summed over devices once, after the backward scan, where XLA's
+    # partitioning of the whole program summed it across devices at every step (an all-reduce
+    # per step: 0.74 ms each at N = 1024 on 2 host devices).
+    n_pad = sharding.padded_size(n, mesh.size)
+    x0 = sharding.pad_batch(x0, n_pad)
+    if batched_system:
+        system = sharding.pad_batch(system, n_pad)
+    spec, shared = sharding.batch_spec(), jax.sharding.PartitionSpec()
+    run = jax.shard_map(
+        members,
+        mesh=mesh,
+        in_specs=(spec if batched_system else shared, spec, shared),
+        out_specs=spec,
+        # the fences' never-taken branches (layout.fence) build zeros that carry no varying
+        # mesh axis; the members are independent, so there is nothing to check
+        check_vma=False,
+    )
+    out = run(system, x0, jnp.asarray(dt))
     return out if n_pad == n else sharding.trim_batch(out, n)
 
 

@@ -104,9 +104,14 @@ def batch_mesh(devices=None) -> Mesh:
     return _mesh(devs)
 
 
+def batch_spec() -> PartitionSpec:
+    """Partition spec of an array whose leading axis is the batch: split over the mesh axis."""
+    return PartitionSpec(BATCH_AXIS)
+
+
 def batch_sharding(mesh: Mesh | None = None) -> NamedSharding:
     """Sharding of an array whose leading axis is the batch: split it over the mesh."""
-    return NamedSharding(batch_mesh() if mesh is None else mesh, PartitionSpec(BATCH_AXIS))
+    return NamedSharding(batch_mesh() if mesh is None else mesh, batch_spec())
 
 
 def padded_size(n: int, n_devices: int) -> int:
