@@ -10,8 +10,9 @@ runs in one process, after a separate first call.
 - compile: ahead-of-time ``lower(...).compile()`` of the jitted program (tracing included).
 - gradient: d/d(K_d, K_v, alpha, lambda, delta) of a Monte-Carlo cost, the mean over members of
   the time integral of ``|eta - eta_d|^2 + TORQUE_WEIGHT |tau|^2`` (a rollout monitor), divided by
-  the horizon. Reverse mode checkpoints segments of ``SEGMENT`` steps and each step within them
-  (memory grows with the number of segments plus one segment's steps); forward mode is
+  the horizon. Reverse mode checkpoints every step (``SEGMENT`` = 1: the forward pass keeps each
+  step's carry, the backward pass recomputes one step at a time, so memory grows with the steps
+  times the state, not with their intermediates); forward mode is
   ``jax.jacfwd`` over the five parameters. Both differentiate the rollout's form for gradients
   (``for_gradient=True``: RK4 stages written out, fences by value); the cost without
   derivatives runs the evaluation form (stage loop), the faster one to evaluate.
@@ -48,8 +49,11 @@ SIZES = (1, 64, 1024, 8192)
 DTYPES = ("float32", "float64")
 GRAD_N = 1024
 GRAD_MEM_N = 4096
-#: Steps per checkpointed segment of the reverse-mode gradient (about sqrt(N_STEPS)).
-SEGMENT = 50
+#: Steps per checkpointed segment of the reverse-mode gradient. 1: every step is checkpointed
+#: and the carries of all steps are kept (0.61 GB at N = 4096 x 2000 steps), which spares the
+#: recomputation of each segment that longer segments need (segments of 50 steps, each step
+#: checkpointed within: 0.035 GB, 1.30 s against 1.21 s at N = 1024, 2-core CPU, one process).
+SEGMENT = 1
 #: Weight of the torque term of the bench cost, 1/N^2: tau ~ 1e2 N, so the term is ~1 % of the
 #: pose term.
 TORQUE_WEIGHT = 1e-6
@@ -64,10 +68,11 @@ GRAD_MODES = ("reverse", "forward")
 #: ``--quick`` keeps N = 1024 and both dtypes of the forward rollout (float64 only to give its
 #: headline key), the gradient in float32.
 QUICK_DTYPES = DTYPES
-#: ``--quick`` times forward mode only: it compiles in less time than the checkpointed
-#: reverse-mode program (17.0 s against 29.2 s on a 2-core CPU) and ran faster (7.8 vs 8.2 s;
-#: in other runs reverse mode was the faster one, and ``--quick``'s ``grad_ratio_f32_n1024``
-#: is forward mode's either way).
+#: ``--quick`` times forward mode only: it compiles in about half the time of the reverse-mode
+#: program (7.8 s against 13.0 s, and about 14 s more for reverse mode's program at N = 4096),
+#: which would take ``--quick`` past a minute; reverse mode runs faster (1.21 against 1.44 s,
+#: 2-core AMD EPYC, one process), so ``--quick``'s ``grad_ratio_f32_n1024`` (forward mode's)
+#: is above the full bench's.
 QUICK_GRAD_MODES = ("forward",)
 
 
@@ -433,7 +438,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="N = 1024 only, forward-mode gradient only (about 1.5 min on 2 cores)",
+        help="N = 1024 only, forward-mode gradient only (33 s on a 2-core AMD EPYC)",
     )
     p.add_argument("--json", metavar="FILE", help="write the results as one flat JSON object")
     p.set_defaults(func=run)

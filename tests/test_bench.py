@@ -79,7 +79,7 @@ def test_cost_gradient_matches_a_finite_difference():
     ("kwargs", "field"),
     [
         (dict(dtypes=("float16",)), "dtype"),
-        (dict(n_steps=45), "segment"),
+        (dict(n_steps=45, segment=10), "segment"),
         (dict(grad_modes=("sideways",)), "grad_modes"),
     ],
 )
