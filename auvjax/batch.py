@@ -71,13 +71,12 @@ def rollout_batch(
 
     With ``shard=True`` the batch is split over every local device (one mesh axis, see
     :mod:`auvjax.sharding`): padded with copies of the last member to a multiple of the device
-    count, partitioned by XLA, and trimmed back, so results do not depend on the device count
-    beyond float round-off. ``shard="auto"`` (default) does the same except on CPU host devices
-    when a device would get fewer than ``sharding.MIN_MEMBERS_PER_HOST_DEVICE`` members (small
-    batches ran slower split than on one device). On one device all three are the plain batch.
+    count, each device rolling out its own members (``sharding.map_members``), and trimmed
+    back, so results do not depend on the device count beyond float round-off.
+    ``shard="auto"`` (default) does the same except on CPU host devices when a device would get
+    fewer than ``sharding.MIN_MEMBERS_PER_HOST_DEVICE`` members (small batches ran slower split
+    than on one device). On one device all three are the plain batch.
     """
-    n = jax.tree.leaves(x0)[0].shape[0]
-    mesh = sharding.batch_mesh() if sharding.use_mesh(shard, n) else None
     kw = dict(
         method=method,
         save_every=save_every,
@@ -87,40 +86,24 @@ def rollout_batch(
         for_gradient=for_gradient,
     )
 
-    def members(system, x0, dt):
-        if is_ideal(system) and not batched_system:
+    def members(shared, per_member):
+        (dt, shared_system), (member_system, x0) = shared, per_member
+        if not batched_system and is_ideal(shared_system):
             x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
-            out = rollout(system, x_last, dt, n_steps, **kw)
+            out = rollout(shared_system, x_last, dt, n_steps, **kw)
             return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), out)
 
         def one(sys, x):
             return rollout(sys, x, dt, n_steps, **kw)
 
-        return jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
+        if batched_system:
+            return jax.vmap(one)(member_system, x0)
+        return jax.vmap(one, in_axes=(None, 0))(shared_system, x0)
 
-    if mesh is None or mesh.size == 1:
-        return members(system, x0, dt)
-    # Each device rolls out its own members as a program of its own (shard_map): nothing
-    # crosses devices inside the time loop. Under reverse mode the cotangent of the shared
-    # system (the gains) is then summed over devices once, after the backward scan, where XLA's
-    # partitioning of the whole program summed it across devices at every step (an all-reduce
-    # per step: 0.74 ms each at N = 1024 on 2 host devices).
-    n_pad = sharding.padded_size(n, mesh.size)
-    x0 = sharding.pad_batch(x0, n_pad)
-    if batched_system:
-        system = sharding.pad_batch(system, n_pad)
-    spec, shared = sharding.batch_spec(), jax.sharding.PartitionSpec()
-    run = jax.shard_map(
-        members,
-        mesh=mesh,
-        in_specs=(spec if batched_system else shared, spec, shared),
-        out_specs=spec,
-        # the fences' never-taken branches (layout.fence) build zeros that carry no varying
-        # mesh axis; the members are independent, so there is nothing to check
-        check_vma=False,
+    shared_system, member_system = (None, system) if batched_system else (system, None)
+    return sharding.map_members(
+        members, (jnp.asarray(dt), shared_system), (member_system, x0), shard
     )
-    out = run(system, x0, jnp.asarray(dt))
-    return out if n_pad == n else sharding.trim_batch(out, n)
 
 
 def chunked(fn, n: int, chunk: int, progress: bool = True, desc: str = "rollouts"):

@@ -158,6 +158,38 @@ def shard_batch(tree, mesh: Mesh | None = None):
     return jax.device_put(tree, sharding)
 
 
+def map_members(fn, shared, members, shard: bool | str = "auto", devices=None):
+    """``fn(shared, members)`` with the members split over the devices.
+
+    members: pytree whose leaves (None allowed) all have the leading member axis; every output
+    leaf of ``fn`` must have it too. shared: pytree every device gets whole (gains, a vehicle,
+    the step). With ``use_mesh(shard, n)`` the members are padded to a multiple of the device
+    count (copies of the last one), each device runs ``fn`` on its own members as a program of
+    its own (``jax.shard_map``), and the padding is trimmed off; otherwise this is plain
+    ``fn(shared, members)``. Nothing crosses devices inside ``fn``: under reverse mode the
+    cotangent of ``shared`` is summed over the devices once, at the end (where XLA's
+    partitioning of a rollout's whole program summed the gains' cotangent across devices at
+    every step of the backward scan: an all-reduce per step, 0.74 ms each at N = 1024 on 2
+    host devices).
+    """
+    n = jax.tree.leaves(members)[0].shape[0]
+    mesh = batch_mesh(devices) if use_mesh(shard, n, devices) else None
+    if mesh is None or mesh.size == 1:
+        return fn(shared, members)
+    n_pad = padded_size(n, mesh.size)
+    run = jax.shard_map(
+        fn,
+        mesh=mesh,
+        in_specs=(PartitionSpec(), batch_spec()),
+        out_specs=batch_spec(),
+        # the fences' never-taken branches (layout.fence) build zeros that carry no varying
+        # mesh axis; the members are independent, so there is nothing to check
+        check_vma=False,
+    )
+    out = run(shared, pad_batch(members, n_pad))
+    return out if n_pad == n else trim_batch(out, n)
+
+
 def describe_devices(devices=None) -> dict:
     """{"count": n, "kind": device kind, "platform": ...} of the local devices used."""
     devs = list(jax.local_devices() if devices is None else devices)

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from auvjax import sharding
 from auvjax.closed_loop import System
 from auvjax.results import write_json, write_npz
 from tuning import cost as cost_mod
@@ -97,8 +98,9 @@ def batch_evaluator(problem: Problem) -> Callable:
     Built once per problem (jit caches by function, so a rebuilt one would recompile)."""
     if "eval" not in problem.cache:
         f = _member_fn(problem, checkpoint=False)
+        per_member = jax.vmap(lambda th, e, p: f(th, e, p)[1], in_axes=(None, 0, 0))
         problem.cache["eval"] = jax.jit(
-            jax.vmap(lambda th, e, p: f(th, e, p)[1], in_axes=(None, 0, 0))
+            lambda th, e, p: sharding.map_members(lambda t, m: per_member(t, *m), th, (e, p))
         )
     return problem.cache["eval"]
 
@@ -140,8 +142,11 @@ def _batch_gradient(problem: Problem, mode: str) -> Callable:
     else:
         raise ValueError(f"tuning.grad_mode: expected 'reverse' or 'forward', got {mode!r}")
 
+    members = jax.vmap(per_member, in_axes=(None, 0, 0))
+
     def run(theta, eta0, plants):
-        res, grads = jax.vmap(per_member, in_axes=(None, 0, 0))(theta, eta0, plants)
+        # members split over the devices (each computes its own members' gradients)
+        res, grads = sharding.map_members(lambda th, m: members(th, *m), theta, (eta0, plants))
         ok = jax.vmap(_finite_tree)(grads) & ~res.diverged
         grads = jax.tree.map(
             lambda g: jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), grads
