@@ -7,8 +7,9 @@ The same code runs on one CPU, on many host "devices" (one per core), on one GPU
 On CPU, XLA may split a large fused kernel over threads of one device, but the cores are used far
 better by splitting the batch over several host devices (one per core), which XLA only creates if
 ``--xla_force_host_platform_device_count`` is in ``XLA_FLAGS`` *before* JAX initialises its
-backend. :func:`configure_host_devices` does that (the
-command line calls it first thing); a user's own ``XLA_FLAGS`` always win.
+backend. :func:`configure_host_devices` does that (the command line calls it first thing); a
+user's own ``XLA_FLAGS`` always win. :func:`map_members` runs a function of the members with
+each device on its own members.
 
 Batch sizes that do not divide the device count are padded with copies of the last member and
 trimmed afterwards (:func:`pad_batch`, :func:`trim_batch`), so every member's result is exactly

@@ -1,6 +1,7 @@
-"""Sharding the batch over devices: the same members give the same results on 1 and on 4 host
-devices (batch sizes that do not divide the device count are padded and trimmed), and the host
-device count is only set when the user has not set XLA_FLAGS and JAX is not yet initialised."""
+"""Sharding the batch over devices: the same members give the same results, and gradients with
+respect to the gains they share, on 1 and on 4 host devices (batch sizes that do not divide the
+device count are padded and trimmed), and the host device count is only set when the user has
+not set XLA_FLAGS and JAX is not yet initialised."""
 
 import json
 import os
@@ -36,8 +37,25 @@ SCRIPT = textwrap.dedent(
     eta0 = np.concatenate([rng.uniform(0, 12, (n, 3)), rng.uniform(-0.5, 0.5, (n, 3))], axis=1)
     traj, summ = A.rollout_batch(system, A.initial_states(system, eta0), {dt}, {steps},
                                  save_every={save}, shard=True)
+    x0 = A.initial_states(system, eta0)
+    # gradients with respect to gains shared by every member (their cotangent is summed over
+    # the devices), Euler steps to keep the compile short
+    from auvjax import bench
+    def cost(log_gains):
+        _, s = A.rollout_batch(bench.with_gains(system, log_gains), x0, {dt}, {steps},
+                               method="euler", save_every={save}, store=False,
+                               monitors=(bench.COST_MONITOR,), checkpoint=True, shard=True)
+        return jax.numpy.mean(s.monitors[0])
+    p0 = bench.paper_log_gains(system)
+    g_rev, g_fwd = jax.grad(cost)(p0), jax.jacfwd(cost)(p0)
+    # one system per member (the vmapped path), members with different gains
+    systems = A.batch.stack_systems(
+        [bench.with_gains(system, p0 + 0.05 * k) for k in range(n)])
+    _, summ_b = A.rollout_batch(systems, x0, {dt}, {steps}, method="euler", store=False,
+                                batched_system=True, shard=True)
     np.savez(out, eta=traj.eta, tau=traj.tau, v=traj.v, final=summ.final.eta,
-             diverged=summ.diverged, v_inc=summ.v_max_increase)
+             diverged=summ.diverged, v_inc=summ.v_max_increase, g_rev=g_rev, g_fwd=g_fwd,
+             final_b=summ_b.final.eta)
     try:
         A.sharding.shard_batch(jax.numpy.ones((jax.device_count() + 1, 2)))
         rejects = False
@@ -74,10 +92,15 @@ def test_one_and_four_host_devices_agree(tmp_path, n):
     assert info4["rejects"]  # an unpadded size that does not divide 4 is refused
     for key in one:
         assert one[key].shape == four[key].shape, key
-        assert one[key].shape[0] == n, key
+        assert one[key].shape[0] == (5 if key.startswith("g_") else n), key
         np.testing.assert_allclose(four[key], one[key], rtol=RTOL, atol=ATOL, err_msg=key)
     # the members really differ, so a wrong permutation or padding would be caught
     assert np.ptp(one["final"][:, 0]) > 1e-3
+    assert np.max(np.abs(one["final_b"] - one["final"])) > 1e-6  # the gains do matter
+    # a real gradient, the same in both modes (a cotangent summed once per device, or not at
+    # all, would differ by the device count)
+    assert np.all(np.isfinite(one["g_rev"])) and np.max(np.abs(one["g_rev"])) > 1e-6
+    np.testing.assert_allclose(one["g_fwd"], one["g_rev"], rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize(("n", "n_dev", "expected"), [(10, 4, 12), (8, 4, 8), (1, 2, 2), (5, 1, 5)])
