@@ -187,10 +187,11 @@ def test_resume_after_interruption_equals_uninterrupted(small_problem, tmp_path)
         if entry["iteration"] == 2:
             raise KeyboardInterrupt
 
+    meta = {"seed": rs.seed, "note": "interrupted run"}
     with pytest.raises(KeyboardInterrupt):
-        optimize.tune(pr, rs, tmp_path / "cut", progress=False, callback=interrupt)
+        optimize.tune(pr, rs, tmp_path / "cut", progress=False, callback=interrupt, metadata=meta)
     ck = json.loads((tmp_path / "cut" / "checkpoint.json").read_text())
-    assert ck["iteration"] == 2
+    assert ck["iteration"] == 2 and ck["metadata"] == meta
     resumed = optimize.tune(pr, rs, tmp_path / "cut", resume=True, progress=False)
     assert resumed.iterations == full.iterations
     for k in full.best_theta:

@@ -289,7 +289,9 @@ def _values(problem: Problem, theta) -> dict:
     return {k: np.asarray(v).tolist() for k, v in params.decode(problem.space, theta).items()}
 
 
-def _save_checkpoint(out: Path, state: dict, theta, best_theta, opt_state) -> None:
+def _save_checkpoint(
+    out: Path, state: dict, theta, best_theta, opt_state, metadata: dict | None
+) -> None:
     arrays = {f"theta__{k}": np.asarray(v) for k, v in theta.items()}
     arrays.update({f"best__{k}": np.asarray(v) for k, v in best_theta.items()})
     for i, leaf in enumerate(jax.tree.leaves(opt_state)):
@@ -301,8 +303,9 @@ def _save_checkpoint(out: Path, state: dict, theta, best_theta, opt_state) -> No
         allow_nonfinite=tuple(k for k in arrays if k.startswith("opt__")),
         **arrays,
     )
+    # the readable copy names the run it belongs to (the npz holds what a resume needs)
     readable = {k: v for k, v in state.items() if k != "history"}
-    write_json(out / CHECKPOINT_JSON, readable)
+    write_json(out / CHECKPOINT_JSON, {**readable, "metadata": metadata})
 
 
 def _load_checkpoint(out: Path, theta0, opt_state0):
@@ -429,7 +432,7 @@ def tune(
         history.append(entry)
         state["history"] = history
         if out is not None:
-            _save_checkpoint(out, state, theta, best_theta, opt_state)
+            _save_checkpoint(out, state, theta, best_theta, opt_state, metadata)
             write_json(out / HISTORY_JSON, {"metadata": metadata, "iterations": history})
         held = state["best_heldout"]
         bar.set_postfix_str(
