@@ -20,19 +20,16 @@ The controller commands a generalised force ``tau_cmd`` (6,) in the body frame. 
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import config
-
 Saturation = Literal["none", "clip", "tanh"]
-SATURATIONS = ("none", "clip", "tanh")
+SATURATIONS = get_args(Saturation)
 
 THRUSTER_DIR = Path(__file__).parent / "presets" / "thrusters"
 
@@ -277,57 +274,3 @@ def apply(
 def commanded_thrust(act: Actuator, tau_cmd: jax.Array) -> jax.Array:
     """Thrust command (n,) for a commanded force (saturation, then allocation)."""
     return allocate(act.thrusters, saturate(act, tau_cmd))
-
-
-def apply_config(section: dict[str, Any], system):
-    """``[actuators]`` hook of ``auvjax.config.build_system``: the system with its actuator."""
-    sat, thr_name = section["saturation"], section["thrusters"]
-    # Every value is checked, also while the feature it belongs to is off.
-    tau_max = np.asarray(section["tau_max"], dtype=np.float64)
-    if np.any(np.isnan(tau_max)) or np.any(tau_max <= 0):
-        raise ValueError(f"actuators.tau_max: limits must be positive (inf: none), got {tau_max}")
-    for key in ("thrust_max", "t_lag"):
-        if not np.isfinite(section[key]) or section[key] < 0:
-            raise ValueError(f"actuators.{key}: must be finite and >= 0, got {section[key]!r}")
-    finite = np.isfinite(tau_max)
-    if sat == "none" and np.any(finite):
-        raise ValueError(
-            'actuators.tau_max: per-axis limits need actuators.saturation = "clip" or "tanh"'
-        )
-    if sat == "none" and not thr_name:
-        if section["lag"]:
-            raise ValueError("actuators.lag: thruster lag needs a layout (actuators.thrusters)")
-        return system
-    dtype = system.ctrl.eta_d.dtype
-    thr = None
-    if thr_name:
-        f_max = section["thrust_max"] if section["thrust_max"] > 0 else None
-        t_lag = section["t_lag"] if section["t_lag"] > 0 else None
-        thr = load_thrusters(thr_name, dtype, f_max, t_lag)
-    act = make_actuator(sat, section["tau_max"], thr, section["lag"], dtype)
-    return dataclasses.replace(system, actuator=act)
-
-
-config.register_section(
-    "actuators",
-    {
-        "saturation": "none",
-        "tau_max": math.inf,
-        "thrusters": "",
-        "thrust_max": 0.0,
-        "lag": False,
-        "t_lag": 0.0,
-    },
-    "Actuators (off by default: the ideal force of the seed paper): per-axis saturation of tau, "
-    "a thruster layout with pseudo-inverse allocation and limits, optional first-order lag.",
-    apply_config,
-    kinds={"tau_max": "gain"},
-    key_docs={
-        "saturation": "none | clip (hard limit) | tanh (smooth, tau_max tanh(tau / tau_max))",
-        "tau_max": "per-axis limit(s) of |tau|, N and N m (a number or 6 values)",
-        "thrusters": 'thruster layout: "" (none), a shipped name (odin) or a TOML file path',
-        "thrust_max": "per-thruster limit |f| <= thrust_max, N (0: the layout's value)",
-        "lag": "first-order thruster lag on/off (needs thrusters)",
-        "t_lag": "thruster time constant, s (0: the layout's value)",
-    },
-)

@@ -1,5 +1,6 @@
-"""Batches: the same rollout ``vmap``-ped over initial conditions and, optionally, over systems
-(vehicle parameters, gains), in chunks with a progress bar when the batch is large."""
+"""Batches: the same rollout over many initial conditions and, optionally, over systems (vehicle
+parameters, gains): one batch-last rollout for the ideal closed loop, a ``vmap`` otherwise,
+split over the local devices."""
 
 from __future__ import annotations
 
@@ -7,12 +8,11 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from auvjax import sharding
 from auvjax.closed_loop import State, System, initial_state, is_ideal
 from auvjax.kinematics import check_pose
-from auvjax.rollout import rollout
+from auvjax.rollouts import rollout
 
 
 def initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None = None) -> State:
@@ -49,6 +49,7 @@ def rollout_batch(
     x0: State,
     dt,
     n_steps: int,
+    *,
     method: str = "rk4",
     save_every: int = 1,
     store: bool = True,
@@ -58,7 +59,7 @@ def rollout_batch(
     batched_system: bool = False,
     shard: bool | str = "auto",
 ):
-    """:func:`auvjax.rollout.rollout` of every member of ``x0`` (leading batch axis), jitted.
+    """:func:`auvjax.rollouts.rollout` of every member of ``x0`` (leading batch axis), jitted.
 
     The ideal closed loop (no actuator, sensor or current) with one shared system runs as one
     batch-last rollout (every stage elementwise over the members, the fastest form on CPU);
@@ -104,24 +105,6 @@ def rollout_batch(
     return sharding.map_members(
         members, (jnp.asarray(dt), shared_system), (member_system, x0), shard
     )
-
-
-def chunked(fn, n: int, chunk: int, progress: bool = True, desc: str = "rollouts"):
-    """Run ``fn(start, stop) -> pytree of NumPy arrays`` over [0, n) in chunks and concatenate.
-
-    Shows a tqdm progress bar over members when there is more than one chunk.
-    """
-    from tqdm.auto import tqdm
-
-    starts = list(range(0, n, chunk))
-    parts = []
-    bar = tqdm(total=n, desc=desc, unit="vehicle", disable=not progress or len(starts) < 2)
-    for s in starts:
-        e = min(n, s + chunk)
-        parts.append(jax.tree.map(np.asarray, fn(s, e)))
-        bar.update(e - s)
-    bar.close()
-    return jax.tree.map(lambda *a: np.concatenate(a, axis=0), *parts)
 
 
 def stack_systems(systems: list[System]) -> System:

@@ -11,7 +11,7 @@ measured pose: ``eps = zf + K eb``, ``zf' = -alpha K eps``, with ``eps(0) = 0``.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +23,7 @@ from auvjax.layout import block, columns, fence, rows
 from auvjax.vehicle import Vehicle
 
 Law = Literal["passive", "printed", "measured"]
-LAWS = ("passive", "printed", "measured")
+LAWS = get_args(Law)
 
 #: Default velocity-feedback gain of the measured-velocity comparison law (not in the seed).
 DEFAULT_K_NU = 100.0

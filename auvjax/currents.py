@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import config, kinematics
+from auvjax import kinematics
 
 
 @jax.tree_util.register_dataclass
@@ -80,35 +80,3 @@ def rotation_force(m_a: jax.Array, nu: jax.Array, nu_c: jax.Array) -> jax.Array:
         [w[1] * v[2] - w[2] * v[1], w[2] * v[0] - w[0] * v[2], w[0] * v[1] - w[1] * v[0]]
     )
     return -(m_a[:, :3] @ wxv)
-
-
-def from_config(section: dict[str, Any], dtype: Any = None) -> Current | None:
-    """The current of a ``[current]`` section, or None for still water (zero mean, no drift)."""
-    for key in ("velocity", "sigma"):
-        if len(section[key]) != 3:
-            raise ValueError(f"current.{key}: expected 3 values [north, east, down], m/s")
-    # Built first so that every key is validated even when the section describes still water.
-    cur = make_current(section["velocity"], section["sigma"], section["time_constant"], dtype)
-    if not any(section["velocity"]) and not any(s > 0 for s in section["sigma"]):
-        return None
-    return cur
-
-
-def apply_config(section: dict[str, Any], system):
-    """``[current]`` hook of ``auvjax.config.build_system``."""
-    cur = from_config(section, system.ctrl.eta_d.dtype)
-    return system if cur is None else dataclasses.replace(system, current=cur)
-
-
-config.register_section(
-    "current",
-    {"velocity": [0.0, 0.0, 0.0], "sigma": [0.0, 0.0, 0.0], "time_constant": 60.0},
-    "Ocean current in NED, irrotational (off by default: still water): constant mean plus an "
-    "optional first-order Gauss-Markov drift.",
-    apply_config,
-    key_docs={
-        "velocity": "mean current [north, east, down], m/s",
-        "sigma": "stationary std of the Gauss-Markov drift per axis, m/s (0: constant current)",
-        "time_constant": "Gauss-Markov time constant, s",
-    },
-)

@@ -8,13 +8,13 @@ report the control force at each sample without evaluating the controller twice)
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
 
-Method = Literal["euler", "rk4"]
-METHODS = ("euler", "rk4")
+Method = Literal["rk4", "euler"]
+METHODS = get_args(Method)
 
 
 def _axpy(a, dx, x):
@@ -45,15 +45,15 @@ def rk4(f: Callable, x, dt, has_aux: bool = False):
     the step's start (the first stage).
 
     The four stages run as a loop of four iterations over the tableau, so the compiled program
-    holds one copy of ``f`` instead of four: compile time of a batch rollout -25 to -30 %, run
-    time +3 to +15 % (two in-process A/Bs, 2-core CPU). Differentiated, the unrolled form is
-    faster (:func:`rk4_unrolled`).
+    holds one copy of ``f`` instead of four: it compiles faster and runs a little slower
+    (docs/performance.md#rk4-stages-as-a-loop). Differentiated, the unrolled form is faster
+    (:func:`rk4_unrolled`).
     Stage i evaluates ``f(x + c_i dt k_{i-1})`` (c_1 = 0, k_0 = 0, so the first stage sees
     ``x`` itself) and adds ``b_i k_i`` to the sum; the result is ``x + dt/6 sum`` with the
     additions in the order of the textbook formula, so the values are those of the unrolled
     stages. The tableau rides in the loop state and is rotated one column per stage: indexing
     a constant table by the loop counter put a dynamic slice into every fused kernel that used
-    the coefficient (those kernels ran 6x slower).
+    the coefficient, and those kernels ran several times slower.
     """
     fa = f if has_aux else (lambda y: (f(y), None))
     dtype = jax.tree.leaves(x)[0].dtype
@@ -78,9 +78,9 @@ def rk4(f: Callable, x, dt, has_aux: bool = False):
 
 def rk4_unrolled(f: Callable, x, dt, has_aux: bool = False):
     """:func:`rk4` with its four stages written out: the same values, four copies of ``f`` in
-    the program. Differentiated it ran faster than the stage loop: 2-3x under reverse mode
-    through a checkpointed rollout (the loop's scan stacks every stage's residuals for the
-    backward pass), ~20 % in forward mode; the rollout's form for gradients uses it."""
+    the program. Differentiated it runs faster than the stage loop, whose scan stacks every
+    stage's residuals for the backward pass; the rollout's form for gradients uses it
+    (docs/performance.md#a-form-for-gradients)."""
     fx = (lambda y: f(y)[0]) if has_aux else f
     k1, aux = f(x) if has_aux else (f(x), None)
     k2 = fx(_axpy(0.5 * dt, k1, x))

@@ -76,11 +76,11 @@ def _horner(z, coeffs):
 def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(sin x, cos x) elementwise, from multiply-adds only (x float32 or float64).
 
-    XLA:CPU's own sine and cosine cost ~9 ns per element in float32 and ~19 ns in float64 here,
-    against ~2 and ~3.5 ns for this (measured in a loop over 3 x 1024 angles); they were a
-    quarter of the rollout's time. Accuracy: within a few ulp of the true values for |x| up to
-    ~2^15 rad (float32) / ~2^20 rad (float64), beyond which the reduction loses bits gracefully
-    (an error of the order of |x| eps, the uncertainty of x itself); NaN and inf give NaN.
+    XLA:CPU's own sine and cosine cost several times as much per element and were a large share
+    of the rollout's time (docs/performance.md#polynomial-sines-and-cosines). Accuracy: within a
+    few ulp of the true values for |x| up to ~2^15 rad (float32) / ~2^20 rad (float64), beyond
+    which the reduction loses bits gracefully (an error of the order of |x| eps, the uncertainty
+    of x itself); NaN and inf give NaN.
     Derivatives use the identities (d sin = cos dx), not the polynomial.
     """
     f64 = x.dtype == jnp.float64
@@ -111,9 +111,8 @@ def _sincos_jvp(primals, tangents):
 def trig(eta: jax.Array, token=None) -> Trig:
     """:class:`Trig` of the pose eta (6, *batch); ``token``: see :func:`auvjax.layout.fence`."""
     # The polynomial where the trig is fenced (computed once). Unfenced, XLA copies the trig
-    # into each consumer fusion, and the polynomial's ~25 operations only lengthened compiles
-    # (a vmapped sensing rollout, before it was fenced: 17-19 s against 14.6 s, the same run
-    # time), so XLA's own functions are used there.
+    # into each consumer fusion, where the polynomial's ~25 operations only lengthen compiles,
+    # so XLA's own functions are used there (docs/performance.md#polynomial-sines-and-cosines).
     fn = sincos if fences(token) else (lambda a: (jnp.sin(a), jnp.cos(a)))
     return Trig(fence(lambda: jnp.stack(fn(block(eta, 3, 6))), token))
 

@@ -8,15 +8,13 @@ contiguous, vectorised loops. Per-axis parameters (a gain of shape (6,)) are bro
 batched operand with :func:`columns`.
 
 Fence: XLA:CPU fuses each elementwise result with everything it depends on and *duplicates*
-shared producers into every consumer fusion. In the RK4 step that meant 393 sines for the 12 that
-are needed, and every Coriolis term recomputed for each of the six accelerations (measured on
-the compiled program; the step ran 3-7x slower than with the intermediates computed once).
-:func:`fence` makes XLA compute a set of intermediates once and store them: it computes them
-inside a conditional, a fusion boundary XLA keeps when the predicate is a runtime value. The
-taken branch is always the same, so results never depend on it; off CPU, or without a token,
-it is a plain call. The rollout's token is the step's time ``k dt`` (``k`` the loop
-counter): a runtime value, and not batched when one-vehicle rollouts are ``vmap``ped, so the
-same fences serve one vehicle, a vmapped batch and a batch-last batch.
+shared producers into every consumer fusion (in the RK4 step, hundreds of sines for the 12 that
+are needed). :func:`fence` makes XLA compute a set of intermediates once and store them: it
+computes them inside a conditional, a fusion boundary XLA keeps when the predicate is a runtime
+value. The taken branch is always the same, so results never depend on it; off CPU, or without a
+token, it is a plain call. The rollout's token is the step's time ``k dt``: a runtime value, not
+batched when one-vehicle rollouts are ``vmap``ped, so the same fences serve every layout. The
+design and its measurements: docs/design/fence.md.
 """
 
 from __future__ import annotations
@@ -49,9 +47,9 @@ def rows(x) -> tuple:
 def sum_rows(x) -> jax.Array:
     """The sum over the component axis of ``x`` (k, *batch), as k - 1 explicit adds.
 
-    XLA:CPU hands a reduction over the short leading axis to a library kernel (YNNPACK) that cost
-    ~50 us per (6, 1024) array here, as much as a whole right-hand-side evaluation; adds of the
-    rows fuse with their producers.
+    XLA:CPU hands a reduction over the short leading axis to a library kernel (YNNPACK) that costs
+    as much as a whole right-hand-side evaluation; adds of the rows fuse with their producers
+    (docs/performance.md#no-library-reductions-in-the-step).
     """
     r = rows(x)
     out = r[0]
@@ -83,12 +81,9 @@ class Token:
 
     Computed inside is faster to evaluate (no copies). Differentiated it is slower: under
     reverse mode JAX has to carry every intermediate the backward pass needs out of each
-    conditional (with the RK4 stage loop as well, the checkpointed bench gradient, 500 steps,
-    took 2.9-3.2 s against 1.4-1.6 s before), and forward mode (jacfwd of the bench cost, one
-    process) took 1.88 s against 1.65 s by value, both with the stages written out. The
-    rollout's form for gradients (``rollout(..., for_gradient=True)``) therefore fences by
-    value, with the stages written out (reverse mode 1.67 s against 1.66 s, alternating
-    processes).
+    conditional. The rollout's form for gradients (``rollout(..., for_gradient=True)``)
+    therefore fences by value, with the stages written out
+    (docs/performance.md#a-form-for-gradients).
     """
 
     t: jax.Array

@@ -25,7 +25,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import config
 from auvjax.closed_loop import System
 from auvjax.vehicle import Vehicle
 
@@ -140,55 +139,3 @@ def batched_systems(system: System, plants: Vehicle) -> System:
     tile = lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a)))  # noqa: E731
     batch = jax.tree.map(tile, system)
     return dataclasses.replace(batch, plant=plants)
-
-
-def from_config(section: dict[str, Any]) -> Mismatch:
-    """A :class:`Mismatch` from a ``[mismatch]`` section (ValueError names the key)."""
-    fields = {k: v for k, v in section.items() if k != "seed"}
-    fields["r_g_offset"] = tuple(fields["r_g_offset"])
-    return Mismatch(**fields)
-
-
-def apply_config(section: dict[str, Any], system: System) -> System:
-    """``[mismatch]`` hook: the plant gets the fixed perturbation, the controller keeps the
-    nominal model. The spreads (``*_std``) are for the Monte-Carlo study only."""
-    mm = from_config(section)
-    fixed = dataclasses.replace(mm, **{k: 0.0 for k in STD_KEYS})
-    if fixed.is_nominal:
-        return system
-    return dataclasses.replace(system, plant=fixed_plant(system.model, mm))
-
-
-config.register_section(
-    "mismatch",
-    {
-        "mass_scale": 1.0,
-        "volume_scale": 1.0,
-        "added_mass_scale": 1.0,
-        "damping_scale": 1.0,
-        "r_g_offset": [0.0, 0.0, 0.0],
-        "mass_std": 0.0,
-        "volume_std": 0.0,
-        "r_g_std": 0.0,
-        "added_mass_std": 0.0,
-        "damping_std": 0.0,
-        "seed": 0,
-    },
-    "Model mismatch (off by default): the plant's parameters differ from the nominal vehicle "
-    "whose g(eta) the controller compensates. Fixed factors apply to every run; the log-normal "
-    "spreads (*_std) are sampled by 'auvjax mismatch'.",
-    apply_config,
-    key_docs={
-        "mass_scale": "plant mass (and weight W) factor",
-        "volume_scale": "plant displaced volume (and buoyancy B) factor",
-        "added_mass_scale": "plant added-mass factor",
-        "damping_scale": "plant damping factor (linear and quadratic)",
-        "r_g_offset": "plant CG offset [x, y, z], m",
-        "mass_std": "log-normal spread of the mass factor",
-        "volume_std": "log-normal spread of the volume factor",
-        "r_g_std": "std of the CG offset per axis, m",
-        "added_mass_std": "log-normal spread of the added-mass factor",
-        "damping_std": "log-normal spread of the damping factor",
-        "seed": "seed of the parameter draw",
-    },
-)

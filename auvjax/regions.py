@@ -15,7 +15,7 @@ difference there.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +24,7 @@ from auvjax.layout import columns, rows
 
 SphereMode = Literal["attract", "repel"]
 InnerForm = Literal["printed", "repulsive"]
-INNER_FORMS = ("printed", "repulsive")
+INNER_FORMS = get_args(InnerForm)
 
 
 @jax.tree_util.register_dataclass

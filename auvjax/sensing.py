@@ -20,16 +20,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import config, kinematics
+from auvjax import kinematics
 
 VelocitySource = Literal["sensor", "difference"]
-VELOCITY_SOURCES = ("sensor", "difference")
+VELOCITY_SOURCES = get_args(VelocitySource)
 
 
 @jax.tree_util.register_dataclass
@@ -153,59 +153,3 @@ def sample(
         nu_new = jnp.where(k == 0, held_nu, inverse_jacobian_apply(eta_new, d / t_s))
     take = (k % sensor.period) == 0
     return jnp.where(take, eta_new, held_eta), jnp.where(take, nu_new, held_nu)
-
-
-def from_config(section: dict[str, Any], dtype: Any = None) -> Sensor | None:
-    """The sensor of a ``[sensing]`` section, or None when it describes a perfect sensor
-    (no noise, every step, velocity from a sensor)."""
-    # Built first so that every key is validated even when the section describes a perfect sensor.
-    sensor = make_sensor(
-        section["position_std"],
-        section["attitude_std"],
-        section["velocity_std"],
-        section["angular_rate_std"],
-        section["period"],
-        section["velocity"],
-        dtype,
-    )
-    on = (
-        any(section[k] > 0 for k in ("position_std", "attitude_std", "velocity_std"))
-        or section["angular_rate_std"] > 0
-        or section["period"] > 1
-        or section["velocity"] != "sensor"
-    )
-    return sensor if on else None
-
-
-def apply_config(section: dict[str, Any], system):
-    """``[sensing]`` hook of ``auvjax.config.build_system``."""
-    sensor = from_config(section, system.ctrl.eta_d.dtype)
-    return system if sensor is None else dataclasses.replace(system, sensor=sensor)
-
-
-config.register_section(
-    "sensing",
-    {
-        "position_std": 0.0,
-        "attitude_std": 0.0,
-        "velocity_std": 0.0,
-        "angular_rate_std": 0.0,
-        "period": 1,
-        "velocity": "sensor",
-        "seed": 0,
-    },
-    "Pose sensing (off by default: exact pose every step): Gaussian noise, a sample every "
-    "`period` steps with zero-order hold; the measured-velocity law's velocity from a noisy "
-    "sensor or from finite differences of the noisy pose.",
-    apply_config,
-    key_docs={
-        "position_std": "std of the position noise, m (each NED axis)",
-        "attitude_std": "std of the Euler-angle noise, rad",
-        "velocity_std": "std of the linear-velocity sensor noise, m/s ('measured' law)",
-        "angular_rate_std": "std of the angular-rate sensor noise, rad/s ('measured' law)",
-        "period": "integration steps between samples (sensor rate = 1 / (period * sim.dt))",
-        "velocity": "sensor (noisy velocity sensor) | difference (finite differences of the "
-        "noisy pose)",
-        "seed": "seed of the per-member noise keys",
-    },
-)

@@ -26,6 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+try:  # private API: where it moved, assume the backend is up (see backend_initialised)
+    from jax._src import xla_bridge as _xla_bridge
+except ImportError:  # pragma: no cover
+    _xla_bridge = None
+
 #: Name of the mesh axis the batch is split over.
 BATCH_AXIS = "batch"
 
@@ -43,10 +48,8 @@ def cpu_count() -> int:
 def backend_initialised() -> bool:
     """True once JAX has created its backends (after that XLA_FLAGS are no longer read)."""
     try:
-        from jax._src import xla_bridge
-
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # private API moved: assume the worst
+        return bool(_xla_bridge.backends_are_initialized())
+    except AttributeError:  # private API moved (or missing): assume the worst
         return True
 
 
@@ -70,11 +73,9 @@ def configure_host_devices(n: int | None = None) -> int | None:
 
 
 #: ``shard="auto"`` splits a batch over CPU host devices only when each gets at least this many
-#: members. Measured (2-core AMD EPYC KVM guest, float32, the bench workload, one process, 1 vs
-#: 2 host devices, M vehicle-steps/s): N = 16 1.61 vs 1.22, N = 32 1.95 vs 2.83, N = 64 3.29 vs
-#: 3.64, N = 128 1.71 vs 5.80, N = 1024 5.48 vs 9.16 (XLA's own threading of a kernel on one
-#: device helps far less than a device per core). An earlier 2-core Xeon guest (AVX-512, older
-#: code) measured the opposite below N = 8192 (N = 64 1.07 vs 0.26, N = 1024 1.43 vs 1.08).
+#: members: below that one device ran faster than two; above it a device per core beat XLA's
+#: own threading of a kernel. The threshold depends on the machine
+#: (docs/performance.md#host-devices-one-program-each).
 MIN_MEMBERS_PER_HOST_DEVICE = 16
 
 
@@ -168,10 +169,9 @@ def map_members(fn, shared, members, shard: bool | str = "auto", devices=None):
     count (copies of the last one), each device runs ``fn`` on its own members as a program of
     its own (``jax.shard_map``), and the padding is trimmed off; otherwise this is plain
     ``fn(shared, members)``. Nothing crosses devices inside ``fn``: under reverse mode the
-    cotangent of ``shared`` is summed over the devices once, at the end (where XLA's
-    partitioning of a rollout's whole program summed the gains' cotangent across devices at
-    every step of the backward scan: an all-reduce per step, 0.74 ms each at N = 1024 on 2
-    host devices).
+    cotangent of ``shared`` is summed over the devices once, at the end (XLA's partitioning of a
+    rollout's whole program summed it across devices at every step of the backward scan,
+    an all-reduce per step; docs/scaling.md).
     """
     n = jax.tree.leaves(members)[0].shape[0]
     mesh = batch_mesh(devices) if use_mesh(shard, n, devices) else None

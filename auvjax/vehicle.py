@@ -18,7 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from auvjax._toml import read_toml
+
 PRESET_DIR = Path(__file__).parent / "presets"
+
+#: Components of the pose eta (and of every pose error), in order: NED position, ZYX Euler angles.
+AXES = ("x", "y", "z", "phi", "theta", "psi")
+#: Components of the generalised force tau, in order: body-frame forces, then moments.
+FORCE_AXES = ("surge", "sway", "heave", "roll", "pitch", "yaw")
 
 #: Seed paper, Section V: the ODIN numbers the paper states.
 ODIN_MASS = 125.0  # kg
@@ -248,8 +255,6 @@ def vehicle_from_mapping(
 
 def load_vehicle_toml(path: str | Path, dtype: Any = None) -> Vehicle:
     """Read a vehicle TOML file (a ``[vehicle]`` table; an optional ``[source]`` is ignored)."""
-    from auvjax.config import read_toml  # config imports this module: import on use
-
     path = Path(path)
     data = read_toml(path, "vehicle file")
     unknown = sorted(set(data) - {"vehicle", "source"})

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import actuators, closed_loop, config, controller, rollout, vehicle
+from auvjax import actuators, closed_loop, config, controller, rollouts as rollout, vehicle
 from auvjax.batch import initial_states, rollout_batch
 
 CORE_RUN = Path(__file__).parent / "data" / "core_paper_2s.npz"

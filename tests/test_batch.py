@@ -7,7 +7,8 @@ import jax
 import numpy as np
 
 import auvjax as A
-from auvjax import controller, montecarlo
+from auvjax import controller
+from auvjax.experiments import montecarlo
 
 DT, N_STEPS, SAVE = 0.02, 200, 20
 
@@ -28,9 +29,7 @@ def test_batch_equals_loop_of_single_rollouts():
     traj_b, sum_b = A.rollout_batch(
         system, A.initial_states(system, eta0), DT, N_STEPS, save_every=SAVE, monitors=mons
     )
-    single = jax.jit(
-        lambda s, x: A.rollout.rollout(s, x, DT, N_STEPS, save_every=SAVE, monitors=mons)
-    )
+    single = jax.jit(lambda s, x: A.rollout(s, x, DT, N_STEPS, save_every=SAVE, monitors=mons))
     for i in range(eta0.shape[0]):
         traj, summ = single(system, A.initial_state(system, eta0[i]))
         for a, b in zip(
@@ -57,9 +56,7 @@ def test_batch_over_systems_equals_loop():
         stacked, A.initial_states(base, eta0), DT, N_STEPS, save_every=SAVE, batched_system=True
     )
     for i, system in enumerate(systems):
-        _, summ = A.rollout.rollout(
-            system, A.initial_state(system, eta0[i]), DT, N_STEPS, save_every=SAVE
-        )
+        _, summ = A.rollout(system, A.initial_state(system, eta0[i]), DT, N_STEPS, save_every=SAVE)
         np.testing.assert_allclose(
             np.asarray(sum_b.final.eta[i]), np.asarray(summ.final.eta), rtol=1e-12
         )

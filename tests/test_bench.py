@@ -7,7 +7,9 @@ import math
 
 import pytest
 
-from auvjax import bench, cli
+from auvjax import cli
+from auvjax.cli import bench as bench_cli
+from auvjax.experiments import bench
 
 REQUIRED = (
     "forward_vsps_f32_n1024",
@@ -29,7 +31,7 @@ SMALL = dict(n_steps=40, segment=10, repeats=1, numpy_steps=4)
 def test_quick_json_has_the_required_keys(tmp_path):
     path = tmp_path / "bench.json"
     args = argparse.Namespace(quick=True, json=str(path), workload=SMALL)
-    assert bench.run(args) == 0
+    assert bench_cli.run(args) == 0
     res = json.loads(path.read_text())
     for key in REQUIRED:
         assert key in res, key
@@ -89,7 +91,7 @@ def test_bad_workload_is_a_value_error(kwargs, field):
 
 
 def test_bench_is_a_cli_command():
-    assert "auvjax.bench" in cli.COMMAND_MODULES
+    assert "auvjax.cli.bench" in cli.COMMAND_MODULES
     parser = cli.build_parser()
     args = parser.parse_args(["bench", "--quick", "--json", "out.json"])
-    assert args.quick and args.json == "out.json" and args.func is bench.run
+    assert args.quick and args.json == "out.json" and args.func is bench_cli.run

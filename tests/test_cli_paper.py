@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from auvjax import paper, plots, results
 from auvjax.cli import main
+from auvjax.experiments import paper
+from auvjax.io import plots, results
 
 T_FINAL = "2"  # s: 200 steps at the default dt keep the tests fast
 N_ROWS = 201

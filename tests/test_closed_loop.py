@@ -21,7 +21,7 @@ def _rk4_eta(system, eta0, dt, t_final, save_every):
     x0 = A.initial_state(system, eta0)
     n = round(t_final / dt)
     fn = jax.jit(
-        lambda s, x: A.rollout.rollout(s, x, dt, n, save_every=save_every)[0].eta,
+        lambda s, x: A.rollout(s, x, dt, n, save_every=save_every)[0].eta,
     )
     return np.asarray(fn(system, x0))
 

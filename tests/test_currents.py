@@ -6,7 +6,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import closed_loop, config, controller, currents, kinematics, rollout, vehicle
+from auvjax import (
+    closed_loop,
+    config,
+    controller,
+    currents,
+    kinematics,
+    rollouts as rollout,
+    vehicle,
+)
 
 #: Steady-state offset after 150 s vs the closed form (the slowest closed-loop mode has decayed).
 STEADY_ATOL = 1e-6

@@ -27,10 +27,14 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+from hypothesis import (  # noqa: E402
+    HealthCheck,
+    given,
+    settings,
+    strategies as st,  # noqa: E402
+)
 
-from auvjax import cli, config  # noqa: E402
+from auvjax import cli, config, vehicle  # noqa: E402
 from auvjax.kinematics import PITCH_LIMIT  # noqa: E402
 
 try:  # [tuning] is registered by `auvjax tune`'s module; register it here so the order of the
@@ -52,7 +56,7 @@ FEW = settings(SETTINGS, max_examples=15)
 #: A two-step scenario: the bad value is checked before anything is simulated, and if a check
 #: were missing the run would still be cheap.
 SHORT = ["--set", "sim.t_final=0.1", "--set", "sim.dt=0.05"]
-PRESET_DIR = Path(config.__file__).resolve().parent / "presets"
+PRESET_DIR = vehicle.PRESET_DIR
 
 
 def run_cli(argv: list[str]) -> tuple[int, str, str]:

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import cli, closed_loop, config, controller, mismatch, rollout, vehicle
+from auvjax import cli, closed_loop, config, controller, mismatch, rollouts as rollout, vehicle
 from auvjax.batch import initial_states, rollout_batch
 
 TARGET = (8.0, 0.0, 5.0, 0.0, 0.0, 0.0)

@@ -8,11 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import config, montecarlo, reference, results
+from auvjax import config, reference
+from auvjax.analysis.monitors import SettleState, fold, settle_monitor, v_check_monitor
+from auvjax.analysis.statistics import percentile
 from auvjax.cli import main
 from auvjax.closed_loop import initial_state
-from auvjax.montecarlo import SettleState, fold, percentile, settle_monitor, v_check_monitor
-from auvjax.rollout import Sample, rollout
+from auvjax.experiments import montecarlo
+from auvjax.io import results
+from auvjax.rollouts import Sample, rollout
 
 ETA_D = (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
 DT = 0.1
@@ -84,7 +87,7 @@ def test_inside_from_the_start_settles_at_zero():
 def test_monitor_inside_a_rollout_matches_the_stored_trajectory():
     """The settle monitor inside a real rollout agrees with settling computed afterwards from
     every stored step (same settings as tests/test_cli_paper.py::test_x64: one compilation)."""
-    from auvjax import paper
+    from auvjax.experiments import paper
 
     cfg = config.load_config(overrides=["sim.t_final=20", "settle.pos_tol=0.5"])
     run = paper.simulate(cfg, jnp.float64)

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from auvjax import config, plots
+from auvjax import config
+from auvjax.io import plots
 
 CFG = config.load_config()
 ETA_D = np.asarray(CFG["target"]["eta_d"])
@@ -112,7 +113,9 @@ import numpy as np
 import matplotlib
 
 before = dict.__getitem__(matplotlib.rcParams, "backend")
-from auvjax import config, montecarlo, paper, plots, results
+from auvjax import config
+from auvjax.experiments import montecarlo, paper
+from auvjax.io import plots, results
 
 cfg = config.load_config()
 t = np.linspace(0.0, 1.0, 11)

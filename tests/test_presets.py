@@ -7,7 +7,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from auvjax import cli, dynamics, vehicle, vehicles_cli
+from auvjax import cli, dynamics, vehicle
+from auvjax.io import presets as vehicles_cli
 
 #: SPEC 2.1's table prints 6-7 significant digits.
 TABLE_RTOL = 5e-6

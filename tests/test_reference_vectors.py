@@ -16,17 +16,14 @@ ATOL = 1e-9
 BATCH_RTOL = 1e-12
 BATCH_ATOL = 1e-10
 
-# The repo and shared/ are siblings (locally /work/main and /work/shared; in CI the same layout).
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-VECTORS_PATH = SHARED / "vectors" / "odin_paper_vectors.json"
+# The stage vectors of the independent implementation (tests/data/README.md says where from).
+VECTORS_PATH = Path(__file__).resolve().parent / "data" / "odin_paper_vectors.json"
 
 LAW_INNER = [(law, inner) for law in ("passive", "printed") for inner in ref.INNER_FORMS]
 
 
 @pytest.fixture(scope="module")
 def vectors():
-    if not VECTORS_PATH.is_file():
-        pytest.skip(f"test vectors not found at {VECTORS_PATH} (shared/ must sit beside the repo)")
     return json.loads(VECTORS_PATH.read_text())
 
 

@@ -12,7 +12,8 @@ import re
 import numpy as np
 import pytest
 
-from auvjax import cli, montecarlo
+from auvjax import cli
+from auvjax.experiments import montecarlo
 
 N, CHUNK = 24, 8
 ARGS = [

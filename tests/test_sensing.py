@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import cli, closed_loop, controller, kinematics, results, rollout, sensing, vehicle
+from auvjax import cli, closed_loop, controller, kinematics, rollouts as rollout, sensing, vehicle
 from auvjax.batch import initial_states, rollout_batch
+from auvjax.io import results
 
 PAPER_ETA0 = (1.5, 0.0, 1.0, 0.0, 0.0, 0.0)
 #: Relative tolerance of a sample standard deviation from 3000 draws (about 5 sigma).

@@ -40,7 +40,7 @@ SCRIPT = textwrap.dedent(
     x0 = A.initial_states(system, eta0)
     # gradients with respect to gains shared by every member (their cotangent is summed over
     # the devices), Euler steps to keep the compile short
-    from auvjax import bench
+    from auvjax.experiments import bench
     def cost(log_gains):
         _, s = A.rollout_batch(bench.with_gains(system, log_gains), x0, {dt}, {steps},
                                method="euler", save_every={save}, store=False,

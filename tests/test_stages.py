@@ -18,7 +18,7 @@ N_STATES = 128
 STAGE_RTOL = 1e-12
 VECTOR_RTOL = 1e-9
 VECTOR_ATOL = 1e-9
-VECTORS = Path(__file__).resolve().parents[2] / "shared" / "vectors" / "odin_paper_vectors.json"
+VECTORS = Path(__file__).resolve().parent / "data" / "odin_paper_vectors.json"
 
 
 def _close(actual, desired, rtol=STAGE_RTOL):
@@ -139,8 +139,6 @@ def test_controller_and_lyapunov_match_reference(odin, states, law, inner):
 
 @pytest.fixture(scope="module")
 def vectors():
-    if not VECTORS.is_file():
-        pytest.skip(f"shared test vectors not found at {VECTORS}")
     return json.loads(VECTORS.read_text())
 
 

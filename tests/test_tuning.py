@@ -8,14 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from auvjax import config as scenario
-from auvjax import make_system, odin, paper_controller
+from auvjax import config as scenario, make_system, odin, paper_controller
 from auvjax.cli import main
 from auvjax.closed_loop import initial_state
 from auvjax.dynamics import restoring
-from auvjax.rollout import rollout
-from tuning import config as tconfig
-from tuning import cost, optimize, params, sampling
+from auvjax.rollouts import rollout
+from tuning import config as tconfig, cost, optimize, params, sampling
 
 tconfig.register()
 

@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from auvjax import make_system, odin, paper_controller
-from tuning import config as tconfig
-from tuning import cost, optimize, params
+from tuning import config as tconfig, cost, optimize, params
 
 #: reverse vs forward mode, relative to the gradient's norm
 MODE_RTOL = 1e-6

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+from tqdm.auto import tqdm
 
 from tuning import optimize
 
@@ -61,8 +62,6 @@ def run(
 ) -> BaselineResult:
     """Spend at most ``budget`` training rollouts; ``method`` "cmaes" falls back to "random" when
     the ``cma`` package is missing (the result's ``method`` says which ran)."""
-    from tqdm.auto import tqdm
-
     if budget < 1:
         raise ValueError(f"tuning.baseline: budget must be positive, got {budget}")
     if method == "cmaes" and not cma_available():

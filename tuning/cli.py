@@ -19,15 +19,16 @@ import json
 import time
 from pathlib import Path
 
-from tuning import config as tconfig
+from auvjax import config as scenario
+from auvjax.cli import add_common_arguments
+from auvjax.io.results import run_metadata, save_figure, write_json
+from tuning import baseline, config as tconfig, cost, optimize, params, report
 
 tconfig.register()
 
 
 def register(subparsers) -> None:
     """Add ``auvjax tune``."""
-    from auvjax.cli import add_common_arguments
-
     p = subparsers.add_parser(
         "tune",
         help="tune the controller gains by gradient over a batch of initial poses",
@@ -61,8 +62,6 @@ def load_settings(args: argparse.Namespace) -> tuple[dict, dict]:
 
     Order: defaults, the config file, the preset, then every --set (a --set always wins).
     """
-    from auvjax import config as scenario
-
     cfg = scenario.config_from_args(args)
     section = dict(cfg["tuning"])
     section.update(tconfig.PRESETS.get(args.preset or "default", {}))
@@ -75,8 +74,6 @@ def load_settings(args: argparse.Namespace) -> tuple[dict, dict]:
 
 
 def _gain_rows(problem, args, tuned_theta, extra_rows, start_name):
-    from tuning import optimize, params
-
     rows = {start_name: optimize.initial_theta(problem), "tuned": tuned_theta}
     for path in args.compare:
         try:
@@ -97,10 +94,6 @@ def _gain_rows(problem, args, tuned_theta, extra_rows, start_name):
 
 def run(args: argparse.Namespace) -> int:
     """Run the tuning described by ``args``; returns the exit status."""
-    from auvjax import config as scenario
-    from auvjax.results import run_metadata, save_figure, write_json
-    from tuning import baseline, cost, optimize, params, report
-
     t0 = time.perf_counter()
     cfg, tsec = load_settings(args)
     dtype = scenario.dtype_of(cfg, bool(getattr(args, "x64", False)))

@@ -3,8 +3,8 @@
 Keys are flat so that every value can be set with ``--set tuning.key=value``. Validation raises a
 ``ValueError`` whose message starts with ``tuning.<key>``, so the CLI reports the offending key.
 
-Why the defaults are what they are is written out in the README section "Tuning gains"; the short
-version is next to each key.
+Why the defaults are what they are is written out on the docs' tuning page (docs/tuning.md); the
+short version is next to each key.
 """
 
 from __future__ import annotations
@@ -14,14 +14,17 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from auvjax import config as scenario
+from auvjax.integrators import METHODS
+from auvjax.rollouts import GRAD_MODES
+
 #: Parameters that can be tuned, in the order they are reported.
 TUNABLE = ("k_d", "k_v", "lam", "delta", "alpha", "k_filt", "k1", "k2")
 #: Parameters that may be tuned per axis (the others are scalars by definition, SPEC 4).
 PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt")
 
-GRAD_MODES = ("reverse", "forward")
+
 BASELINES = ("cmaes", "random", "none")
-METHODS = ("rk4", "euler")
 
 DEFAULTS: dict[str, Any] = {
     # what is tuned (SPEC 8: K_d, K_v, alpha, lambda, delta by default; K, k1, k2 optional)
@@ -274,10 +277,6 @@ for _name in TUNABLE:
 
 def register() -> bool:
     """Register ``[tuning]`` with the scenario config (idempotent). Returns True if done."""
-    try:
-        from auvjax import config as scenario
-    except ImportError:
-        return False
     kinds = {"seed": "int", "iterations": "int", "batch": "int", "heldout": "int"}
     kinds.update({"segment": "int", "eval_every": "int", "patience": "int"})
     kinds["baseline_batch"] = "int"

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 from auvjax.closed_loop import System, initial_state
 from auvjax.dynamics import restoring
 from auvjax.layout import sum_rows
-from auvjax.rollout import Monitor, Sample, rollout
+from auvjax.rollouts import Monitor, Sample, rollout
 
 
 class CostSettings(NamedTuple):
@@ -173,7 +173,7 @@ def member(
         store=False,
         monitors=(cost_mon, settle_mon),
         checkpoint=checkpoint,
-        # the form that differentiates faster (auvjax.rollout); tuning evaluates this
+        # the form that differentiates faster (auvjax.rollouts); tuning evaluates this
         # function mostly under a gradient
         for_gradient=True,
     )

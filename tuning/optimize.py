@@ -28,12 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm.auto import tqdm
 
 from auvjax import sharding
 from auvjax.closed_loop import System
-from auvjax.results import write_json, write_npz
-from tuning import cost as cost_mod
-from tuning import params, sampling
+from auvjax.io.results import write_json, write_npz
+from tuning import cost as cost_mod, params, sampling
 from tuning.cost import CostSettings
 
 CHECKPOINT_NPZ = "checkpoint.npz"
@@ -338,11 +338,9 @@ def tune(
     equals an uninterrupted run's: poses depend on the iteration only, and the optimiser state is
     restored bit for bit). callback: called with each history entry after the checkpoint is
     written (a test raises in it to simulate an interruption). metadata: the run's metadata
-    (:func:`auvjax.results.run_metadata`), recorded in ``history.json`` as
+    (:func:`auvjax.io.results.run_metadata`), recorded in ``history.json`` as
     ``{"metadata": ..., "iterations": [...]}``.
     """
-    from tqdm.auto import tqdm
-
     t_start = time.perf_counter()
     out = Path(out) if out is not None else None
     theta = initial_theta(problem) if theta0 is None else theta0

@@ -6,6 +6,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from tuning import optimize
 
@@ -77,7 +78,7 @@ def format_table(rows: Mapping[str, Mapping]) -> str:
 
 
 def format_markdown(rows: Mapping[str, Mapping]) -> str:
-    """The same table in Markdown (for the README)."""
+    """The same table in Markdown (for the docs)."""
     head = "| gains | " + " | ".join(h for _, h, _ in COLUMNS) + " |"
     sep = "|---" * (len(COLUMNS) + 1) + "|"
     body = []
@@ -93,9 +94,8 @@ def format_markdown(rows: Mapping[str, Mapping]) -> str:
 def curve_figure(history: Sequence[Mapping], baselines: Sequence = ()):
     """Tuning curves: train and held-out cost vs iteration (left); held-out cost vs training
     rollouts spent for the gradient run and each baseline (right)."""
-    import matplotlib.pyplot as plt
-
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    ax1, ax2 = fig.subplots(1, 2)
     tr = [(h["iteration"], h["train_cost"]) for h in history if h.get("train_cost") is not None]
     ho = [(h["iteration"], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
     if tr:
@@ -122,8 +122,6 @@ def curve_figure(history: Sequence[Mapping], baselines: Sequence = ()):
 
 def before_after_figure(rows: Mapping[str, Mapping], title: str = "held-out set"):
     """Grouped bars of the held-out figures of merit, one group per metric, one bar per row."""
-    import matplotlib.pyplot as plt
-
     keys = [
         ("cost", "cost"),
         ("settle_p50_s", "settle p50 [s]"),
@@ -132,7 +130,8 @@ def before_after_figure(rows: Mapping[str, Mapping], title: str = "held-out set"
         ("peak_moment_Nm", "peak moment [N m]"),
         ("success_rate", "success rate"),
     ]
-    fig, axes = plt.subplots(1, len(keys), figsize=(2.2 * len(keys) + 1, 3.4))
+    fig = Figure(figsize=(2.2 * len(keys) + 1, 3.4))
+    axes = fig.subplots(1, len(keys))
     names = list(rows)
     colors = [f"C{i}" for i in range(len(names))]
     for ax, (key, label) in zip(axes, keys, strict=True):

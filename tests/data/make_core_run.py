@@ -14,7 +14,12 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from auvjax import closed_loop, controller, rollout, vehicle  # noqa: E402
+from auvjax import (  # noqa: E402
+    closed_loop,
+    controller,
+    rollouts as rollout,  # noqa: E402
+    vehicle,
+)
 
 OUT = Path(__file__).with_name("core_paper_2s.npz")
 ETA0 = (1.5, 0.0, 1.0, 0.0, 0.0, 0.0)

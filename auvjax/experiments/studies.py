@@ -18,29 +18,33 @@ controller keeps the nominal model, runs them with ``vmap`` over parameters
 (``rollout_batch(..., batched_system=True)``) and reports how the success rate and final error
 degrade; writes ``mismatch.json`` and ``mismatch.png``.
 
-Definitions of settling and success are those of ``auvjax.montecarlo`` ([settle] tolerances).
+Definitions of settling and success are those of :mod:`auvjax.analysis.statistics` ([settle]
+tolerances).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import time
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import closed_loop, config, mismatch, sensing
-from auvjax.rollout import Monitor
+from auvjax import batch, closed_loop, config, mismatch, sensing
+from auvjax.analysis.monitors import chatter_monitor
+from auvjax.analysis.statistics import percentiles
+from auvjax.experiments.montecarlo import draw_poses
+from auvjax.io import plots, results
 
 #: Sensor of the sensing study for the [sensing] keys the config leaves at their defaults:
 #: a 50 Hz pose fix (every 2 steps of dt = 0.01 s) with 2 cm / 0.3 deg noise, and a velocity
 #: sensor (DVL/gyro-like) with 2 cm/s / 0.3 deg/s noise at the same rate. (At 10 Hz the paper's
-#: gains lose attitude stability under the sample-and-hold; see the README.)
+#: gains lose attitude stability under the sample-and-hold; see the realistic-conditions page of
+#: the docs.)
 STUDY_SENSING = {
     "position_std": 0.02,
     "attitude_std": 0.005,
@@ -60,36 +64,6 @@ METHOD_TEXT = {
 MISMATCH_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2)
 
 
-class ChatterState(NamedTuple):
-    """prev (6,) last force; sq (6,) running sum of (d tau)^2 / dt; t () elapsed time."""
-
-    prev: jax.Array
-    sq: jax.Array
-    t: jax.Array
-
-
-def chatter_monitor(dt: float, t_start: float = 0.0) -> Monitor:
-    """Running integral of |d tau/dt|^2 per axis over consecutive steps (finite differences at
-    the integration step) from ``t_start`` on; ``t`` counts the window's length.
-
-    Final ``sqrt(sq / t)`` is the RMS of the force's rate of change, N/s and N m/s. A window
-    after the transient (the study uses the second half of the horizon) measures the chatter that
-    the sensor noise causes rather than the approach manoeuvre.
-    """
-
-    def init(s):
-        return ChatterState(s.tau, jnp.zeros_like(s.tau), jnp.zeros_like(s.t))
-
-    def update(state, s, w):
-        d = s.tau - state.prev
-        on = s.t > t_start
-        return ChatterState(
-            s.tau, state.sq + jnp.where(on, d * d / dt, 0.0), state.t + jnp.where(on, w, 0.0)
-        )
-
-    return Monitor(init, update)
-
-
 def _study_sensing(cfg: dict) -> dict:
     """The study's sensor: each [sensing] key the config leaves at its default takes the value of
     :data:`STUDY_SENSING` (so ``--set sensing.period=10`` changes the rate and keeps the noise)."""
@@ -102,8 +76,6 @@ def _study_sensing(cfg: dict) -> dict:
 
 
 def _batch(system, eta0, keys, cfg, dtype, monitors, save_every):
-    from auvjax import batch
-
     x0 = batch.initial_states(system, jnp.asarray(eta0, dtype))
     if keys is not None:
         x0 = closed_loop.with_keys(x0, keys)
@@ -120,8 +92,6 @@ def _batch(system, eta0, keys, cfg, dtype, monitors, save_every):
 
 
 def _stats(summ, eta_d, t_final) -> dict[str, Any]:
-    from auvjax import montecarlo
-
     settle = summ.monitors[0]
     diverged = np.asarray(summ.diverged)
     ok = ~diverged
@@ -135,50 +105,40 @@ def _stats(summ, eta_d, t_final) -> dict[str, Any]:
         "diverged": int(diverged.sum()),
         "success_rate": float(success.mean()),
         "settled_rate": float((np.isfinite(ball) & ok).mean()),
-        "settling_time_s": montecarlo.percentiles(ball[ok]),
-        "final_position_error_m": montecarlo.percentiles(pos[ok]),
-        "final_angle_error_max_rad": montecarlo.percentiles(np.max(np.abs(eb[ok, 3:]), axis=1)),
+        "settling_time_s": percentiles(ball[ok]),
+        "final_position_error_m": percentiles(pos[ok]),
+        "final_angle_error_max_rad": percentiles(np.max(np.abs(eb[ok, 3:]), axis=1)),
     }
     if len(summ.monitors) > 1:
         ch = summ.monitors[1]
         rms = np.sqrt(np.asarray(ch.sq, float) / np.asarray(ch.t, float)[:, None])
-        out["chatter_force_rms_N_per_s"] = montecarlo.percentiles(
-            np.linalg.norm(rms[ok, :3], axis=1)
-        )
-        out["chatter_moment_rms_Nm_per_s"] = montecarlo.percentiles(
-            np.linalg.norm(rms[ok, 3:], axis=1)
-        )
+        out["chatter_force_rms_N_per_s"] = percentiles(np.linalg.norm(rms[ok, :3], axis=1))
+        out["chatter_moment_rms_Nm_per_s"] = percentiles(np.linalg.norm(rms[ok, 3:], axis=1))
     return out
 
 
 def sensing_study(cfg: dict, dtype, n: int, save_every: int = 10) -> dict[str, Any]:
     """Run the three sensing variants (and the exact-pose reference) on ``n`` poses; returns a
     dict of results (NumPy)."""
-    from auvjax import montecarlo
-
     sec = _study_sensing(cfg)
     config.build_system(cfg, dtype)  # validates every section, [sensing] included
     base = config.build_system(config.merge(cfg, {"sensing": config.defaults()["sensing"]}), dtype)
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
     mc = cfg["montecarlo"]
-    eta0 = montecarlo.draw_poses(
-        n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"]
-    )
+    eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
     keys = sensing.member_keys(sec["seed"], n)
     t_final = cfg["sim"]["t_final"]
     monitors = (
-        montecarlo.settling_monitors(cfg, dtype)[0],
+        config.settling_monitors(cfg, dtype)[0],
         chatter_monitor(cfg["sim"]["dt"], 0.5 * t_final),
     )
     steps = config.n_steps(cfg)
     save_every = math.gcd(save_every, steps)
-    out: dict[str, Any] = {"eta0": eta0, "sensing": sec, "methods": {}}
+    out: dict[str, Any] = {"eta0": eta0, "sensing": sec, "methods": {}, "method_text": METHOD_TEXT}
     for method in METHODS:
         law = "passive" if method in ("exact", "filter") else "measured"
         source = "difference" if method == "finite-difference" else "sensor"
-        sensor = (
-            None if method == "exact" else sensing.from_config({**sec, "velocity": source}, dtype)
-        )
+        sensor = None if method == "exact" else config.sensor_of({**sec, "velocity": source}, dtype)
         ctrl = dataclasses.replace(base.ctrl, law=law)
         system = dataclasses.replace(base, ctrl=ctrl, sensor=sensor)
         t0 = time.perf_counter()
@@ -221,49 +181,21 @@ def sensing_table(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def sensing_figure(res: dict[str, Any]):
-    """Figure of the sensing comparison: per method, pose error and control-force rate vs time."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for i, method in enumerate(METHODS):
-        m = res["methods"][method]
-        color = "0.4" if method == "exact" else f"C{i - 1}"
-        lo, med, hi = np.percentile(m["pos_error"], [10, 50, 90], axis=0)
-        axes[0].plot(m["t"], med, color=color, label=METHOD_TEXT[method])
-        axes[0].fill_between(m["t"], lo, hi, color=color, alpha=0.2)
-        axes[1].plot(m["t"], m["tau"][:, 0], color=color, lw=0.8, label=METHOD_TEXT[method])
-    axes[0].set(
-        yscale="log",
-        xlabel="t, s",
-        ylabel="|p - p_d|, m",
-        title="position error (median, 10-90 % band)",
-    )
-    axes[1].set(xlabel="t, s", ylabel="surge force, N", title="surge force, first member")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
 def mismatch_study(
     cfg: dict, dtype, n: int, levels=MISMATCH_LEVELS, save_every: int | None = None
 ) -> dict[str, Any]:
     """Success rate and final error of ``n`` perturbed plants per spread level (same poses)."""
-    from auvjax import montecarlo
-
     nominal = config.build_system(cfg, dtype)
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
     mc = cfg["montecarlo"]
-    eta0 = montecarlo.draw_poses(
-        n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"]
-    )
+    eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
     keys = sensing.member_keys(cfg["sensing"]["seed"], n) if nominal.sensor is not None else None
     if nominal.current is not None and keys is None:
         keys = sensing.member_keys(cfg["sensing"]["seed"], n)
-    monitors = (montecarlo.settling_monitors(cfg, dtype)[0],)
+    monitors = (config.settling_monitors(cfg, dtype)[0],)
     steps = config.n_steps(cfg)
     r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
-    fixed = mismatch.from_config(cfg["mismatch"])
+    fixed = config.mismatch_of(cfg["mismatch"])
     out: dict[str, Any] = {"levels": list(levels), "results": []}
     for level in levels:
         mm = dataclasses.replace(
@@ -277,8 +209,6 @@ def mismatch_study(
         key = jax.random.PRNGKey(cfg["mismatch"]["seed"])
         plants = mismatch.sample_plants(nominal.model, mm, key, n)
         systems = mismatch.batched_systems(nominal, plants)
-        from auvjax import batch
-
         x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
         if keys is not None:
             x0 = closed_loop.with_keys(x0, keys)
@@ -295,7 +225,7 @@ def mismatch_study(
         )
         stats = _stats(summ, eta_d, cfg["sim"]["t_final"])
         stats["level"] = level
-        stats["net_buoyancy_N"] = montecarlo.percentiles(
+        stats["net_buoyancy_N"] = percentiles(
             np.abs(np.asarray(plants.buoyancy - plants.weight, float))
         )
         out["results"].append(stats)
@@ -318,47 +248,12 @@ def mismatch_table(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def mismatch_figure(res: dict[str, Any]):
-    """Figure of the mismatch study: success rate and final position error vs spread (%)."""
-    import matplotlib.pyplot as plt
-
-    lv = 100 * np.asarray(res["levels"])
-    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
-    ax[0].plot(lv, [100 * s["success_rate"] for s in res["results"]], "o-", label="success")
-    ax[0].plot(lv, [100 * s["settled_rate"] for s in res["results"]], "s--", label="settled")
-    ax[0].set(xlabel="parameter spread, %", ylabel="rate, %", title="success and settling")
-    ax[0].legend()
-    for q, style in (("p50", "o-"), ("p90", "s--")):
-        ys = [s["final_position_error_m"][q] for s in res["results"]]
-        ax[1].plot(lv, ys, style, label=q)
-    ax[1].set(xlabel="parameter spread, %", ylabel="m", title="final position error")
-    ax[1].legend()
-    fig.tight_layout()
-    return fig
-
-
-def _config(args) -> tuple[dict, Any]:
-    cfg = config.config_from_args(args)
-    if args.t_final is not None:
-        cfg = config.merge(cfg, {"sim": {"t_final": args.t_final}}, "--t-final")
-    config.validate(cfg)
-    return cfg, config.dtype_of(cfg, args.x64)
-
-
-def _check_n(n: int) -> int:
-    if n < 1:
-        raise ValueError(f"--n: must be >= 1, got {n}")
-    return n
-
-
-def run_sensing(args: argparse.Namespace) -> int:
-    """``auvjax sensing``."""
-    from auvjax import results
-
-    cfg, dtype = _config(args)
-    n = _check_n(args.n)
-    res = sensing_study(cfg, dtype, n)
-    out = Path(args.out)
+def write_sensing(
+    res: dict[str, Any], cfg: dict, dtype, n: int, out: str | Path, figures: bool = True
+) -> dict[str, Any]:
+    """Write ``sensing.json``, ``sensing.npz`` and (``figures``) ``sensing.png`` of a
+    :func:`sensing_study` result into ``out``; returns the summary (``table_markdown`` included)."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table = sensing_table(res)
     summary = {
@@ -376,33 +271,17 @@ def run_sensing(args: argparse.Namespace) -> int:
         arrays[f"{key}_pos_error"] = res["methods"][m]["pos_error"]
         arrays[f"{key}_tau_member0"] = res["methods"][m]["tau"]
     results.write_npz(out / "sensing.npz", metadata=summary["metadata"], **arrays)
-    if not args.no_figures:
-        import matplotlib.pyplot as plt
-
-        fig = sensing_figure(res)
-        results.save_figure(fig, out / "sensing.png")
-        plt.close(fig)
-    print(table)
-    print(f"wrote {out}")
-    return 0
+    if figures:
+        results.save_figure(plots.sensing_figure(res), out / "sensing.png")
+    return summary
 
 
-def run_mismatch(args: argparse.Namespace) -> int:
-    """``auvjax mismatch``."""
-    from auvjax import results
-
-    cfg, dtype = _config(args)
-    n = _check_n(args.n)
-    try:
-        levels = tuple(float(x) for x in args.levels.split(","))
-    except ValueError:
-        raise ValueError(
-            f"--levels: expected comma-separated numbers, got {args.levels!r}"
-        ) from None
-    if any(not math.isfinite(x) or x < 0 for x in levels):
-        raise ValueError(f"--levels: spreads must be finite and >= 0, got {args.levels!r}")
-    res = mismatch_study(cfg, dtype, n, levels)
-    out = Path(args.out)
+def write_mismatch(
+    res: dict[str, Any], cfg: dict, dtype, n: int, out: str | Path, figures: bool = True
+) -> dict[str, Any]:
+    """Write ``mismatch.json`` and (``figures``) ``mismatch.png`` of a :func:`mismatch_study`
+    result into ``out``; returns the summary (``table_markdown`` included)."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     table = mismatch_table(res)
     summary = {
@@ -414,47 +293,6 @@ def run_mismatch(args: argparse.Namespace) -> int:
         "metadata": results.run_metadata(cfg, cfg["mismatch"]["seed"], dtype),
     }
     results.write_json(out / "mismatch.json", summary)
-    if not args.no_figures:
-        import matplotlib.pyplot as plt
-
-        fig = mismatch_figure(res)
-        results.save_figure(fig, out / "mismatch.png")
-        plt.close(fig)
-    print(table)
-    print(f"wrote {out}")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add ``auvjax sensing`` and ``auvjax mismatch``."""
-    from auvjax.cli import add_common_arguments
-
-    p = subparsers.add_parser(
-        "sensing",
-        help="compare the velocity-free law with measured-velocity laws under noisy sensing",
-        description=__doc__.split("``auvjax mismatch``")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--n", type=int, default=16, help="number of initial poses (16)")
-    p.add_argument("--t-final", type=float, default=None, help="horizon, s (sim.t_final)")
-    p.add_argument("--no-figures", action="store_true", help="skip the figure")
-    add_common_arguments(p)
-    p.set_defaults(func=run_sensing)
-
-    q = subparsers.add_parser(
-        "mismatch",
-        help="Monte Carlo over perturbed plant parameters (controller keeps the nominal model)",
-        description="Success rate and final error versus the spread of the plant's parameters.",
-    )
-    q.add_argument("--out", required=True, help="output folder")
-    q.add_argument("--n", type=int, default=32, help="plants (and poses) per level (32)")
-    q.add_argument(
-        "--levels",
-        default=",".join(str(x) for x in MISMATCH_LEVELS),
-        help="comma-separated spread levels (log-normal std), e.g. 0,0.05,0.1",
-    )
-    q.add_argument("--t-final", type=float, default=None, help="horizon, s (sim.t_final)")
-    q.add_argument("--no-figures", action="store_true", help="skip the figure")
-    add_common_arguments(q)
-    q.set_defaults(func=run_mismatch)
+    if figures:
+        results.save_figure(plots.mismatch_figure(res), out / "mismatch.png")
+    return summary

@@ -26,10 +26,8 @@ runs in one process, after a separate first call.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import statistics
-import sys
 import time
 from collections.abc import Callable
 
@@ -37,10 +35,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import batch, sharding
+from auvjax import batch, config, reference, sharding
 from auvjax.controller import PAPER_TARGET
+from auvjax.io import results
 from auvjax.layout import sum_rows
-from auvjax.rollout import Monitor
+from auvjax.rollouts import GRAD_MODES, Monitor
 
 DT = 0.01
 N_STEPS = 2000
@@ -50,9 +49,8 @@ DTYPES = ("float32", "float64")
 GRAD_N = 1024
 GRAD_MEM_N = 4096
 #: Steps per checkpointed segment of the reverse-mode gradient. 1: every step is checkpointed
-#: and the carries of all steps are kept (0.61 GB at N = 4096 x 2000 steps), which spares the
-#: recomputation of each segment that longer segments need (segments of 50 steps, each step
-#: checkpointed within: 0.035 GB, 1.30 s against 1.21 s at N = 1024, 2-core CPU, one process).
+#: and the carries of all steps are kept, which spares the recomputation of each segment that
+#: longer segments need, at more memory (docs/performance.md#reverse-mode-checkpoints-every-step).
 SEGMENT = 1
 #: Weight of the torque term of the bench cost, 1/N^2: tau ~ 1e2 N, so the term is ~1 % of the
 #: pose term.
@@ -64,15 +62,12 @@ SEED = 0
 NUMPY_N = 1024
 NUMPY_STEPS = 100
 GAIN_NAMES = ("k_d", "k_v", "alpha", "lam", "delta")
-GRAD_MODES = ("reverse", "forward")
 #: ``--quick`` keeps N = 1024 and both dtypes of the forward rollout (float64 only to give its
 #: headline key), the gradient in float32.
 QUICK_DTYPES = DTYPES
-#: ``--quick`` times forward mode only: it compiles in about half the time of the reverse-mode
-#: program (7.8 s against 13.0 s, and about 14 s more for reverse mode's program at N = 4096),
-#: which would take ``--quick`` past a minute; reverse mode runs faster (1.21 against 1.44 s,
-#: 2-core AMD EPYC, one process), so ``--quick``'s ``grad_ratio_f32_n1024`` (forward mode's)
-#: is above the full bench's.
+#: ``--quick`` times forward mode only: its program compiles faster than reverse mode's (which
+#: would also be compiled a second time for the memory at N = 4096), so ``--quick`` stays short;
+#: its ``grad_ratio_f32_n1024`` is forward mode's (docs/performance.md).
 QUICK_GRAD_MODES = ("forward",)
 
 
@@ -88,8 +83,6 @@ COST_MONITOR = Monitor(lambda s: jnp.zeros((), s.eta.dtype), _cost_update)
 
 def paper_system(dtype):
     """The paper scenario's closed loop (the built-in default config)."""
-    from auvjax import config
-
     return config.build_system(config.load_config(), dtype)
 
 
@@ -131,7 +124,7 @@ def make_cost(
 ) -> Callable:
     """cost(log_gains (5,), system, x0) -> () Monte-Carlo mean of the integrated cost / horizon.
 
-    for_gradient: the rollout's program form (``auvjax.rollout.rollout``; None: as
+    for_gradient: the rollout's program form (``auvjax.rollouts.rollout``; None: as
     ``checkpoint``)."""
     save_every = segment if checkpoint else 1
 
@@ -221,27 +214,16 @@ def compile_only(fn: Callable, args: tuple, n_devices: int) -> tuple[float, int 
 
 def numpy_baseline(n: int = NUMPY_N, n_steps: int = NUMPY_STEPS, repeats: int = 3) -> float:
     """Vehicle-steps per second of the plain-NumPy reference on the same model (float64)."""
-    from auvjax import reference as ref
-
-    p, c = ref.odin_params(), ref.paper_controller()
+    p, c = reference.odin_params(), reference.paper_controller()
     eta0 = start_poses(n)
     zf0 = -np.asarray(c["k_filt"]) * (eta0 - np.asarray(c["eta_d"]))
     x0 = np.concatenate([eta0, np.zeros_like(eta0), zf0], axis=1)
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        ref.simulate_batch(p, c, x0, DT, n_steps, store=False)
+        reference.simulate_batch(p, c, x0, DT, n_steps, store=False)
         runs.append(time.perf_counter() - t0)
     return n * n_steps / statistics.median(runs)
-
-
-def _peak_rss_gb() -> float | None:
-    try:
-        import resource
-
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
-    except (ImportError, OSError):
-        return None
 
 
 def run_bench(
@@ -372,7 +354,8 @@ def run_bench(
         f"NumPy reference: {res['numpy_baseline_vsps'] / 1e6:.3f} M vehicle-steps/s; "
         f"{ref_key} is {res['numpy_baseline_ratio']:.1f}x that"
     )
-    res["peak_rss_gb"] = _peak_rss_gb()
+    rss = results.peak_rss_mb()
+    res["peak_rss_gb"] = None if rss is None else rss / 1024.0
     return res
 
 
@@ -424,38 +407,7 @@ def format_table(res: dict) -> str:
     return "\n".join(lines)
 
 
-HELP = __doc__.split("\n\n", 1)[1]
-
-
-def register(subparsers) -> None:
-    """Add ``auvjax bench``."""
-    p = subparsers.add_parser(
-        "bench",
-        help="throughput, compile time, gradient cost and memory of a fixed workload",
-        description=HELP,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
-        "--quick",
-        action="store_true",
-        help="N = 1024 only, forward-mode gradient only (33 s on a 2-core AMD EPYC)",
-    )
-    p.add_argument("--json", metavar="FILE", help="write the results as one flat JSON object")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    """``auvjax bench``."""
-    from auvjax import results
-
-    def log(msg):
-        print(msg, file=sys.stderr, flush=True)
-
-    # ``workload``: keyword overrides of :func:`run_bench` (not on the command line; tests)
-    res = run_bench(quick=bool(args.quick), log=log, **(getattr(args, "workload", None) or {}))
-    print(format_table(res))
-    if args.json:
-        # a run mixes float32 and float64 (named in every key); the metadata's dtype is None
-        meta = results.run_metadata(None, SEED, None)
-        results.write_json(args.json, {**res, "metadata": meta})
-    return 0
+def save(res: dict, path) -> None:
+    """Write a bench result as one flat JSON object with the run's metadata (its dtype is None: a
+    run mixes float32 and float64, named in every key)."""
+    results.write_json(path, {**res, "metadata": results.run_metadata(None, SEED, None)})

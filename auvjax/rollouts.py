@@ -36,6 +36,10 @@ from auvjax.closed_loop import State, System, is_ideal, rhs
 from auvjax.layout import Token, batch_shape
 from auvjax.lyapunov import lyapunov
 
+#: The two ways a rollout is differentiated: reverse mode (``jax.grad`` through the checkpointed
+#: scan) and forward mode (``jax.jacfwd``, one tangent per unknown).
+GRAD_MODES = ("reverse", "forward")
+
 #: The right-hand side as its own jitted function: traced once per rollout trace (not once per
 #: Runge-Kutta stage), and its transformed versions (vmap, jvp, linearisation) are cached the same
 #: way. XLA inlines the call: the same arithmetic (its fusion may move results by round-off).
@@ -214,11 +218,9 @@ def rollout(
         div_k = jnp.where(bad & ~div, k + 1, div_k)
         return (x_next, k + 1, div | bad, div_k, ms), s
 
-    # Under reverse mode a checkpointed segment alone is recomputed with every step's
-    # intermediates stacked for the backward pass; checkpointing each step as well keeps only the
-    # steps' carries and recomputes each step in its own backward pass (gradient of the bench
-    # cost at 50-step segments: 9.95x -> 4.0x the cost without derivatives, less memory;
-    # measured before the forward rollout itself got faster).
+    # Checkpoint each step inside a checkpointed segment: otherwise the segment's recomputation
+    # stacks every step's intermediates for the backward pass
+    # (docs/performance.md#reverse-mode-components-by-unstack-steps-checkpointed).
     inner = jax.checkpoint(step) if checkpoint and save_every > 1 else step
 
     def segment(carry, _):

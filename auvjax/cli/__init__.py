@@ -1,4 +1,4 @@
-"""The ``auvjax`` command line: argparse with one subcommand per module.
+"""The ``auvjax`` command line: argparse with one subcommand per module of this package.
 
 Every module named in :data:`COMMAND_MODULES`, and every entry point of the group
 ``auvjax.commands`` (that is how ``auvjax tune`` appears without ``auvjax`` importing ``tuning``),
@@ -16,43 +16,26 @@ import sys
 from collections.abc import Sequence
 from importlib import metadata
 
+import jax
+import matplotlib
+
+from auvjax.cli.common import add_common_arguments as add_common_arguments
+from auvjax.sharding import configure_host_devices
+
 #: Modules of this package that add a subcommand (each has ``register(subparsers)``).
 COMMAND_MODULES: tuple[str, ...] = (
-    "auvjax.config",
-    "auvjax.paper",
-    "auvjax.montecarlo",
-    "auvjax.studies",
-    "auvjax.vehicles_cli",
-    "auvjax.bench",
+    "auvjax.cli.config",
+    "auvjax.cli.paper",
+    "auvjax.cli.montecarlo",
+    "auvjax.cli.studies",
+    "auvjax.cli.vehicles",
+    "auvjax.cli.bench",
 )
 
 #: Entry-point group through which other packages add subcommands.
 ENTRY_POINT_GROUP = "auvjax.commands"
 
 PROG = "auvjax"
-
-
-def add_common_arguments(parser: argparse.ArgumentParser, x64: bool = True) -> None:
-    """Add the options every scenario command takes: ``--config FILE``, repeatable
-    ``--set section.key=value`` and (unless ``x64=False``) ``--x64``."""
-    parser.add_argument(
-        "--config",
-        metavar="FILE",
-        help="scenario TOML file (default: the built-in paper scenario; see 'auvjax config show')",
-    )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        metavar="SECTION.KEY=VALUE",
-        action="append",
-        default=[],
-        help="override one config value, VALUE in TOML syntax (repeatable), "
-        "e.g. --set controller.k_d=250 --set target.eta_d=[8,0,5,0,0,0]",
-    )
-    if x64:
-        parser.add_argument(
-            "--x64", action="store_true", help="simulate in float64 (default: float32)"
-        )
 
 
 def _register_entry_points(subparsers) -> None:
@@ -93,8 +76,6 @@ def build_parser() -> argparse.ArgumentParser:
 def enable_x64(on: bool = True) -> None:
     """Switch JAX to 64-bit floats; must happen before any array is built."""
     if on:
-        import jax
-
         jax.config.update("jax_enable_x64", True)
 
 
@@ -102,12 +83,7 @@ def use_file_backend() -> None:
     """Select Matplotlib's non-interactive Agg backend: the commands only write figure files.
 
     Only the command line does this (never an import of the package), so notebooks and other
-    programs keep their own backend. A no-op once pyplot has picked a backend, or without
-    Matplotlib."""
-    try:
-        import matplotlib
-    except ImportError:  # pragma: no cover - matplotlib is a dependency
-        return
+    programs keep their own backend. A no-op once pyplot has picked a backend."""
     if "matplotlib.pyplot" not in sys.modules:
         matplotlib.use("Agg")
 
@@ -120,8 +96,6 @@ def _one_line(exc: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``auvjax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     if argv is None:  # the console command (not a caller that set JAX up itself)
-        from auvjax.sharding import configure_host_devices
-
         configure_host_devices()  # one host device per core; must precede JAX's backend start
     parser = build_parser()
     try:
@@ -147,7 +121,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
     return int(status or 0)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

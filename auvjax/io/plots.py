@@ -1,11 +1,12 @@
-"""Figures of the paper scenario (the seed's Figs. 5-13 plus V(t)) and of Monte-Carlo batches.
+"""Figures of the paper scenario (the seed's Figs. 5-13 plus V(t)), of Monte-Carlo batches and of
+the sensing and model-mismatch studies.
 
 Every function returns :class:`matplotlib.figure.Figure` objects built directly, without pyplot:
 no backend is selected and no global figure state is touched, so the same functions serve the
-command line (saved with :func:`auvjax.results.save_figure`) and notebooks (``display(fig)``
+command line (saved with :func:`auvjax.io.results.save_figure`) and notebooks (``display(fig)``
 shows a figure inline). Nothing is shown by the functions themselves. Each plotted line
 carries a ``gid`` ``"<run>:<quantity>"`` so a test can read the plotted data back and compare it
-with the trajectory. Saving is left to :func:`auvjax.results.save_figure`.
+with the trajectory. Saving is left to :func:`auvjax.io.results.save_figure`.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from auvjax.montecarlo import FORCE_AXES
+from auvjax.vehicle import FORCE_AXES
 
 RUN_COLORS = {"passive": "C0", "printed": "C1", "measured": "C2"}
 AXIS_COLORS = ("C0", "C1", "C2")
@@ -255,7 +256,7 @@ MC_FIGURES = {
 def montecarlo_figures(res: dict[str, np.ndarray], cfg: dict, max_paths: int = 100) -> dict:
     """Spaghetti of paths, error envelopes, settling-time histogram and torque envelopes.
 
-    res: the arrays of :func:`auvjax.montecarlo.simulate_batch` (t, eta, tau, diverged,
+    res: the arrays of :func:`auvjax.experiments.montecarlo.simulate_batch` (t, eta, tau, diverged,
     settle_time). Diverged members are left out of the envelopes. Returns name -> Figure.
     """
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
@@ -344,3 +345,44 @@ def montecarlo_figures(res: dict[str, np.ndarray], cfg: dict, max_paths: int = 1
     fig.tight_layout()
     figs["mc_torque_envelope"] = fig
     return figs
+
+
+def sensing_figure(res: dict[str, Any]):
+    """Figure of the sensing comparison: per method, pose error and control-force rate vs time."""
+    fig = Figure(figsize=(11, 4))
+    axes = fig.subplots(1, 2)
+    for i, method in enumerate(res["methods"]):
+        m = res["methods"][method]
+        color = "0.4" if method == "exact" else f"C{i - 1}"
+        lo, med, hi = np.percentile(m["pos_error"], [10, 50, 90], axis=0)
+        axes[0].plot(m["t"], med, color=color, label=res["method_text"][method])
+        axes[0].fill_between(m["t"], lo, hi, color=color, alpha=0.2)
+        axes[1].plot(m["t"], m["tau"][:, 0], color=color, lw=0.8, label=res["method_text"][method])
+    axes[0].set(
+        yscale="log",
+        xlabel="t, s",
+        ylabel="|p - p_d|, m",
+        title="position error (median, 10-90 % band)",
+    )
+    axes[1].set(xlabel="t, s", ylabel="surge force, N", title="surge force, first member")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def mismatch_figure(res: dict[str, Any]):
+    """Figure of the mismatch study: success rate and final position error vs spread (%)."""
+    lv = 100 * np.asarray(res["levels"])
+    fig = Figure(figsize=(10, 3.8))
+    ax = fig.subplots(1, 2)
+    ax[0].plot(lv, [100 * s["success_rate"] for s in res["results"]], "o-", label="success")
+    ax[0].plot(lv, [100 * s["settled_rate"] for s in res["results"]], "s--", label="settled")
+    ax[0].set(xlabel="parameter spread, %", ylabel="rate, %", title="success and settling")
+    ax[0].legend()
+    for q, style in (("p50", "o-"), ("p90", "s--")):
+        ys = [s["final_position_error_m"][q] for s in res["results"]]
+        ax[1].plot(lv, ys, style, label=q)
+    ax[1].set(xlabel="parameter spread, %", ylabel="m", title="final position error")
+    ax[1].legend()
+    fig.tight_layout()
+    return fig

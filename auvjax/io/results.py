@@ -18,7 +18,15 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
+import jax
 import numpy as np
+
+from auvjax import __version__
+
+try:  # Unix only
+    import resource
+except ImportError:  # pragma: no cover - not on every platform
+    resource = None
 
 
 def _atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
@@ -152,10 +160,6 @@ def git_commit(where: str | Path | None = None) -> str | None:
 def run_metadata(cfg: Mapping[str, Any] | None, seed: int | None, dtype: Any) -> dict[str, Any]:
     """What produced a result: package version, git commit (if any), JAX version, device, dtype,
     seed, the full config, the Python version and the UTC time."""
-    import jax
-
-    from auvjax import __version__
-
     try:
         dev = jax.devices()[0]
         device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}".rstrip(":")
@@ -173,3 +177,10 @@ def run_metadata(cfg: Mapping[str, Any] | None, seed: int | None, dtype: Any) ->
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "config": to_jsonable(cfg) if cfg is not None else None,
     }
+
+
+def peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far, MB (None where the platform does not say)."""
+    if resource is None:
+        return None
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB

@@ -8,7 +8,6 @@ and the paper's Figs. 5-13 plus V(t) as PNGs. ``--compare`` overlays the passive
 
 from __future__ import annotations
 
-import argparse
 import functools
 import math
 from pathlib import Path
@@ -17,18 +16,15 @@ from typing import Any
 import jax
 import numpy as np
 
-from auvjax import rollout as rollout_mod
-from auvjax.montecarlo import (
-    AXES,
-    FORCE_AXES,
-    monitor_spec,
-    settling_monitors_of,
-    v_rule,
-    v_tolerance,
-    v_tolerances_of,
-)
+from auvjax import config, rollouts
+from auvjax.analysis.monitors import settling_monitors_of, v_tolerance
+from auvjax.closed_loop import initial_state
+from auvjax.config import monitor_spec, v_rule, v_tolerances_of
+from auvjax.io import plots, results
+from auvjax.vehicle import AXES, FORCE_AXES
 
-LAWS = ("passive", "printed")
+#: The laws ``--compare`` overlays: the paper's two (the measured-velocity law needs a velocity).
+COMPARE_LAWS = ("passive", "printed")
 
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "method", "save_every", "spec"))
@@ -36,7 +32,7 @@ def _rollout_jit(system, x0, dt, n_steps, method, save_every, spec):
     # the monitors are built here, from the traced gains: a new gain set of the same shapes
     # reuses this compilation (only ``spec``, free of gains, is static)
     monitors = settling_monitors_of(spec, system)
-    return rollout_mod.rollout(
+    return rollouts.rollout(
         system, x0, dt, n_steps, method=method, save_every=save_every, monitors=monitors
     )
 
@@ -49,9 +45,6 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
     ``system``. ``save_every`` (default ``sim.save_every``) decimates the stored trajectory; the
     statistics always see every step.
     """
-    from auvjax import config
-    from auvjax.closed_loop import initial_state
-
     system = config.build_system(cfg, dtype)
     eta0, nu0 = config.initial_pose(cfg)
     x0 = initial_state(system, eta0, nu0)
@@ -134,34 +127,13 @@ def settings_of(cfg: dict, dtype) -> dict[str, Any]:
     }
 
 
-def config_of_args(args: argparse.Namespace) -> dict:
-    """The config of ``auvjax paper``: defaults, --config, --set, then the explicit flags."""
-    from auvjax import config
-
-    cfg = config.config_from_args(args)
-    flags = {
-        ("controller", "law"): args.law,
-        ("regions", "inner"): args.inner,
-        ("sim", "dt"): args.dt,
-        ("sim", "t_final"): args.t_final,
-        ("sim", "save_every"): args.decimate,
-    }
-    for (section, key), val in flags.items():
-        if val is not None:
-            cfg = config.merge(cfg, {section: {key: val}}, f"--{key.replace('_', '-')}")
-    config.validate(cfg)
-    return cfg
-
-
-def run(args: argparse.Namespace) -> int:
-    """``auvjax paper``."""
-    from auvjax import config, plots, results
-
-    cfg = config_of_args(args)
-    dtype = config.dtype_of(cfg, args.x64)
-    out = Path(args.out)
+def run(cfg: dict, dtype, out: str | Path, compare: bool = False, figures: bool = True) -> dict:
+    """The paper scenario of ``cfg`` (``compare``: and the other law of :data:`COMPARE_LAWS`);
+    writes ``trajectory.npz`` (the other law's as ``trajectory_<law>.npz``), ``summary.json`` and
+    (``figures``) the figures into ``out``. Returns ``law -> summary`` of each run, in order."""
+    out = Path(out)
     law = cfg["controller"]["law"]
-    laws = [law] + [other for other in LAWS if other != law] if args.compare else [law]
+    laws = [law] + [other for other in COMPARE_LAWS if other != law] if compare else [law]
     runs, cfgs = {}, {}
     for name in laws:
         cfgs[name] = config.merge(cfg, {"controller": {"law": name}}, "--compare")
@@ -179,59 +151,13 @@ def run(args: argparse.Namespace) -> int:
         **first["summary"],
         "stored_every_steps": cfg["sim"]["save_every"],
     }
-    if args.compare:
+    if compare:
         summary["compare"] = {name: r["summary"] for name, r in runs.items()}
     summary["metadata"] = meta
     results.write_json(out / "summary.json", summary)
-    if not args.no_figures:
+    if figures:
         figs = plots.paper_figures({n: r["trajectory"] for n, r in runs.items()}, cfg)
         for name, fig in figs.items():
             results.save_figure(fig, out / f"{name}.png")
         plots.close(figs)
-    for name, r in runs.items():
-        s = r["summary"]
-        ts = s["settling_time_s"]["pose"]
-        print(
-            f"{name} law, {cfg['regions']['inner']} inner: final position error "
-            f"{s['final_error']['position_norm_m']:.3g} m, angle error "
-            f"{s['final_error']['angle_max_abs_rad']:.3g} rad, settling time "
-            f"{'not settled' if ts is None else f'{ts:.2f} s'}, largest V increase "
-            f"{s['v_check']['largest_increase']:.3g} (tolerance {s['v_check']['tolerance']:.3g})"
-        )
-    print(f"wrote {out}")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add ``auvjax paper``."""
-    from auvjax.cli import add_common_arguments
-
-    p = subparsers.add_parser(
-        "paper",
-        help="the seed paper's scenario: trajectory, summary and Figs. 5-13",
-        description="Run the seed paper's scenario (SPEC 6: ODIN preset, paper gains, target "
-        "[8, 0, 5, 0.2, 0.15, 0.2], start [1.5, 0, 1, 0, 0, 0] at rest; default passive law, "
-        "printed inner region, dt 0.01 s, 60 s, float32) and write trajectory.npz, summary.json "
-        "and the paper's figures (PNG).",
-    )
-    p.add_argument("--law", choices=LAWS, default=None, help="control law (default: passive)")
-    p.add_argument(
-        "--inner",
-        choices=("printed", "repulsive"),
-        default=None,
-        help="inner-region form (default: printed)",
-    )
-    p.add_argument("--dt", type=float, default=None, metavar="S", help="time step (0.01 s)")
-    p.add_argument("--t-final", type=float, default=None, metavar="S", help="horizon (60 s)")
-    p.add_argument("--compare", action="store_true", help="also run the other law and overlay both")
-    p.add_argument(
-        "--decimate",
-        type=int,
-        default=None,
-        metavar="N",
-        help="store every N-th step (default: every step)",
-    )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
-    add_common_arguments(p)
-    p.set_defaults(func=run)
+    return {name: r["summary"] for name, r in runs.items()}

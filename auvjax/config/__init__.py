@@ -1,0 +1,58 @@
+"""Scenario configuration: TOML files of sections, merged over built-in defaults, validated, and
+turned into a closed loop.
+
+The built-in default is the seed paper's scenario (SPEC 6). :mod:`~auvjax.config.schema` holds the
+registry of sections and the value machinery, :mod:`~auvjax.config.sections` every built-in
+section in the order ``config show`` writes them, :mod:`~auvjax.config.realism` the parsers of the
+realistic-condition sections, :mod:`~auvjax.config.build` the system, dtype and monitors a config
+describes. Other packages add sections with :func:`register_section` (``tuning`` adds
+``[tuning]``).
+"""
+
+from auvjax._toml import read_toml as read_toml
+from auvjax.config.build import (
+    build_controller as build_controller,
+    build_regions as build_regions,
+    build_system as build_system,
+    build_vehicle as build_vehicle,
+    dtype_of as dtype_of,
+    initial_pose as initial_pose,
+    monitor_spec as monitor_spec,
+    settling_monitors as settling_monitors,
+    summary_settings as summary_settings,
+    v_rule as v_rule,
+    v_tolerances_of as v_tolerances_of,
+)
+from auvjax.config.realism import (
+    current_of as current_of,
+    mismatch_of as mismatch_of,
+    sensor_of as sensor_of,
+)
+from auvjax.config.schema import (
+    _SECTIONS as _SECTIONS,
+    KINDS as KINDS,
+    Section as Section,
+    _toml_value as _toml_value,
+    config_to_toml as config_to_toml,
+    defaults as defaults,
+    merge as merge,
+    parse_override as parse_override,
+    register_section as register_section,
+    sections as sections,
+)
+from auvjax.config.sections import (
+    BUILTIN as BUILTIN,
+    DTYPE_NAMES as DTYPE_NAMES,
+    GAIN_NAMES as GAIN_NAMES,
+    INNER_NAMES as INNER_NAMES,
+    LAW_NAMES as LAW_NAMES,
+    MAX_STEPS as MAX_STEPS,
+    METHOD_NAMES as METHOD_NAMES,
+    PAPER_ETA0 as PAPER_ETA0,
+    PAPER_ETA_D as PAPER_ETA_D,
+    builtin as builtin,
+    config_from_args as config_from_args,
+    load_config as load_config,
+    n_steps as n_steps,
+    validate as validate,
+)

@@ -1,0 +1,175 @@
+"""From a validated config to the objects it describes: the closed loop, its dtype, the initial
+pose, and the monitors and tolerances of its ``[settle]`` section.
+
+:func:`build_system` is the one place where a config becomes a
+:class:`~auvjax.closed_loop.System`: the core sections build the plant and the controller, then
+every registered section's ``apply`` hook runs in registration order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax import controller, regions, vehicle
+from auvjax.analysis import monitors
+from auvjax.closed_loop import make_system
+from auvjax.config.schema import _check_pose, sections
+from auvjax.config.sections import GAIN_NAMES, _extra_region_args
+from auvjax.rollouts import Monitor
+
+
+def dtype_of(cfg: Mapping[str, Any], x64: bool = False):
+    """The float dtype of a run: float64 if ``x64`` or ``sim.dtype = "float64"`` (which then
+    switches JAX to 64-bit), else float32."""
+    if x64 or cfg["sim"]["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+        return jnp.float64
+    return jnp.float32
+
+
+def _prefixed(where: str, fn: Callable[[], Any], sep: str = ": ") -> Any:
+    """Run ``fn``; a ValueError gets ``where`` in front, so the message names the config key."""
+    try:
+        return fn()
+    except ValueError as e:
+        msg = str(e)
+        raise ValueError(msg if msg.startswith(where) else f"{where}{sep}{msg}") from None
+
+
+def build_vehicle(cfg: Mapping[str, Any], dtype=None):
+    """The plant of ``cfg["vehicle"]``."""
+    v = cfg["vehicle"]
+    if v["file"]:
+        return _prefixed(
+            f"vehicle.file ({v['file']})", lambda: vehicle.load_vehicle_toml(v["file"], dtype)
+        )
+    return _prefixed("vehicle.preset", lambda: vehicle.preset(v["preset"], dtype))
+
+
+def build_regions(cfg: Mapping[str, Any], dtype=None) -> tuple:
+    """The paper's two spheres about the target plus ``regions.extra``."""
+    r = cfg["regions"]
+    target = cfg["target"]["eta_d"]
+    out = list(
+        regions.paper_regions(
+            target, k1=r["k1"], k2=r["k2"], r1=r["r1"], r2=r["r2"], inner=r["inner"], dtype=dtype
+        )
+    )
+    for i, table in enumerate(r["extra"]):
+        where = f"regions.extra[{i}]"
+        kind, args = _extra_region_args(where, table)
+        make = {"sphere": regions.sphere, "band": regions.band, "box": regions.box}[kind]
+        made = _prefixed(where, lambda make=make, args=args: make(**args, dtype=dtype), sep=".")
+        out.extend(made if isinstance(made, tuple) else (made,))
+    return tuple(out)
+
+
+def build_controller(cfg: Mapping[str, Any], dtype=None):
+    """The controller of ``cfg["controller"]`` with the regions and the target."""
+    c = cfg["controller"]
+    gains = _prefixed(
+        "controller",
+        lambda: controller.make_gains(**{k: c[k] for k in (*GAIN_NAMES, "alpha")}, dtype=dtype),
+        sep=".",
+    )
+    region_set = build_regions(cfg, dtype)
+    return _prefixed(
+        "controller",
+        lambda: controller.make_controller(
+            gains, region_set, cfg["target"]["eta_d"], c["law"], dtype
+        ),
+    )
+
+
+def build_system(cfg: Mapping[str, Any], dtype=None):
+    """The closed loop the config describes, then every registered section's ``apply`` hook."""
+    plant = build_vehicle(cfg, dtype)
+    system = make_system(plant, build_controller(cfg, dtype))
+    for name, sec in sections().items():
+        if sec.apply is not None:
+            system = _prefixed(
+                name, lambda sec=sec, name=name, system=system: sec.apply(cfg[name], system)
+            )
+    return system
+
+
+def initial_pose(cfg: Mapping[str, Any]):
+    """(eta0, nu0) of single runs as float64 NumPy arrays, validated."""
+    _check_pose("initial.eta0", cfg["initial"]["eta0"])
+    return np.asarray(cfg["initial"]["eta0"], float), np.asarray(cfg["initial"]["nu0"], float)
+
+
+def summary_settings(cfg: Mapping[str, Any], dtype: Any, **extra: Any) -> dict[str, Any]:
+    """The settings block of a batch command's ``summary.json``: vehicle, controller, target,
+    pose distribution, time integration, dtype and settling tolerances, plus ``extra``."""
+    sim = cfg["sim"]
+    settings = {
+        "vehicle": cfg["vehicle"],
+        "controller": cfg["controller"],
+        "target": cfg["target"],
+        "poses": cfg["poses"],
+        "dt": sim["dt"],
+        "t_final": sim["t_final"],
+        "method": sim["method"],
+        "dtype": str(np.dtype(dtype)),
+    }
+    settings.update(extra)
+    settings["settle"] = cfg["settle"]
+    return settings
+
+
+def settling_monitors(cfg: dict, dtype) -> tuple[Monitor, Monitor]:
+    """(settle monitor, V-check monitor) with the tolerances of ``cfg["settle"]``."""
+    st, rg = cfg["settle"], cfg["regions"]
+    rtol, atol = v_tolerances_of(cfg, dtype)
+    return (
+        monitors.settle_monitor(
+            tuple(cfg["target"]["eta_d"]),
+            st["pos_tol"],
+            st["ang_tol"],
+            rg["r1"],
+            rg["r2"],
+            rg["inner"],
+        ),
+        monitors.v_check_monitor(rtol, atol),
+    )
+
+
+def monitor_spec(cfg: dict, dtype) -> monitors.MonitorSpec:
+    """The :class:`~auvjax.analysis.monitors.MonitorSpec` of ``cfg`` for ``dtype``."""
+    st, rg = cfg["settle"], cfg["regions"]
+    is64 = np.dtype(dtype) == np.float64
+    return monitors.MonitorSpec(
+        settle=(
+            tuple(float(x) for x in cfg["target"]["eta_d"]),
+            float(st["pos_tol"]),
+            float(st["ang_tol"]),
+            float(rg["r1"]),
+            float(rg["r2"]),
+            rg["inner"],
+        ),
+        v_rtol=float(st["v_rtol64"] if is64 else st["v_rtol32"]),
+        v_atol_per_scale=float(st["v_ulps"] * np.finfo(np.dtype(dtype)).eps),
+    )
+
+
+def v_tolerances_of(cfg: dict, dtype) -> tuple[float, float]:
+    """(v_rtol, v_atol) of the V check for ``dtype`` (see :mod:`auvjax.analysis.statistics`)."""
+    st, c = cfg["settle"], cfg["controller"]
+    is64 = np.dtype(dtype) == np.float64
+    rtol = st["v_rtol64"] if is64 else st["v_rtol32"]
+    g = {k: np.broadcast_to(np.asarray(c[k], float), (6,)) for k in ("k_d", "lam", "k_v", "delta")}
+    k_filt = np.broadcast_to(np.asarray(c["k_filt"], float), (6,))
+    scale = float(np.sum(g["k_d"] / g["lam"]) + np.sum(g["k_v"] / (k_filt * g["delta"])))
+    return rtol, float(st["v_ulps"] * np.finfo(np.dtype(dtype)).eps * scale)
+
+
+def v_rule(cfg: dict, dtype) -> str:
+    """The V-check rule in words, with the numbers used."""
+    rtol, atol = v_tolerances_of(cfg, dtype)
+    return f"V(k+1) - V(k) <= {rtol:g} * max(V(0), 1) + {atol:.3g} between consecutive steps"

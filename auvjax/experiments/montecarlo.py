@@ -1,0 +1,387 @@
+"""Monte Carlo over initial poses: the pose draw, chunked batch rollouts that resume after an
+interruption, and the study behind ``auvjax montecarlo`` (statistics, files, figures).
+
+Statistics that need every integration step (settling times, V checks) are computed by monitors in
+the rollout's scan carry (:mod:`auvjax.analysis.monitors`), so only a decimated grid is stored;
+their definitions are in :mod:`auvjax.analysis.statistics`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import shutil
+import time
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from auvjax import batch, config
+from auvjax.analysis.monitors import (
+    SettleState as SettleState,
+    settle_monitor as settle_monitor,
+    settling_monitors_of,
+    v_check_monitor as v_check_monitor,
+    v_tolerance,
+)
+from auvjax.analysis.statistics import PERCENTILES as PERCENTILES, statistics
+from auvjax.config import (
+    monitor_spec,
+    settling_monitors as settling_monitors,
+    v_rule,
+    v_tolerances_of,
+)
+from auvjax.io import plots, results
+from auvjax.vehicle import AXES as AXES
+
+
+def draw_poses(n: int, seed: int, eta_d, radius: float = 10.0, angle: float = 0.5) -> np.ndarray:
+    """N initial poses (N, 6), float64: positions uniform in the ball of ``radius`` (m) about the
+    target position, each Euler angle uniform in [-angle, angle] (rad)."""
+    if n < 1:
+        raise ValueError(f"montecarlo.n: must be >= 1, got {n}")
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=(n, 3))
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
+    r = radius * rng.uniform(size=(n, 1)) ** (1.0 / 3.0)
+    p = np.asarray(eta_d, float)[:3] + r * direction
+    ang = rng.uniform(-angle, angle, size=(n, 3))
+    return np.concatenate([p, ang], axis=1)
+
+
+#: Per-member result arrays of a chunk (leading axis: members), in the order they are written.
+RESULT_KEYS = (
+    "eta",
+    "nu",
+    "tau",
+    "eps",
+    "V",
+    "diverged",
+    "diverged_step",
+    "v_max_increase",
+    "peak_tau",
+    "eta_final",
+    "settle_time",
+    "settle_time_axis",
+    "target_set_time",
+    "v_increase_count",
+)
+#: Arrays that may hold ``inf`` (never settled).
+NONFINITE_OK = ("settle_time", "settle_time_axis", "target_set_time")
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "method", "save_every", "spec"))
+def _batch_jit(system, x0, dt, n_steps, method, save_every, spec):
+    # monitors built from the traced gains: a new gain set (same shapes) does not recompile
+    monitors = settling_monitors_of(spec, system)
+    return batch.rollout_batch(
+        system, x0, dt, n_steps, method=method, save_every=save_every, monitors=monitors
+    )
+
+
+def _run_chunk(system, eta0_chunk, cfg: dict, dtype, steps: int, save_every: int) -> dict:
+    """Roll out one (padded) chunk of poses ``eta0_chunk`` (C, 6); NumPy arrays of
+    :data:`RESULT_KEYS` (leading axis C) plus ``t`` (T',)."""
+    x0 = batch.initial_states(system, jnp.asarray(eta0_chunk, dtype))
+    traj, summ = _batch_jit(
+        system,
+        x0,
+        cfg["sim"]["dt"],
+        steps,
+        cfg["sim"]["method"],
+        save_every,
+        monitor_spec(cfg, dtype),
+    )
+    settle, vcheck = summ.monitors
+    out = {
+        "eta": traj.eta,
+        "nu": traj.nu,
+        "tau": traj.tau,
+        "eps": traj.eps,
+        "V": traj.v,
+        "diverged": summ.diverged,
+        "diverged_step": summ.diverged_step,
+        "v_max_increase": summ.v_max_increase,
+        "peak_tau": summ.peak_tau,
+        "eta_final": summ.final.eta,
+        "settle_time": settle.ball,
+        "settle_time_axis": settle.axes,
+        "target_set_time": settle.region,
+        "v_increase_count": vcheck.count,
+        "t": traj.t[0],
+    }
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _load_chunk(path: Path, rows: int) -> dict[str, np.ndarray]:
+    """A finished chunk written by :func:`simulate_batch`; ValueError naming the file when it is
+    unreadable or does not hold ``rows`` members of every result."""
+    try:
+        with np.load(path) as z:
+            part = {k: z[k] for k in z.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as e:
+        raise ValueError(
+            f"--resume: unreadable {path}: {e}; remove it to run that chunk again"
+        ) from None
+    missing = [k for k in (*RESULT_KEYS, "t") if k not in part]
+    if missing or any(part[k].shape[0] != rows for k in RESULT_KEYS):
+        raise ValueError(
+            f"--resume: {path} does not hold this run's chunk ({rows} members); remove it to run "
+            "that chunk again"
+        )
+    return part
+
+
+def check_save_every(cfg: dict, save_every: int) -> int:
+    """The number of integration steps of ``cfg``; ValueError unless ``save_every`` divides it."""
+    steps = config.n_steps(cfg)
+    if save_every < 1 or steps % save_every:
+        raise ValueError(
+            f"montecarlo.save_every: {save_every} must divide the number of steps {steps}"
+        )
+    return steps
+
+
+def chunk_path(partial: Path, i: int) -> Path:
+    """Where finished chunk ``i`` is kept during a run: ``partial/chunk_00003.npz``."""
+    return Path(partial) / f"chunk_{i:05d}.npz"
+
+
+def simulate_batch(
+    system,
+    eta0: np.ndarray,
+    cfg: dict,
+    dtype,
+    *,
+    chunk: int | None = None,
+    save_every: int | None = None,
+    progress: bool = True,
+    partial: str | Path | None = None,
+    on_chunk=None,
+) -> dict[str, np.ndarray]:
+    """Roll out every pose of ``eta0`` (N, 6) at rest with eps(0) = 0, in padded chunks of a
+    jitted ``vmap`` (one compilation for all chunks, and for every gain set of the same shapes).
+    Returns NumPy arrays: ``t (T',)``, ``eta, nu, tau, eps (N, T', 6)``, ``V (N, T')`` on the
+    stored grid, and per member ``diverged``, ``diverged_step``, ``v_max_increase``, ``peak_tau
+    (N, 6)``, ``eta_final (N, 6)``, settling times ``settle_time``, ``settle_time_axis (N, 6)``,
+    ``target_set_time``, ``v_increase_count``.
+
+    With ``partial`` (a folder), each finished chunk is written there atomically
+    (:func:`chunk_path`) and a chunk whose file is already there is loaded instead of run, so an
+    interrupted batch resumes where it stopped. The pose draw is the caller's (seeded), so the
+    caller must make sure the folder belongs to the same settings (``auvjax montecarlo`` does,
+    with ``progress.json``). ``on_chunk(i, n_chunks)`` is called after chunk ``i`` is done.
+    """
+    eta0 = np.asarray(eta0, float)
+    n = eta0.shape[0]
+    chunk = min(int(chunk or cfg["montecarlo"]["chunk"]), n)
+    save_every = int(save_every or cfg["montecarlo"]["save_every"])
+    steps = check_save_every(cfg, save_every)
+    starts = list(range(0, n, chunk))
+    parts = []
+    if partial is not None:
+        partial = Path(partial)
+        partial.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(
+        total=n,
+        desc="montecarlo",
+        unit="vehicle",
+        disable=not progress or len(starts) < 2,
+    )
+    try:
+        for i, start in enumerate(starts):
+            stop = min(n, start + chunk)
+            path = chunk_path(partial, i) if partial is not None else None
+            if path is not None and path.exists():
+                part = _load_chunk(path, stop - start)
+            else:
+                # pad the last chunk with copies: every chunk has one shape, no recompile
+                idx = np.minimum(np.arange(start, start + chunk), n - 1)
+                part = _run_chunk(system, eta0[idx], cfg, dtype, steps, save_every)
+                part = {k: (v if k == "t" else v[: stop - start]) for k, v in part.items()}
+                if path is not None:
+                    results.write_npz(path, allow_nonfinite=NONFINITE_OK, **part)
+            parts.append(part)
+            bar.update(stop - start)
+            if on_chunk is not None:
+                on_chunk(i, len(starts))
+    finally:
+        bar.close()
+    res = {k: np.concatenate([p[k] for p in parts], axis=0) for k in RESULT_KEYS}
+    res["t"] = parts[0]["t"]
+    return res
+
+
+PARTIAL = "partial"
+PROGRESS = "progress.json"
+
+
+def settings_hash(cfg: dict, dtype) -> str:
+    """SHA-256 of the full config and dtype: the identity of a run's settings for ``--resume``."""
+    text = json.dumps(
+        {"config": results.to_jsonable(cfg), "dtype": str(np.dtype(dtype))}, sort_keys=True
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _prepare_partial(out: Path, cfg: dict, dtype, resume: bool, n_chunks: int) -> Path:
+    """The folder of finished chunks, checked against ``progress.json`` when resuming."""
+    partial = out / PARTIAL
+    progress = partial / PROGRESS
+    mc = cfg["montecarlo"]
+    record = {
+        "settings_sha256": settings_hash(cfg, dtype),
+        "n": mc["n"],
+        "seed": mc["seed"],
+        "chunk": min(mc["chunk"], mc["n"]),
+        "n_chunks": n_chunks,
+        "dtype": str(np.dtype(dtype)),
+    }
+    if resume:
+        if not progress.exists():
+            raise ValueError(f"--resume: no interrupted run in {out} (no {PARTIAL}/{PROGRESS})")
+        try:
+            old = json.loads(progress.read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"--resume: unreadable {progress}: {e}") from None
+        if old.get("settings_sha256") != record["settings_sha256"]:
+            diff = [
+                f"{k} {old.get(k)} -> {record[k]}"
+                for k in ("n", "seed", "chunk", "dtype")
+                if old.get(k) != record[k]
+            ]
+            raise ValueError(
+                f"--resume: the interrupted run in {out} used different settings"
+                f" ({', '.join(diff) or 'config differs'}); rerun with the same --config/--set/"
+                f"flags, or without --resume after removing {partial}"
+            )
+        return partial
+    if progress.exists() and any(partial.glob("chunk_*.npz")):
+        raise ValueError(
+            f"--out: {out} holds an interrupted run; add --resume to continue it, or remove "
+            f"{partial} to start over"
+        )
+    results.write_json(progress, record)
+    return partial
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A Monte-Carlo study set up by :func:`prepare`: its config and dtype, the output folder, the
+    closed loop, the seeded pose draw ``eta0`` (N, 6), the folder of finished chunks and how many
+    of the ``n_chunks`` chunks were already there (``resumed``: loaded, not run)."""
+
+    cfg: dict
+    dtype: Any
+    out: Path
+    system: Any
+    eta0: np.ndarray
+    partial: Path
+    n_chunks: int
+    resumed: int
+
+
+def prepare(cfg: dict, dtype, out: str | Path, resume: bool = False) -> Study:
+    """Build the system, draw the poses and check the output folder (``resume``: it must hold an
+    interrupted run of the same settings; otherwise it must not hold one). Everything that can be
+    refused is refused here, before a rollout runs."""
+    out = Path(out)
+    mc = cfg["montecarlo"]
+    system = config.build_system(cfg, dtype)
+    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    eta0 = draw_poses(mc["n"], mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
+    check_save_every(cfg, mc["save_every"])  # before anything is written to out
+    n_chunks = -(-mc["n"] // min(mc["chunk"], mc["n"]))
+    partial = _prepare_partial(out, cfg, dtype, resume, n_chunks)
+    resumed = sum(chunk_path(partial, i).exists() for i in range(n_chunks))
+    return Study(cfg, dtype, out, system, eta0, partial, n_chunks, resumed)
+
+
+def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, np.ndarray]:
+    """:func:`simulate_batch` of the study's poses, each finished chunk kept in its folder."""
+    return simulate_batch(
+        study.system,
+        study.eta0,
+        study.cfg,
+        study.dtype,
+        progress=progress,
+        partial=study.partial,
+        on_chunk=on_chunk,
+    )
+
+
+def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool = True) -> dict:
+    """Statistics of the finished batch ``res``; writes ``montecarlo.npz``, ``summary.json`` and
+    (``figures``) the figures into the study's folder, removes the chunk folder, and returns the
+    summary. ``wall``: seconds the rollouts took (recorded as ``wall_time_s``)."""
+    cfg, dtype, out = study.cfg, study.dtype, study.out
+    mc = cfg["montecarlo"]
+    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    v_tol = v_tolerance(res["V"][:, 0], *v_tolerances_of(cfg, dtype))
+    stats = statistics(
+        eta_final=res["eta_final"],
+        eta_d=eta_d,
+        settle=SettleState(res["settle_time"], res["settle_time_axis"], res["target_set_time"]),
+        peak_tau=res["peak_tau"],
+        v_max_increase=res["v_max_increase"],
+        v_count=res["v_increase_count"],
+        v_tol=v_tol,
+        diverged=res["diverged"],
+    )
+    stats["v_check"]["tolerance"] = v_rule(cfg, dtype)
+    settings = config.summary_settings(
+        cfg,
+        dtype,
+        regions=cfg["regions"],
+        seed=mc["seed"],
+        n=mc["n"],
+        stored_every_steps=mc["save_every"],
+    )
+    summary = {
+        "settings": settings,
+        "statistics": stats,
+        "wall_time_s": wall,
+        "chunks": {"total": study.n_chunks, "resumed_from_disk": study.resumed},
+        "peak_rss_mb": results.peak_rss_mb(),
+        "metadata": results.run_metadata(cfg, mc["seed"], dtype),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = dict(res)
+    arrays["eta0"] = study.eta0.astype(np.dtype(dtype))
+    results.write_npz(
+        out / "montecarlo.npz",
+        allow_nonfinite=NONFINITE_OK,
+        metadata=summary["metadata"],
+        **arrays,
+    )
+    results.write_json(out / "summary.json", summary)
+    if figures:
+        figs = plots.montecarlo_figures(res, cfg)
+        for name, fig in figs.items():
+            results.save_figure(fig, out / f"{name}.png")
+        plots.close(figs)
+    shutil.rmtree(study.partial, ignore_errors=True)  # the final files hold every chunk now
+    return summary
+
+
+def run(
+    cfg: dict,
+    dtype,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    figures: bool = True,
+) -> dict:
+    """The whole study from Python: :func:`prepare`, :func:`run_chunks`, :func:`finish`."""
+    study = prepare(cfg, dtype, out, resume)
+    t0 = time.perf_counter()
+    res = run_chunks(study, progress)
+    return finish(study, res, time.perf_counter() - t0, figures)

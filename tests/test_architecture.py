@@ -1,0 +1,285 @@
+"""The house's floors, read from the source with stdlib ``ast`` (every import node counts, those
+inside functions too), and the curated API.
+
+The rule: ``cli -> experiments -> io -> config -> analysis -> core``, and ``tuning`` above all of
+them. A module imports only modules on its own floor or below. The core (the physics and the
+rollout machinery: the top-level modules of ``auvjax``) imports nothing above it and none of
+argparse, matplotlib, tqdm or tuning. An import inside a function is allowed only for an
+optional dependency, listed in :data:`DEFERRED_OK`. No import cycle exists among the modules of
+``auvjax``.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.metadata
+import inspect
+import re
+import subprocess
+import sys
+import tokenize
+from pathlib import Path
+
+import pytest
+
+import auvjax as A
+from auvjax import actuators, config, controller, integrators, regions, rollouts, sensing
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("auvjax", "tuning")
+
+#: Floors, bottom up; a module's floor is that of its sub-package (top-level modules: core).
+FLOORS = ("core", "analysis", "config", "io", "experiments", "cli", "tuning")
+#: Outside packages a floor may import only from the given floor up (by name, not by module).
+EXTERNAL_FROM = {"argparse": "cli", "matplotlib": "io", "tqdm": "experiments", "tuning": "tuning"}
+#: The only imports allowed inside functions: optional dependencies that may be missing.
+DEFERRED_OK = {"cma"}
+
+
+def _modules() -> dict[str, Path]:
+    """Dotted module name -> source file, for every module of the two packages."""
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def floor(module: str) -> int:
+    parts = module.split(".")
+    if parts[0] == "tuning":
+        return FLOORS.index("tuning")
+    if len(parts) > 1 and parts[1] in FLOORS:
+        return FLOORS.index(parts[1])
+    return FLOORS.index("core")
+
+
+def _resolve(node: ast.ImportFrom | ast.Import, module: str) -> list[str]:
+    """The modules an import node brings in (``from a import b`` is ``a.b`` when that is a
+    module, else ``a``)."""
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names]
+    base = node.module or ""
+    if node.level:
+        pkg = module.split(".")
+        is_pkg = MODULES.get(module, Path()).name == "__init__.py"
+        keep = len(pkg) - node.level + (1 if is_pkg else 0)
+        base = ".".join(pkg[:keep] + ([base] if base else []))
+    out = []
+    for alias in node.names:
+        full = f"{base}.{alias.name}"
+        out.append(full if full in MODULES else base)
+    return out
+
+
+def _imports():
+    """(module, line, imported module, deferred) for every import node of every module."""
+    rows = []
+    for module, path in MODULES.items():
+        tree = ast.parse(path.read_text(), str(path))
+        parents = {}
+        for node in ast.walk(tree):
+            for child in ast.iter_child_nodes(node):
+                parents[child] = node
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Import | ast.ImportFrom):
+                continue
+            up, deferred = parents.get(node), False
+            while up is not None:
+                if isinstance(up, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
+                    deferred = True
+                up = parents.get(up)
+            for target in _resolve(node, module):
+                rows.append((module, node.lineno, target, deferred))
+    return rows
+
+
+IMPORTS = _imports()
+
+
+def test_every_floor_has_modules():
+    """The floors exist (a renamed folder must not turn this test into a check of nothing)."""
+    seen = {FLOORS[floor(m)] for m in MODULES}
+    assert seen == set(FLOORS)
+    assert len(IMPORTS) > 200
+
+
+def test_imports_point_only_down():
+    bad = []
+    for module, line, target, _ in IMPORTS:
+        top = target.split(".")[0]
+        if top in PACKAGES:
+            if floor(target) > floor(module):
+                bad.append(f"{module}:{line} imports {target} (floor {FLOORS[floor(target)]})")
+        elif top in EXTERNAL_FROM and floor(module) < FLOORS.index(EXTERNAL_FROM[top]):
+            bad.append(f"{module}:{line} imports {target} below floor {EXTERNAL_FROM[top]}")
+    assert not bad, "\n".join(bad)
+
+
+def test_deferred_imports_are_optional_dependencies_only():
+    bad = [
+        f"{m}:{line} imports {t} inside a function"
+        for m, line, t, deferred in IMPORTS
+        if deferred and t.split(".")[0] not in DEFERRED_OK
+    ]
+    assert not bad, "\n".join(bad)
+    # the allow-list names imports that exist (an unused entry would hide nothing)
+    used = {t.split(".")[0] for _, _, t, deferred in IMPORTS if deferred}
+    assert used == DEFERRED_OK
+
+
+def test_no_import_cycle_in_auvjax():
+    graph: dict[str, set[str]] = {m: set() for m in MODULES if m.startswith("auvjax")}
+    for module, _, target, _ in IMPORTS:
+        if module in graph and target in graph and target != module:
+            graph[module].add(target)
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m):
+        state[m] = 1
+        stack.append(m)
+        for t in sorted(graph[m]):
+            if state.get(t) == 1:
+                cycle = stack[stack.index(t) :] + [t]
+                pytest.fail("import cycle: " + " -> ".join(cycle))
+            if t not in state:
+                visit(t)
+        stack.pop()
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m)
+
+
+def test_importing_the_core_loads_no_upper_floor():
+    """In a fresh interpreter ``import auvjax`` loads the core only (and nothing like argparse's
+    users: matplotlib, tqdm, tuning)."""
+    code = (
+        "import sys, auvjax\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "('matplotlib', 'tqdm', 'tuning') or m.startswith(('auvjax.analysis', 'auvjax.config', "
+        "'auvjax.io', 'auvjax.experiments', 'auvjax.cli')))\n"
+        "print(bad)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+# ---- the curated API ----------------------------------------------------------------------------
+
+
+def test_rollout_is_a_function_with_keyword_only_options():
+    system = A.make_system(A.odin(), A.paper_controller())
+    x0 = A.initial_state(system, [1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
+    traj, summary = A.rollout(system, x0, dt=0.01, n_steps=10)
+    assert traj.eta.shape == (11, 6) and not bool(summary.diverged)
+    for fn, first_option in ((A.rollout, "method"), (A.rollout_batch, "method")):
+        params = inspect.signature(fn).parameters
+        names = list(params)
+        assert names[:4] == ["system", "x0", "dt", "n_steps"]
+        assert names[4] == first_option
+        assert all(params[n].kind is inspect.Parameter.KEYWORD_ONLY for n in names[4:])
+    with pytest.raises(TypeError):
+        A.rollout(system, x0, 0.01, 10, "rk4")
+
+
+def test_version_comes_from_the_package_metadata():
+    assert A.__version__ == importlib.metadata.version("auvjax")
+
+
+def test_mode_names_are_defined_once():
+    """Every list of mode names is one object, spelled out once (its ``Literal`` type, where
+    the mode is implemented) and nowhere else (the NumPy reference keeps its own copies: it is
+    independent of the package by design)."""
+    assert config.LAW_NAMES is controller.LAWS
+    assert config.INNER_NAMES is regions.INNER_FORMS
+    assert config.METHOD_NAMES is integrators.METHODS
+    from tuning import config as tuning_config
+
+    assert tuning_config.METHODS is integrators.METHODS
+    assert tuning_config.GRAD_MODES is rollouts.GRAD_MODES
+    lists = {
+        tuple(v): name
+        for name, v in (
+            ("laws", controller.LAWS),
+            ("inner forms", regions.INNER_FORMS),
+            ("methods", integrators.METHODS),
+            ("saturations", actuators.SATURATIONS),
+            ("velocity sources", sensing.VELOCITY_SOURCES),
+            ("gradient modes", rollouts.GRAD_MODES),
+        )
+    }
+    spelled: dict[str, list[str]] = {name: [] for name in lists.values()}
+    for module, path in MODULES.items():
+        if module == "auvjax.reference":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Tuple | ast.List) and node.elts:
+                if all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in node.elts):
+                    key = tuple(e.value for e in node.elts)
+                    if key in lists:
+                        spelled[lists[key]].append(f"{module}:{node.lineno}")
+    assert all(len(places) == 1 for places in spelled.values()), spelled
+
+
+# ---- numbers live on their docs page, not in the code --------------------------------------------
+
+TIMING = re.compile(
+    r"\d(?:\.\d+)? ?(?:s|ms|us|µs|M/s|GB|MB) (?:against|vs\.?|->)"
+    r"|\d(?:\.\d+)?x (?:the cost|faster|slower)"
+    r"|\d(?:\.\d+)? ?M(?: vehicle-steps)?/s"
+    r"|\d(?:\.\d+)? ?(?:ms|µs|us)\b"
+    r"|\d+(?:\.\d+)? ?% (?:faster|slower)"
+    r"|\bon a \d-core\b"
+)
+
+
+def _comments_and_strings(path: Path):
+    with path.open("rb") as fh:
+        for tok in tokenize.tokenize(fh.readline):
+            if tok.type in (tokenize.COMMENT, tokenize.STRING):
+                yield tok.start[0], tok.string
+
+
+def test_no_timings_in_comments_or_docstrings():
+    bad = [
+        f"{path.relative_to(ROOT)}:{line}: {m.group(0)!r}"
+        for path in MODULES.values()
+        for line, text in _comments_and_strings(path)
+        for m in TIMING.finditer(" ".join(text.split()))
+    ]
+    assert not bad, "\n".join(bad)
+
+
+def test_no_timings_in_help(capsys):
+    from auvjax import cli
+
+    parser = cli.build_parser()
+    texts = [parser.format_help()]
+    sub = next(a for a in parser._actions if a.dest == "command")
+    texts += [p.format_help() for p in sub.choices.values()]
+    bad = [m.group(0) for t in texts for m in TIMING.finditer(" ".join(t.split()))]
+    assert not bad
+    assert len(texts) >= 9  # every command was read
+
+
+def test_timing_pattern_catches_what_it_is_for():
+    for text in (
+        "1.21 s against 1.30 s",
+        "9.95x -> 4.0x the cost",
+        "5.48 M/s",
+        "0.74 ms each",
+        "(33 s on a 2-core AMD EPYC)",
+        "5-8 % faster",
+    ):
+        assert TIMING.search(text), text
+    for text in ("dt 0.01 s, 60 s, float32", "a 50 Hz pose fix", "every 25 steps"):
+        assert not TIMING.search(text), text
