@@ -157,20 +157,35 @@ def git_commit(where: str | Path | None = None) -> str | None:
     return commit + ("-dirty" if dirty else "")
 
 
-def run_metadata(cfg: Mapping[str, Any] | None, seed: int | None, dtype: Any) -> dict[str, Any]:
-    """What produced a result: package version, git commit (if any), JAX version, device, dtype,
-    seed, the full config, the Python version and the UTC time."""
+def cpu_model() -> str | None:
+    """The host CPU's model name (Linux ``/proc/cpuinfo``), or None where it is not known."""
     try:
-        dev = jax.devices()[0]
-        device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}".rstrip(":")
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def run_metadata(cfg: Mapping[str, Any] | None, seed: int | None, dtype: Any) -> dict[str, Any]:
+    """What produced a result: package version, git commit (if any), JAX version, device and
+    device count, host CPU, dtype, seed, the full config, the Python version and the UTC time."""
+    try:
+        devs = jax.devices()
+        device = f"{devs[0].platform}:{getattr(devs[0], 'device_kind', '')}".rstrip(":")
+        n_devices = len(devs)
     except RuntimeError:
-        device = "unknown"
+        device, n_devices = "unknown", None
     return {
         "package": "auvjax",
         "version": __version__,
         "git_commit": git_commit(),
         "jax_version": jax.__version__,
         "device": device,
+        "device_count": n_devices,
+        "cpu": cpu_model(),
         "dtype": str(np.dtype(dtype)) if dtype is not None else None,
         "seed": seed,
         "python": platform.python_version(),
