@@ -42,9 +42,8 @@ BENCH_GOALS = "<!-- generated: bench-goals -->"
 
 def config_sections() -> dict:
     """Every config section: the built-in ones in written order, then ``[tuning]``."""
-    from auvjax import config
-
     import tuning.config
+    from auvjax import config
 
     tuning.config.register()
     return config.sections()

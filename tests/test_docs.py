@@ -1,0 +1,138 @@
+"""The documentation: the README is a front page, and the site builds in strict mode with its
+generated parts (config tables, the stored bench run) matching the code and the stored files."""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from auvjax import config
+from auvjax.experiments import bench
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+COMMANDS = (
+    "pip install . && auvjax paper --out out/paper",
+    'pip install ".[test]" && python -m pytest',
+)
+#: Measured timings have no place on the front page (they live on the docs pages).
+TIMING = re.compile(
+    r"\d(?:\.\d+)? ?(?:s|ms|µs|M/s|GB|MB) (?:against|vs\.?|->)"
+    r"|\d(?:\.\d+)?x (?:the cost|faster|slower)"
+    r"|\d(?:\.\d+)? ?M(?: vehicle-steps)?/s"
+    r"|\d+ min \d+ s"
+)
+
+
+def test_readme_is_a_front_page():
+    text = README.read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 200, f"README.md has {len(lines)} lines"
+    blocks = re.findall(r"```bash\n(.*?)\n```", text, flags=re.S)
+    for command in COMMANDS:
+        assert command in blocks, f"README.md lacks the code block {command!r}"
+    assert "*Region Reaching Controller for Autonomous" in text
+    assert not TIMING.findall(text), TIMING.findall(text)
+    for link in re.findall(r"\]\((docs/[^)#]+)", text):
+        assert (ROOT / link).is_file(), link
+
+
+def _newest_bench() -> dict:
+    runs = [json.loads(p.read_text()) for p in sorted((ROOT / "benchmarks/results").glob("*.json"))]
+    assert runs, "no stored bench run"
+    return max(runs, key=lambda r: r["metadata"]["created_utc"])
+
+
+def _cells(row: str) -> list[str]:
+    return [c.strip() for c in row.strip().strip("|").split("|")]
+
+
+def _has_row(page: str, cells: list[str]) -> bool:
+    pattern = r"<tr>\s*" + r"\s*".join(
+        rf"<td[^>]*>{re.escape(html.escape(c, quote=False))}</td>" for c in cells
+    )
+    return re.search(pattern, page) is not None
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("site")
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return out
+
+
+@pytest.mark.slow
+def test_site_builds_with_every_config_key(site):
+    page = (site / "configuration" / "index.html").read_text()
+    before = set(config.sections())
+    from tuning import config as tuning_config
+
+    try:
+        tuning_config.register()
+        sections = config.sections()
+    finally:
+        for name in set(config.sections()) - before:
+            del config._SECTIONS[name]
+    assert "tuning" in sections and len(sections) > 10
+    for name, sec in sections.items():
+        assert f'id="section-{name}"' in page, name
+        for key, value in sec.defaults.items():
+            row = re.search(rf'<tr id="{re.escape(name)}\.{re.escape(key)}">(.*?)</tr>', page)
+            assert row, f"{name}.{key} missing from the configuration page"
+            cells = row.group(1)
+            assert f"<code>{html.escape(key)}</code>" in cells
+            assert f"<code>{html.escape(config._toml_value(value))}</code>" in cells, key
+            assert f"<td>{sec.kinds[key]}</td>" in cells
+            assert html.escape(sec.key_docs.get(key, "")) in cells
+
+
+@pytest.mark.slow
+def test_site_performance_page_shows_the_newest_bench_run(site):
+    page = (site / "performance" / "index.html").read_text()
+    res = _newest_bench()
+    meta = res["metadata"]
+    # the headline number, formatted as the bench's own table formats it
+    v = f"{res['forward_vsps_f32_n1024'] / 1e6:.3f}"
+    assert _has_row(page, ["float32", "1024", v, f"{res['forward_s_f32_n1024']:.3f}"]), v
+    # every row of the tables `auvjax bench` prints
+    rows = [r for r in bench.format_table(res).splitlines() if r.startswith("| ")]
+    body = [r for r in rows if not r.startswith(("| dtype", "| gradient"))]
+    assert len(body) >= 8
+    for row in body:
+        assert _has_row(page, _cells(row)), row
+    # where and when it was measured
+    assert meta["git_commit"].removesuffix("-dirty") in page
+    for field in ("created_utc", "jax_version", "cpu"):
+        assert html.escape(str(meta[field])) in page, field
+    assert f"{res['device_count']} device" in page
+    for name in ("design/fence", "scaling", "tuning"):
+        assert (site / name / "index.html").is_file(), name
+
+
+@pytest.mark.slow
+def test_site_has_every_page_and_anchor_the_code_links_to(site):
+    links = set()
+    for pkg in ("auvjax", "tuning"):
+        for path in (ROOT / pkg).rglob("*.py"):
+            links.update(re.findall(r"docs/([\w/-]+)\.md(?:#([\w-]+))?", path.read_text()))
+    assert ("performance", "reverse-mode-components-by-unstack-steps-checkpointed") in links
+    for page, anchor in sorted(links):
+        built = site / page / "index.html"
+        assert built.is_file(), f"docs/{page}.md"
+        if anchor:
+            assert f'id="{anchor}"' in built.read_text(), f"docs/{page}.md#{anchor}"
