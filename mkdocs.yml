@@ -51,41 +51,47 @@ nav:
   - Development: development.md
   - API:
       - auvjax: api/index.md
-      - vehicle: api/vehicle.md
-      - kinematics: api/kinematics.md
-      - dynamics: api/dynamics.md
-      - regions: api/regions.md
-      - controller: api/controller.md
-      - lyapunov: api/lyapunov.md
-      - actuators: api/actuators.md
-      - sensing: api/sensing.md
-      - currents: api/currents.md
-      - mismatch: api/mismatch.md
-      - closed_loop: api/closed_loop.md
-      - integrators: api/integrators.md
-      - rollouts: api/rollouts.md
-      - batch: api/batch.md
-      - sharding: api/sharding.md
-      - layout: api/layout.md
-      - reference: api/reference.md
-      - analysis.monitors: api/analysis/monitors.md
-      - analysis.statistics: api/analysis/statistics.md
-      - config.schema: api/config/schema.md
-      - config.sections: api/config/sections.md
-      - config.realism: api/config/realism.md
-      - config.build: api/config/build.md
-      - io.results: api/io/results.md
-      - io.plots: api/io/plots.md
-      - io.presets: api/io/presets.md
-      - experiments.paper: api/experiments/paper.md
-      - experiments.montecarlo: api/experiments/montecarlo.md
-      - experiments.studies: api/experiments/studies.md
-      - experiments.bench: api/experiments/bench.md
-      - tuning.config: api/tuning/config.md
-      - tuning.params: api/tuning/params.md
-      - tuning.sampling: api/tuning/sampling.md
-      - tuning.cost: api/tuning/cost.md
-      - tuning.optimize: api/tuning/optimize.md
-      - tuning.baseline: api/tuning/baseline.md
-      - tuning.report: api/tuning/report.md
-      - tuning.cli: api/tuning/cli.md
+      - Core:
+          - auvjax.vehicle: api/vehicle.md
+          - auvjax.kinematics: api/kinematics.md
+          - auvjax.dynamics: api/dynamics.md
+          - auvjax.regions: api/regions.md
+          - auvjax.controller: api/controller.md
+          - auvjax.lyapunov: api/lyapunov.md
+          - auvjax.actuators: api/actuators.md
+          - auvjax.sensing: api/sensing.md
+          - auvjax.currents: api/currents.md
+          - auvjax.mismatch: api/mismatch.md
+          - auvjax.closed_loop: api/closed_loop.md
+          - auvjax.integrators: api/integrators.md
+          - auvjax.rollouts: api/rollouts.md
+          - auvjax.batch: api/batch.md
+          - auvjax.sharding: api/sharding.md
+          - auvjax.layout: api/layout.md
+          - auvjax.reference: api/reference.md
+      - auvjax.analysis:
+          - auvjax.analysis.monitors: api/analysis/monitors.md
+          - auvjax.analysis.statistics: api/analysis/statistics.md
+      - auvjax.config:
+          - auvjax.config.schema: api/config/schema.md
+          - auvjax.config.sections: api/config/sections.md
+          - auvjax.config.realism: api/config/realism.md
+          - auvjax.config.build: api/config/build.md
+      - auvjax.io:
+          - auvjax.io.results: api/io/results.md
+          - auvjax.io.plots: api/io/plots.md
+          - auvjax.io.presets: api/io/presets.md
+      - auvjax.experiments:
+          - auvjax.experiments.paper: api/experiments/paper.md
+          - auvjax.experiments.montecarlo: api/experiments/montecarlo.md
+          - auvjax.experiments.studies: api/experiments/studies.md
+          - auvjax.experiments.bench: api/experiments/bench.md
+      - tuning:
+          - tuning.config: api/tuning/config.md
+          - tuning.params: api/tuning/params.md
+          - tuning.sampling: api/tuning/sampling.md
+          - tuning.cost: api/tuning/cost.md
+          - tuning.optimize: api/tuning/optimize.md
+          - tuning.baseline: api/tuning/baseline.md
+          - tuning.report: api/tuning/report.md
+          - tuning.cli: api/tuning/cli.md
