@@ -32,15 +32,41 @@ def test_zero_spread_gives_the_nominal_plant():
 
 
 def test_sampled_plants_spread_and_stay_valid():
+    """Every one of the five spreads is drawn with its own std and independently of the others
+    (two-sided bounds from the sample size)."""
     nominal = vehicle.odin()
-    mm = mismatch.Mismatch(mass_std=0.1, volume_std=0.1, r_g_std=0.01, damping_std=0.3)
-    plants = mismatch.sample_plants(nominal, mm, jax.random.PRNGKey(1), 2000)
-    log_m = np.log(np.asarray(plants.mass) / float(nominal.mass))
-    assert log_m.std() == pytest.approx(0.1, rel=0.1)
-    assert np.asarray(plants.r_g)[:, 2].std() == pytest.approx(0.01, rel=0.1)
+    n = 4000
+    stds = dict(mass_std=0.1, volume_std=0.05, r_g_std=0.01, added_mass_std=0.2, damping_std=0.3)
+    plants = mismatch.sample_plants(nominal, mismatch.Mismatch(**stds), jax.random.PRNGKey(1), n)
+    draws = {
+        "mass_std": np.log(np.asarray(plants.mass) / float(nominal.mass)),
+        "volume_std": np.log(np.asarray(plants.volume) / float(nominal.volume)),
+        "added_mass_std": np.log(np.asarray(plants.m_a)[:, 0, 0] / float(nominal.m_a[0, 0])),
+        "damping_std": np.log(np.asarray(plants.d_lin)[:, 0] / float(nominal.d_lin[0])),
+    }
+    for axis in range(3):
+        draws[f"r_g_std[{axis}]"] = np.asarray(plants.r_g)[:, axis] - float(nominal.r_g[axis])
+    # the standard error of a sample std is std / sqrt(2 n); 5 of them
+    for name, d in draws.items():
+        assert d.std() == pytest.approx(stds[name.split("[")[0]], rel=5 / np.sqrt(2 * n)), name
+        assert abs(d.mean()) < 5 * d.std() / np.sqrt(n), name
+    # one factor for all of M_A and one for both drag terms
+    np.testing.assert_allclose(
+        np.asarray(plants.m_a) / np.asarray(nominal.m_a + (nominal.m_a == 0)),
+        np.exp(draws["added_mass_std"])[:, None, None] * (np.asarray(nominal.m_a) != 0),
+        rtol=1e-12,
+    )
+    np.testing.assert_allclose(
+        np.asarray(plants.d_quad) / np.asarray(nominal.d_quad),
+        np.exp(draws["damping_std"])[:, None] * np.ones(6),
+        rtol=1e-12,
+    )
+    # independent draws: every pairwise correlation within 4 / sqrt(n) of zero
+    names = list(draws)
+    corr = np.corrcoef(np.stack([draws[k] for k in names]))
+    off = corr[~np.eye(len(names), dtype=bool)]
+    assert np.all(np.abs(off) < 4 / np.sqrt(n)), dict(zip(names, corr.round(3).tolist()))
     assert np.all(np.asarray(plants.d_lin) > 0) and np.all(np.asarray(plants.mass) > 0)
-    # mass and volume are drawn independently, so the net buoyancy varies
-    assert np.corrcoef(np.asarray(plants.mass), np.asarray(plants.volume))[0, 1] < 0.1
 
 
 def test_batched_systems_keep_nominal_model():
@@ -121,7 +147,11 @@ def test_mismatch_command(tmp_path):
     assert status == 0
     summary = json.loads((out / "mismatch.json").read_text())
     assert [r["level"] for r in summary["results"]] == [0.0, 0.1]
-    assert summary["results"][0]["net_buoyancy_N"]["p50"] == pytest.approx(
-        float(vehicle.odin().buoyancy - vehicle.odin().weight), rel=1e-6
-    )
+    nominal = float(vehicle.odin().buoyancy - vehicle.odin().weight)
+    zero, tenth = (r["net_buoyancy_N"] for r in summary["results"])
+    assert zero["p50"] == pytest.approx(nominal, rel=1e-6) and zero["p90"] == zero["p50"]
+    # the 0.1 level really perturbs its plants: at a 10 % log-normal spread of mass and volume
+    # the net buoyancy of two plants moves by tens of newtons from the nominal 44.5 N and the
+    # two differ from each other
+    assert abs(tenth["p50"] - nominal) > 1.0 and tenth["p90"] > tenth["p50"]
     assert cli.main(["mismatch", "--out", str(out), "--levels", "a,b"]) == 2

@@ -58,9 +58,10 @@ def remus_source():
     return tomllib.loads(path.read_text())
 
 
-def test_remus_matches_prestero_source(remus_source):
-    """REMUS 100 (Prestero 2001): every matrix rebuilt from the raw published coefficients of the
-    file's [source] table, independently of the [vehicle] table."""
+def test_remus_vehicle_table_agrees_with_its_source_table(remus_source):
+    """The preset file is consistent with itself: every matrix of its [vehicle] table rebuilt from
+    the raw coefficients of its [source] table (the values themselves are checked against
+    Prestero's tables in :func:`test_remus_matches_prestero_tables`)."""
     s = remus_source["source"]
     v = vehicle.preset("remus100")
     mass = s["W"] / s["g"]
@@ -90,6 +91,48 @@ def test_remus_matches_prestero_source(remus_source):
     np.testing.assert_allclose(np.asarray(v.m_a), m_a, rtol=EXACT_RTOL)
     d_quad = [-s[k] for k in ("X_uu", "Y_vv", "Z_ww", "K_pp", "M_qq", "N_rr")]
     np.testing.assert_allclose(np.asarray(v.d_quad), d_quad, rtol=EXACT_RTOL)
+
+
+#: Values transcribed by hand from Prestero (2001), each with its table: the preset must carry them
+#: (typed here, not read from the preset's own file). SI units; Prestero's sign conventions.
+PRESTERO = {
+    "W": (299.0, "Tab. 2.3, measured vehicle weight, N"),
+    "B": (306.0, "Tab. 2.3, vehicle buoyancy, N"),
+    "rho": (1030.0, "Tab. 2.7, seawater density, kg/m^3"),
+    "z_g": (1.96e-2, "Tab. 2.5, CG below the CB, m"),
+    "Ixx": (1.77e-1, "Tab. 2.6, about the CB, kg m^2"),
+    "Iyy": (3.45, "Tab. 2.6, about the CB, kg m^2"),
+    "Izz": (3.45, "Tab. 2.6, about the CB, kg m^2"),
+    "X_udot": (-9.30e-1, "Tab. C.5, kg"),
+    "Y_vdot": (-3.55e1, "Tab. C.5, kg"),
+    "Y_rdot": (1.93, "Tab. C.5, kg m/rad"),
+    "K_pdot": (-7.04e-2, "Tab. C.5, kg m^2/rad"),
+    "M_qdot": (-4.88, "Tab. C.5, kg m^2/rad"),
+    "X_uu": (-1.62, "Tab. C.1, X_u|u|, kg/m"),
+    "N_rr": (-9.40e1, "Tab. C.2, N_r|r|, kg m^2/rad^2"),
+}
+
+
+def test_remus_matches_prestero_tables():
+    """The REMUS 100 preset against numbers typed from Prestero's tables (not from the preset
+    file): weight, buoyancy, density, CG, inertia about the CB, added mass and drag."""
+    v = vehicle.preset("remus100")
+    p = {k: val for k, (val, _) in PRESTERO.items()}
+    np.testing.assert_allclose(float(v.weight), p["W"], rtol=FILE_RTOL)
+    np.testing.assert_allclose(float(v.buoyancy), p["B"], rtol=FILE_RTOL)
+    np.testing.assert_allclose(float(v.rho), p["rho"], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(np.asarray(v.r_g), [0.0, 0.0, p["z_g"]], rtol=EXACT_RTOL)
+    # the rigid-body mass matrix at the origin (the CB) carries Prestero's inertia
+    m_rb = np.asarray(dynamics.rigid_body_mass(v))
+    np.testing.assert_allclose(np.diag(m_rb)[3:], [p["Ixx"], p["Iyy"], p["Izz"]], rtol=FILE_RTOL)
+    m_a = np.asarray(v.m_a)
+    np.testing.assert_allclose(
+        [m_a[0, 0], m_a[1, 1], m_a[3, 3], m_a[4, 4], m_a[1, 5]],
+        [-p["X_udot"], -p["Y_vdot"], -p["K_pdot"], -p["M_qdot"], -p["Y_rdot"]],
+        rtol=EXACT_RTOL,
+    )
+    d_quad = np.asarray(v.d_quad)
+    np.testing.assert_allclose([d_quad[0], d_quad[5]], [-p["X_uu"], -p["N_rr"]], rtol=EXACT_RTOL)
 
 
 def test_remus_linear_damping_from_stated_assumption(remus_source):

@@ -61,8 +61,18 @@ SCRIPT = textwrap.dedent(
         rejects = False
     except ValueError as e:
         rejects = "multiple" in str(e)
+    # the same batch kept on one device, in the same process: the split changes nothing
+    traj_u, summ_u = A.rollout_batch(system, x0, {dt}, {steps}, save_every={save}, shard=False)
+    unsplit = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                  for a, b in ((traj.eta, traj_u.eta), (summ.final.eta, summ_u.final.eta)))
+    # shard_batch puts the leading axis across the devices, rows in order
+    y = A.sharding.shard_batch(jax.numpy.arange(6.0 * jax.device_count()).reshape(-1, 3))
+    rows = sorted(s.data.shape[0] for s in y.addressable_shards)
+    first = [float(s.data[0, 0]) for s in sorted(y.addressable_shards, key=lambda s: s.index[0].start or 0)]
     print(json.dumps({{"devices": jax.device_count(), "rejects": rejects,
-                      "spec": str(getattr(summ.final.eta.sharding, "spec", None))}}))
+                      "spec": str(getattr(summ.final.eta.sharding, "spec", None)),
+                      "out_devices": len(summ.final.eta.sharding.device_set),
+                      "unsplit_diff": unsplit, "shard_rows": rows, "shard_first": first}}))
     """
 ).format(dt=DT, steps=N_STEPS, save=SAVE)
 
@@ -90,6 +100,11 @@ def test_one_and_four_host_devices_agree(tmp_path, n):
     info4, four = _run(tmp_path, n, 4)
     assert info1["devices"] == 1 and info4["devices"] == 4
     assert info4["rejects"]  # an unpadded size that does not divide 4 is refused
+    # on 4 devices the batch really was split (the output lives on all of them), and the same
+    # batch kept on one device in the same process agrees with it
+    assert info4["out_devices"] == 4 and "batch" in info4["spec"]
+    assert info4["unsplit_diff"] <= ATOL
+    assert info4["shard_rows"] == [2, 2, 2, 2] and info4["shard_first"] == [0.0, 6.0, 12.0, 18.0]
     for key in one:
         assert one[key].shape == four[key].shape, key
         assert one[key].shape[0] == (5 if key.startswith("g_") else n), key
@@ -117,24 +132,6 @@ def test_pad_copies_last_member_and_trim_restores():
     back = sharding.trim_batch(padded, 3)
     for key in ("a", "b"):
         np.testing.assert_array_equal(np.asarray(back[key]), np.asarray(tree[key]))
-
-
-def test_shard_batch_places_the_leading_axis_on_the_mesh():
-    mesh = sharding.batch_mesh()
-    x = jnp.ones((2 * mesh.size, 3))
-    y = sharding.shard_batch(x, mesh)
-    assert y.sharding.is_equivalent_to(sharding.batch_sharding(mesh), y.ndim)
-    np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
-
-
-def test_unsharded_and_sharded_calls_agree_in_process():
-    system = A.make_system(A.odin(), A.paper_controller())
-    eta0 = np.array([[1.5, 0.0, 1.0, 0.0, 0.0, 0.0], [3.0, 1.0, 2.0, 0.1, -0.1, 0.2]])
-    x0 = A.initial_states(system, eta0)
-    a = A.rollout_batch(system, x0, DT, 20, save_every=10, shard=True)
-    b = A.rollout_batch(system, x0, DT, 20, save_every=10, shard=False)
-    for u, w in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_allclose(np.asarray(u), np.asarray(w), rtol=RTOL, atol=ATOL)
 
 
 def test_auto_sharding_policy():

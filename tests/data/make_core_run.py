@@ -1,9 +1,10 @@
 """Regenerate ``core_paper_2s.npz``: 2 s of the paper scenario through the core path.
 
-The stored run guards the ideal closed loop against accidental changes (the optional features
-switched off must reproduce it bit for bit). Regenerate it only when the core arithmetic changes
-on purpose, after checking the new run against the old one (round-off only), and say why in the
-commit:  python tests/data/make_core_run.py
+The stored run is a loose regression guard of the ideal closed loop (``tests/test_actuators.py``
+compares to stated tolerances, not bit for bit: another JAX or XLA version may move results by
+round-off). It records the JAX version that wrote it. Regenerate it only when the core arithmetic
+changes on purpose, after checking the new run against the old one (the script prints the
+change), and say why in the commit:  python tests/data/make_core_run.py
 """
 
 from pathlib import Path
@@ -38,11 +39,12 @@ def main() -> None:
                 data[f"{law}_{name}_{field}"] = np.asarray(getattr(traj, field))
     if OUT.exists():
         old = np.load(OUT)
+        print(f"stored with JAX {old['jax_version'] if 'jax_version' in old else 'unknown'}")
         for key, new in data.items():
             scale = max(float(np.max(np.abs(old[key]))), 1e-300)
             rel = np.max(np.abs(new - old[key])) / scale
             print(f"{key:22s} max |new - old| / max |old| = {rel:.2e}")
-    np.savez(OUT, **data)
+    np.savez(OUT, jax_version=np.asarray(jax.__version__), **data)
 
 
 if __name__ == "__main__":
