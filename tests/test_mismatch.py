@@ -65,7 +65,7 @@ def test_sampled_plants_spread_and_stay_valid():
     names = list(draws)
     corr = np.corrcoef(np.stack([draws[k] for k in names]))
     off = corr[~np.eye(len(names), dtype=bool)]
-    assert np.all(np.abs(off) < 4 / np.sqrt(n)), dict(zip(names, corr.round(3).tolist()))
+    assert np.all(np.abs(off) < 4 / np.sqrt(n)), corr.round(3)
     assert np.all(np.asarray(plants.d_lin) > 0) and np.all(np.asarray(plants.mass) > 0)
 
 

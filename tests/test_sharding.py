@@ -15,7 +15,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import auvjax as A
 from auvjax import sharding
 
 DT, N_STEPS, SAVE = 0.02, 60, 20
@@ -68,10 +67,12 @@ SCRIPT = textwrap.dedent(
     # shard_batch puts the leading axis across the devices, rows in order
     y = A.sharding.shard_batch(jax.numpy.arange(6.0 * jax.device_count()).reshape(-1, 3))
     rows = sorted(s.data.shape[0] for s in y.addressable_shards)
-    first = [float(s.data[0, 0]) for s in sorted(y.addressable_shards, key=lambda s: s.index[0].start or 0)]
+    by_start = sorted(y.addressable_shards, key=lambda s: s.index[0].start or 0)
+    first = [float(s.data[0, 0]) for s in by_start]
     print(json.dumps({{"devices": jax.device_count(), "rejects": rejects,
                       "spec": str(getattr(summ.final.eta.sharding, "spec", None)),
                       "out_devices": len(summ.final.eta.sharding.device_set),
+                      "unsplit_devices": len(summ_u.final.eta.sharding.device_set),
                       "unsplit_diff": unsplit, "shard_rows": rows, "shard_first": first}}))
     """
 ).format(dt=DT, steps=N_STEPS, save=SAVE)
@@ -102,7 +103,7 @@ def test_one_and_four_host_devices_agree(tmp_path, n):
     assert info4["rejects"]  # an unpadded size that does not divide 4 is refused
     # on 4 devices the batch really was split (the output lives on all of them), and the same
     # batch kept on one device in the same process agrees with it
-    assert info4["out_devices"] == 4 and "batch" in info4["spec"]
+    assert info4["out_devices"] == 4 and info4["unsplit_devices"] == 1
     assert info4["unsplit_diff"] <= ATOL
     assert info4["shard_rows"] == [2, 2, 2, 2] and info4["shard_first"] == [0.0, 6.0, 12.0, 18.0]
     for key in one:
