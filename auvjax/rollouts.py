@@ -48,7 +48,8 @@ _rhs = jax.jit(rhs)
 
 class Sample(NamedTuple):
     """What a rollout reports at one instant: t (), eta (6,), nu (6,), tau (6,) body control force,
-    eps (6,) filtered error, v () Lyapunov function."""
+    eps (6,) filtered error, v () Lyapunov function; current (3,) the NED ocean current acting
+    during the step that starts here, m/s (None without a current)."""
 
     t: jax.Array
     eta: jax.Array
@@ -56,6 +57,7 @@ class Sample(NamedTuple):
     tau: jax.Array
     eps: jax.Array
     v: jax.Array
+    current: jax.Array | None = None
 
 
 class Monitor(NamedTuple):
@@ -204,7 +206,8 @@ def rollout(
     def sample_of(k, x, tau):
         eps = controller.filtered_error(system.ctrl, x.eta, x.zf)
         v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
-        return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v)
+        current = None if x.held is None else x.held.current
+        return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current)
 
     def step(carry, _):
         x, k, div, div_k, ms = carry

@@ -13,12 +13,18 @@
 import os
 import shutil
 import tempfile
+import tomllib
+from pathlib import Path
 
 import jax
+import numpy as np
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
 _CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+#: The REMUS 100 preset file, relative to the repository root.
+PRESET = "auvjax/presets/remus100.toml"
 #: Programs that compile faster than this are not worth a disk round trip.
 _MIN_COMPILE_S = "0.3"
 
@@ -41,3 +47,27 @@ def pytest_unconfigure(config):
     cache_dir = getattr(config, "_auvjax_cache_dir", None)
     if cache_dir is not None:
         shutil.rmtree(cache_dir, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def remus_params():
+    """The REMUS 100 preset as a parameter dict of the independent NumPy reference, read from the
+    preset file with tomllib (not through the package's vehicle constructor): W and B are the
+    reference's own m g and rho g V."""
+    table = tomllib.loads((Path(__file__).resolve().parents[1] / PRESET).read_text())["vehicle"]
+    g = float(table.get("gravity", 9.81))
+    p = {
+        "mass": float(table["mass"]),
+        "r_g": np.asarray(table["r_g"], float),
+        "r_b": np.asarray(table["r_b"], float),
+        "i_g": np.asarray(table["inertia"], float),
+        "m_a": np.asarray(table["added_mass"], float),
+        "d_lin": np.asarray(table["d_lin"], float),
+        "d_quad": np.asarray(table["d_quad"], float),
+        "volume": float(table["volume"]),
+        "rho": float(table["rho"]),
+        "gravity": g,
+    }
+    p["W"] = p["mass"] * g
+    p["B"] = p["rho"] * g * p["volume"]
+    return p

@@ -151,3 +151,123 @@ def test_gradient_through_current_and_held_measurement():
     fd = (loss(0.3 + h) - loss(0.3 - h)) / (2 * h)
     assert np.isfinite(g) and g != 0.0
     np.testing.assert_allclose(g, fd, rtol=1e-6)
+
+
+# ---- the current acting on a moving vehicle ----------------------------------------------------
+
+
+def _neutral_vehicle():
+    """Neutrally buoyant (B = W, r_G = r_B): g(eta) = 0. Added mass and drag of REMUS 100's
+    shape, so that neither is a scalar multiple of the identity."""
+    remus = vehicle.preset("remus100")
+    return vehicle.make_vehicle(
+        mass=30.0,
+        r_g=[0.0, 0.0, 0.0],
+        r_b=[0.0, 0.0, 0.0],
+        inertia=[0.2, 3.0, 3.0],
+        added_mass=np.asarray(remus.m_a),
+        d_lin=np.asarray(remus.d_lin),
+        d_quad=np.asarray(remus.d_quad),
+        volume=30.0 / 1000.0,
+        rho=1000.0,
+    )
+
+
+def _uncontrolled(plant, current, target=TARGET):
+    """A controller that exerts no force: no regions, and gains so small (1e-300) that
+    K_d tanh(Lambda eb) and K_v tanh(Delta eps) are zero in float64; g(eta) = 0 for a neutral
+    plant, so tau = 0."""
+    gains = controller.make_gains(k_d=1e-300, k_v=1e-300)
+    ctrl = controller.make_controller(gains, (), target, "passive")
+    return closed_loop.make_system(plant, ctrl, current=current)
+
+
+def test_neutral_uncontrolled_vehicle_drifts_with_the_water():
+    """Started at the water's velocity (nu = nu_c = [R^T v_c; 0]) a neutral vehicle under no
+    force keeps it: the relative velocity is zero, so added-mass Coriolis and damping vanish, and
+    with no rotation C_RB(nu) nu = 0. It drifts with the current at constant attitude, and only
+    if the hydrodynamic terms act on nu - nu_c (not on nu)."""
+    v_c = np.array([0.4, -0.3, 0.1])
+    eta0 = np.array([2.0, 1.0, 3.0, 0.3, -0.4, 0.8])
+    system = _uncontrolled(_neutral_vehicle(), currents.make_current(v_c))
+    nu0 = np.concatenate([np.asarray(kinematics.rotation(jnp.asarray(eta0))).T @ v_c, np.zeros(3)])
+    x0 = closed_loop.initial_state(system, eta0, nu0)
+    n, dt = 500, 0.02
+    traj, summ = rollout.rollout(system, x0, dt, n)
+    assert float(np.max(np.abs(np.asarray(traj.tau)))) < 1e-12  # uncontrolled (B - W rounds)
+    np.testing.assert_allclose(np.asarray(traj.nu), np.broadcast_to(nu0, traj.nu.shape), atol=1e-12)
+    t = np.asarray(traj.t)[:, None]
+    expected = np.concatenate([eta0[:3] + t * v_c, np.broadcast_to(eta0[3:], (len(t), 3))], 1)
+    np.testing.assert_allclose(np.asarray(traj.eta), expected, atol=1e-10)
+    # the same vehicle at rest in the same current is pushed downstream (the check can fail)
+    x_rest = closed_loop.initial_state(system, eta0)
+    _, s_rest = rollout.rollout(system, x_rest, dt, n, store=False)
+    assert np.dot(np.asarray(s_rest.final.eta[:3]) - eta0[:3], v_c) > 0.1
+
+
+def test_remus_steady_state_in_a_current(remus_params):
+    """REMUS 100 held at a pitched, turned target in a constant current: at steady state it is at
+    rest in NED, so nu_r = -nu_c, and with g compensated and eps = 0 the passive law balances
+    J(eta)^T K_d tanh(Lambda eb) = -C_A(nu_r) nu_r - D(nu_r) nu_r, with a Munk moment from the
+    non-spherical added mass. Solved for eb with scipy on the NumPy reference's C and D, and
+    compared with a 150 s rollout."""
+    from scipy.optimize import fsolve
+
+    from auvjax import reference
+
+    target = np.array([8.0, 0.0, 5.0, 0.0, 0.1, 0.6])
+    v_c = np.array([0.25, 0.15, 0.0])
+    ctrl0 = controller.paper_controller("passive", "printed")
+    ctrl = controller.make_controller(ctrl0.gains, ctrl0.regions, target, "passive")
+    system = closed_loop.make_system(
+        vehicle.preset("remus100"), ctrl, current=currents.make_current(v_c)
+    )
+    _, summ = rollout.rollout(
+        system, closed_loop.initial_state(system, target), 0.01, 15000, store=False
+    )
+    k_d, lam = 300.0, 1.0
+
+    def residual(eb):
+        eta = target + eb
+        nu_r = -np.concatenate([reference.rotation(eta).T @ v_c, np.zeros(3)])
+        hydro = reference.coriolis_from_inertia(remus_params["m_a"], nu_r) @ nu_r
+        hydro += reference.damping(remus_params, nu_r) @ nu_r
+        return reference.jacobian(eta).T @ (k_d * np.tanh(lam * eb)) + hydro
+
+    eb_expected = fsolve(residual, np.zeros(6), xtol=1e-14)
+    assert np.max(np.abs(residual(eb_expected))) < 1e-10
+    assert np.linalg.norm(eb_expected[:3]) < 1.0  # inside the spheres (no region force)
+    assert np.max(np.abs(eb_expected[3:])) > 5e-4  # the Munk moment turns it: a visible offset
+    eb = np.asarray(summ.final.eta) - target
+    np.testing.assert_allclose(eb, eb_expected, atol=STEADY_ATOL)
+    np.testing.assert_allclose(np.asarray(summ.final.nu), 0.0, atol=STEADY_ATOL)
+
+
+def test_gauss_markov_statistics_inside_a_rollout():
+    """The current the rollout applies (Sample.current) is the stated first-order Gauss-Markov
+    process, per member and independent between members. Tolerances are 4 standard errors at
+    the effective sample size of an AR(1) series, N_eff = N (1 - a) / (1 + a), a = exp(-dt/t_c)."""
+    from auvjax import batch, sensing
+
+    mean, sigma, t_c, dt = np.array([0.2, -0.1, 0.0]), np.array([0.05, 0.1, 0.02]), 5.0, 0.1
+    system = _system(currents.make_current(mean, sigma, t_c))
+    eta0 = np.array([TARGET, TARGET])
+    x0 = closed_loop.with_keys(batch.initial_states(system, eta0), sensing.member_keys(3, 2))
+    n = 30000
+    traj, _ = batch.rollout_batch(system, x0, dt, n, save_every=1)
+    v = np.asarray(traj.current)[:, 200:]  # (2, N, 3), after the start at the mean has decayed
+    n_s = v.shape[1]
+    a = np.exp(-dt / t_c)
+    n_eff = n_s * (1 - a) / (1 + a)
+    np.testing.assert_allclose(v.mean(axis=1), np.broadcast_to(mean, (2, 3)),
+                               atol=4 * sigma.max() / np.sqrt(n_eff))  # fmt: skip
+    # the sample std of an AR(1) series: relative standard error sqrt((1 + a^2) / (2 N (1 - a^2)))
+    rel = 4 * np.sqrt((1 + a * a) / (2 * n_s * (1 - a * a)))
+    np.testing.assert_allclose(v.std(axis=1), np.broadcast_to(sigma, (2, 3)), rtol=rel)
+    x = v - v.mean(axis=1, keepdims=True)
+    lag1 = np.sum(x[:, 1:] * x[:, :-1], axis=1) / np.sum(x * x, axis=1)
+    np.testing.assert_allclose(lag1, a, atol=4 * np.sqrt((1 - a * a) / n_s))
+    # two members, two independent draws
+    z = x / x.std(axis=1, keepdims=True)
+    cross = np.mean(z[0] * z[1], axis=0)
+    assert np.all(np.abs(cross) < 4 / np.sqrt(n_eff)), cross

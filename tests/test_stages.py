@@ -39,13 +39,17 @@ def states():
     return eta, nu, zf, tau
 
 
-@pytest.fixture(scope="module")
-def odin():
-    return vehicle.odin(), reference.odin_params()
+@pytest.fixture(scope="module", params=["odin", "remus100"])
+def pair(request, remus_params):
+    """(the package's vehicle, the reference's parameters) of each preset: ODIN from the paper's
+    numbers, REMUS 100 from its preset file (any parameter set goes through both)."""
+    if request.param == "odin":
+        return vehicle.odin(), reference.odin_params()
+    return vehicle.preset("remus100"), remus_params
 
 
-def test_vehicle_parameters_match_reference(odin):
-    veh, p = odin
+def test_vehicle_parameters_match_reference(pair):
+    veh, p = pair
     for jax_val, key in [
         (veh.mass, "mass"),
         (veh.r_g, "r_g"),
@@ -109,8 +113,8 @@ def test_vehicle_parameters_match_reference(odin):
         ),
     ],
 )
-def test_stage_matches_reference(odin, states, name, jax_fn, ref_fn):
-    veh, p = odin
+def test_stage_matches_reference(pair, states, name, jax_fn, ref_fn):
+    veh, p = pair
     eta, nu, _, tau = states
     got = jax.jit(jax.vmap(lambda e, n, t: jax_fn(veh, e, n, t)))(eta, nu, tau)
     for i in range(N_STATES):
@@ -119,8 +123,8 @@ def test_stage_matches_reference(odin, states, name, jax_fn, ref_fn):
 
 @pytest.mark.parametrize("law", ["passive", "printed", "measured"])
 @pytest.mark.parametrize("inner", ["printed", "repulsive"])
-def test_controller_and_lyapunov_match_reference(odin, states, law, inner):
-    veh, p = odin
+def test_controller_and_lyapunov_match_reference(pair, states, law, inner):
+    veh, p = pair
     eta, nu, zf, _ = states
     ctrl = controller.paper_controller(law=law, inner=inner)
     c = reference.paper_controller()
