@@ -213,3 +213,110 @@ def test_ctrl_c_swallowed_in_a_gc_callback_still_interrupts(tmp_path, monkeypatc
     err = capsys.readouterr().err
     assert f"1 of {N // CHUNK} chunks are done" in err.strip().splitlines()[-1]
     assert len(calls) == 1
+
+
+# ---- SIGKILL: no handler runs, nothing is flushed -----------------------------------------------
+
+#: A real console-script run of 5 chunks; each later run is killed and resumed.
+KILL_ARGS = ["montecarlo", "--n", "20", "--chunk", "4", "--set", "sim.t_final=10.0"]
+KILL_ARGS += ["--quiet", "--no-figures"]
+#: Runs the command with os.replace slowed for one chunk file: the process then sits between the
+#: temporary file's last byte and its rename, so a SIGKILL lands in the middle of a chunk write.
+SLOW_RENAME = """
+import os, sys, time
+from pathlib import Path
+from auvjax.io import results
+real_replace, target = os.replace, sys.argv[1]
+def replace(src, dst):
+    if Path(dst).name == target:
+        Path(dst).with_suffix(".writing").touch()  # the announcement the test waits for
+        time.sleep(600)
+    real_replace(src, dst)
+results.os.replace = replace
+from auvjax.cli import main
+sys.argv = ["auvjax", *sys.argv[2:]]
+sys.exit(main())
+"""
+
+
+def _console(*args, **kw):
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    exe = shutil.which("auvjax", path=os.path.dirname(sys.executable)) or shutil.which("auvjax")
+    assert exe, "console script auvjax not installed"
+    return subprocess.run([exe, *args], check=True, capture_output=True, timeout=300, **kw)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_console(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    _console(*KILL_ARGS, "--out", str(out))
+    return out
+
+
+def _same_results(a_dir, b_dir):
+    with np.load(a_dir / "montecarlo.npz") as a, np.load(b_dir / "montecarlo.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            assert k == "metadata" or np.array_equal(a[k], b[k]), k
+    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a_dir, b_dir))
+    assert sa["statistics"] == sb["statistics"]
+
+
+def _kill_when(proc, path, deadline_s=300):
+    import signal
+    import time
+
+    deadline = time.monotonic() + deadline_s
+    while not path.exists():
+        assert proc.poll() is None, "the run ended before the kill point"
+        assert time.monotonic() < deadline, f"{path.name} never appeared"
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sigkill_at_a_random_chunk_then_resume(tmp_path, uninterrupted_console, seed):
+    """SIGKILL right after a randomly chosen chunk reached the disk (the run is then inside the
+    next chunk's rollout), then --resume: the results equal the uninterrupted run's."""
+    import random
+    import shutil
+    import subprocess
+    import sys
+
+    k = random.Random(seed).randrange(4)  # chunks 0-3 of 5: at least one is still to run
+    cut = tmp_path / "cut"
+    exe = shutil.which("auvjax", path=__import__("os").path.dirname(sys.executable))
+    proc = subprocess.Popen([exe, *KILL_ARGS, "--out", str(cut)], stderr=subprocess.PIPE)
+    _kill_when(proc, cut / "partial" / f"chunk_{k:05d}.npz")
+    assert not (cut / "montecarlo.npz").exists()
+    _console(*KILL_ARGS, "--out", str(cut), "--resume")
+    assert not (cut / "partial").exists()
+    _same_results(cut, uninterrupted_console)
+
+
+@pytest.mark.slow
+def test_sigkill_during_a_chunk_write_then_resume(tmp_path, uninterrupted_console):
+    """SIGKILL while chunk 2's file is half made (its temporary file written, not yet renamed):
+    the half-made file is never taken for a finished chunk, --resume runs that chunk again, and
+    the results equal the uninterrupted run's."""
+    import subprocess
+    import sys
+
+    cut = tmp_path / "cut"
+    target = "chunk_00002.npz"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SLOW_RENAME, target, *KILL_ARGS, "--out", str(cut)],
+        stderr=subprocess.PIPE,
+    )
+    _kill_when(proc, cut / "partial" / "chunk_00002.writing")
+    partial = sorted(p.name for p in (cut / "partial").iterdir())
+    assert target not in partial and any(n.startswith(f".{target}.") for n in partial), partial
+    _console(*KILL_ARGS, "--out", str(cut), "--resume")
+    _same_results(cut, uninterrupted_console)
