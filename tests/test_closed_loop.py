@@ -26,8 +26,8 @@ def _rk4_eta(system, eta0, dt, t_final, save_every):
     return np.asarray(fn(system, x0))
 
 
-def _dop853(c, eta0, t_eval, t_final, law="passive", inner="printed"):
-    p = reference.odin_params()
+def _dop853(c, eta0, t_eval, t_final, law="passive", inner="printed", p=None):
+    p = reference.odin_params() if p is None else p
     x0 = np.concatenate([eta0, np.zeros(6), -c["k_filt"] * (eta0 - c["eta_d"])])
     sol = solve_ivp(
         lambda t, x: reference.closed_loop_rhs(p, c, x, law, inner),
@@ -52,12 +52,25 @@ def test_paper_scenario_matches_dop853():
     assert np.all(err < SOLVE_IVP_TOL), err
 
 
+@jax.jit
+def _rk4_final_eta(system, x0, dt, n):
+    """eta after n RK4 steps of dt: dt and n are traced, so every step size of an order sweep
+    runs the same compiled program."""
+
+    def body(_, x):
+        return A.integrators.rk4(lambda y: A.closed_loop.rhs(system, y)[0], x, dt)
+
+    return jax.lax.fori_loop(0, n, body, x0).eta
+
+
 def _order(system, eta0, ref_final, dts, t_final):
-    errs = []
-    for dt in dts:
-        eta = _rk4_eta(system, eta0, dt, t_final, save_every=round(t_final / dt))
-        errs.append(np.abs(eta[-1] - ref_final).max())
-    errs = np.array(errs)
+    x0 = A.initial_state(system, eta0)
+    errs = np.array(
+        [
+            np.abs(_rk4_final_eta(system, x0, dt, round(t_final / dt)) - ref_final).max()
+            for dt in dts
+        ]
+    )
     return np.log2(errs[:-1] / errs[1:]), errs
 
 
@@ -80,3 +93,23 @@ def test_rk4_order_on_paper_scenario():
     ref = _dop853(reference.paper_controller(), PAPER_ETA0, [t_final], t_final)[-1]
     orders, errs = _order(system, PAPER_ETA0, ref, [0.04, 0.02, 0.01], t_final)
     assert np.all(orders >= PAPER_ORDER_MIN), (errs, orders)
+
+
+@pytest.mark.slow
+def test_remus_under_the_paper_controller_matches_dop853(remus_params):
+    """REMUS 100 in a closed loop: the paper's controller (its gains, regions and target) on the
+    REMUS plant, from a start 0.8 m and 0.35 rad off the target (inside the spheres: the region
+    force, far too strong for a 30 kg vehicle, is zero), RK4 against DOP853 on the reference
+    over 30 s, and it reaches the target. dt = 0.002: the paper's K_d = 300 on REMUS's roll
+    inertia (0.25 kg m^2 with added mass) is a 35 rad/s mode, too fast for dt = 0.01 to meet
+    the tolerance (its roll error is 5e-4 rad)."""
+    system = A.make_system(A.preset("remus100"), A.paper_controller())
+    t_final = 30.0
+    eta0 = reference.paper_controller()["eta_d"] + np.array([0.5, -0.3, 0.4, 0.2, -0.15, 0.25])
+    eta = _rk4_eta(system, eta0, 0.002, t_final, save_every=50)
+    t = np.linspace(0.0, t_final, eta.shape[0])
+    ref = _dop853(reference.paper_controller(), eta0, t, t_final, p=remus_params)
+    err = np.abs(eta - ref).max(axis=0)
+    assert np.all(err < SOLVE_IVP_TOL), err
+    final = np.linalg.norm(eta[-1, :3] - reference.paper_controller()["eta_d"][:3])
+    assert final < 0.1, final  # within the settling ball after 30 s
