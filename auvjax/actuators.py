@@ -28,6 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from auvjax.dynamics import matvec
+from auvjax.layout import columns, per_member, rows
+
 Saturation = Literal["none", "clip", "tanh"]
 SATURATIONS = get_args(Saturation)
 
@@ -37,6 +40,10 @@ THRUSTER_DIR = Path(__file__).parent / "presets" / "thrusters"
 #: B B^T, as a power of the float spacing (sqrt(eps): 3e-4 in float32, 1.5e-8 in float64): keeps
 #: the solve regular when the free thrusters no longer span all six axes.
 REDISTRIBUTE_DAMPING_POWER = 0.5
+
+#: Largest layout whose allocation reads the least-squares shares from a table of every subset
+#: of fixed thrusters (2^n matrices of n x 6 entries); larger layouts solve per member.
+MAX_TABLE_THRUSTERS = 12
 
 
 @jax.tree_util.register_dataclass
@@ -48,6 +55,10 @@ class Thrusters:
     b_pinv: (n, 6) Moore-Penrose pseudo-inverse of ``b``.
     f_min, f_max: (n,) thrust limits, N (f_min < 0 < f_max for reversible thrusters).
     t_lag: (n,) first-order time constants, s (used only when the actuator has ``lag=True``).
+    subset_proj: (n, 6, 2^n) damped least-squares share of a residual among the free thrusters,
+    one (n, 6) matrix per set of fixed thrusters (bit k of the last index set: thruster k fixed;
+    see :func:`subset_projections`), or None for layouts of more than
+    :data:`MAX_TABLE_THRUSTERS` thrusters.
     n_iter: static number of redistribution passes (at most n useful).
     """
 
@@ -56,6 +67,7 @@ class Thrusters:
     f_min: jax.Array
     f_max: jax.Array
     t_lag: jax.Array
+    subset_proj: jax.Array | None = None
     n_iter: int = dataclasses.field(default=8, metadata=dict(static=True))
 
     @property
@@ -137,7 +149,29 @@ def make_thrusters(
         )
     dt = jnp.result_type(float) if dtype is None else dtype
     arr = lambda x: jnp.asarray(x, dt)  # noqa: E731
-    return Thrusters(arr(b), arr(np.linalg.pinv(b)), arr(lo), arr(hi), arr(lag), n_iter=n)
+    proj = arr(subset_projections(b, dt)) if n <= MAX_TABLE_THRUSTERS else None
+    return Thrusters(arr(b), arr(np.linalg.pinv(b)), arr(lo), arr(hi), arr(lag), proj, n_iter=n)
+
+
+def subset_projections(b: Any, dtype: Any) -> np.ndarray:
+    """The table of :attr:`Thrusters.subset_proj` for the allocation matrix b (6, n), float64.
+
+    Entry [:, :, s] is ``P_F = diag(free) B_F^T (B_F B_F^T + d I)^-1`` for the free set F of
+    subset index s (bit k set: thruster k fixed, its column of B_F zero), with the damping
+    ``d = eps^REDISTRIBUTE_DAMPING_POWER trace(B B^T) / 6`` of ``dtype``'s float spacing eps: the
+    damping keeps the system regular when the free thrusters no longer span all six axes.
+    Computed in float64 once per layout, so the step holds no solve and no float32 rounding of
+    one.
+    """
+    b = np.asarray(b, dtype=np.float64)
+    n = b.shape[1]
+    rel = float(jnp.finfo(dtype).eps) ** REDISTRIBUTE_DAMPING_POWER
+    damping = rel * np.trace(b @ b.T) / 6.0
+    fixed = ((np.arange(2**n)[:, None] >> np.arange(n)) & 1).astype(bool)
+    b_free = b[None] * (~fixed)[:, None, :]
+    gram = b_free @ b_free.transpose(0, 2, 1) + damping * np.eye(6)
+    proj = b_free.transpose(0, 2, 1) @ np.linalg.inv(gram)
+    return np.moveaxis(proj, 0, -1)
 
 
 def load_thrusters(
@@ -209,39 +243,103 @@ def make_actuator(
 
 
 def saturate(act: Actuator, tau: jax.Array) -> jax.Array:
-    """Per-axis limits on tau (6,): hard clip or smooth tanh saturation (identity for "none")."""
+    """Per-axis limits on tau (6, *batch): hard clip or smooth tanh saturation (identity for
+    "none")."""
+    tau_max = columns(act.tau_max, tau)
     if act.saturation == "clip":
-        return jnp.clip(tau, -act.tau_max, act.tau_max)
+        return jnp.clip(tau, -tau_max, tau_max)
     if act.saturation == "tanh":
-        return act.tau_max * jnp.tanh(tau / act.tau_max)
+        return tau_max * jnp.tanh(tau / tau_max)
     return tau
 
 
-def allocate(thr: Thrusters, tau: jax.Array) -> jax.Array:
-    """Thrusts f (n,) with f_min <= f <= f_max and B f = tau whenever that is reachable by the
-    redistributed pseudo-inverse; exactly ``B^+ tau`` when no thruster saturates."""
-    f0 = thr.b_pinv @ tau
-    rel = float(jnp.finfo(tau.dtype).eps) ** REDISTRIBUTE_DAMPING_POWER
+def _any_rows(x) -> jax.Array:
+    """Per member: any of the rows of a component-first bool array (explicit ors)."""
+    r = rows(x)
+    out = r[0]
+    for a in r[1:]:
+        out = out | a
+    return out
+
+
+def _all_rows(x) -> jax.Array:
+    """Per member: all of the rows of a component-first bool array (explicit ands)."""
+    r = rows(x)
+    out = r[0]
+    for a in r[1:]:
+        out = out & a
+    return out
+
+
+def _share_by_table(thr: Thrusters, residual: list, fixed: jax.Array) -> list:
+    """Damped least-squares share of the residual among the free thrusters, from the
+    precomputed matrix of the free set: ``P_F r`` (n rows of shape batch)."""
+    weights = columns(jnp.asarray(2 ** np.arange(thr.n), jnp.int32), fixed)
+    index = sum(rows(jnp.where(fixed, weights, 0)))
+    p = [rows(row) for row in rows(jnp.take(thr.subset_proj, index, axis=2))]
+    return [sum(p[k][i] * residual[i] for i in range(6)) for k in range(thr.n)]
+
+
+def _share_by_solve(thr: Thrusters, residual: list, fixed: jax.Array) -> list:
+    """As :func:`_share_by_table`, solving the damped normal equations of each member (a
+    library LU solve per member, for layouts too large for the table)."""
+    rel = float(jnp.finfo(residual[0].dtype).eps) ** REDISTRIBUTE_DAMPING_POWER
     damping = rel * jnp.trace(thr.b @ thr.b.T) / 6.0
-    eye = jnp.eye(6, dtype=tau.dtype)
+
+    def one(r_and_fixed):
+        r, fix = r_and_fixed[:6], r_and_fixed[6:] > 0
+        b_free = thr.b * (~fix).astype(r.dtype)
+        y = jnp.linalg.solve(b_free @ b_free.T + damping * jnp.eye(6, dtype=r.dtype), r)
+        return b_free.T @ y
+
+    stacked = jnp.concatenate([jnp.stack(residual), fixed.astype(residual[0].dtype)])
+    return list(rows(per_member(one, stacked)))
+
+
+def allocate(thr: Thrusters, tau: jax.Array) -> jax.Array:
+    """Thrusts f (n, *batch) with f_min <= f <= f_max and B f = tau whenever that is reachable
+    by the redistributed pseudo-inverse; exactly ``B^+ tau`` when no thruster saturates.
+
+    tau: (6, *batch) body force, N and N m (component axis first, see ``layout``).
+
+    Each pass fixes the thrusters that exceed a limit at that limit and shares the remainder
+    r of tau among the free ones F by damped least squares, ``P_F r`` with
+    ``P_F = B_F^T (B_F B_F^T + d I)^-1`` (see :func:`subset_projections`). ``P_F`` depends on
+    the free set only, so it is read from the table of every subset made with the layout: a
+    gather and a matrix-vector product, elementwise over the batch, where a library solve of
+    the 6x6 system per member, per pass, per Runge-Kutta stage and per step cost more than all
+    the rest of the closed loop (docs/realistic-performance.md). A pass that no member needs
+    (no new thruster over a limit anywhere in the batch) is skipped by a conditional: it would
+    change nothing. Under ``vmap`` of one-vehicle calls the condition is per member and
+    becomes a select (same values). Layouts without a table (more than
+    :data:`MAX_TABLE_THRUSTERS` thrusters) solve the system per member instead.
+    """
+    t = rows(tau)
+    lo, hi = columns(thr.f_min, tau), columns(thr.f_max, tau)
+    f0 = jnp.einsum("ij,j...->i...", thr.b_pinv, tau)
+    share = _share_by_solve if thr.subset_proj is None else _share_by_table
+
+    def redistribute(f, over, fixed_new):
+        f_fixed = jnp.where(fixed_new, jnp.clip(f, lo, hi), 0.0)
+        ff = rows(f_fixed)
+        bf = matvec(thr.b, ff)
+        residual = [t[i] - bf[i] for i in range(6)]
+        # minimum-norm share of the residual among the free thrusters (damped least squares)
+        s = share(thr, residual, fixed_new)
+        f_new = jnp.stack([ff[k] + s[k] for k in range(thr.n)])
+        # no new saturation: keep f (so the unsaturated answer stays exactly B^+ tau)
+        use = _any_rows(over) & _all_rows(jnp.isfinite(f_new))
+        return jnp.where(use, f_new, f)
 
     def body(carry, _):
         f, fixed = carry
-        over = (f > thr.f_max) | (f < thr.f_min)
+        over = (f > hi) | (f < lo)
         fixed_new = fixed | over
-        f_fixed = jnp.where(fixed_new, jnp.clip(f, thr.f_min, thr.f_max), 0.0)
-        free = (~fixed_new).astype(tau.dtype)
-        b_free = thr.b * free
-        residual = tau - thr.b @ f_fixed
-        # minimum-norm share of the residual among the free thrusters (damped least squares)
-        y = jnp.linalg.solve(b_free @ b_free.T + damping * eye, residual)
-        f_new = f_fixed + free * (b_free.T @ y)
-        # no new saturation: keep f (so the unsaturated answer stays exactly B^+ tau)
-        use = jnp.any(over) & jnp.all(jnp.isfinite(f_new))
-        return (jnp.where(use, f_new, f), fixed_new), None
+        f = jax.lax.cond(jnp.any(over), redistribute, lambda f, *_: f, f, over, fixed_new)
+        return (f, fixed_new), None
 
-    (f, _), _ = jax.lax.scan(body, (f0, jnp.zeros(thr.n, bool)), length=thr.n_iter)
-    return jnp.clip(f, thr.f_min, thr.f_max)
+    (f, _), _ = jax.lax.scan(body, (f0, jnp.zeros(f0.shape, bool)), length=thr.n_iter)
+    return jnp.clip(f, lo, hi)
 
 
 def initial_thrust(act: Actuator | None, dtype: Any) -> jax.Array | None:
@@ -264,11 +362,12 @@ def apply(
     if act.thrusters is None:
         return tau, None
     f_cmd = allocate(act.thrusters, tau)
+    thr = act.thrusters
     if not act.lag:
-        return act.thrusters.b @ f_cmd, None
+        return jnp.stack(matvec(thr.b, f_cmd)), None
     # the clip keeps the limits exact even where a Runge-Kutta combination of stages overshoots
-    applied = jnp.clip(thrust, act.thrusters.f_min, act.thrusters.f_max)
-    return act.thrusters.b @ applied, (f_cmd - thrust) / act.thrusters.t_lag
+    applied = jnp.clip(thrust, columns(thr.f_min, thrust), columns(thr.f_max, thrust))
+    return jnp.stack(matvec(thr.b, applied)), (f_cmd - thrust) / columns(thr.t_lag, thrust)
 
 
 def commanded_thrust(act: Actuator, tau_cmd: jax.Array) -> jax.Array:

@@ -1,6 +1,6 @@
 """Batches: the same rollout over many initial conditions and, optionally, over systems (vehicle
-parameters, gains): one batch-last rollout for the ideal closed loop, a ``vmap`` otherwise,
-split over the local devices."""
+parameters, gains): one batch-last rollout for a shared system (ideal or not), a ``vmap`` of
+one-vehicle rollouts for one system per member, split over the local devices."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from auvjax import sharding
-from auvjax.closed_loop import State, System, initial_state, is_ideal
+from auvjax.closed_loop import State, System, initial_state
 from auvjax.kinematics import check_pose
 from auvjax.rollouts import rollout
 
@@ -61,10 +61,11 @@ def rollout_batch(
 ):
     """:func:`auvjax.rollouts.rollout` of every member of ``x0`` (leading batch axis), jitted.
 
-    The ideal closed loop (no actuator, sensor or current) with one shared system runs as one
-    batch-last rollout (every stage elementwise over the members, the fastest form on CPU);
-    everything else is a ``vmap`` of one-vehicle rollouts. Both give the same results to
-    round-off; inputs and outputs have the batch axis first either way.
+    One shared system (the ideal closed loop, or with actuators, sensor and current) runs as
+    one batch-last rollout (every stage elementwise over the members, the fastest form on CPU;
+    docs/realistic-performance.md); one system per member is a ``vmap`` of one-vehicle
+    rollouts. Both give the results of one-vehicle rollouts to round-off; inputs and outputs
+    have the batch axis first either way.
 
     With ``batched_system=True`` every leaf of ``system`` also carries the leading batch axis (one
     vehicle or gain set per member: robust and model-mismatch studies). Outputs gain the same
@@ -89,7 +90,7 @@ def rollout_batch(
 
     def members(shared, per_member):
         (dt, shared_system), (member_system, x0) = shared, per_member
-        if not batched_system and is_ideal(shared_system):
+        if not batched_system:
             x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
             out = rollout(shared_system, x_last, dt, n_steps, **kw)
             return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), out)

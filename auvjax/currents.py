@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import kinematics
+from auvjax.dynamics import matvec
+from auvjax.layout import block, columns, per_member, rows
 
 
 @jax.tree_util.register_dataclass
@@ -59,24 +61,36 @@ def make_current(mean: Any = 0.0, sigma: Any = 0.0, t_c: float = 60.0, dtype: An
 
 
 def step(cur: Current, key: jax.Array, k: jax.Array, dt: jax.Array, v: jax.Array) -> jax.Array:
-    """Exact Gauss-Markov update of the NED current v (3,) over one step of dt seconds."""
+    """Exact Gauss-Markov update of the NED current v (3, *batch) over one step of dt seconds.
+
+    key: the members' raw keys (2, *batch); k: () step index. The normal draws are made only
+    when some ``sigma`` is non-zero (a conditional): a constant current then costs no draws, with
+    the same values (``sigma * n`` is zero either way).
+    """
     a = jnp.exp(-dt / cur.t_c)
-    # fold_in with a tag so these draws never coincide with the sensor's draws at the same step
-    n = jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, k), 7), (3,), v.dtype)
-    return cur.mean + a * (v - cur.mean) + cur.sigma * jnp.sqrt(1.0 - a * a) * n
+
+    def draw(key):
+        # fold_in with a tag so these draws never coincide with the sensor's draws at the same
+        # step
+        return jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, k), 7), (3,), v.dtype)
+
+    n = jax.lax.cond(
+        jnp.any(cur.sigma != 0), lambda: per_member(draw, key), lambda: jnp.zeros_like(v)
+    )
+    mean = columns(cur.mean, v)
+    return mean + a * (v - mean) + columns(cur.sigma, v) * jnp.sqrt(1.0 - a * a) * n
 
 
 def body_velocity(eta: jax.Array, v_ned: jax.Array) -> jax.Array:
-    """nu_c (6,): the irrotational NED current v_ned (3,) in body coordinates."""
-    return jnp.concatenate(
-        [kinematics.rotation_transpose_apply(eta, v_ned), jnp.zeros(3, v_ned.dtype)]
-    )
+    """nu_c (6, *batch): the irrotational NED current v_ned (3, *batch) in body coordinates
+    (eta: (6, *batch))."""
+    v_b = kinematics.rotation_transpose_apply(eta, v_ned)
+    return jnp.concatenate([v_b, jnp.zeros_like(v_b)])
 
 
 def rotation_force(m_a: jax.Array, nu: jax.Array, nu_c: jax.Array) -> jax.Array:
-    """M_A nu_c' = -M_A [omega x v_c^b; 0] (6,): the extra force for a current constant in NED."""
-    w, v = nu[3:], nu_c[:3]
-    wxv = jnp.stack(
-        [w[1] * v[2] - w[2] * v[1], w[2] * v[0] - w[0] * v[2], w[0] * v[1] - w[1] * v[0]]
-    )
-    return -(m_a[:, :3] @ wxv)
+    """M_A nu_c' = -M_A [omega x v_c^b; 0] (6, *batch): the extra force for a current constant
+    in NED. nu, nu_c: (6, *batch)."""
+    w, v = rows(block(nu, 3, 6)), rows(block(nu_c, 0, 3))
+    wxv = [w[1] * v[2] - w[2] * v[1], w[2] * v[0] - w[0] * v[2], w[0] * v[1] - w[1] * v[0]]
+    return -jnp.stack(matvec(m_a[:, :3], wxv))

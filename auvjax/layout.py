@@ -67,6 +67,19 @@ def block(x: jax.Array, start: int, stop: int) -> jax.Array:
     return parts[1] if start else parts[0]
 
 
+def per_member(fn, x: jax.Array):
+    """``fn`` of one member's component vector (k,), mapped over the trailing batch axes of
+    ``x`` (k, *batch); every output of ``fn`` gains the batch axes last.
+
+    For what has no elementwise form, such as a draw from each member's own PRNG key (2,):
+    mapped, the draws are those of one-vehicle calls, so a member's noise does not depend on
+    the layout or the batch it runs in.
+    """
+    for _ in range(jnp.ndim(x) - 1):
+        fn = jax.vmap(fn, in_axes=-1, out_axes=-1)
+    return fn(x)
+
+
 def batch_shape(x: jax.Array) -> tuple[int, ...]:
     """The batch axes of a component-first array: () for one vehicle, (N,) for a batch."""
     return tuple(jnp.shape(x)[1:])

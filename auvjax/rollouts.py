@@ -15,12 +15,15 @@ samples at the start of step k, the integrator then sees the held values as cons
 current advances to its value at step k + 1. Without a sensor or a current there is no ``held``
 and the step is the ideal closed loop's.
 
-The ideal closed loop (no actuator, sensor or current) also rolls out a whole batch at once: a
-state with component axis first and the batch last (eta (6, N), see ``layout``). Every stage is
-then elementwise over the batch, the fastest form on CPU (``batch.rollout_batch`` uses it). The
-results keep that layout (every leaf ends with the batch axis, ``t`` included) and equal those of
-one-vehicle rollouts to round-off. Monitors are still written for one vehicle: the rollout maps
-them over the batch.
+A rollout also runs a whole batch at once: a state with component axis first and the batch last
+(eta (6, N), thrust (n, N), held measurement (6, N), current (3, N), PRNG keys (2, N); see
+``layout``). Every stage is then elementwise over the batch, the fastest form on CPU
+(``batch.rollout_batch`` uses it for every closed loop with one shared system): the thruster
+allocation solves its small systems written out, the sensor and the current draw from each
+member's own key (``layout.per_member``), so a member's noise is that of its one-vehicle
+rollout. The results keep that layout (every leaf ends with the batch axis, ``t`` included) and
+equal those of one-vehicle rollouts to round-off (docs/realistic-performance.md). Monitors are
+still written for one vehicle: the rollout maps them over the batch.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from auvjax import controller, currents, dynamics, integrators, kinematics, sensing
-from auvjax.closed_loop import State, System, is_ideal, rhs
+from auvjax.closed_loop import State, System, rhs
 from auvjax.layout import Token, batch_shape
 from auvjax.lyapunov import lyapunov
 
@@ -149,8 +152,8 @@ def rollout(
     ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint``, ``for_gradient`` and
     ``monitors`` are static.
 
-    x0: one vehicle's state (eta (6,)), or for the ideal closed loop a batch with the batch axes
-    last (eta (6, N)); every output leaf then ends with the batch axes (``t`` is broadcast).
+    x0: one vehicle's state (eta (6,)), or a batch with the batch axes last (eta (6, N), every
+    other leaf likewise); every output leaf then ends with the batch axes (``t`` is broadcast).
     """
     if n_steps < 1 or save_every < 1 or n_steps % save_every:
         raise ValueError(
@@ -158,11 +161,6 @@ def rollout(
             f"save_every ({save_every})"
         )
     batch = batch_shape(x0.eta)
-    if batch and not is_ideal(system):
-        raise ValueError(
-            "state: a batch of states (6, N) needs the ideal closed loop (no actuator, sensor or "
-            "current); vmap one-vehicle rollouts instead (batch.rollout_batch does)"
-        )
     # for gradients: the stages written out and the fences by value, the fast form to
     # differentiate (integrators.rk4_unrolled, layout.Token)
     grad_form = checkpoint if for_gradient is None else bool(for_gradient)

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import kinematics
+from auvjax.layout import columns, per_member
 
 VelocitySource = Literal["sensor", "difference"]
 VELOCITY_SOURCES = get_args(VelocitySource)
@@ -139,17 +140,32 @@ def sample(
     """The held (pose, velocity) measurement after step index ``k`` is reached.
 
     A new sample is taken when ``k`` is a multiple of ``period``; otherwise the held values are
-    returned unchanged (zero-order hold). eta, nu: (6,) true state at step k. key: this member's
-    raw key. Returns (eta_meas (6,), nu_meas (6,)). The first finite difference (k = 0) has no
-    previous sample and returns the held velocity (the initial velocity).
+    returned unchanged (zero-order hold). eta, nu: (6, *batch) true state at step k (component
+    axis first, see ``layout``). key: this member's raw key (2, *batch). k: () step index, the
+    same for every member. Returns (eta_meas (6, *batch), nu_meas (6, *batch)). The first finite
+    difference (k = 0) has no previous sample and returns the held velocity (the initial
+    velocity).
+
+    The noise is drawn only on the steps that sample (a conditional on ``k``; the draws are
+    the dearest part of a noisy step): the held values are the same as drawing every step.
     """
-    k_pose, k_vel = jax.random.split(jax.random.fold_in(key, k))
-    eta_new = eta + sensor.eta_std * jax.random.normal(k_pose, (6,), eta.dtype)
-    if sensor.velocity == "sensor":
-        nu_new = nu + sensor.nu_std * jax.random.normal(k_vel, (6,), nu.dtype)
-    else:
+
+    def draw(key):
+        k_pose, k_vel = jax.random.split(jax.random.fold_in(key, k))
+        n_pose = jax.random.normal(k_pose, (6,), eta.dtype)
+        if sensor.velocity != "sensor":
+            return n_pose, None
+        return n_pose, jax.random.normal(k_vel, (6,), nu.dtype)
+
+    def new_sample():
+        n_pose, n_vel = per_member(draw, key)
+        eta_new = eta + columns(sensor.eta_std, eta) * n_pose
+        if sensor.velocity == "sensor":
+            return eta_new, nu + columns(sensor.nu_std, nu) * n_vel
         t_s = sensor.period * dt
         d = jnp.concatenate([eta_new[:3] - held_eta[:3], wrap_angle(eta_new[3:] - held_eta[3:])])
-        nu_new = jnp.where(k == 0, held_nu, inverse_jacobian_apply(eta_new, d / t_s))
-    take = (k % sensor.period) == 0
-    return jnp.where(take, eta_new, held_eta), jnp.where(take, nu_new, held_nu)
+        return eta_new, jnp.where(k == 0, held_nu, inverse_jacobian_apply(eta_new, d / t_s))
+
+    if sensor.period == 1:
+        return new_sample()
+    return jax.lax.cond((k % sensor.period) == 0, new_sample, lambda: (held_eta, held_nu))
