@@ -15,6 +15,20 @@ The controller commands a generalised force ``tau_cmd`` (6,) in the body frame. 
    closed loop, integrated with the rest).
 
 ``None`` for an actuator means "ideal": ``tau = tau_cmd`` (the paper's assumption).
+
+Forces and thrusts have the component axis first and any batch axes after it (``tau`` (6,) or
+(6, N), ``f`` (n,) or (n, N); see ``layout``): a batch-last rollout evaluates the actuator
+elementwise over its members.
+
+Gradients. The allocation is piecewise linear in ``tau``: within a piece (a fixed set of
+saturated thrusters) its derivative is exact, ``P_F`` for the free thrusters and zero for the
+fixed ones; at a thruster exactly on a limit it is one-sided. Limits are flat, never NaN: a
+thruster at its limit (in the allocation, or a lag state clipped to it) passes no derivative,
+and where every thruster is at a limit the applied force does not respond to the command at
+all (a finite, zero gradient: there is nothing left to tune there). The hard per-axis clip is
+flat beyond ``tau_max`` in the same way; the smooth ``tanh`` saturation keeps a positive slope
+on every axis, however deep in saturation, which is what gradient tuning needs when the
+thrusters themselves stay within their limits.
 """
 
 from __future__ import annotations
@@ -286,14 +300,12 @@ def _share_by_solve(thr: Thrusters, residual: list, fixed: jax.Array) -> list:
     rel = float(jnp.finfo(residual[0].dtype).eps) ** REDISTRIBUTE_DAMPING_POWER
     damping = rel * jnp.trace(thr.b @ thr.b.T) / 6.0
 
-    def one(r_and_fixed):
-        r, fix = r_and_fixed[:6], r_and_fixed[6:] > 0
+    def one(r, fix):
         b_free = thr.b * (~fix).astype(r.dtype)
         y = jnp.linalg.solve(b_free @ b_free.T + damping * jnp.eye(6, dtype=r.dtype), r)
         return b_free.T @ y
 
-    stacked = jnp.concatenate([jnp.stack(residual), fixed.astype(residual[0].dtype)])
-    return list(rows(per_member(one, stacked)))
+    return list(rows(per_member(one, jnp.stack(residual), fixed)))
 
 
 def allocate(thr: Thrusters, tau: jax.Array) -> jax.Array:
@@ -343,7 +355,7 @@ def allocate(thr: Thrusters, tau: jax.Array) -> jax.Array:
 
 
 def initial_thrust(act: Actuator | None, dtype: Any) -> jax.Array | None:
-    """Initial lag state: thrusters at rest (zeros (n,)), or None without lag."""
+    """Initial lag state of one vehicle: thrusters at rest (zeros (n,)), or None without lag."""
     if act is None or not act.lag:
         return None
     return jnp.zeros(act.thrusters.n, dtype)
@@ -352,9 +364,10 @@ def initial_thrust(act: Actuator | None, dtype: Any) -> jax.Array | None:
 def apply(
     act: Actuator | None, tau_cmd: jax.Array, thrust: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array | None]:
-    """The force that acts (6,) and the lag state's derivative (n,) or None.
+    """The force that acts (6, *batch) and the lag state's derivative (n, *batch) or None.
 
-    tau_cmd: (6,) commanded body force.  thrust: (n,) current thrusts (lag state) or None.
+    tau_cmd: (6, *batch) commanded body force.  thrust: (n, *batch) current thrusts (lag
+    state) or None. See the module docstring for what its derivatives mean at the limits.
     """
     if act is None:
         return tau_cmd, None
@@ -371,5 +384,6 @@ def apply(
 
 
 def commanded_thrust(act: Actuator, tau_cmd: jax.Array) -> jax.Array:
-    """Thrust command (n,) for a commanded force (saturation, then allocation)."""
+    """Thrust command (n, *batch) for a commanded force (6, *batch) (saturation, then
+    allocation)."""
     return allocate(act.thrusters, saturate(act, tau_cmd))

@@ -35,7 +35,8 @@ class Held(NamedTuple):
 
     eta: (6,) held measured pose.  nu: (6,) held measured velocity (velocity sensor or finite
     differences).  current: (3,) NED current velocity, m/s, or None.  key: (2,) uint32 raw PRNG key
-    of this Monte-Carlo member (sensor noise, Gauss-Markov current).
+    of this Monte-Carlo member (sensor noise, Gauss-Markov current). In a batch-last rollout
+    every leaf has the batch axes last (key (2, N)), like the rest of the state.
     """
 
     eta: jax.Array
@@ -49,7 +50,8 @@ class State(NamedTuple):
 
     eta (6,) NED pose, m, rad; nu (6,) body velocity, m/s, rad/s; zf (6,) filter state.
     thrust: (n,) thrusts of a lagged thruster set, N, or None.  held: :class:`Held` or None (only
-    with a sensor or a current). ``State(eta, nu, zf)`` is the ideal closed loop.
+    with a sensor or a current). ``State(eta, nu, zf)`` is the ideal closed loop. A batch has
+    the batch axes last on every leaf (eta (6, N), thrust (n, N)).
     """
 
     eta: jax.Array
@@ -156,8 +158,8 @@ def rhs(
     force is what the actuator delivers (the command itself when there is no actuator). The
     derivative has ``held=None``: discrete state is not integrated.
 
-    The ideal closed loop (no actuator, sensor or current) also takes a batch of states
-    (6, N) (component axis first, see ``layout``). ``token`` (a runtime scalar that is not
+    Every closed loop also takes a batch of states (6, N) (component axis first, see
+    ``layout``; ``thrust`` (n, N), ``held`` likewise). ``token`` (a runtime scalar that is not
     batched under ``vmap``; the rollout passes the step's time) has the shared intermediates
     (attitude sines and cosines, feedback and control forces, net force, the derivative)
     computed once per evaluation on CPU (:func:`auvjax.layout.fence`); None leaves the fusion
@@ -179,7 +181,7 @@ def rhs(
     if system.current is None:
         net = dynamics.net_force(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token)
     else:
-        nu_c = currents.body_velocity(x.eta, x.held.current)
+        nu_c = currents.body_velocity(x.eta, x.held.current, tr)
         force = tau + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
         net = dynamics.net_force(
             system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token

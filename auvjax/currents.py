@@ -81,10 +81,10 @@ def step(cur: Current, key: jax.Array, k: jax.Array, dt: jax.Array, v: jax.Array
     return mean + a * (v - mean) + columns(cur.sigma, v) * jnp.sqrt(1.0 - a * a) * n
 
 
-def body_velocity(eta: jax.Array, v_ned: jax.Array) -> jax.Array:
+def body_velocity(eta: jax.Array, v_ned: jax.Array, tr: kinematics.Trig | None = None) -> jax.Array:
     """nu_c (6, *batch): the irrotational NED current v_ned (3, *batch) in body coordinates
-    (eta: (6, *batch))."""
-    v_b = kinematics.rotation_transpose_apply(eta, v_ned)
+    (eta: (6, *batch); tr: ``kinematics.trig(eta)`` if already computed)."""
+    v_b = kinematics.rotation_transpose_apply(eta, v_ned, tr)
     return jnp.concatenate([v_b, jnp.zeros_like(v_b)])
 
 

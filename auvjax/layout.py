@@ -67,17 +67,17 @@ def block(x: jax.Array, start: int, stop: int) -> jax.Array:
     return parts[1] if start else parts[0]
 
 
-def per_member(fn, x: jax.Array):
-    """``fn`` of one member's component vector (k,), mapped over the trailing batch axes of
-    ``x`` (k, *batch); every output of ``fn`` gains the batch axes last.
+def per_member(fn, *xs: jax.Array):
+    """``fn`` of one member's component vectors (k,), mapped over the trailing batch axes of
+    ``xs`` (each (k_i, *batch)); every output of ``fn`` gains the batch axes last.
 
     For what has no elementwise form, such as a draw from each member's own PRNG key (2,):
     mapped, the draws are those of one-vehicle calls, so a member's noise does not depend on
     the layout or the batch it runs in.
     """
-    for _ in range(jnp.ndim(x) - 1):
+    for _ in range(jnp.ndim(xs[0]) - 1):
         fn = jax.vmap(fn, in_axes=-1, out_axes=-1)
-    return fn(x)
+    return fn(*xs)
 
 
 def batch_shape(x: jax.Array) -> tuple[int, ...]:

@@ -1,6 +1,7 @@
 """Layout: component-first batches, and the fence that keeps XLA:CPU from recomputing shared
 intermediates (a structural check on the compiled program, not a timing)."""
 
+import dataclasses
 import re
 
 import jax
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 import auvjax as A
-from auvjax import closed_loop, kinematics, layout
+from auvjax import closed_loop, config, kinematics, layout
 
 #: Batched stage values equal one-vehicle values to this (same operations, float64).
 BATCH_RTOL = 1e-13
@@ -53,33 +54,75 @@ def test_columns_broadcast_and_fence_identity():
     assert layout.fence(lambda: x, None) is x
 
 
-@pytest.mark.parametrize("kind, most", [("ideal", 4), ("sensing", 6)])
-def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, most):
+#: Realistic conditions of the structural checks (float32, as the command line runs them).
+REALISTIC = {
+    "actuators": {"saturation": "clip", "thrusters": "odin", "lag": True},
+    "sensing": {"position_std": 0.05, "period": 2},
+    "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+}
+SECTIONS = {
+    "ideal": {},
+    "sensing": {"sensing": REALISTIC["sensing"]},
+    "realistic": REALISTIC,
+}
+
+
+def _program_text(kind, batched_system=False, system=None):
+    """Optimised HLO of a 10-step batch rollout of 8 members, inside the caller's jit with dt
+    a compile-time constant (as in the bench and in tuning)."""
+    if system is None:
+        system = config.build_system(config.load_config(SECTIONS[kind]), jnp.float32)
+    x0 = A.initial_states(system, np.tile([1.5, 0.0, 1.0, 0.0, 0.0, 0.0], (8, 1)))
+    if batched_system:
+        system = A.batch.stack_systems([system] * 8)
+    program = jax.jit(
+        lambda s, x: A.rollout_batch(s, x, 0.01, 10, store=False, batched_system=batched_system)
+    )
+    return program.lower(system, x0).compile().as_text()
+
+
+@pytest.mark.parametrize(
+    "kind, batched_system, most",
+    [("ideal", False, 4), ("sensing", True, 6), ("realistic", False, 6)],
+)
+def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, batched_system, most):
     """The compiled batch rollout evaluates the attitude sines and cosines once per
-    right-hand-side evaluation: the batch-last ideal loop and a vmapped one with a sensor
-    (fenced alike, the token being the step's time).
+    right-hand-side evaluation: the batch-last ideal loop, the batch-last realistic loop
+    (thrusters with lag, sensor, Gauss-Markov current) and a vmapped one with a sensor and one
+    system per member (fenced alike, the token being the step's time).
 
     ``kinematics.sincos`` rounds the angles to their quadrant once per call (one
     ``round-nearest-even`` op). Without the fence XLA:CPU copies the trig into every consumer:
     with every fence removed and the polynomial kept, 18 round ops in the ideal program and 30
     in the vmapped sensing one, against 2 and 3 fenced; this guards it against a compiler change
-    that would drop the fence.
+    that would drop the fence. An unfenced trig (XLA's own ``sine``) fails it too.
     """
     if jax.default_backend() != "cpu":
         pytest.skip("the fence is a CPU measure")
-    from auvjax import config
-
-    cfg = config.load_config(
-        {"sensing": {"position_std": 0.05, "period": 2}} if kind == "sensing" else {}
-    )
-    system = config.build_system(cfg, jnp.float32)
-    x0 = A.initial_states(system, np.tile([1.5, 0.0, 1.0, 0.0, 0.0, 0.0], (8, 1)))
-    # inside the caller's jit, with dt a compile-time constant (as in the bench and in tuning)
-    program = jax.jit(lambda s, x: A.rollout_batch(s, x, 0.01, 10, store=False))
-    hlo = program.lower(system, x0).compile().as_text()
+    hlo = _program_text(kind, batched_system)
     n_round = len(re.findall(r"\bround-nearest-even\(", hlo))
     assert not re.findall(r"\b(sine|cosine)\(", hlo)
     # one right-hand side in the RK4 stage loop (plus the measured pose's trig with a sensor,
     # constant within a step) + the evaluation at the end
     assert 1 <= n_round <= most, n_round
     assert kinematics.trig(jnp.zeros(6)).entries()[3] == 1.0
+
+
+def _lapack_calls(hlo):
+    return len(re.findall(r'custom_call_target="lapack_', hlo))
+
+
+def test_thruster_allocation_holds_no_solve():
+    """The batch-last realistic rollout holds no more library (LAPACK) calls than the ideal one
+    (whose only one inverts the constant mass matrix, once per rollout): the allocation reads
+    its least-squares shares from the layout's table instead of solving a 6x6 system per
+    member, per pass, per stage and per step. The layout without its table (the per-member
+    solve of large layouts) adds them back, which this check would catch."""
+    ideal = _lapack_calls(_program_text("ideal"))
+    assert _lapack_calls(_program_text("realistic")) == ideal
+    system = config.build_system(config.load_config(REALISTIC), jnp.float32)
+    thr = dataclasses.replace(system.actuator.thrusters, subset_proj=None)
+    untabled = dataclasses.replace(
+        system, actuator=dataclasses.replace(system.actuator, thrusters=thr)
+    )
+    assert _lapack_calls(_program_text("realistic", system=untabled)) > ideal
