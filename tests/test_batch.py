@@ -4,10 +4,12 @@ for new initial poses or new gains of the same shape."""
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import auvjax as A
-from auvjax import controller
+from auvjax import actuators, config, controller
 from auvjax.experiments import montecarlo
 
 DT, N_STEPS, SAVE = 0.02, 200, 20
@@ -74,3 +76,57 @@ def test_no_recompile_for_new_poses_or_gains():
     jax.block_until_ready((out_a, out_b))
     assert A.rollout_batch._cache_size() == before
     assert not np.allclose(np.asarray(out_a[1].final.eta), np.asarray(out_b[1].final.eta))
+
+
+#: Realistic closed loops of the batch-last check (float64): thrusters with saturation and lag,
+#: a slow noisy sensor (both velocity sources), a Gauss-Markov current, and all together.
+REALISTIC = {
+    "thrusters-clip-lag": {
+        "actuators": {"saturation": "clip", "tau_max": 500.0, "thrusters": "odin", "lag": True}
+    },
+    "sensing-difference-current": {
+        "controller": {"law": "measured"},
+        "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 3},
+        "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+    },
+    "all": {
+        "actuators": {"saturation": "tanh", "tau_max": 400.0, "thrusters": "odin", "lag": True},
+        "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 2},
+        "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+    },
+}
+#: Batch-last against one-vehicle rollouts of a realistic loop: the same operations but fused
+#: differently (round-off, float64; the thrusters saturate, so differences in the last bits
+#: also pass through the allocation's active-set decisions).
+REALISTIC_RTOL, REALISTIC_ATOL = 1e-10, 1e-10
+
+
+@pytest.mark.parametrize("name", list(REALISTIC))
+def test_realistic_batch_last_equals_vmapped_single_rollouts(name):
+    """rollout_batch rolls a realistic closed loop out batch-last (every leaf of the state
+    component-first, each member drawing from its own key); its results equal a vmap of
+    one-vehicle rollouts, leaf by leaf, monitors included."""
+    section = dict(REALISTIC[name])
+    if "sensing" in section and name.startswith("sensing-difference"):
+        section["sensing"] = dict(section["sensing"], velocity="difference")
+    system = config.build_system(config.load_config(section), jnp.float64)
+    eta0 = _poses(6, seed=4)
+    x0 = A.initial_states(system, eta0)
+    mons = (montecarlo.settle_monitor(tuple(controller.PAPER_TARGET), 0.1, 0.05, 1.0, 1.0),)
+    kw = dict(save_every=SAVE // 2, monitors=mons)
+    got = A.rollout_batch(system, x0, DT, N_STEPS // 2, **kw)
+    single = jax.jit(jax.vmap(lambda x: A.rollout(system, x, DT, N_STEPS // 2, **kw)))
+    want = single(x0)
+    assert not np.any(np.asarray(want[1].diverged))
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_allclose(
+            np.asarray(b), np.asarray(a), rtol=REALISTIC_RTOL, atol=REALISTIC_ATOL
+        )
+    if system.actuator is not None:
+        # the case under test: at the start the pseudo-inverse of the (saturated) command is
+        # beyond the thrusters' limits, so the allocation redistributes
+        x = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
+        tau_cmd, _ = controller.update(system.ctrl, system.model, x.eta, x.zf, nu=x.nu)
+        act = system.actuator
+        f0 = act.thrusters.b_pinv @ actuators.saturate(act, tau_cmd)
+        assert np.all(np.max(np.abs(np.asarray(f0)), axis=0) > 150.0)
