@@ -151,3 +151,27 @@ def test_gradient_through_current_and_held_measurement():
     fd = (loss(0.3 + h) - loss(0.3 - h)) / (2 * h)
     assert np.isfinite(g) and g != 0.0
     np.testing.assert_allclose(g, fd, rtol=1e-6)
+
+
+def test_gauss_markov_step_batch_last_and_constant_current():
+    """The update of a batch (component axis first, one key per member) equals each member's
+    own update (to the last bit or so), and the formula of Fossen (2021) eq. 10.1 sampled exactly; a
+    constant current (sigma = 0) makes no draws yet gives the same (the mean)."""
+    cur = currents.make_current([0.2, -0.1, 0.05], [0.05, 0.1, 0.02], t_c=5.0)
+    keys = jax.random.split(jax.random.PRNGKey(3), 5)
+    v = jnp.asarray(np.random.default_rng(0).normal(size=(5, 3)) * 0.1)
+    dt, k = jnp.asarray(0.1), jnp.asarray(17)
+    step = jax.jit(currents.step)
+    batch = step(cur, keys.T, k, dt, v.T)
+    a = np.exp(-0.1 / 5.0)
+    for i in range(5):
+        one = step(cur, keys[i], k, dt, v[i])
+        np.testing.assert_allclose(batch[:, i], one, rtol=1e-15, atol=1e-16)
+        n = jax.random.normal(jax.random.fold_in(jax.random.fold_in(keys[i], k), 7), (3,))
+        want = cur.mean + a * (v[i] - cur.mean) + cur.sigma * np.sqrt(1 - a * a) * n
+        np.testing.assert_allclose(one, want, rtol=1e-14, atol=1e-16)
+    still = currents.make_current([0.2, -0.1, 0.05])
+    np.testing.assert_array_equal(
+        step(still, keys.T, k, dt, jnp.tile(still.mean[:, None], (1, 5))),
+        jnp.tile(still.mean[:, None], (1, 5)),
+    )

@@ -14,6 +14,8 @@ from auvjax.io import results
 PAPER_ETA0 = (1.5, 0.0, 1.0, 0.0, 0.0, 0.0)
 #: Relative tolerance of a sample standard deviation from 3000 draws (about 5 sigma).
 STD_RTOL = 0.07
+#: The same held measurement computed in two ways (float64): a few ulp.
+HOLD_RTOL = 1e-15
 
 
 def _system(law="passive", sensor=None):
@@ -184,3 +186,54 @@ def test_default_keys_differ_per_pose():
     np.testing.assert_array_equal(keys[0], keys[2])
     single = closed_loop.initial_state(system, jnp.asarray(PAPER_ETA0)).held.key
     np.testing.assert_array_equal(keys[0], single)
+
+
+def _sample_every_step(sensor, key, k, dt, eta, nu, held_eta, held_nu):
+    """The sampling as first written: a draw at every step, kept only on the sample steps."""
+    k_pose, k_vel = jax.random.split(jax.random.fold_in(key, k))
+    eta_new = eta + sensor.eta_std * jax.random.normal(k_pose, (6,), eta.dtype)
+    if sensor.velocity == "sensor":
+        nu_new = nu + sensor.nu_std * jax.random.normal(k_vel, (6,), nu.dtype)
+    else:
+        t_s = sensor.period * dt
+        d = jnp.concatenate(
+            [eta_new[:3] - held_eta[:3], sensing.wrap_angle(eta_new[3:] - held_eta[3:])]
+        )
+        nu_new = jnp.where(k == 0, held_nu, sensing.inverse_jacobian_apply(eta_new, d / t_s))
+    take = (k % sensor.period) == 0
+    return jnp.where(take, eta_new, held_eta), jnp.where(take, nu_new, held_nu)
+
+
+@pytest.mark.parametrize("velocity", ["sensor", "difference"])
+def test_draws_only_on_sample_steps_hold_the_same_values(velocity):
+    """Drawing only on the sample steps (a conditional on the step index) holds exactly what
+    drawing at every step and keeping the sample steps' draws held; and a batch (component
+    axis first, one key per member) holds what each member holds alone. Equal to the last bit
+    or so (HOLD_RTOL): the draws are the same, the compiler may fuse ``eta + std n``
+    differently."""
+    sensor = sensing.make_sensor(0.05, 0.01, 0.03, 0.02, period=3, velocity=velocity)
+    keys = sensing.member_keys(5, 4)
+    rng = np.random.default_rng(0)
+    etas = jnp.asarray(rng.normal(size=(12, 4, 6)) * 0.3)
+    nus = jnp.asarray(rng.normal(size=(12, 4, 6)))
+    dt = jnp.asarray(0.01)
+
+    def run(fn, key, eta_k, nu_k):
+        def body(held, k):
+            out = fn(sensor, key, k, dt, eta_k[k], nu_k[k], *held)
+            return out, out
+
+        return jax.lax.scan(body, (eta_k[0], nu_k[0]), jnp.arange(12))[1]
+
+    one = jax.jit(lambda fn, key, e, n: run(fn, key, e, n), static_argnums=0)
+    for i in range(4):
+        got = one(sensing.sample, keys[i], etas[:, i], nus[:, i])
+        want = one(_sample_every_step, keys[i], etas[:, i], nus[:, i])
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=HOLD_RTOL, atol=HOLD_RTOL)
+    # batch-last: (2, N) keys, (6, N) states
+    got_b = one(sensing.sample, keys.T, jnp.swapaxes(etas, 1, 2), jnp.swapaxes(nus, 1, 2))
+    for i in range(4):
+        want = one(sensing.sample, keys[i], etas[:, i], nus[:, i])
+        for a, b in zip(got_b, want, strict=True):
+            np.testing.assert_allclose(a[:, :, i], b, rtol=HOLD_RTOL, atol=HOLD_RTOL)
