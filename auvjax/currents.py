@@ -65,7 +65,7 @@ def step(cur: Current, key: jax.Array, k: jax.Array, dt: jax.Array, v: jax.Array
 
     key: the members' raw keys (2, *batch); k: () step index. The normal draws are made only
     when some ``sigma`` is non-zero (a conditional): a constant current then costs no draws, with
-    the same values (``sigma * n`` is zero either way).
+    the same values (``sigma * n`` is zero either way; docs/realistic-performance.md).
     """
     a = jnp.exp(-dt / cur.t_c)
 

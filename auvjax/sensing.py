@@ -147,7 +147,9 @@ def sample(
     velocity).
 
     The noise is drawn only on the steps that sample (a conditional on ``k``; the draws are
-    the dearest part of a noisy step): the held values are the same as drawing every step.
+    the dearest part of a noisy step): the held values are the same as drawing every step
+    (docs/realistic-performance.md). Each member draws from its own key
+    (``layout.per_member``), in a batch as alone.
     """
 
     def draw(key):
