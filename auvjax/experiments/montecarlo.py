@@ -99,6 +99,12 @@ def _run_chunk(system, eta0_chunk, cfg: dict, dtype, steps: int, save_every: int
         save_every,
         monitor_spec(cfg, dtype),
     )
+    return result_arrays(traj, summ)
+
+
+def result_arrays(traj, summ) -> dict[str, np.ndarray]:
+    """A batch rollout's trajectory and summary (monitors of :func:`settling_monitors_of`) as
+    the NumPy arrays of :data:`RESULT_KEYS` (leading axis: members) plus ``t`` (T',)."""
     settle, vcheck = summ.monitors
     out = {
         "eta": traj.eta,
@@ -118,6 +124,24 @@ def _run_chunk(system, eta0_chunk, cfg: dict, dtype, steps: int, save_every: int
         "t": traj.t[0],
     }
     return {k: np.asarray(v) for k, v in out.items()}
+
+
+def batch_statistics(res: dict[str, np.ndarray], cfg: dict, dtype) -> dict[str, Any]:
+    """The statistics of ``summary.json`` (:func:`auvjax.analysis.statistics.statistics`) of the
+    batch ``res`` (the arrays of :func:`simulate_batch`) under the config's tolerances."""
+    v_tol = v_tolerance(res["V"][:, 0], *v_tolerances_of(cfg, dtype))
+    stats = statistics(
+        eta_final=res["eta_final"],
+        eta_d=np.asarray(cfg["target"]["eta_d"], float),
+        settle=SettleState(res["settle_time"], res["settle_time_axis"], res["target_set_time"]),
+        peak_tau=res["peak_tau"],
+        v_max_increase=res["v_max_increase"],
+        v_count=res["v_increase_count"],
+        v_tol=v_tol,
+        diverged=res["diverged"],
+    )
+    stats["v_check"]["tolerance"] = v_rule(cfg, dtype)
+    return stats
 
 
 def _load_chunk(path: Path, rows: int) -> dict[str, np.ndarray]:
@@ -323,19 +347,7 @@ def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool 
     summary. ``wall``: seconds the rollouts took (recorded as ``wall_time_s``)."""
     cfg, dtype, out = study.cfg, study.dtype, study.out
     mc = cfg["montecarlo"]
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    v_tol = v_tolerance(res["V"][:, 0], *v_tolerances_of(cfg, dtype))
-    stats = statistics(
-        eta_final=res["eta_final"],
-        eta_d=eta_d,
-        settle=SettleState(res["settle_time"], res["settle_time_axis"], res["target_set_time"]),
-        peak_tau=res["peak_tau"],
-        v_max_increase=res["v_max_increase"],
-        v_count=res["v_increase_count"],
-        v_tol=v_tol,
-        diverged=res["diverged"],
-    )
-    stats["v_check"]["tolerance"] = v_rule(cfg, dtype)
+    stats = batch_statistics(res, cfg, dtype)
     settings = config.summary_settings(
         cfg,
         dtype,

@@ -58,7 +58,14 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
     traj, summ = _rollout_jit(
         system, x0, cfg["sim"]["dt"], steps, cfg["sim"]["method"], save_every, spec
     )
-    traj = {
+    traj = trajectory_arrays(traj)
+    return {"trajectory": traj, "summary": summarize(traj, summ, cfg, dtype), "system": system}
+
+
+def trajectory_arrays(traj) -> dict[str, np.ndarray]:
+    """A rollout's :class:`~auvjax.rollouts.Sample` trajectory as the NumPy arrays every result
+    uses: t (T,), eta, nu, tau, eps (T, 6), V (T,)."""
+    return {
         "t": np.asarray(traj.t),
         "eta": np.asarray(traj.eta),
         "nu": np.asarray(traj.nu),
@@ -66,6 +73,12 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
         "eps": np.asarray(traj.eps),
         "V": np.asarray(traj.v),
     }
+
+
+def summarize(traj: dict[str, np.ndarray], summ, cfg: dict, dtype) -> dict[str, Any]:
+    """The JSON-ready summary of one rollout: final errors, settling times, peak forces and the V
+    check. traj: :func:`trajectory_arrays` of the rollout; summ: its
+    :class:`~auvjax.rollouts.Summary` with the monitors of :func:`settling_monitors_of`."""
     settle, vcheck = summ.monitors
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
     eb = np.asarray(summ.final.eta, float) - eta_d
@@ -103,7 +116,7 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
             "the rollout diverged (non-finite state or |theta| near pi/2) at step "
             f"{int(summ.diverged_step)}; the state is frozen from there"
         )
-    return {"trajectory": traj, "summary": summary, "system": system}
+    return summary
 
 
 def _time(x) -> float | None:

@@ -386,3 +386,170 @@ def mismatch_figure(res: dict[str, Any]):
     ax[1].legend()
     fig.tight_layout()
     return fig
+
+
+#: Explorer figures: name -> title.
+EXPLORER_FIGURES = {
+    "explorer_rollout": "The rollout from the start",
+    "explorer_batch": "The batch of random starts",
+}
+#: Resolution of the explorer's figures (dots per inch): each slider move redraws them.
+EXPLORER_DPI = 72
+
+
+def _circle(ax, center_a: float, center_b: float, radius: float, label: str | None = None):
+    u = np.linspace(0.0, 2.0 * np.pi, 73)
+    ax.plot(
+        center_a + radius * np.cos(u),
+        center_b + radius * np.sin(u),
+        color="r",
+        linewidth=0.8,
+        label=label,
+    )
+
+
+def explorer_figures(
+    traj: dict[str, np.ndarray], res: dict[str, np.ndarray], cfg: dict, numbers: dict
+) -> dict[str, Any]:
+    """The gain explorer's two figures (:data:`EXPLORER_FIGURES`), filled by
+    :func:`update_explorer_figures`.
+
+    ``explorer_rollout``: the rollout's path seen from above (north-east) and from the side
+    (north-down), its position and angle errors, V(t) and the control forces.
+    ``explorer_batch``: the batch's paths from above and each member's settling time against its
+    start distance. traj: the rollout's arrays (t, eta, tau (T, 6), V); res: the batch's arrays
+    (:func:`auvjax.experiments.montecarlo.simulate_batch`); numbers: the explorer's numbers
+    (``rollout`` summary, ``batch`` statistics) for the titles. Every line carries a ``gid``
+    (``"start:<quantity>"``, ``"<member>:path_xy"``, ``"batch:settle"``, ``"batch:not_settled"``).
+    The layout is computed when the figures are first drawn.
+    """
+    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    r1 = float(cfg["regions"]["r1"])
+    empty = np.empty(0)
+    figs: dict[str, Any] = {}
+
+    fig = Figure(figsize=(12.0, 6.4), dpi=EXPLORER_DPI, layout="constrained")
+    axs = fig.subplots(2, 3)
+    for ax, (j, name) in zip(axs[0, :2], ((1, "y (m, east)"), (2, "z (m, down)")), strict=True):
+        q = f"path_x{'yz'[j - 1]}"
+        _line(ax, empty, empty, "start", q, color="C0", label="path")
+        ax.plot([], [], "ko", markersize=4, label="start", gid=f"start:{q}_start")
+        ax.plot(eta_d[0], eta_d[j], "rx", markersize=6, label="target")
+        _circle(ax, eta_d[0], eta_d[j], r1, label=f"r1 = {r1:g} m")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set(xlabel="x (m, north)", ylabel=name)
+    axs[0, 0].set_title("path from above")
+    axs[0, 1].set_title("path from the side")
+    axs[0, 1].invert_yaxis()  # NED: depth grows downwards
+    axs[0, 0].legend(fontsize="small", loc="upper left")
+    for j, axis in enumerate(("x", "y", "z")):
+        _line(axs[0, 2], empty, empty, "start", f"e_{axis}", color=AXIS_COLORS[j], label=axis)
+    for j, ang in enumerate(("roll", "pitch", "yaw")):
+        _line(axs[1, 0], empty, empty, "start", f"e_{ang}", color=AXIS_COLORS[j], label=ang)
+    _line(axs[1, 1], empty, empty, "start", "V", color="C0")
+    axs[1, 1].set_yscale("log")
+    for j in range(3):
+        f_axis = FORCE_AXES[j]
+        _line(axs[1, 2], empty, empty, "start", f"tau_{f_axis}", color=AXIS_COLORS[j], label=f_axis)
+    axs[1, 2].set_yscale("symlog", linthresh=100.0)
+    for ax, title, ylabel in (
+        (axs[0, 2], "position error", "m"),
+        (axs[1, 0], "angle error", "rad"),
+        (axs[1, 1], "V", "J"),
+        (axs[1, 2], "control force", "N (symlog)"),
+    ):
+        ax.set(title=title, xlabel="time (s)", ylabel=ylabel)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize="small", loc="upper right")
+    for ax in axs.ravel():
+        ax.grid(True, alpha=0.3)
+    figs["explorer_rollout"] = fig
+
+    fig = Figure(figsize=(11.0, 4.0), dpi=EXPLORER_DPI, layout="constrained")
+    ax0, ax1 = fig.subplots(1, 2)
+    for k in range(np.asarray(res["eta"]).shape[0]):
+        ax0.plot([], [], color="C0", linewidth=0.5, alpha=0.5, gid=f"{k}:path_xy")
+    ax0.plot([], [], "k.", markersize=3, label="starts", gid="batch:starts")
+    _circle(ax0, eta_d[0], eta_d[1], r1, label=f"r1 = {r1:g} m")
+    ax0.set_aspect("equal", adjustable="datalim")
+    ax0.set(title="paths from above", xlabel="x (m, north)", ylabel="y (m, east)")
+    ax0.legend(fontsize="small", loc="upper left")
+    ax1.plot([], [], "o", markersize=3.5, color="C0", label="settled", gid="batch:settle")
+    ax1.plot([], [], "x", markersize=4, color="C3", label="not settled", gid="batch:not_settled")
+    ax1.set(
+        title="settling time against start distance",
+        xlabel="start distance (m)",
+        ylabel="settling time (s)",
+    )
+    ax1.legend(fontsize="small", loc="upper left")
+    for ax in (ax0, ax1):
+        ax.grid(True, alpha=0.3)
+    figs["explorer_batch"] = fig
+    update_explorer_figures(figs, traj, res, cfg, numbers)
+    return figs
+
+
+def update_explorer_figures(
+    figs: dict[str, Any],
+    traj: dict[str, np.ndarray],
+    res: dict[str, np.ndarray],
+    cfg: dict,
+    numbers: dict,
+) -> dict[str, Any]:
+    """Put new data into figures made by :func:`explorer_figures` (same target, same batch size)
+    and rescale their axes: what a slider move costs, without building figures again. Returns
+    ``figs``."""
+    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    t, eta, tau = np.asarray(traj["t"]), np.asarray(traj["eta"]), np.asarray(traj["tau"])
+    v = np.asarray(traj["V"], float)
+    r, b = numbers["rollout"], numbers["batch"]
+    data = {
+        "start:path_xy": (eta[:, 0], eta[:, 1]),
+        "start:path_xz": (eta[:, 0], eta[:, 2]),
+        "start:path_xy_start": (eta[:1, 0], eta[:1, 1]),
+        "start:path_xz_start": (eta[:1, 0], eta[:1, 2]),
+        # log axis: non-positive values (none in exact arithmetic) are left out, not clipped
+        "start:V": (t, np.where(v > 0, v, np.nan)),
+    }
+    for j, name in enumerate(("x", "y", "z", "roll", "pitch", "yaw")):
+        data[f"start:e_{name}"] = (t, eta[:, j] - eta_d[j])
+    for j in range(3):
+        data[f"start:tau_{FORCE_AXES[j]}"] = (t, tau[:, j])
+    paths = np.asarray(res["eta"], float)
+    ok = ~np.asarray(res["diverged"], bool)
+    for k in range(paths.shape[0]):
+        # a diverged member's frozen state is no path: its line is left empty
+        data[f"{k}:path_xy"] = (paths[k, :, 0], paths[k, :, 1]) if ok[k] else ((), ())
+    data["batch:starts"] = (paths[:, 0, 0], paths[:, 0, 1])
+    dist = np.linalg.norm(paths[:, 0, :3] - eta_d[:3], axis=1)
+    ts = np.asarray(res["settle_time"], float)
+    settled = np.isfinite(ts) & ok
+    data["batch:settle"] = (dist[settled], ts[settled])
+    data["batch:not_settled"] = (dist[~settled], np.full(int((~settled).sum()), float(t[-1])))
+
+    for fig in figs.values():
+        for ax in fig.axes:
+            for line in ax.lines:
+                gid = line.get_gid()
+                if gid in data:
+                    line.set_data(*data[gid])
+            ax.relim()
+            ax.autoscale_view()
+    axs = figs["explorer_rollout"].axes
+    axs[4].set_title(f"V (non-increasing: {r['v_check']['non_increasing']})")
+    settle = r["settling_time_s"]["pose"]
+    figs["explorer_rollout"].suptitle(
+        f"{EXPLORER_FIGURES['explorer_rollout']}: "
+        f"{'not settled' if settle is None else f'settled at {settle:.1f} s'}, final error "
+        f"{r['final_error']['position_norm_m']:.2g} m"
+    )
+    bx = figs["explorer_batch"].axes
+    bx[1].lines[1].set_label(f"not settled by {float(t[-1]):g} s")
+    bx[1].legend(fontsize="small", loc="upper left")
+    st = b["settling_time_s"]
+    figs["explorer_batch"].suptitle(
+        f"{EXPLORER_FIGURES['explorer_batch']} ({b['n']}): success "
+        f"{100 * b['success_rate']:.0f} %, settling p50 {st['p50']:.1f} s, p90 "
+        f"{st['p90']:.1f} s, diverged {b['diverged']['count']}"
+    )
+    return figs
