@@ -20,6 +20,13 @@ hooks:
   - docs/hooks/generate.py
 plugins:
   - search
+  # the notebooks, executed by docs/hooks/generate.py while the site builds, rendered as pages
+  - mkdocs-jupyter:
+      include: ["*.ipynb"]
+      execute: false
+      allow_errors: false
+      include_source: true
+      cache: false
   - mkdocstrings:
       default_handler: python
       handlers:
@@ -42,7 +49,13 @@ nav:
   - Realistic conditions: realistic.md
   - Tuning gains: tuning.md
   - Adding a vehicle: vehicles.md
-  - Notebooks: notebooks.md
+  - Notebooks:
+      - notebooks.md
+      - 01 Paper reproduction: notebooks/01_paper_reproduction.ipynb
+      - 02 Monte Carlo: notebooks/02_monte_carlo.ipynb
+      - 03 Gain tuning: notebooks/03_gain_tuning.ipynb
+      - 04 Sensing and disturbances: notebooks/04_sensing_and_disturbances.ipynb
+      - 05 Gain explorer: notebooks/05_gain_explorer.ipynb
   - Performance: performance.md
   - Scaling out: scaling.md
   - Design:
@@ -86,6 +99,7 @@ nav:
           - auvjax.experiments.montecarlo: api/experiments/montecarlo.md
           - auvjax.experiments.studies: api/experiments/studies.md
           - auvjax.experiments.bench: api/experiments/bench.md
+          - auvjax.experiments.explorer: api/experiments/explorer.md
       - tuning:
           - tuning.config: api/tuning/config.md
           - tuning.params: api/tuning/params.md

@@ -2,6 +2,9 @@
 
 - Accuracy tests run in float64: x64 is enabled before any JAX array exists. Tests of float32
   behaviour pass ``dtype=jnp.float32`` explicitly.
+- The docs site (``site``) is built once per session, by the one worker that runs the tests of
+  the ``site`` group (``--dist loadgroup``): the build runs every notebook, which the notebook
+  tests then read back from it.
 - One persistent XLA compilation cache per test session, in a fresh temporary directory removed
   at the end (none left from an earlier session; a ``JAX_COMPILATION_CACHE_DIR`` already set by
   the user is used as it is). The same programs are compiled by many tests, by the parallel test
@@ -12,9 +15,13 @@
 
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
 
 import jax
+import pytest
 
 jax.config.update("jax_enable_x64", True)
 
@@ -41,3 +48,23 @@ def pytest_unconfigure(config):
     cache_dir = getattr(config, "_auvjax_cache_dir", None)
     if cache_dir is not None:
         shutil.rmtree(cache_dir, ignore_errors=True)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def site(tmp_path_factory) -> Path:
+    """The docs site, built with ``mkdocs build --strict`` (which runs every notebook)."""
+    out = tmp_path_factory.mktemp("site")
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONPATH": path}
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return out

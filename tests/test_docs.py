@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import html
 import json
-import os
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -61,23 +58,8 @@ def _has_row(page: str, cells: list[str]) -> bool:
     return re.search(pattern, page) is not None
 
 
-@pytest.fixture(scope="module")
-def site(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("site")
-    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONPATH": path}
-    proc = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(out)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return out
-
-
 @pytest.mark.slow
+@pytest.mark.xdist_group("site")
 def test_site_builds_with_every_config_key(site):
     page = (site / "configuration" / "index.html").read_text()
     before = set(config.sections())
@@ -103,6 +85,7 @@ def test_site_builds_with_every_config_key(site):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("site")
 def test_site_performance_page_shows_the_newest_bench_run(site):
     page = (site / "performance" / "index.html").read_text()
     res = _newest_bench()
@@ -126,6 +109,7 @@ def test_site_performance_page_shows_the_newest_bench_run(site):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("site")
 def test_site_has_every_page_and_anchor_the_code_links_to(site):
     links = set()
     for pkg in ("auvjax", "tuning"):
@@ -137,3 +121,28 @@ def test_site_has_every_page_and_anchor_the_code_links_to(site):
         assert built.is_file(), f"docs/{page}.md"
         if anchor:
             assert f'id="{anchor}"' in built.read_text(), f"docs/{page}.md#{anchor}"
+
+
+def _newest(folder: Path) -> dict:
+    runs = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
+    assert runs, f"no stored run in {folder}"
+    return max(runs, key=lambda r: r["metadata"]["created_utc"])
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("site")
+def test_site_notebooks_page_shows_the_stored_timings_and_every_notebook(site):
+    page = (site / "notebooks" / "index.html").read_text()
+    for folder, number in (
+        ("explorer", lambda r: f"{r['update']['median_s']:.3f} s"),
+        ("notebooks", lambda r: "notebook_times.py"),
+    ):
+        res = _newest(ROOT / "benchmarks" / "results" / folder)
+        meta = res["metadata"]
+        assert number(res) in page, folder
+        assert meta["git_commit"].removesuffix("-dirty") in page, folder
+        for field in ("created_utc", "jax_version", "cpu"):
+            assert html.escape(str(meta[field])) in page, (folder, field)
+    for book in sorted((ROOT / "notebooks").glob("*.ipynb")):
+        assert (site / "notebooks" / book.stem / "index.html").is_file(), book.name
+        assert f'href="{book.stem}/"' in page, book.name

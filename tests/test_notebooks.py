@@ -1,11 +1,14 @@
 """The notebooks: committed without outputs, and each executes top to bottom in a fresh kernel.
 
-Every notebook runs at its small default size (its parameter cell); a failing cell, including the
-assertions each notebook ends with, fails the test.
+Every notebook runs at its small default size (its parameter cell) while the docs site builds
+(``docs/hooks/generate.py``, the session's ``site`` fixture): a failing cell, including the
+assertions each notebook ends with, fails the build. The tests here read the executed copies
+and the rendered pages back from the site.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -15,15 +18,16 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
+TIMES_DIR = NOTEBOOK_DIR.parent / "benchmarks" / "results" / "notebooks"
 EXPECTED = (
     "01_paper_reproduction.ipynb",
     "02_monte_carlo.ipynb",
     "03_gain_tuning.ipynb",
     "04_sensing_and_disturbances.ipynb",
+    "05_gain_explorer.ipynb",
 )
 NOTEBOOKS = sorted(p.name for p in NOTEBOOK_DIR.glob("*.ipynb"))
 KERNEL = "python3"
-CELL_TIMEOUT_S = 300
 
 
 def _read(name: str):
@@ -76,21 +80,39 @@ def test_has_title_purpose_and_parameter_cell(name):
     assert len(params) == 1, "exactly one parameter cell of documented upper-case knobs"
 
 
-@pytest.mark.slow
+def _duration(seconds: float) -> str:
+    """A run time as the notebooks and the notebooks page state it."""
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_executes_top_to_bottom(name, tmp_path, monkeypatch):
-    monkeypatch.setenv("MPLBACKEND", "Agg")  # inherited by the kernel: no display needed
-    book = _read(name)
-    client = nbclient.NotebookClient(
-        book,
-        kernel_name=KERNEL,
-        timeout=CELL_TIMEOUT_S,
-        resources={"metadata": {"path": str(tmp_path)}},
-    )
-    client.execute()
+def test_states_its_measured_run_times(name):
+    """The first cell says how long the small and the full size took, as stored by
+    ``benchmarks/notebook_times.py`` (its newest run)."""
+    runs = [json.loads(p.read_text()) for p in sorted(TIMES_DIR.glob("*.json"))]
+    assert runs, f"no stored notebook timings in {TIMES_DIR}"
+    res = max(runs, key=lambda r: r["metadata"]["created_utc"])
+    sizes = res["notebooks"][Path(name).stem]
+    intro = " ".join(_read(name).cells[0].source.split())
+    for size in ("small", "full"):
+        assert f"about {_duration(sizes[size]['seconds'])}" in intro, (size, intro)
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("site")
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_executes_top_to_bottom(name, site):
+    page = site / "notebooks" / Path(name).stem
+    book = nbformat.read(page / name, as_version=4)  # the executed copy the site offers
     code = [c for c in book.cells if c.cell_type == "code"]
+    assert len(code) == len([c for c in _read(name).cells if c.cell_type == "code"])
     assert all(c.execution_count is not None for c in code)
     errors = [o for c in code for o in c.outputs if o.output_type == "error"]
     assert not errors, errors
     images = [o for c in code for o in c.outputs if "image/png" in o.get("data", {})]
     assert images, f"{name} shows no figure"
+    # the page shows the outputs, figures included
+    html = (page / "index.html").read_text()
+    assert html.count("data:image/png") >= len(images), name
+    timings = json.loads((site / "notebooks" / "timings.json").read_text())
+    assert timings[name] > 0

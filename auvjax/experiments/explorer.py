@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -31,7 +32,7 @@ from auvjax.io import plots
 from auvjax.kinematics import check_pose
 
 #: Members of the batch of random starts whose success rate and settling percentiles are shown.
-N_BATCH = 64
+N_BATCH = 16
 #: Seed of the batch's pose draw (fixed: the batch is the same set of starts at every setting).
 BATCH_SEED = 0
 #: Stored grid of the rollouts, in integration steps.
@@ -42,6 +43,28 @@ T_FINAL = 30.0
 SENSING_RATE_HZ = 50.0
 #: Velocity of the current when it is switched on, NED m/s.
 CURRENT_VELOCITY = (0.3, 0.1, 0.0)
+#: The sliders' ranges (lo, hi) in the units of ``[controller]`` and ``[regions]``: the gains'
+#: are the ``[tuning]`` bounds (so the tuning button can start from any slider position).
+SLIDER_RANGES = {
+    "k_d": (10.0, 3000.0),
+    "k_v": (10.0, 3000.0),
+    "alpha": (0.02, 5.0),
+    "lam": (0.05, 5.0),
+    "delta": (0.05, 5.0),
+    "k1": (0.0, 100.0),
+    "k2": (0.0, 100.0),
+}
+#: The sliders on a log scale (the others are linear).
+LOG_SLIDERS = ("k_d", "k_v", "alpha", "lam", "delta")
+#: The start pose's sliders: (lo, hi) of x, y, z (m, NED) and of each Euler angle (rad).
+START_RANGES = {
+    "x": (-5.0, 20.0),
+    "y": (-10.0, 10.0),
+    "z": (-5.0, 15.0),
+    "phi": (-0.8, 0.8),
+    "theta": (-0.8, 0.8),
+    "psi": (-0.8, 0.8),
+}
 #: The ``[actuators]`` section when thrusters are switched on: the ODIN layout (its thrust limits
 #: and its first-order lag).
 THRUSTERS = {"thrusters": "odin", "lag": True}
@@ -233,15 +256,19 @@ def explore(
     return Exploration(figs, numbers, one, res, eta0, eta0_batch, cfg)
 
 
+def _seconds(t: float | None) -> str:
+    return "never" if t is None or not math.isfinite(t) else f"{t:.1f} s"
+
+
 def headline(numbers: Mapping[str, Any]) -> str:
-    """One line of the numbers a reader watches while moving a slider."""
+    """One line of the numbers a reader watches while moving a slider (settling times ``never``:
+    not settled by the end of the horizon)."""
     r, b = numbers["rollout"], numbers["batch"]
-    settle = r["settling_time_s"]["pose"]
     st = b["settling_time_s"]
     return (
-        f"start: settled {'never' if settle is None else f'at {settle:.1f} s'}, final error "
+        f"start: settled {_seconds(r['settling_time_s']['pose'])}, final error "
         f"{r['final_error']['position_norm_m']:.3g} m, peak surge force "
         f"{r['peak_abs_tau']['surge']:.3g} N, V non-increasing: {r['v_check']['non_increasing']}"
         f" | batch of {b['n']}: success {100 * b['success_rate']:.0f} %, settling p50 "
-        f"{st['p50']:.1f} s, p90 {st['p90']:.1f} s, diverged {b['diverged']['count']}"
+        f"{_seconds(st['p50'])}, p90 {_seconds(st['p90'])}, diverged {b['diverged']['count']}"
     )

@@ -144,6 +144,67 @@ def batch_statistics(res: dict[str, np.ndarray], cfg: dict, dtype) -> dict[str, 
     return stats
 
 
+def worst_members(
+    res: dict[str, np.ndarray], eta0: np.ndarray, eta_d, k: int = 3
+) -> dict[str, Any]:
+    """The ``k`` members of a batch that settled last, and what sets them apart.
+
+    res: the arrays of :func:`simulate_batch`; eta0: the starts (N, 6); eta_d: the target (6,).
+    A member that diverged counts as the latest, then one that never settled; ties are broken by
+    the final position error. Returns ``indices`` (worst first) and per worst member a row:
+    ``index``, ``start_distance_m``, ``start_angle_max_rad`` (largest |start angle - target
+    angle|), ``settling_time_s`` (inf: never), ``slowest_axis`` and ``axis_settling_s`` (the
+    per-axis settling times), ``peak_force_N`` (largest |surge, sway, heave force|),
+    ``final_position_error_m``, ``diverged``. ``batch`` holds the same quantities' medians over
+    the batch and the correlations of the settling time with the start distance and with the
+    start angle over the members that settled (None with fewer than three).
+    """
+    eta0 = np.asarray(eta0, float)
+    eta_d = np.asarray(eta_d, float)
+    ts = np.asarray(res["settle_time"], float)
+    div = np.asarray(res["diverged"], bool)
+    final = np.linalg.norm(np.asarray(res["eta_final"], float)[:, :3] - eta_d[:3], axis=1)
+    dist = np.linalg.norm(eta0[:, :3] - eta_d[:3], axis=1)
+    ang = np.max(np.abs(eta0[:, 3:] - eta_d[3:]), axis=1)
+    peak = np.max(np.asarray(res["peak_tau"], float)[:, :3], axis=1)
+    axes_t = np.asarray(res["settle_time_axis"], float)
+    # latest first: diverged, then never settled, then by settling time and final error
+    order = np.lexsort((-final, -np.where(np.isfinite(ts), ts, np.inf), ~div))
+    idx = [int(i) for i in order[: max(0, int(k))]]
+    rows = [
+        {
+            "index": i,
+            "start_distance_m": float(dist[i]),
+            "start_angle_max_rad": float(ang[i]),
+            "settling_time_s": float(ts[i]),
+            "slowest_axis": AXES[
+                int(np.argmax(np.where(np.isfinite(axes_t[i]), axes_t[i], 1e300)))
+            ],
+            "axis_settling_s": {a: float(axes_t[i, j]) for j, a in enumerate(AXES)},
+            "peak_force_N": float(peak[i]),
+            "final_position_error_m": float(final[i]),
+            "diverged": bool(div[i]),
+        }
+        for i in idx
+    ]
+    settled = np.isfinite(ts) & ~div
+
+    def corr(x):
+        if settled.sum() < 3 or np.ptp(ts[settled]) == 0 or np.ptp(x[settled]) == 0:
+            return None
+        return float(np.corrcoef(ts[settled], x[settled])[0, 1])
+
+    batch = {
+        "start_distance_m": float(np.median(dist)),
+        "start_angle_max_rad": float(np.median(ang)),
+        "peak_force_N": float(np.median(peak)),
+        "settling_time_s": float(np.median(ts)),
+        "corr_settling_start_distance": corr(dist),
+        "corr_settling_start_angle": corr(ang),
+    }
+    return {"indices": idx, "rows": rows, "batch": batch}
+
+
 def _load_chunk(path: Path, rows: int) -> dict[str, np.ndarray]:
     """A finished chunk written by :func:`simulate_batch`; ValueError naming the file when it is
     unreadable or does not hold ``rows`` members of every result."""

@@ -15,6 +15,7 @@ import sys
 from typing import Any
 
 import numpy as np
+from matplotlib import ticker
 from matplotlib.figure import Figure
 
 from auvjax.vehicle import FORCE_AXES
@@ -347,6 +348,109 @@ def montecarlo_figures(res: dict[str, np.ndarray], cfg: dict, max_paths: int = 1
     return figs
 
 
+def worst_members_figure(
+    res: dict[str, np.ndarray], eta0: np.ndarray, cfg: dict, worst: dict[str, Any]
+):
+    """Why the worst members of a batch are worst: each member's settling time against its start
+    distance with the worst ones ringed (left), and the position error of each worst member
+    against the batch's median and 5-95 % band (right, log axis, the tolerance dotted).
+
+    res: the arrays of :func:`auvjax.experiments.montecarlo.simulate_batch`; eta0: the starts
+    (N, 6); worst: :func:`auvjax.experiments.montecarlo.worst_members`. Lines carry the gids
+    ``"batch:settle"``, ``"<member>:worst_settle"`` and ``"<member>:position_error"``.
+    """
+    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    t = np.asarray(res["t"], float)
+    ok = ~np.asarray(res["diverged"], bool)
+    ts = np.asarray(res["settle_time"], float)
+    dist = np.linalg.norm(np.asarray(eta0, float)[:, :3] - eta_d[:3], axis=1)
+    fig = Figure(figsize=(11.0, 4.0))
+    ax0, ax1 = fig.subplots(1, 2)
+    settled = np.isfinite(ts) & ok
+    ax0.plot(dist[settled], ts[settled], "o", ms=3, color="C0", gid="batch:settle", label="member")
+    pos = np.linalg.norm(np.asarray(res["eta"], float)[..., :3] - eta_d[:3], axis=-1)
+    if ok.any():
+        _band(ax1, t, pos[ok], "0.5", "batch", "position_error")
+    for j, i in enumerate(worst["indices"]):
+        color = f"C{j + 1}"
+        y = ts[i] if np.isfinite(ts[i]) else float(t[-1])
+        ax0.plot(
+            [dist[i]],
+            [y],
+            "o",
+            ms=9,
+            mfc="none",
+            color=color,
+            gid=f"{i}:worst_settle",
+            label=f"member {i}" + ("" if np.isfinite(ts[i]) else " (not settled)"),
+        )
+        _line(ax1, t, pos[i], str(i), "position_error", color=color, label=f"member {i}")
+    ax1.axhline(
+        cfg["settle"]["pos_tol"], color="k", linestyle=":", linewidth=0.8, label="tolerance"
+    )
+    ax1.set_yscale("log")
+    _finish(
+        fig, ax0, "settling time against start distance", "start distance (m)", "settling time (s)"
+    )
+    _finish(fig, ax1, "position error of the worst members", "time (s)", "|p - p_d| (m)")
+    return fig
+
+
+#: Small multiples of paths: how many panels per row.
+SMALL_MULTIPLE_COLUMNS = 4
+
+
+def paths_small_multiples(
+    runs: dict[str, dict[str, np.ndarray]], cfg: dict, n: int = 8, title: str = ""
+):
+    """One panel per start: the path from above (north-east) of every run from that start, the
+    target sphere's outline, and each run's settling time in the panel's title.
+
+    runs: label -> the arrays of :func:`auvjax.experiments.montecarlo.simulate_batch` (the same
+    starts in the same order, e.g. the paper's and the tuned gains). The first ``n`` starts are
+    drawn. Lines carry the gid ``"<label>:<member>:path_xy"``.
+    """
+    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    r1 = float(cfg["regions"]["r1"])
+    first = next(iter(runs.values()))
+    n = min(int(n), np.asarray(first["eta"]).shape[0])
+    cols = min(SMALL_MULTIPLE_COLUMNS, n)
+    rows = -(-n // cols)
+    fig = Figure(figsize=(2.9 * cols, 2.7 * rows + 0.5))
+    axs = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    for k, ax in enumerate(axs):
+        if k >= n:
+            ax.set_visible(False)
+            continue
+        times = []
+        for i, (label, res) in enumerate(runs.items()):
+            p = np.asarray(res["eta"], float)[k]
+            color = f"C{i}"
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                color=color,
+                linewidth=1.0,
+                gid=f"{label}:{k}:path_xy",
+                label=label,
+            )
+            ts = float(np.asarray(res["settle_time"], float)[k])
+            times.append(f"{label} {ts:.1f} s" if np.isfinite(ts) else f"{label} never")
+        ax.plot(p[0, 0], p[0, 1], "ko", ms=3)
+        _circle(ax, eta_d[0], eta_d[1], r1)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title("settled: " + ", ".join(times), fontsize="small")
+        ax.tick_params(labelsize="x-small")
+        ax.grid(True, alpha=0.3)
+    axs[0].legend(fontsize="x-small", loc="best")
+    fig.supxlabel("x (m, north)", fontsize="small")
+    fig.supylabel("y (m, east)", fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
 def sensing_figure(res: dict[str, Any]):
     """Figure of the sensing comparison: per method, pose error and control-force rate vs time."""
     fig = Figure(figsize=(11, 4))
@@ -408,6 +512,19 @@ def _circle(ax, center_a: float, center_b: float, radius: float, label: str | No
     )
 
 
+def _plain_log_ticks(ax) -> None:
+    """Major ticks only, labelled as plain numbers (no mathtext) on a log or symlog y axis."""
+    ax.yaxis.set_minor_locator(ticker.NullLocator())
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(_plain_number))
+
+
+def _plain_number(v: float, _pos=None) -> str:
+    if v == 0 or 1e-2 <= abs(v) < 1e4:
+        return f"{v:g}"
+    mantissa, exponent = f"{v:.0e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
 def explorer_figures(
     traj: dict[str, np.ndarray], res: dict[str, np.ndarray], cfg: dict, numbers: dict
 ) -> dict[str, Any]:
@@ -421,14 +538,16 @@ def explorer_figures(
     (:func:`auvjax.experiments.montecarlo.simulate_batch`); numbers: the explorer's numbers
     (``rollout`` summary, ``batch`` statistics) for the titles. Every line carries a ``gid``
     (``"start:<quantity>"``, ``"<member>:path_xy"``, ``"batch:settle"``, ``"batch:not_settled"``).
-    The layout is computed when the figures are first drawn.
     """
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
     r1 = float(cfg["regions"]["r1"])
     empty = np.empty(0)
     figs: dict[str, Any] = {}
 
-    fig = Figure(figsize=(12.0, 6.4), dpi=EXPLORER_DPI, layout="constrained")
+    fig = Figure(figsize=(12.0, 6.4), dpi=EXPLORER_DPI)
+    # fixed margins instead of a layout engine, and plain tick labels on the log axes: both
+    # would be computed again at every redraw, the costliest part of drawing these figures
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.08, top=0.9, wspace=0.28, hspace=0.42)
     axs = fig.subplots(2, 3)
     for ax, (j, name) in zip(axs[0, :2], ((1, "y (m, east)"), (2, "z (m, down)")), strict=True):
         q = f"path_x{'yz'[j - 1]}"
@@ -448,10 +567,12 @@ def explorer_figures(
         _line(axs[1, 0], empty, empty, "start", f"e_{ang}", color=AXIS_COLORS[j], label=ang)
     _line(axs[1, 1], empty, empty, "start", "V", color="C0")
     axs[1, 1].set_yscale("log")
+    _plain_log_ticks(axs[1, 1])
     for j in range(3):
         f_axis = FORCE_AXES[j]
         _line(axs[1, 2], empty, empty, "start", f"tau_{f_axis}", color=AXIS_COLORS[j], label=f_axis)
     axs[1, 2].set_yscale("symlog", linthresh=100.0)
+    _plain_log_ticks(axs[1, 2])
     for ax, title, ylabel in (
         (axs[0, 2], "position error", "m"),
         (axs[1, 0], "angle error", "rad"),
@@ -465,7 +586,8 @@ def explorer_figures(
         ax.grid(True, alpha=0.3)
     figs["explorer_rollout"] = fig
 
-    fig = Figure(figsize=(11.0, 4.0), dpi=EXPLORER_DPI, layout="constrained")
+    fig = Figure(figsize=(11.0, 4.0), dpi=EXPLORER_DPI)
+    fig.subplots_adjust(left=0.06, right=0.99, bottom=0.13, top=0.85, wspace=0.18)
     ax0, ax1 = fig.subplots(1, 2)
     for k in range(np.asarray(res["eta"]).shape[0]):
         ax0.plot([], [], color="C0", linewidth=0.5, alpha=0.5, gid=f"{k}:path_xy")
@@ -546,10 +668,13 @@ def update_explorer_figures(
     bx = figs["explorer_batch"].axes
     bx[1].lines[1].set_label(f"not settled by {float(t[-1]):g} s")
     bx[1].legend(fontsize="small", loc="upper left")
-    st = b["settling_time_s"]
+    st = {
+        q: ("never" if not np.isfinite(v) else f"{v:.1f} s")
+        for q, v in b["settling_time_s"].items()
+    }
     figs["explorer_batch"].suptitle(
         f"{EXPLORER_FIGURES['explorer_batch']} ({b['n']}): success "
-        f"{100 * b['success_rate']:.0f} %, settling p50 {st['p50']:.1f} s, p90 "
-        f"{st['p90']:.1f} s, diverged {b['diverged']['count']}"
+        f"{100 * b['success_rate']:.0f} %, settling p50 {st['p50']}, p90 {st['p90']}, "
+        f"diverged {b['diverged']['count']}"
     )
     return figs

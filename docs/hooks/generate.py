@@ -8,9 +8,19 @@
   ``<!-- generated: bench-goals -->`` (performance page): the newest ``auvjax bench --json`` file
   in ``benchmarks/results/``: its metadata, the tables ``auvjax bench`` prints
   (``auvjax.experiments.bench.format_table``) and the goals against its numbers.
+- ``<!-- generated: explorer-update -->`` and ``<!-- generated: notebook-times -->`` (notebooks
+  page): the newest stored run of ``benchmarks/explorer_update.py`` (in
+  ``benchmarks/results/explorer/``) and of ``benchmarks/notebook_times.py`` (in
+  ``benchmarks/results/notebooks/``), with where and when each was measured.
 - Figures: the pages link the PNGs where they live, under ``notebooks/figures/`` (so the Markdown
   renders on a code host too); the site gets a copy of each under ``figures/`` and the links are
   rewritten to it.
+- Notebooks: every ``notebooks/*.ipynb`` is run top to bottom in a fresh kernel at its small
+  default size (its parameter cell) while the site builds, a few at a time, and the executed copy
+  becomes the page ``notebooks/<name>/`` (rendered by mkdocs-jupyter, which also offers the
+  executed ``.ipynb`` for download there). A failing cell fails the build. The stored notebooks
+  stay without outputs; the seconds each run took are written to ``notebooks/timings.json`` in the
+  site.
 - Rendered docstrings: their Sphinx roles (``:func:`x```) are shown as plain code.
 """
 
@@ -18,20 +28,34 @@ from __future__ import annotations
 
 import html
 import json
+import os
 import re
+import shutil
 import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import nbclient
+import nbformat
+from mkdocs.plugins import event_priority
 from mkdocs.structure.files import File
 
 ROOT = Path(__file__).resolve().parents[2]
-FIGURES = ROOT / "notebooks" / "figures"
+NOTEBOOKS = ROOT / "notebooks"
+FIGURES = NOTEBOOKS / "figures"
 RESULTS = ROOT / "benchmarks" / "results"
 
 if str(ROOT) not in sys.path:  # the checkout's code, also when the package is installed elsewhere
     sys.path.insert(0, str(ROOT))
 
+EXPLORER_RESULTS = RESULTS / "explorer"
+NOTEBOOK_RESULTS = RESULTS / "notebooks"
+
 CONFIG_TABLE = "<!-- generated: config-table -->"
+EXPLORER_UPDATE = "<!-- generated: explorer-update -->"
+NOTEBOOK_TIMES = "<!-- generated: notebook-times -->"
 BENCH_RUN = "<!-- generated: bench-run -->"
 BENCH_TABLE = "<!-- generated: bench-table -->"
 BENCH_GOALS = "<!-- generated: bench-goals -->"
@@ -80,14 +104,15 @@ def config_table() -> str:
 # ---- bench --------------------------------------------------------------------------------------
 
 
-def newest_bench() -> tuple[Path, dict]:
-    """The stored bench run with the latest ``metadata.created_utc`` (file name breaks ties)."""
+def newest_bench(folder: Path = RESULTS) -> tuple[Path, dict]:
+    """The stored run in ``folder`` with the latest ``metadata.created_utc`` (file name breaks
+    ties)."""
     runs = []
-    for path in sorted(RESULTS.glob("*.json")):
+    for path in sorted(folder.glob("*.json")):
         res = json.loads(path.read_text())
         runs.append((res.get("metadata", {}).get("created_utc") or "", path.name, path, res))
     if not runs:
-        raise RuntimeError(f"no stored bench run in {RESULTS}")
+        raise RuntimeError(f"no stored run in {folder}")
     _, _, path, res = max(runs)
     return path, res
 
@@ -96,20 +121,29 @@ def _count(n: int, one: str, many: str) -> str:
     return f"{n} {one if n == 1 else many}"
 
 
+def _commit(meta: dict) -> str:
+    commit = meta.get("git_commit") or "not recorded"
+    if commit.endswith("-dirty"):
+        return f"`{commit.removesuffix('-dirty')}` with uncommitted changes"
+    return f"`{commit}`" if meta.get("git_commit") else commit
+
+
+def _measured(kind: str, path: Path, meta: dict) -> str:
+    """The opening of a line that says where and when a stored run was measured."""
+    return (
+        f"Measured with {kind}, stored as `{path.relative_to(ROOT).as_posix()}`: "
+        f"created {meta.get('created_utc', 'at a time not recorded')}, commit {_commit(meta)}, "
+        f"JAX {meta.get('jax_version', 'version not recorded')}, "
+        f"CPU {meta.get('cpu') or 'not recorded'}"
+    )
+
+
 def bench_run(path: Path, res: dict) -> str:
     """The line that says where and when the stored run was measured."""
     meta = res.get("metadata", {})
     kind = "`auvjax bench --quick`" if res.get("quick") else "`auvjax bench` (full workload)"
-    commit = meta.get("git_commit") or "not recorded"
-    if commit.endswith("-dirty"):
-        commit = f"`{commit.removesuffix('-dirty')}` with uncommitted changes"
-    elif meta.get("git_commit"):
-        commit = f"`{commit}`"
     return (
-        f"Measured with {kind}, stored as `benchmarks/results/{path.name}`: "
-        f"created {meta.get('created_utc', 'at a time not recorded')}, commit {commit}, "
-        f"JAX {meta.get('jax_version', 'version not recorded')}, "
-        f"CPU {meta.get('cpu') or 'not recorded'}, platform {res['platform']}, "
+        f"{_measured(kind, path, meta)}, platform {res['platform']}, "
         f"{_count(res['device_count'], 'device', 'devices')} ({res['devices']}), "
         f"{_count(res.get('process_count', 1), 'process', 'processes')}."
     )
@@ -191,16 +225,148 @@ def bench_goals(res: dict) -> str:
     return "\n".join(lines)
 
 
+# ---- notebooks page ------------------------------------------------------------------------------
+
+
+def _load(res: dict) -> str:
+    before, after = res["load_average_before"][0], res["load_average_after"][0]
+    return f"{before:.1f} before, {after:.1f} after"
+
+
+def explorer_update(path: Path, res: dict) -> str:
+    """Where and when the stored explorer benchmark ran, and its numbers."""
+    meta = res.get("metadata", {})
+    u, s, d = res["update"], res["simulate"], res["draw"]
+    lines = [
+        f"{_measured('`python benchmarks/explorer_update.py`', path, meta)}, "
+        f"{_count(meta.get('device_count') or 1, 'device', 'devices')}, {res['cores']} cores, "
+        f"1-minute load average {_load(res)}.",
+        "",
+        f"The workload: {res['rollouts_per_move']} rollouts per move (the start and "
+        f"{res['n_batch']} random starts) of {res['t_final_s']:g} s at dt = {res['dt_s']:g} s "
+        f"({res['n_steps']} RK4 steps), float32; {u['n']} moves.",
+        "",
+        "| per slider move | median | 10th percentile | 90th percentile |",
+        "|---|---:|---:|---:|",
+    ]
+    for what, r in (
+        ("update: rollouts, numbers, figures' data (`explore(..., reuse=figures)`)", u),
+        ("the rollouts and numbers alone (`explore(..., figures=False)`)", s),
+        ("drawing both figures to PNG (what showing them adds)", d),
+    ):
+        lines.append(
+            f"| {what} | {r['median_s']:.3f} s | {r['p10_s']:.3f} s | {r['p90_s']:.3f} s |"
+        )
+    lines += [
+        "",
+        f"The first call, which compiles the program, took {res['first_call_s']:.1f} s.",
+    ]
+    return "\n".join(lines)
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
+
+
+def notebook_times(path: Path, res: dict) -> str:
+    """Where and when the stored notebook timings ran, and the table of them."""
+    meta = res.get("metadata", {})
+    lines = [
+        f"{_measured('`python benchmarks/notebook_times.py`', path, meta)}, "
+        f"{_count(meta.get('device_count') or 1, 'device', 'devices')}, {res['cores']} cores. "
+        "Each run: a fresh kernel with an empty compilation cache, one notebook at a time.",
+        "",
+        "| notebook | small (as stored) | load | full size | load |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, sizes in sorted(res["notebooks"].items()):
+        cells = [f"[`{name}`](notebooks/{name}.ipynb)"]
+        for size in ("small", "full"):
+            r = sizes.get(size)
+            cells += [_duration(r["seconds"]), _load(r)] if r else ["not measured", ""]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # ---- figures ------------------------------------------------------------------------------------
 
 _FIGURE_LINK = re.compile(r"\]\(((?:\.\./)+)notebooks/figures/")
 
 
+# ---- notebooks ----------------------------------------------------------------------------------
+
+#: Kernel of the notebooks, and how long one cell may run while the site builds.
+KERNEL = "python3"
+CELL_TIMEOUT_S = 600
+#: Notebooks run at once (each in its own kernel).
+PARALLEL = max(1, min(4, os.cpu_count() or 1))
+
+_executed: dict[str, object] = {}
+
+
+def kernel_env() -> dict[str, str]:
+    """The kernels' environment: this one, with this checkout first on the path and a backend
+    that needs no display."""
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+    return {**os.environ, "PYTHONPATH": path, "MPLBACKEND": "Agg"}
+
+
+def execute_notebook(src: Path, dest: Path) -> float:
+    """Run ``src`` top to bottom in a fresh kernel (in its own folder) and write the executed
+    copy to ``dest``; returns the seconds it took. A failing cell raises."""
+    book = nbformat.read(src, as_version=4)
+    client = nbclient.NotebookClient(
+        book,
+        kernel_name=KERNEL,
+        timeout=CELL_TIMEOUT_S,
+        resources={"metadata": {"path": str(src.parent)}},
+    )
+    t0 = time.perf_counter()
+    client.execute(env=kernel_env())
+    took = time.perf_counter() - t0
+    nbformat.write(book, dest)
+    return took
+
+
+def execute_notebooks(out: Path) -> dict[str, float]:
+    """Every stored notebook executed into ``out``; name -> seconds."""
+    books = sorted(NOTEBOOKS.glob("*.ipynb"))
+    with ThreadPoolExecutor(max_workers=PARALLEL) as pool:
+        runs = {b.name: pool.submit(execute_notebook, b, out / b.name) for b in books}
+        return {name: run.result() for name, run in runs.items()}
+
+
+@event_priority(50)  # before mkdocs-jupyter turns the .ipynb files into pages
 def on_files(files, config):
     for png in sorted(FIGURES.rglob("*.png")):
         uri = "figures/" + png.relative_to(FIGURES).as_posix()
         files.append(File.generated(config, uri, abs_src_path=str(png)))
+    root = Path(tempfile.mkdtemp(prefix="auvjax-docs-notebooks-"))
+    _executed["dir"] = root
+    (root / "notebooks").mkdir()
+    t0 = time.perf_counter()
+    timings = execute_notebooks(root / "notebooks")
+    timings["all, as run in parallel"] = time.perf_counter() - t0
+    for name in sorted(n for n in timings if n.endswith(".ipynb")):
+        # a file under a source folder of its own (mkdocs-jupyter reads the page's path from it)
+        files.append(
+            File(
+                f"notebooks/{name}",
+                src_dir=str(root),
+                dest_dir=config["site_dir"],
+                use_directory_urls=config["use_directory_urls"],
+            )
+        )
+    files.append(
+        File.generated(config, "notebooks/timings.json", content=json.dumps(timings, indent=2))
+    )
     return files
+
+
+def on_post_build(config):
+    out = _executed.pop("dir", None)
+    if out is not None:
+        shutil.rmtree(out, ignore_errors=True)
 
 
 def _figures(markdown: str, page) -> str:
@@ -221,6 +387,12 @@ def on_page_markdown(markdown, page, config, files):
     markdown = _figures(markdown, page)
     if CONFIG_TABLE in markdown:
         markdown = markdown.replace(CONFIG_TABLE, config_table())
+    if EXPLORER_UPDATE in markdown:
+        markdown = markdown.replace(
+            EXPLORER_UPDATE, explorer_update(*newest_bench(EXPLORER_RESULTS))
+        )
+    if NOTEBOOK_TIMES in markdown:
+        markdown = markdown.replace(NOTEBOOK_TIMES, notebook_times(*newest_bench(NOTEBOOK_RESULTS)))
     if BENCH_RUN in markdown or BENCH_TABLE in markdown or BENCH_GOALS in markdown:
         path, res = newest_bench()
         markdown = markdown.replace(BENCH_RUN, bench_run(path, res))
