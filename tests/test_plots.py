@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from auvjax import config
+from auvjax.experiments import montecarlo
 from auvjax.io import plots
 
 CFG = config.load_config()
@@ -105,6 +106,74 @@ def test_montecarlo_figures_plot_percentiles_of_the_batch():
         assert any("3 not settled" in t.get_text() for t in hist.texts)
     finally:
         plots.close(figs)
+
+
+def _worst_batch(n=12, t_len=20, seed=1):
+    """A batch whose settling time grows with the start distance; member 2 never settles and
+    member 4 diverges."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 6.0, t_len)
+    eta0 = ETA_D + np.concatenate([rng.normal(size=(n, 3)) * 4.0, rng.normal(size=(n, 3)) * 0.1], 1)
+    dist = np.linalg.norm(eta0[:, :3] - ETA_D[:3], axis=1)
+    eta = ETA_D + (eta0 - ETA_D)[:, None, :] * np.exp(-t)[None, :, None]
+    settle = 0.5 * dist
+    settle[2] = np.inf
+    diverged = np.zeros(n, bool)
+    diverged[4] = True
+    res = {
+        "t": t,
+        "eta": eta,
+        "tau": rng.normal(size=(n, t_len, 6)),
+        "settle_time": settle,
+        "settle_time_axis": np.tile(settle[:, None], (1, 6)) * np.linspace(0.5, 1.0, 6),
+        "diverged": diverged,
+        "eta_final": eta[:, -1],
+        "peak_tau": np.abs(rng.normal(size=(n, 6))) * 1e3,
+    }
+    return res, eta0
+
+
+def test_worst_members_rank_diverged_then_never_settled_then_latest():
+    res, eta0 = _worst_batch()
+    worst = montecarlo.worst_members(res, eta0, ETA_D, k=4)
+    latest = [i for i in np.argsort(-res["settle_time"]) if i not in (2, 4)]
+    assert worst["indices"] == [4, 2, *latest[:2]]
+    row = worst["rows"][2]
+    assert row["index"] == latest[0] and row["slowest_axis"] == "psi"
+    np.testing.assert_allclose(
+        row["start_distance_m"], np.linalg.norm(eta0[latest[0], :3] - ETA_D[:3])
+    )
+    # the settling time was made proportional to the start distance: correlation one
+    np.testing.assert_allclose(worst["batch"]["corr_settling_start_distance"], 1.0)
+    assert abs(worst["batch"]["corr_settling_start_angle"]) < 1.0
+
+
+def test_worst_members_figure_rings_the_worst_and_plots_their_errors():
+    res, eta0 = _worst_batch()
+    worst = montecarlo.worst_members(res, eta0, ETA_D, k=3)
+    fig = plots.worst_members_figure(res, eta0, CFG, worst)
+    lines = _lines(fig)
+    dist = np.linalg.norm(eta0[:, :3] - ETA_D[:3], axis=1)
+    settled = np.isfinite(res["settle_time"]) & ~res["diverged"]
+    np.testing.assert_allclose(lines["batch:settle"].get_xdata(), dist[settled])
+    for i in worst["indices"]:
+        np.testing.assert_allclose(lines[f"{i}:worst_settle"].get_xdata(), [dist[i]])
+        pos = np.linalg.norm(res["eta"][i, :, :3] - ETA_D[:3], axis=1)
+        np.testing.assert_allclose(lines[f"{i}:position_error"].get_ydata(), pos)
+
+
+def test_small_multiples_draw_every_run_from_every_start():
+    a, _ = _worst_batch(seed=2)
+    b, _ = _worst_batch(seed=3)
+    fig = plots.paths_small_multiples({"paper": a, "tuned": b}, CFG, n=6)
+    lines = _lines(fig)
+    assert sum(ax.get_visible() for ax in fig.axes) == 6
+    for label, res in (("paper", a), ("tuned", b)):
+        for k in range(6):
+            line = lines[f"{label}:{k}:path_xy"]
+            np.testing.assert_array_equal(line.get_xdata(), res["eta"][k, :, 0])
+            np.testing.assert_array_equal(line.get_ydata(), res["eta"][k, :, 1])
+    assert f"paper {a['settle_time'][0]:.1f} s" in fig.axes[0].get_title()
 
 
 _NO_PYPLOT = """

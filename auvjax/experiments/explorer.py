@@ -1,8 +1,8 @@
 """The live gain explorer behind ``notebooks/05_gain_explorer.ipynb``: one call re-simulates the
 scenario at the controls' settings and returns its figures and numbers.
 
-:func:`explore` rolls out one vehicle from the chosen start and a small fixed batch of random
-starts (the ``[poses]`` distribution) in one jitted call. The gains (K_d, K_v, alpha, Lambda,
+:func:`explore` rolls out the vehicle from the chosen start and from a small fixed batch of
+random starts (the ``[poses]`` distribution), all as one batch in one jitted call. The gains (K_d, K_v, alpha, Lambda,
 Delta, k1, k2), the start pose and the current's velocity are traced arguments, so a slider that
 moves one of them reuses the compiled program. A toggle changes the program's structure
 (thrusters, sensing and a current add state and stages to the closed loop), so each combination

@@ -1,5 +1,6 @@
-"""Figures of the paper scenario (the seed's Figs. 5-13 plus V(t)), of Monte-Carlo batches and of
-the sensing and model-mismatch studies.
+"""Figures of the paper scenario (the seed's Figs. 5-13 plus V(t)), of Monte-Carlo batches (with
+their worst members), of paths side by side (paper against tuned gains), of the sensing and
+model-mismatch studies, and of the gain explorer.
 
 Every function returns :class:`matplotlib.figure.Figure` objects built directly, without pyplot:
 no backend is selected and no global figure state is touched, so the same functions serve the
