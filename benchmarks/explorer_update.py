@@ -9,7 +9,9 @@ move) three ways:
 - ``update``: ``explore(..., reuse=figures)``, what the widget runs on a move: the new rollouts,
   the numbers, the figures' data updated in place;
 - ``simulate``: ``explore(..., figures=False)``, the rollouts and the numbers alone;
-- ``draw``: rendering both figures to PNG at their resolution, what showing them adds.
+- ``draw``: rendering both figures to PNG at their resolution, what showing them adds;
+
+and ``update`` again with a batch of :data:`BIG_BATCH` starts.
 
 Writes the medians and spreads with the run's metadata (date, commit, JAX version, CPU, device
 count) and the load average of the machine as JSON::
@@ -33,6 +35,9 @@ import numpy as np
 
 from auvjax.experiments import explorer
 from auvjax.io import results
+
+#: The larger live batch also timed (the notebook's comment on ``N_BATCH``).
+BIG_BATCH = 64
 
 
 def moves(n: int, seed: int = 0) -> list[explorer.Settings]:
@@ -86,6 +91,13 @@ def run(n_moves: int = 30) -> dict:
         for fig in out.figures.values():
             fig.savefig(io.BytesIO(), format="png")
         draw.append(time.perf_counter() - t0)
+    # the same moves with the larger batch the notebook's comment offers
+    big = explorer.explore(dtype=dtype, n_batch=BIG_BATCH)
+    update_big = []
+    for s in moves(n_moves):
+        t0 = time.perf_counter()
+        explorer.explore(s, dtype=dtype, n_batch=BIG_BATCH, reuse=big.figures)
+        update_big.append(time.perf_counter() - t0)
     cfg = first.cfg
     return {
         "what": "gain explorer: one slider move once compiled",
@@ -99,6 +111,8 @@ def run(n_moves: int = 30) -> dict:
         "update": _stats(update),
         "simulate": _stats(simulate),
         "draw": _stats(draw),
+        "big_batch": BIG_BATCH,
+        "update_big_batch": _stats(update_big),
         "load_average_before": list(load_before),
         "load_average_after": list(os.getloadavg()),
         "cores": len(os.sched_getaffinity(0)),

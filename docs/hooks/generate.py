@@ -257,6 +257,12 @@ def explorer_update(path: Path, res: dict) -> str:
         lines.append(
             f"| {what} | {r['median_s']:.3f} s | {r['p10_s']:.3f} s | {r['p90_s']:.3f} s |"
         )
+    if "update_big_batch" in res:
+        b = res["update_big_batch"]
+        lines.append(
+            f"| update with a batch of {res['big_batch']} starts | {b['median_s']:.3f} s | "
+            f"{b['p10_s']:.3f} s | {b['p90_s']:.3f} s |"
+        )
     lines += [
         "",
         f"The first call, which compiles the program, took {res['first_call_s']:.1f} s.",
