@@ -74,6 +74,8 @@ def _stats(ts: list[float]) -> dict[str, float]:
 def run(n_moves: int = 30) -> dict:
     """The benchmark's numbers (see the module docstring)."""
     dtype = jnp.float32
+    # what was measured: the checkout as the run starts
+    metadata = results.run_metadata(explorer.base_config(), None, dtype)
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     first = explorer.explore(dtype=dtype)
@@ -117,7 +119,7 @@ def run(n_moves: int = 30) -> dict:
         "load_average_after": list(os.getloadavg()),
         "cores": len(os.sched_getaffinity(0)),
         "devices": [str(d) for d in jax.devices()],
-        "metadata": results.run_metadata(cfg, None, dtype),
+        "metadata": metadata,
     }
 
 

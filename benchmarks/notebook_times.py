@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     res = {"notebooks": {}}
     if args.merge and args.out is not None and args.out.exists():
         res = json.loads(args.out.read_text())
+    # what was measured: the checkout as the runs start
+    res["metadata"] = results.run_metadata(None, None, None)
     for name in names:
         for size in sizes:
             load = os.getloadavg()
@@ -126,7 +128,6 @@ def main(argv: list[str] | None = None) -> int:
             }
             print(f"{name} {size}: {took:.1f} s (load {load[0]:.2f})", flush=True)
     res["cores"] = len(os.sched_getaffinity(0))
-    res["metadata"] = results.run_metadata(None, None, None)
     if args.out is not None:
         results.write_json(args.out, res)
         print(f"wrote {args.out}")
