@@ -2,13 +2,13 @@
 scenario at the controls' settings and returns its figures and numbers.
 
 :func:`explore` rolls out the vehicle from the chosen start and from a small fixed batch of
-random starts (the ``[poses]`` distribution), all as one batch in one jitted call. The gains (K_d, K_v, alpha, Lambda,
-Delta, k1, k2), the start pose and the current's velocity are traced arguments, so a slider that
-moves one of them reuses the compiled program. A toggle changes the program's structure
-(thrusters, sensing and a current add state and stages to the closed loop), so each combination
-of toggles compiles once, the first time it is used; after that every combination's program is
-reused too. The widgets of the notebook only turn their values into a :class:`Settings` and
-show what :func:`explore` returns.
+random starts (the ``[poses]`` distribution), all as one batch in one jitted call. The gains
+(K_d, K_v, alpha, Lambda, Delta, k1, k2), the start pose and the current's velocity are traced
+arguments, so a slider that moves one of them reuses the compiled program. A toggle changes the
+program's structure (thrusters, sensing and a current add state and stages to the closed loop),
+so each combination of toggles compiles once, the first time it is used; after that every
+combination's program is reused too. The widgets of the notebook only turn their values into a
+:class:`Settings` and show what :func:`explore` returns.
 """
 
 from __future__ import annotations
