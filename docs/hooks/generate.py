@@ -16,7 +16,8 @@
   renders on a code host too); the site gets a copy of each under ``figures/`` and the links are
   rewritten to it.
 - Notebooks: every ``notebooks/*.ipynb`` is run top to bottom in a fresh kernel at its small
-  default size (its parameter cell) while the site builds, a few at a time, and the executed copy
+  default size (its parameter cell) while the site builds, a few at a time sharing one XLA
+  compilation cache, and the executed copy
   becomes the page ``notebooks/<name>/`` (rendered by mkdocs-jupyter, which also offers the
   executed ``.ipynb`` for download there). A failing cell fails the build. The stored notebooks
   stay without outputs; the seconds each run took are written to ``notebooks/timings.json`` in the
@@ -310,16 +311,20 @@ PARALLEL = max(1, min(4, os.cpu_count() or 1))
 _executed: dict[str, object] = {}
 
 
-def kernel_env() -> dict[str, str]:
-    """The kernels' environment: this one, with this checkout first on the path and a backend
-    that needs no display."""
+def kernel_env(cache: Path) -> dict[str, str]:
+    """The kernels' environment: this one, with this checkout first on the path, a backend that
+    needs no display, and one XLA compilation cache for all of them (``cache``, unless
+    ``JAX_COMPILATION_CACHE_DIR`` is set already): notebooks that compile the same program (the
+    tuning problem of 03 and of the explorer's button) compile it once."""
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    return {**os.environ, "PYTHONPATH": path, "MPLBACKEND": "Agg"}
+    env = {**os.environ, "PYTHONPATH": path, "MPLBACKEND": "Agg"}
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache))
+    return env
 
 
-def execute_notebook(src: Path, dest: Path) -> float:
-    """Run ``src`` top to bottom in a fresh kernel (in its own folder) and write the executed
-    copy to ``dest``; returns the seconds it took. A failing cell raises."""
+def execute_notebook(src: Path, dest: Path, env: dict[str, str]) -> float:
+    """Run ``src`` top to bottom in a fresh kernel (in its own folder, environment ``env``) and
+    write the executed copy to ``dest``; returns the seconds it took. A failing cell raises."""
     book = nbformat.read(src, as_version=4)
     client = nbclient.NotebookClient(
         book,
@@ -328,18 +333,30 @@ def execute_notebook(src: Path, dest: Path) -> float:
         resources={"metadata": {"path": str(src.parent)}},
     )
     t0 = time.perf_counter()
-    client.execute(env=kernel_env())
+    client.execute(env=env)
     took = time.perf_counter() - t0
     nbformat.write(book, dest)
     return took
 
 
-def execute_notebooks(out: Path) -> dict[str, float]:
-    """Every stored notebook executed into ``out``; name -> seconds."""
-    books = sorted(NOTEBOOKS.glob("*.ipynb"))
+def _expected_seconds() -> dict[str, float]:
+    """Each notebook's small-size run time in the newest stored timings (empty if none)."""
+    try:
+        _, res = newest_bench(NOTEBOOK_RESULTS)
+    except RuntimeError:
+        return {}
+    return {f"{k}.ipynb": v["small"]["seconds"] for k, v in res["notebooks"].items()}
+
+
+def execute_notebooks(out: Path, cache: Path) -> dict[str, float]:
+    """Every stored notebook executed into ``out``; name -> seconds. The longest (by the stored
+    timings) start first, which finishes the set soonest."""
+    expected = _expected_seconds()
+    books = sorted(NOTEBOOKS.glob("*.ipynb"), key=lambda b: (-expected.get(b.name, 0.0), b.name))
+    env = kernel_env(cache)
     with ThreadPoolExecutor(max_workers=PARALLEL) as pool:
-        runs = {b.name: pool.submit(execute_notebook, b, out / b.name) for b in books}
-        return {name: run.result() for name, run in runs.items()}
+        runs = {b.name: pool.submit(execute_notebook, b, out / b.name, env) for b in books}
+        return {name: runs[name].result() for name in sorted(runs)}
 
 
 @event_priority(50)  # before mkdocs-jupyter turns the .ipynb files into pages
@@ -351,7 +368,7 @@ def on_files(files, config):
     _executed["dir"] = root
     (root / "notebooks").mkdir()
     t0 = time.perf_counter()
-    timings = execute_notebooks(root / "notebooks")
+    timings = execute_notebooks(root / "notebooks", root / "xla-cache")
     timings["all, as run in parallel"] = time.perf_counter() - t0
     for name in sorted(n for n in timings if n.endswith(".ipynb")):
         # a file under a source folder of its own (mkdocs-jupyter reads the page's path from it)
