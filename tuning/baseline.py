@@ -1,13 +1,22 @@
-"""Gradient-free baseline at the same rollout budget: CMA-ES (the ``cma`` package, optional extra
-``auvjax[cmaes]``) or, when that is not installed, random search.
+"""Gradient-free baselines on the same footing as the gradient: CMA-ES (``evosax``, jitted, on the
+same devices; or the ``cma`` package's CMA-ES), and random search.
 
-Both search the same unconstrained ``theta`` as the gradient run (so the same bounds hold), start
-from the same gains, and draw their poses from the same seeded training stream: generation ``g``
-evaluates all its candidates on the poses of stream iteration ``g`` (common random numbers, so
-candidates are ranked on equal terms). Every candidate evaluation costs ``batch`` rollouts and
-counts against the budget; the held-out cost of the current recommendation (CMA-ES: the mean;
-random search: the incumbent) is recorded after every generation and, as for the gradient run, is
-not counted.
+All three search the same unconstrained ``theta`` as the gradient run (so the same bounds hold),
+start from the same gains, and evaluate through the same compiled member program as every other
+evaluation (``tuning.members``): a generation's candidates times its poses are one call, split
+over the devices, each member with its own gains. Generation ``g`` evaluates all its candidates
+on the poses of training draw ``g`` (common random numbers, so candidates are ranked on equal
+terms); every candidate evaluation costs ``batch`` rollouts and counts against the budget. The
+held-out cost of the current recommendation (CMA-ES: the mean; random search: the incumbent) is
+evaluated every ``eval_every`` generations through the same program and, as for the gradient
+run, is not counted in the budget (its time is in the wall time).
+
+``method="cmaes"`` is evosax's ``CMA_ES``: its ask and tell are jitted programs on the device, so
+nothing but the generation counter crosses to the host between generations, as in the gradient
+loop. ``method="pycma"`` is Hansen's ``cma`` package (optional extra ``auvjax[cmaes]``): the
+reference implementation, with its boundary and restart machinery, asked and told on the host.
+Where evosax is not installed ``cmaes`` falls back to ``pycma``, and where neither is, to random
+search; the result's ``method`` says which ran.
 """
 
 from __future__ import annotations
@@ -22,19 +31,26 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 from tqdm.auto import tqdm
 
-from tuning import optimize
+from tuning import members, optimize, sampling
+
+try:  # optional extra: the gradient-free baseline on the device
+    from evosax.algorithms import CMA_ES
+except ImportError:  # pragma: no cover - depends on the environment
+    CMA_ES = None
 
 
 class BaselineResult(NamedTuple):
-    """method: "cmaes" or "random".  best_theta: the final recommendation.  history: one dict per
-    generation {generation, rollouts, train_cost (best of the generation), heldout_cost}.
-    rollouts: rollouts spent.  wall_s: seconds."""
+    """method: "cmaes", "pycma" or "random".  best_theta: the final recommendation.  history:
+    one dict per generation {generation, rollouts, train_cost (best of the generation),
+    heldout_cost (None between evaluations), wall_s}.  rollouts: rollouts spent.  wall_s:
+    seconds.  compile_s: seconds of each program's compilation (name -> s)."""
 
     method: str
     best_theta: dict
     history: list
     rollouts: int
     wall_s: float
+    compile_s: dict = {}
 
 
 def cma_available() -> bool:
@@ -46,9 +62,25 @@ def cma_available() -> bool:
     return True
 
 
+def evosax_available() -> bool:
+    """True when the optional ``evosax`` package (extras ``cmaes`` and ``test``) is importable."""
+    return CMA_ES is not None
+
+
 def popsize(n: int) -> int:
-    """CMA-ES default population 4 + floor(3 ln n), used by both methods."""
+    """CMA-ES default population 4 + floor(3 ln n), used by every method."""
     return 4 + int(3 * math.log(n))
+
+
+def resolve(method: str) -> str:
+    """The method that runs for ``method`` given the installed packages."""
+    if method == "cmaes" and not evosax_available():
+        method = "pycma"
+    if method == "pycma" and not cma_available():
+        method = "random"
+    if method not in ("cmaes", "pycma", "random"):
+        raise ValueError(f"tuning.baseline: expected cmaes, pycma or random, got {method!r}")
+    return method
 
 
 def run(
@@ -59,77 +91,141 @@ def run(
     batch: int = 8,
     sigma: float = 0.5,
     progress: bool = True,
+    eval_every: int = 1,
 ) -> BaselineResult:
-    """Spend at most ``budget`` training rollouts; ``method`` "cmaes" falls back to "random" when
-    the ``cma`` package is missing (the result's ``method`` says which ran)."""
+    """Spend at most ``budget`` training rollouts (whole generations of ``popsize`` candidates
+    times ``batch`` poses); see the module docstring for the methods and their fall-backs."""
     if budget < 1:
         raise ValueError(f"tuning.baseline: budget must be positive, got {budget}")
-    if method == "cmaes" and not cma_available():
-        method = "random"
+    method = resolve(method)
     t0 = time.perf_counter()
     theta0 = optimize.initial_theta(problem)
     x0, unravel = ravel_pytree(theta0)
-    x0 = np.asarray(x0, np.float64)
     dtype = problem.dtype
-    eval_fn = optimize.batch_evaluator(problem)
-    ho_eta, ho_plants = optimize.heldout_draw(problem, rs)
     lam = popsize(x0.size)
-
-    def to_theta(x):
-        return unravel(jnp.asarray(x, dtype))
-
-    def train_costs(xs, generation):
-        eta0, plants = optimize.train_draw(problem, rs, generation, batch)
-        return [float(jnp.mean(eval_fn(to_theta(x), eta0, plants).cost)) for x in xs]
-
-    def heldout(x):
-        return float(jnp.mean(eval_fn(to_theta(x), ho_eta, ho_plants).cost))
-
-    history = [dict(generation=0, rollouts=0, train_cost=None, heldout_cost=heldout(x0))]
-    spent = 0
     n_gen = budget // (lam * batch)
     if n_gen < 1:
         raise ValueError(
             f"tuning.baseline_batch: one generation ({lam} candidates x {batch} poses) exceeds "
             f"the budget of {budget} rollouts"
         )
+    ev = optimize.members_evaluator(problem)
+    # every array kept where the evaluation program first saw it (optimize.placement)
+    where = optimize.placement(lam * batch)
+    jit = lambda fn: optimize.jit_placed(fn, where)  # noqa: E731
+    ho_eta, ho_plants = jit(lambda: optimize.heldout_draw(problem, rs))()
+    n_ho = ho_eta.shape[0]
+    x0 = optimize.place(x0, where)
+
+    def candidates_of(xs, g):
+        """The members of generation g: candidate c at pose b is member c * batch + b."""
+        eta0, plants = optimize.train_draw(problem, rs, g, batch)
+        rep = lambda a: jnp.repeat(a, batch, axis=0)  # noqa: E731
+        tile = lambda a: jnp.tile(a, (lam,) + (1,) * (a.ndim - 1))  # noqa: E731
+        return jax.vmap(unravel)(rep(xs.astype(dtype))), tile(eta0), jax.tree.map(tile, plants)
+
+    def fitness_of(costs):
+        return jnp.mean(costs.reshape(lam, batch), axis=1)
+
+    candidates = jit(candidates_of)
+    fitness = jit(fitness_of)
+
+    @jit
+    def heldout_members(x):
+        return members.broadcast(unravel(x.astype(dtype)), n_ho)
+
+    def heldout(x) -> float:
+        return float(jnp.mean(ev(heldout_members(x), ho_eta, ho_plants).cost))
+
+    compile_s = {}
+    t = time.perf_counter()
+    ev.lower(heldout_members(x0), ho_eta, ho_plants).compile()
+    compile_s["evaluation"] = time.perf_counter() - t
+    history = [
+        dict(generation=0, rollouts=0, train_cost=None, heldout_cost=heldout(x0), wall_s=None)
+    ]
+    history[0]["wall_s"] = time.perf_counter() - t0
+    spent = 0
     bar = tqdm(total=n_gen, desc=f"baseline {method}", unit="gen", disable=not progress)
+
+    def record(g, fs, rec):
+        nonlocal spent
+        spent += lam * batch
+        h = heldout(rec) if (g + 1) % eval_every == 0 or g + 1 == n_gen else None
+        best = float(np.min(np.asarray(fs)))
+        history.append(
+            dict(
+                generation=g + 1,
+                rollouts=spent,
+                train_cost=best,
+                heldout_cost=h,
+                wall_s=time.perf_counter() - t0,
+            )
+        )
+        if h is not None:
+            bar.set_postfix_str(f"held={h:.4g}")
+        bar.update(1)
+
     if method == "cmaes":
+        es = CMA_ES(population_size=lam, solution=jnp.zeros_like(x0))
+        key = sampling.stream(rs.seed, "baseline")
+
+        def es_params():
+            # built inside the programs: eagerly, each of its operations would compile alone
+            return es.default_params.replace(std_init=jnp.asarray(sigma))
+
+        @jit
+        def init():
+            state = es.init(jax.random.fold_in(key, 0), x0, es_params())
+            return optimize.strong(state)
+
+        @jit
+        def ask(state, g):
+            xs, state = es.ask(jax.random.fold_in(key, 2 * g + 1), state, es_params())
+            return xs, state, candidates_of(xs, g)
+
+        @jit
+        def tell(state, xs, costs, g):
+            fs = fitness_of(costs)
+            state, _ = es.tell(jax.random.fold_in(key, 2 * g + 2), xs, fs, state, es_params())
+            return state, fs
+
+        state = init()
+        rec = x0
+        for g in range(n_gen):
+            gi = optimize.place(jnp.asarray(g, jnp.int32), where)
+            xs, state, mem = ask(state, gi)
+            state, fs = tell(state, xs, ev(*mem).cost, gi)
+            rec = state.mean
+            record(g, fs, rec)
+        best = rec
+    elif method == "pycma":
         import cma
 
         es = cma.CMAEvolutionStrategy(
-            x0, sigma, {"seed": rs.seed + 1, "popsize": lam, "verbose": -9}
+            np.asarray(x0, np.float64), sigma, {"seed": rs.seed + 1, "popsize": lam, "verbose": -9}
         )
         rec = x0
         for g in range(n_gen):
-            xs = es.ask()
-            fs = train_costs(xs, g)
-            es.tell(xs, fs)
-            spent += lam * batch
-            rec = np.asarray(es.result.xfavorite)
-            history.append(
-                dict(
-                    generation=g + 1, rollouts=spent, train_cost=min(fs), heldout_cost=heldout(rec)
-                )
-            )
-            bar.set_postfix_str(f"held={history[-1]['heldout_cost']:.4g}")
-            bar.update(1)
+            xs = np.asarray(es.ask())
+            fs = np.asarray(fitness(ev(*candidates(jnp.asarray(xs), g)).cost), np.float64)
+            es.tell(list(xs), fs.tolist())
+            rec = jnp.asarray(es.result.xfavorite)
+            record(g, fs, rec)
         best = rec
     else:
         rng = np.random.default_rng(rs.seed + 1)
-        best = x0
+        best = np.asarray(x0, np.float64)
         for g in range(n_gen):
-            xs = [best] + [x0 + sigma * rng.standard_normal(x0.size) for _ in range(lam - 1)]
-            fs = train_costs(xs, g)
-            best = xs[int(np.argmin(fs))]
-            spent += lam * batch
-            history.append(
-                dict(
-                    generation=g + 1, rollouts=spent, train_cost=min(fs), heldout_cost=heldout(best)
-                )
+            xs = np.stack(
+                [best] + [np.asarray(x0) + sigma * rng.standard_normal(x0.size) for _ in range(lam - 1)]
             )
-            bar.set_postfix_str(f"held={history[-1]['heldout_cost']:.4g}")
-            bar.update(1)
+            fs = np.asarray(fitness(ev(*candidates(jnp.asarray(xs), g)).cost))
+            best = xs[int(np.argmin(fs))]
+            record(g, fs, jnp.asarray(best))
     bar.close()
-    jax.block_until_ready(best)
-    return BaselineResult(method, to_theta(best), history, spent, time.perf_counter() - t0)
+    best_theta = unravel(jnp.asarray(best, dtype))
+    jax.block_until_ready(best_theta)
+    return BaselineResult(
+        method, best_theta, history, spent, time.perf_counter() - t0, compile_s
+    )

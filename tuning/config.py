@@ -24,7 +24,11 @@ TUNABLE = ("k_d", "k_v", "lam", "delta", "alpha", "k_filt", "k1", "k2")
 PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt")
 
 
-BASELINES = ("cmaes", "random", "none")
+BASELINES = ("cmaes", "pycma", "random", "none")
+#: Gradient optimisers (``tuning.solvers``).
+OPTIMIZERS = ("lm", "lbfgs", "adam")
+#: Ways of evaluating the held-out cost (``tuning.optimize``).
+HELDOUT_PROGRAMS = ("auto", "shared", "primal")
 
 DEFAULTS: dict[str, Any] = {
     # what is tuned (SPEC 8: K_d, K_v, alpha, lambda, delta by default; K, k1, k2 optional)
@@ -54,21 +58,31 @@ DEFAULTS: dict[str, Any] = {
     # random direction, each Euler angle offset uniform in [-angle, angle] rad
     "pose_distance": [1.0, 8.0],
     "pose_angle": 0.3,
-    # optimiser
+    # optimiser (the default is the race's winner: docs/tuning-race.md)
     "seed": 0,
+    "optimizer": "lm",
     "iterations": 100,
     "batch": 32,
+    "refresh_every": 10,
     "heldout": 64,
     "learning_rate": 0.2,
     "clip_norm": 1.0,
+    "lbfgs_memory": 10,
+    "lm_damping": 1e-3,
+    "coarse_iterations": 0,
+    "coarse_dt": 0.1,
+    "coarse_horizon": 25.0,
     "grad_mode": "forward",
     "eval_every": 2,
+    "heldout_program": "auto",
     "patience": 10,
     "min_delta": 1e-3,
-    # gradient-free baseline at the same rollout budget
+    # gradient-free baseline
     "baseline": "none",
+    "baseline_rollouts": 3200,
     "baseline_batch": 8,
     "baseline_sigma": 0.5,
+    "baseline_eval_every": 1,
     # robust tuning over perturbed vehicles (plant perturbed, controller model nominal)
     "robust": False,
     "perturb_mass": 0.02,
@@ -209,7 +223,19 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     if out["pose_angle"] >= 1.2:
         _fail("pose_angle", f"must stay well below pi/2 (pitch singularity), got {s['pose_angle']}")
     out["seed"] = _integer("seed", s["seed"], 0)
+    out["optimizer"] = _choice("optimizer", s["optimizer"], OPTIMIZERS)
     out["iterations"] = _integer("iterations", s["iterations"], 1)
+    out["refresh_every"] = _integer("refresh_every", s["refresh_every"], 1)
+    out["lbfgs_memory"] = _integer("lbfgs_memory", s["lbfgs_memory"], 1)
+    out["lm_damping"] = _number("lm_damping", s["lm_damping"])
+    out["coarse_iterations"] = _integer("coarse_iterations", s["coarse_iterations"], 0)
+    out["coarse_dt"] = _number("coarse_dt", s["coarse_dt"])
+    out["coarse_horizon"] = _number("coarse_horizon", s["coarse_horizon"])
+    n_coarse = round(out["coarse_horizon"] / out["coarse_dt"])
+    if n_coarse < 1 or abs(n_coarse * out["coarse_dt"] - out["coarse_horizon"]) > 1e-9 * (
+        out["coarse_horizon"]
+    ):
+        _fail("coarse_horizon", f"must be a whole number of steps of coarse_dt = {out['coarse_dt']}")
     for key in ("batch", "heldout"):
         if isinstance(s[key], int) and not isinstance(s[key], bool) and s[key] < 1:
             _fail(key, f"empty pose set ({s[key]} poses): need at least 1")
@@ -217,11 +243,16 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["learning_rate"] = _number("learning_rate", s["learning_rate"])
     out["clip_norm"] = _number("clip_norm", s["clip_norm"])
     out["grad_mode"] = _choice("grad_mode", s["grad_mode"], GRAD_MODES)
+    if out["grad_mode"] == "reverse" and out["optimizer"] != "adam":
+        _fail("grad_mode", "reverse mode is available with tuning.optimizer = adam only")
     out["eval_every"] = _integer("eval_every", s["eval_every"], 1)
+    out["heldout_program"] = _choice("heldout_program", s["heldout_program"], HELDOUT_PROGRAMS)
     out["patience"] = _integer("patience", s["patience"], 1)
     out["min_delta"] = _number("min_delta", s["min_delta"], allow_zero=True)
     out["baseline"] = _choice("baseline", s["baseline"], BASELINES)
+    out["baseline_rollouts"] = _integer("baseline_rollouts", s["baseline_rollouts"], 0)
     out["baseline_batch"] = _integer("baseline_batch", s["baseline_batch"], 1)
+    out["baseline_eval_every"] = _integer("baseline_eval_every", s["baseline_eval_every"], 1)
     out["baseline_sigma"] = _number("baseline_sigma", s["baseline_sigma"])
     if not isinstance(s["robust"], bool):
         _fail("robust", f"expected true or false, got {s['robust']!r}")
@@ -256,14 +287,31 @@ KEY_DOCS = {
     "divergence_cost": "cost of a rollout that diverged (its gradient counts as zero)",
     "pose_distance": "[lo, hi] distance of the start from the target, m (random direction)",
     "pose_angle": "each start Euler angle is the target's +- up to this, rad",
+    "optimizer": "lm (Levenberg-Marquardt on the residuals) | lbfgs (optax, zoom line search) | "
+    "adam (optax, clipped)",
     "iterations": "maximum optimiser steps",
-    "batch": "training poses per step (drawn afresh each step)",
+    "batch": "training poses per step",
+    "refresh_every": "a new training batch every n steps (1: fresh poses each step; larger: "
+    "common random numbers, a fixed batch for n steps)",
+    "learning_rate": "Adam's step size",
+    "clip_norm": "Adam's global-norm clip of the gradient",
+    "lbfgs_memory": "curvature pairs L-BFGS keeps",
+    "lm_damping": "initial Levenberg-Marquardt damping mu (relative to the curvature)",
+    "coarse_iterations": "first steps on the coarse problem (multi-fidelity; 0: off)",
+    "coarse_dt": "integration step of the coarse problem, s",
+    "coarse_horizon": "simulated time of the coarse problem, s",
     "heldout": "held-out poses (one fixed, separate draw); all reports use them",
-    "grad_mode": "forward (jax.jacfwd) | reverse (jax.grad through the checkpointed scan)",
-    "eval_every": "held-out evaluation every n steps (early stopping and best gains)",
+    "grad_mode": "forward (one jvp over B x P tangent members) | reverse (jax.grad through the "
+    "checkpointed scan; adam only)",
+    "eval_every": "held-out evaluation, history and checkpoint every n steps (early stopping "
+    "and best gains)",
+    "heldout_program": "auto | shared (through the gradient's program: one compile) | primal "
+    "(a plain evaluation program of its own)",
     "patience": "stop after this many held-out evaluations without relative gain min_delta",
-    "baseline": "gradient-free baseline at the same rollout budget: cmaes | random | none",
+    "baseline": "gradient-free baseline: cmaes (evosax, jitted) | pycma | random | none",
+    "baseline_rollouts": "training rollouts of the baseline (0: as many as the gradient run)",
     "baseline_batch": "poses per baseline candidate evaluation",
+    "baseline_eval_every": "held-out evaluation every n baseline generations",
     "baseline_sigma": "initial step of the baseline in the unconstrained parameters",
     "robust": "train over perturbed vehicles (controller model stays nominal)",
     "perturb_mass": "relative spread of mass and inertia (uniform +-)",
@@ -279,6 +327,8 @@ def register() -> bool:
     """Register ``[tuning]`` with the scenario config (idempotent). Returns True if done."""
     kinds = {"seed": "int", "iterations": "int", "batch": "int", "heldout": "int"}
     kinds.update({"segment": "int", "eval_every": "int", "patience": "int"})
-    kinds["baseline_batch"] = "int"
+    kinds.update({"baseline_batch": "int", "baseline_rollouts": "int"})
+    kinds.update({"baseline_eval_every": "int", "refresh_every": "int", "lbfgs_memory": "int"})
+    kinds["coarse_iterations"] = "int"
     scenario.register_section("tuning", DEFAULTS, DOC, kinds=kinds, key_docs=KEY_DOCS)
     return True

@@ -153,8 +153,15 @@ def member(
     cost_mon: Monitor,
     settle_mon: Monitor,
     checkpoint: bool = True,
+    for_gradient: bool = True,
 ) -> MemberResult:
     """Roll one closed loop out from rest at ``eta0`` (6,) and return its cost and figures.
+
+    ``eta0`` may also be a batch-last batch (6, M) of the ideal closed loop (``auvjax.layout``),
+    with gains per member (``params.apply_members``); every field then has a trailing member
+    axis. ``for_gradient`` picks the rollout's program form (``auvjax.rollouts.rollout``): the
+    form written out for reverse mode, or the stage loop, which compiles faster and serves plain
+    evaluation and forward-mode tangents.
 
     No trajectory is stored. ``checkpoint=True`` (for reverse mode) rematerialises the scan per
     segment of ``cs.segment`` steps, so reverse-mode memory grows with ``n_steps / segment``, not
@@ -173,9 +180,7 @@ def member(
         store=False,
         monitors=(cost_mon, settle_mon),
         checkpoint=checkpoint,
-        # the form that differentiates faster (auvjax.rollouts); tuning evaluates this
-        # function mostly under a gradient
-        for_gradient=True,
+        for_gradient=for_gradient,
     )
     terms, last_out = summ.monitors
     t_final = cs.n_steps * cs.dt
@@ -188,3 +193,45 @@ def member(
     cost = jnp.where(bad, jnp.asarray(cs.divergence_cost, raw.dtype), safe)
     settled = (~summ.diverged) & (last_out < t_final - 0.5 * cs.dt)
     return MemberResult(cost, err, tq, summ.diverged, last_out, settled, summ.peak_tau)
+
+
+class Residuals(NamedTuple):
+    """The cost as a sum of squares: ``cost = sum(r**2)`` for a member that did not diverge.
+
+    r: (n_steps + 1, 12, *batch) weighted residuals per sample: rows 0-5 the convergence term's
+    ``sqrt(w_error 2 w_k t_k / T^2) eb_i / s_e,i``, rows 6-11 the effort term's
+    ``sqrt(w_torque w_k / T) (tau_i - g_i) / s_tau,i`` (``w_k`` the trapezoid weight of sample
+    k), zero for a diverged member.  diverged: (*batch) bool (its cost is ``divergence_cost``).
+    """
+
+    r: jax.Array
+    diverged: jax.Array
+
+
+def residuals(system: System, eta0: jax.Array, cs: CostSettings) -> Residuals:
+    """The residuals of one rollout from rest at ``eta0`` (6,) or (6, M) batch-last: the same
+    samples and trapezoid weights as the monitor's integrals (the module docstring), stored
+    instead of summed, so that the cost's Gauss-Newton matrix ``J^T J`` can be formed from
+    their tangents. The trajectory is stored (``store=True``), nothing else differs."""
+    x0 = initial_state(system, eta0)
+    traj, summ = rollout(
+        system, x0, cs.dt, cs.n_steps, method=cs.method, store=True, for_gradient=False
+    )
+    dtype = eta0.dtype
+    n, t_final = cs.n_steps, cs.n_steps * cs.dt
+    k = jnp.arange(n + 1, dtype=dtype)
+    w = jnp.where((k == 0) | (k == n), 0.5 * cs.dt, cs.dt)
+    extra = (1,) * (eta0.ndim - 1)
+    sw_e = jnp.sqrt(cs.w_error * 2.0 / t_final**2 * w * k * cs.dt).reshape((n + 1, 1) + extra)
+    sw_t = jnp.sqrt(cs.w_torque / t_final * w).reshape((n + 1, 1) + extra)
+    inv_e = (1.0 / jnp.asarray(cs.error_scale, dtype)).reshape((1, 6) + extra)
+    inv_t = (1.0 / jnp.asarray(cs.torque_scale, dtype)).reshape((1, 6) + extra)
+    eta_d = system.ctrl.eta_d.reshape((1, 6) + extra)
+    g = jax.vmap(lambda e: restoring(system.model, e))(traj.eta)
+    r = jnp.concatenate(
+        [sw_e * (traj.eta - eta_d) * inv_e, sw_t * (traj.tau - g) * inv_t], axis=1
+    )
+    bad = summ.diverged | ~jnp.all(jnp.isfinite(r), axis=(0, 1))
+    # double where: a diverged member's frozen residuals must carry no tangent
+    r = jnp.where(bad, jnp.zeros_like(r), r)
+    return Residuals(r, bad)

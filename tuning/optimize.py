@@ -1,17 +1,31 @@
-"""Gradient-based tuning: per-member gradients (reverse or forward mode), optax, early stopping,
-checkpoints and exact resume.
+"""Gradient-based tuning: the tuning loop, its programs, early stopping, checkpoints and exact
+resume.
 
-Gradients are taken per batch member and averaged, rather than as the gradient of the batch mean:
-a member whose state blew up (a NaN inside its scan) would otherwise turn the whole batch's
-gradient into NaN, because a zero cotangent times a non-finite partial derivative is NaN. Its
-gradient is set to zero instead (its cost is the constant ``divergence_cost``); the cost is the
-same, and reverse mode costs the same, since the gradient of a sum is the sum of the gradients.
+An iteration is a handful of jitted calls dispatched without waiting for their results
+(``tuning.solvers``: the solver's proposal, one linearisation of the batch cost through the member
+program of ``tuning.members``, the solver's update); the host waits only every ``eval_every``
+iterations, when it evaluates the held-out cost on the device, records the history and hands the
+checkpoint to a writer thread, so that files are written while the next iterations run.
+The linearisation program is the run's one large program: the held-out evaluation goes through it
+too (its poses as members with zero tangents) when that costs no more than a few of its calls
+(``heldout_program = "auto"``), so a run compiles it once. Compile times are measured ahead of
+time and recorded in the history, with the split of every iteration's wall time (device
+compute, held-out evaluation, host work).
 
-The optimiser is ``optax.apply_if_finite(chain(clip_by_global_norm, adam))``: an update whose
-gradient is still non-finite is skipped. Training poses are drawn afresh every iteration from a
-seeded stream folded with the iteration number; the held-out poses are a separate, fixed draw.
-The returned gains are those with the best held-out cost; the run stops when the held-out cost has
-not improved by a relative ``min_delta`` for ``patience`` evaluations.
+Training poses come from a seeded stream: batch ``j`` is drawn with ``j`` folded into the key,
+and iteration ``i`` uses batch ``i // refresh_every`` (``refresh_every = 1``: fresh poses every
+iteration; larger: common random numbers, a fixed batch for that many iterations, which a
+curvature-aware method needs). With ``coarse_iterations > 0`` the first iterations run on a coarse
+problem (``coarse_dt``, ``coarse_horizon``) and the rest on the full one (multi-fidelity); the
+held-out cost is always the full problem's.
+
+Gradients are taken per pose and averaged: a pose whose state blew up (a NaN inside its scan)
+would otherwise turn the batch's gradient into NaN. Its gradient is set to zero instead (its cost
+is the constant ``divergence_cost``). The returned gains are those with the best held-out cost;
+the run stops when the held-out cost has not improved by a relative ``min_delta`` for
+``patience`` evaluations. A run resumes from its checkpoint to the same gains bit for bit:
+batches depend on the iteration only, checkpoints are taken at the same iterations, and the
+solver's whole state is saved. Measurements: docs/tuning-race.md.
 """
 
 from __future__ import annotations
@@ -19,8 +33,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -28,17 +44,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 from tqdm.auto import tqdm
 
 from auvjax import sharding
 from auvjax.closed_loop import System
 from auvjax.io.results import write_json, write_npz
-from tuning import cost as cost_mod, params, sampling
+from tuning import cost as cost_mod, members, params, sampling, solvers
 from tuning.cost import CostSettings
 
 CHECKPOINT_NPZ = "checkpoint.npz"
 CHECKPOINT_JSON = "checkpoint.json"
 HISTORY_JSON = "history.json"
+
+#: ``heldout_program = "auto"`` evaluates the held-out cost through the linearisation program
+#: (no second program to compile; one call per ``B * P`` poses) when that rolls out at most this
+#: many members per held-out pose, else with a plain evaluation program of its own.
+SHARED_HELDOUT_WASTE = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,31 +100,25 @@ def initial_theta(problem: Problem) -> dict[str, jax.Array]:
     return params.encode(problem.space, vals, problem.dtype)
 
 
-def _member_fn(problem: Problem, checkpoint: bool):
-    def f(theta, eta0, plant):
-        sys = params.apply(problem.space, theta, problem.system)
-        if plant is not None:
-            sys = dataclasses.replace(sys, plant=plant)
-        res = cost_mod.member(
-            sys, eta0, problem.cs, problem.cost_mon, problem.settle_mon, checkpoint
-        )
-        return res.cost, res
-
-    return f
-
-
 def batch_evaluator(problem: Problem) -> Callable:
     """jitted ``(theta, eta0 (B,6), plants or None) -> MemberResult`` with a leading B axis.
 
     ``plants``: None (every member uses the nominal plant) or a Vehicle with a leading B axis.
-    Built once per problem (jit caches by function, so a rebuilt one would recompile)."""
+    One gain set for all members (``members.evaluate`` with the gains broadcast). Built once per
+    problem (jit caches by function, so a rebuilt one would recompile)."""
     if "eval" not in problem.cache:
-        f = _member_fn(problem, checkpoint=False)
-        per_member = jax.vmap(lambda th, e, p: f(th, e, p)[1], in_axes=(None, 0, 0))
         problem.cache["eval"] = jax.jit(
-            lambda th, e, p: sharding.map_members(lambda t, m: per_member(t, *m), th, (e, p))
+            lambda th, e, p: members.evaluate(problem, members.broadcast(th, e.shape[0]), e, p)
         )
     return problem.cache["eval"]
+
+
+def members_evaluator(problem: Problem) -> Callable:
+    """jitted ``(theta_m (leading M axis), eta0 (M, 6), plants) -> MemberResult``: every member
+    with its own gains (gradient-free candidates). Built once per problem."""
+    if "eval_members" not in problem.cache:
+        problem.cache["eval_members"] = jax.jit(lambda th, e, p: members.evaluate(problem, th, e, p))
+    return problem.cache["eval_members"]
 
 
 def _finite_tree(tree) -> jax.Array:
@@ -112,41 +128,52 @@ def _finite_tree(tree) -> jax.Array:
 def batch_gradient(problem: Problem, mode: str = "reverse") -> Callable:
     """jitted ``(theta, eta0 (B,6), plants or None) -> (mean cost, gradient dict, MemberResult)``.
 
-    mode "reverse": ``jax.value_and_grad`` through the checkpointed scan. mode "forward":
-    ``jax.jacfwd`` (one tangent per scalar unknown; cheap for a handful of gains). Members that
+    mode "reverse": ``jax.value_and_grad`` through the checkpointed scan, per member. mode
+    "forward": one ``jax.jvp`` over B * P tangent members (``members.linearise``). Members that
     diverged, or whose gradient is not finite, contribute a zero gradient. Built once per problem
     and mode.
     """
     key = f"grad_{mode}"
     if key not in problem.cache:
-        problem.cache[key] = _batch_gradient(problem, mode)
+        if mode == "forward":
+            problem.cache[key] = _forward_gradient(problem)
+        elif mode == "reverse":
+            problem.cache[key] = _reverse_gradient(problem)
+        else:
+            raise ValueError(f"tuning.grad_mode: expected 'reverse' or 'forward', got {mode!r}")
     return problem.cache[key]
 
 
-def _batch_gradient(problem: Problem, mode: str) -> Callable:
-    f = _member_fn(problem, checkpoint=mode == "reverse")
-    if mode == "reverse":
-        one = jax.value_and_grad(f, has_aux=True)
+def _forward_gradient(problem: Problem) -> Callable:
+    def run(theta, eta0, plants):
+        x, unravel = ravel_pytree(theta)
+        mem = members.tangent_members(eta0, plants, x.shape[0], x.dtype)
+        lin = members.linearise(problem, x, unravel, *mem)
+        res = members.results(problem, members.broadcast(theta, eta0.shape[0]), eta0, plants)
+        return lin.cost, unravel(lin.grad), res
 
-        def per_member(th, e, p):
-            (_, res), g = one(th, e, p)
-            return res, g
+    return jax.jit(run)
 
-    elif mode == "forward":
-        one = jax.jacfwd(f, has_aux=True)
 
-        def per_member(th, e, p):
-            g, res = one(th, e, p)
-            return res, g
+def _reverse_gradient(problem: Problem) -> Callable:
+    def f(theta, eta0, plant):
+        sys = params.apply(problem.space, theta, problem.system)
+        if plant is not None:
+            sys = dataclasses.replace(sys, plant=plant)
+        res = cost_mod.member(sys, eta0, problem.cs, problem.cost_mon, problem.settle_mon, True)
+        return res.cost, res
 
-    else:
-        raise ValueError(f"tuning.grad_mode: expected 'reverse' or 'forward', got {mode!r}")
+    one = jax.value_and_grad(f, has_aux=True)
 
-    members = jax.vmap(per_member, in_axes=(None, 0, 0))
+    def per_member(th, e, p):
+        (_, res), g = one(th, e, p)
+        return res, g
+
+    vm = jax.vmap(per_member, in_axes=(None, 0, 0))
 
     def run(theta, eta0, plants):
         # members split over the devices (each computes its own members' gradients)
-        res, grads = sharding.map_members(lambda th, m: members(th, *m), theta, (eta0, plants))
+        res, grads = sharding.map_members(lambda th, m: vm(th, *m), theta, (eta0, plants))
         ok = jax.vmap(_finite_tree)(grads) & ~res.diverged
         grads = jax.tree.map(
             lambda g: jnp.where(ok.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), grads
@@ -157,16 +184,9 @@ def _batch_gradient(problem: Problem, mode: str) -> Callable:
     return jax.jit(run)
 
 
-#: Global L2 norm of a pytree (``optax.tree.norm`` in recent optax, ``global_norm`` before).
-_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
-
-
 def make_optimizer(learning_rate: float, clip_norm: float) -> optax.GradientTransformation:
     """Adam after global-norm clipping; a step with a non-finite gradient is skipped."""
-    return optax.apply_if_finite(
-        optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate)),
-        max_consecutive_errors=5,
-    )
+    return solvers.make_adam(learning_rate, clip_norm)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,10 +197,18 @@ class RunSettings:
     iterations: int = 100
     batch: int = 32
     heldout: int = 64
+    optimizer: str = "adam"
+    refresh_every: int = 1
     learning_rate: float = 0.2
     clip_norm: float = 1.0
+    lbfgs_memory: int = 10
+    lm_damping: float = 1e-3
+    coarse_iterations: int = 0
+    coarse_dt: float = 0.1
+    coarse_horizon: float = 25.0
     grad_mode: str = "forward"
     eval_every: int = 2
+    heldout_program: str = "auto"
     patience: int = 10
     min_delta: float = 1e-3
     pose_distance: tuple = (1.0, 8.0)
@@ -196,10 +224,18 @@ def run_settings_from_config(section: Mapping) -> RunSettings:
         iterations=int(section["iterations"]),
         batch=int(section["batch"]),
         heldout=int(section["heldout"]),
+        optimizer=section["optimizer"],
+        refresh_every=int(section["refresh_every"]),
         learning_rate=float(section["learning_rate"]),
         clip_norm=float(section["clip_norm"]),
+        lbfgs_memory=int(section["lbfgs_memory"]),
+        lm_damping=float(section["lm_damping"]),
+        coarse_iterations=int(section["coarse_iterations"]),
+        coarse_dt=float(section["coarse_dt"]),
+        coarse_horizon=float(section["coarse_horizon"]),
         grad_mode=section["grad_mode"],
         eval_every=int(section["eval_every"]),
+        heldout_program=section["heldout_program"],
         patience=int(section["patience"]),
         min_delta=float(section["min_delta"]),
         pose_distance=tuple(float(v) for v in section["pose_distance"]),
@@ -209,8 +245,9 @@ def run_settings_from_config(section: Mapping) -> RunSettings:
     )
 
 
-def train_draw(problem: Problem, rs: RunSettings, iteration: int, n: int | None = None):
-    """Training poses (n, 6) and plants (or None) of one iteration, from the seeded stream."""
+def train_draw(problem: Problem, rs: RunSettings, iteration, n: int | None = None):
+    """Training poses (n, 6) and plants (or None) of one draw of the seeded stream (traceable in
+    ``iteration``)."""
     n = rs.batch if n is None else n
     eta0 = sampling.poses(
         sampling.iteration_key(rs.seed, "train_poses", iteration),
@@ -254,11 +291,18 @@ def heldout_draw(problem: Problem, rs: RunSettings, perturbed: bool | None = Non
     return eta0, plants
 
 
+def coarse_problem(problem: Problem, rs: RunSettings) -> Problem:
+    """The problem on the coarse fidelity (``coarse_dt``, ``coarse_horizon``)."""
+    cs = problem.cs._replace(dt=rs.coarse_dt, horizon=rs.coarse_horizon, segment=1)
+    return make_problem(problem.system, problem.space, cs)
+
+
 class TuneResult(NamedTuple):
     """best_theta: gains with the best held-out cost.  last_theta: gains after the last step.
     history: one dict per iteration (and one for the start).  best_heldout: its held-out cost.
     iterations: iterations run in total.  stopped_early: the held-out cost plateaued.
-    rollouts: training rollouts spent.  wall_s: seconds of this call."""
+    rollouts: training rollouts spent.  wall_s: seconds of this call.  compile_s: seconds of
+    each program's compilation (name -> s)."""
 
     best_theta: dict
     last_theta: dict
@@ -268,6 +312,7 @@ class TuneResult(NamedTuple):
     stopped_early: bool
     rollouts: int
     wall_s: float
+    compile_s: dict = {}
 
 
 def _fingerprint(problem: Problem, rs: RunSettings, theta0) -> str:
@@ -289,17 +334,13 @@ def _values(problem: Problem, theta) -> dict:
     return {k: np.asarray(v).tolist() for k, v in params.decode(problem.space, theta).items()}
 
 
-def _save_checkpoint(
-    out: Path, state: dict, theta, best_theta, opt_state, metadata: dict | None
-) -> None:
-    arrays = {f"theta__{k}": np.asarray(v) for k, v in theta.items()}
-    arrays.update({f"best__{k}": np.asarray(v) for k, v in best_theta.items()})
-    for i, leaf in enumerate(jax.tree.leaves(opt_state)):
+def _save_checkpoint(out: Path, state: dict, x, best_x, carry, metadata) -> None:
+    arrays = {"x": np.asarray(x), "best_x": np.asarray(best_x)}
+    for i, leaf in enumerate(jax.tree.leaves(carry)):
         arrays[f"opt__{i:03d}"] = np.asarray(leaf)
-    meta = json.dumps(state, allow_nan=True)
     write_npz(
         out / CHECKPOINT_NPZ,
-        state_json=np.asarray(meta),
+        state_json=np.asarray(json.dumps(state, allow_nan=True)),
         allow_nonfinite=tuple(k for k in arrays if k.startswith("opt__")),
         **arrays,
     )
@@ -308,17 +349,134 @@ def _save_checkpoint(
     write_json(out / CHECKPOINT_JSON, {**readable, "metadata": metadata})
 
 
-def _load_checkpoint(out: Path, theta0, opt_state0):
+def _load_checkpoint(out: Path, x0, carry0):
     path = out / CHECKPOINT_NPZ
     if not path.is_file():
         raise ValueError(f"--resume: no {CHECKPOINT_NPZ} in {out}")
     with np.load(path) as z:
+        if "x" not in z.files:
+            raise ValueError(f"--resume: {path} was written by an older version; start afresh")
         state = json.loads(str(z["state_json"]))
-        theta = {k: jnp.asarray(z[f"theta__{k}"], v.dtype) for k, v in theta0.items()}
-        best = {k: jnp.asarray(z[f"best__{k}"], v.dtype) for k, v in theta0.items()}
-        leaves0, treedef = jax.tree.flatten(opt_state0)
+        x = jnp.asarray(z["x"], x0.dtype)
+        best = jnp.asarray(z["best_x"], x0.dtype)
+        leaves0, treedef = jax.tree.flatten(carry0)
         leaves = [jnp.asarray(z[f"opt__{i:03d}"], l0.dtype) for i, l0 in enumerate(leaves0)]
-    return state, theta, best, jax.tree.unflatten(treedef, leaves)
+    return state, x, best, jax.tree.unflatten(treedef, leaves)
+
+
+class _Writer:
+    """Checkpoint and history files written by one worker thread, in submission order, off the
+    loop's critical path; :meth:`close` waits for the last write (also on an interruption)."""
+
+    def __init__(self, out: Path | None):
+        self.out = out
+        self.pool = ThreadPoolExecutor(max_workers=1) if out is not None else None
+        self.pending = []
+        self.seconds = 0.0
+
+    def submit(self, fn, *args) -> None:
+        if self.pool is None:
+            return
+
+        def timed():
+            t = time.perf_counter()
+            fn(*args)
+            self.seconds += time.perf_counter() - t
+
+        self.pending = [f for f in self.pending if not f.done()]
+        self.pending.append(self.pool.submit(timed))
+
+    def close(self) -> None:
+        if self.pool is None:
+            return
+        self.pool.shutdown(wait=True)
+        for f in self.pending:
+            f.result()  # re-raise a failed write
+
+
+class _Stage(NamedTuple):
+    """The programs of one fidelity: first iteration, problem, solver, jitted calls."""
+
+    start: int
+    problem: Problem
+    solver: solvers.Solver
+    calls: dict
+
+
+def placement(n_members: int):
+    """Where a loop over programs of ``n_members`` members keeps its arrays: replicated over the
+    mesh when the members are split over the devices (``sharding.use_mesh``), else None (the
+    default device). Keeping every input where it was at a program's first call (see
+    :func:`jit_placed`) keeps a program from compiling a second time for moved inputs."""
+    if not sharding.use_mesh("auto", n_members):
+        return None
+    return jax.sharding.NamedSharding(sharding.batch_mesh(), jax.sharding.PartitionSpec())
+
+
+def place(tree, where):
+    """``tree`` put at ``where`` (a :func:`placement`; None leaves it as it is)."""
+    return tree if where is None else jax.device_put(tree, where)
+
+
+def strong(tree):
+    """``tree`` with no weakly typed leaf: a solver's initial state as its updates return it
+    (optax and evosax start some counters as Python numbers), so that the update's program
+    does not compile a second time at its second call."""
+    return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
+
+
+def jit_placed(fn, where):
+    """``jax.jit`` whose outputs are put at ``where`` (a :func:`placement`)."""
+    return jax.jit(fn) if where is None else jax.jit(fn, out_shardings=where)
+
+
+
+def _stage_calls(problem, rs, solver, unravel, where) -> dict:
+    """The jitted calls of one fidelity: ``batch(j)`` (training draw j, as the members the
+    linearisation takes), ``lin`` (the large program) and ``update`` (the solver's), or
+    ``batch`` and ``step`` for a solver that is one program."""
+    if solver.step is not None:
+        return {
+            "batch": jit_placed(lambda j: train_draw(problem, rs, j), where),
+            "step": jit_placed(solver.step, where),
+        }
+    p = problem.space.size
+    if rs.grad_mode == "reverse":
+        reverse = _reverse_gradient(problem)
+
+        def lin(x, eta0, plants):
+            c, g, res = reverse(unravel(x), eta0, plants)
+            z = jnp.zeros((p, p), x.dtype)
+            return members.Linearisation(
+                c, ravel_pytree(g)[0], z, res.cost, res.diverged, ~res.diverged
+            )
+
+        def batch(j):
+            return train_draw(problem, rs, j)
+
+    else:
+
+        def lin(x, eta_m, tangents, plants_m):
+            return members.linearise(
+                problem, x, unravel, eta_m, tangents, plants_m, solver.residual_form
+            )
+
+        def batch(j):
+            return members.tangent_members(*train_draw(problem, rs, j), p, problem.dtype)
+
+    return {
+        "batch": jit_placed(batch, where),
+        "lin": jit_placed(lin, where),
+        "update": jit_placed(solver.update, where),
+    }
+
+
+def _timed_compile(fn, *args) -> float:
+    """Compile ``fn`` for ``args`` ahead of time (the jit cache keeps it); seconds taken,
+    tracing included."""
+    t = time.perf_counter()
+    fn.lower(*args).compile()
+    return time.perf_counter() - t
 
 
 def tune(
@@ -333,45 +491,92 @@ def tune(
 ) -> TuneResult:
     """Tune ``problem`` from ``theta0`` (default: the system's gains) with the settings ``rs``.
 
-    out: folder for ``checkpoint.npz``/``.json`` (after every iteration, atomically) and
-    ``history.json``; None writes nothing. resume: continue from ``out``'s checkpoint (the result
-    equals an uninterrupted run's: poses depend on the iteration only, and the optimiser state is
-    restored bit for bit). callback: called with each history entry after the checkpoint is
-    written (a test raises in it to simulate an interruption). metadata: the run's metadata
-    (:func:`auvjax.io.results.run_metadata`), recorded in ``history.json`` as
-    ``{"metadata": ..., "iterations": [...]}``.
+    out: folder for ``checkpoint.npz``/``.json`` and ``history.json``, written every
+    ``eval_every`` iterations by a writer thread (atomically); None writes nothing. resume:
+    continue from ``out``'s checkpoint (the result equals an uninterrupted run's). callback:
+    called with each history entry once its checkpoint is queued (a test raises in it to
+    simulate an interruption; the queued files are complete before the exception leaves).
+    metadata: the run's metadata (:func:`auvjax.io.results.run_metadata`), recorded in
+    ``history.json`` as ``{"metadata": ..., "compile_s": ..., "iterations": [...]}``.
     """
     t_start = time.perf_counter()
     out = Path(out) if out is not None else None
     theta = initial_theta(problem) if theta0 is None else theta0
-    opt = make_optimizer(rs.learning_rate, rs.clip_norm)
-    opt_state = opt.init(theta)
-    grad_fn = batch_gradient(problem, rs.grad_mode)
-    eval_fn = batch_evaluator(problem)
-    ho_eta, ho_plants = heldout_draw(problem, rs)
+    x, unravel = ravel_pytree(theta)
+    n_unknowns = x.shape[0]
     fp = _fingerprint(problem, rs, theta)
+    m_lin = rs.batch * n_unknowns
+    where = placement(m_lin)
 
-    def heldout_cost(th) -> float:
-        return float(jnp.mean(eval_fn(th, ho_eta, ho_plants).cost))
+    def place_(tree):
+        return place(tree, where)
 
+    first_full = min(rs.coarse_iterations, rs.iterations)
+    stages = []
+    for start, pr in ((0, coarse_problem(problem, rs)), (first_full, problem)):
+        if pr is problem or first_full > 0:
+            sv = solvers.make(rs.optimizer, pr, unravel, rs)
+            stages.append(_Stage(start, pr, sv, _stage_calls(pr, rs, sv, unravel, where)))
+    full_calls = stages[-1].calls
+
+    # one program for the draw (eagerly its dozen operations would each compile on their own)
+    ho_eta, ho_plants = jit_placed(lambda: heldout_draw(problem, rs), where)()
+    shared = "lin" in full_calls and rs.grad_mode == "forward" and (
+        rs.heldout_program == "shared"
+        or (
+            rs.heldout_program == "auto"
+            and math.ceil(rs.heldout / m_lin) * m_lin <= SHARED_HELDOUT_WASTE * rs.heldout
+        )
+    )
+    if shared:
+        def chunks_of(eta, plants):
+            out = []
+            for i in range(0, rs.heldout, m_lin):
+                sl = lambda a, i=i: a[i : i + m_lin]  # noqa: E731
+                out.append(
+                    members.primal_members(
+                        sl(eta), jax.tree.map(sl, plants), m_lin, n_unknowns, problem.dtype
+                    )
+                )
+            return out
+
+        sizes = [min(m_lin, rs.heldout - i) for i in range(0, rs.heldout, m_lin)]
+        chunks = list(
+            zip(jit_placed(chunks_of, where)(ho_eta, ho_plants), sizes, strict=True)
+        )
+
+        def heldout_cost(xx) -> jax.Array:
+            tot = sum(jnp.sum(full_calls["lin"](xx, *mem).costs[:n]) for mem, n in chunks)
+            return tot / rs.heldout
+
+    else:
+        ev = batch_evaluator(problem)
+
+        def heldout_cost(xx) -> jax.Array:
+            return jnp.mean(ev(unravel(xx), ho_eta, ho_plants).cost)
+
+    # the carry: the solver's state and the point the next iteration linearises at
+    carry = place_(strong((stages[0].solver.init(x), x)))
+    x = place_(x)
     if resume:
         if out is None:
             raise ValueError("--resume: needs --out")
-        state, theta, best_theta, opt_state = _load_checkpoint(out, theta, opt_state)
+        state, x, best_x, carry = _load_checkpoint(out, x, carry)
+        x, best_x, carry = place_((x, best_x, carry))
         if state["fingerprint"] != fp:
             raise ValueError(
                 "--resume: the checkpoint in "
                 f"{out} was written with different tuning settings or starting gains"
             )
         history = state["history"]
+        compile_s = {}
     else:
-        h0 = heldout_cost(theta)
-        best_theta = theta
+        best_x = x
         state = dict(
             fingerprint=fp,
             iteration=0,
             rollouts=0,
-            best_heldout=h0,
+            best_heldout=math.inf,
             best_iteration=0,
             bad_evals=0,
             stopped_early=False,
@@ -380,77 +585,151 @@ def tune(
             dict(
                 iteration=0,
                 train_cost=None,
-                heldout_cost=h0,
+                heldout_cost=None,
                 rollouts=0,
                 grad_norm=None,
                 skipped=False,
                 values=_values(problem, theta),
-                wall_s=time.perf_counter() - t_start,
             )
         ]
+        compile_s = {}
+
+    def stage_of(i):
+        return stages[-1] if i >= first_full else stages[0]
+
+    def batch_of(st, i):
+        return st.calls["batch"](jnp.asarray(i // rs.refresh_every, jnp.int32))
+
+    def fresh_at(k):
+        # a refreshed batch, or the first iteration of a fidelity: the solver drops what it
+        # remembers of the previous batch's costs
+        return place_(jnp.asarray(k % rs.refresh_every == 0 or k == stage_of(k).start))
+
+    # the large programs compiled ahead of time, one after the other, each compile measured
+    # (the small ones, the solvers' updates, compile at their first call)
+    i0 = state["iteration"]
+    if i0 < rs.iterations and not state["stopped_early"]:
+        for st in stages if i0 < first_full else stages[-1:]:
+            if st.start >= rs.iterations:
+                continue
+            tag = "" if st.problem is problem else "coarse_"
+            b0 = batch_of(st, max(i0, st.start))
+            if "step" in st.calls:
+                fresh0 = place_(jnp.asarray(True))
+                compile_s[f"{tag}step"] = _timed_compile(st.calls["step"], carry[0], b0, fresh0)
+            else:
+                compile_s[f"{tag}linearisation"] = _timed_compile(st.calls["lin"], x, *b0)
+        if not shared:
+            compile_s["heldout"] = _timed_compile(
+                batch_evaluator(problem), unravel(x), ho_eta, ho_plants
+            )
+
+    writer = _Writer(out)
     bar = tqdm(
         total=rs.iterations,
         initial=state["iteration"],
-        desc="tune",
+        desc=f"tune {rs.optimizer}",
         unit="it",
         disable=not progress,
         dynamic_ncols=True,
     )
-    while state["iteration"] < rs.iterations and not state["stopped_early"]:
-        i = state["iteration"]
-        eta0, plants = train_draw(problem, rs, i)
-        mean_cost, grads, res = grad_fn(theta, eta0, plants)
-        updates, new_opt_state = opt.update(grads, opt_state, theta)
-        theta = optax.apply_updates(theta, updates)
-        finite = bool(_finite_tree(grads))
-        opt_state = new_opt_state
-        state["iteration"] = i + 1
-        state["rollouts"] += rs.batch
-        entry = dict(
-            iteration=i + 1,
-            train_cost=float(mean_cost),
-            train_diverged=int(jnp.sum(res.diverged)),
-            heldout_cost=None,
-            rollouts=state["rollouts"],
-            grad_norm=float(_norm(grads)) if finite else None,
-            skipped=not finite,
-            values=_values(problem, theta),
-        )
-        if (i + 1) % rs.eval_every == 0 or i + 1 == rs.iterations:
-            h = heldout_cost(theta)
-            entry["heldout_cost"] = h
+    try:
+        if history[0]["heldout_cost"] is None:
+            h0 = float(heldout_cost(x))
+            history[0]["heldout_cost"] = h0
+            history[0]["wall_s"] = time.perf_counter() - t_start
+            state["best_heldout"] = h0
+        while state["iteration"] < rs.iterations and not state["stopped_early"]:
+            i = state["iteration"]
+            end = min((i // rs.eval_every + 1) * rs.eval_every, rs.iterations)
+            t0 = time.perf_counter()
+            infos, xs = [], []
+            for k in range(i, end):
+                st = stage_of(k)
+                solver_state, pt = carry
+                batch = batch_of(st, k)
+                if "step" in st.calls:
+                    solver_state, info = st.calls["step"](solver_state, batch, fresh_at(k))
+                else:
+                    lin = st.calls["lin"](pt, *batch)
+                    solver_state, info, pt = st.calls["update"](
+                        solver_state, lin, fresh_at(k), fresh_at(k + 1)
+                    )
+                carry = (solver_state, pt)
+                infos.append(info)
+                xs.append(st.solver.x(solver_state))
+            x = xs[-1]
+            jax.block_until_ready(x)
+            t1 = time.perf_counter()
+            h = float(heldout_cost(x))
+            t2 = time.perf_counter()
+            infos, xs_host = jax.device_get((infos, xs))
+            entries = []
+            for k, (info, xk) in enumerate(zip(infos, xs_host, strict=True)):
+                state["rollouts"] += rs.batch * int(info["evaluations"])
+                finite = not bool(info["skipped"])
+                entry = dict(
+                    iteration=i + k + 1,
+                    train_cost=float(info["train_cost"]),
+                    train_diverged=int(info["train_diverged"]),
+                    heldout_cost=None,
+                    rollouts=state["rollouts"],
+                    grad_norm=float(info["grad_norm"]) if finite else None,
+                    skipped=not finite,
+                    values=_values(problem, unravel(jnp.asarray(xk))),
+                )
+                for key in ("mu", "accepted"):
+                    if key in info:
+                        entry[key] = info[key].item()
+                entries.append(entry)
+            last = entries[-1]
+            last["heldout_cost"] = h
             if h < state["best_heldout"] * (1.0 - rs.min_delta):
-                state.update(best_heldout=h, best_iteration=i + 1, bad_evals=0)
-                best_theta = theta
+                state.update(best_heldout=h, best_iteration=last["iteration"], bad_evals=0)
+                best_x = x
             else:
                 state["bad_evals"] += 1
                 if state["bad_evals"] >= rs.patience:
                     state["stopped_early"] = True
-        entry["wall_s"] = time.perf_counter() - t_start
-        history.append(entry)
-        state["history"] = history
-        if out is not None:
-            _save_checkpoint(out, state, theta, best_theta, opt_state, metadata)
-            write_json(out / HISTORY_JSON, {"metadata": metadata, "iterations": history})
-        held = state["best_heldout"]
-        bar.set_postfix_str(
-            f"cost={entry['train_cost']:.4g} best_held={held:.4g} "
-            f"{params.describe(problem.space, theta)}"
-        )
-        bar.update(1)
-        if callback is not None:
-            callback(entry)
-    bar.close()
-    state["history"] = history
-    if out is not None:
-        write_json(out / HISTORY_JSON, {"metadata": metadata, "iterations": history})
+            state["iteration"] = end
+            t3 = time.perf_counter()
+            n_it = end - i
+            split = dict(
+                compute_s=(t1 - t0) / n_it, heldout_s=(t2 - t1) / n_it, host_s=(t3 - t2) / n_it
+            )
+            for entry in entries:
+                entry["split"] = split
+                entry["wall_s"] = t3 - t_start
+            history.extend(entries)
+            snapshot = (dict(state, history=list(history)), x, best_x, carry)
+            writer.submit(_write_all, out, snapshot, metadata, dict(compile_s))
+            bar.set_postfix_str(
+                f"cost={last['train_cost']:.4g} held={h:.4g} best={state['best_heldout']:.4g}"
+            )
+            bar.update(n_it)
+            if callback is not None:
+                for entry in entries:
+                    callback(entry)
+    finally:
+        bar.close()
+        writer.close()
     return TuneResult(
-        best_theta,
-        theta,
+        unravel(best_x),
+        unravel(x),
         history,
         float(state["best_heldout"]),
         int(state["iteration"]),
         bool(state["stopped_early"]),
         int(state["rollouts"]),
         time.perf_counter() - t_start,
+        dict(compile_s),
+    )
+
+
+def _write_all(out, snapshot, metadata, compile_s) -> None:
+    state, x, best_x, carry = snapshot
+    _save_checkpoint(out, state, x, best_x, carry, metadata)
+    write_json(
+        out / HISTORY_JSON,
+        {"metadata": metadata, "compile_s": compile_s, "iterations": state["history"]},
     )

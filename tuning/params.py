@@ -176,6 +176,42 @@ def apply(space: Space, theta: Mapping[str, jax.Array], system: System) -> Syste
     return dataclasses.replace(system, ctrl=ctrl)
 
 
+def apply_members(space: Space, theta_m: Mapping[str, jax.Array], system: System) -> System:
+    """``system`` with one gain set per member, in the batch-last layout (traceable).
+
+    theta_m: theta with a leading member axis M on every leaf ((M,) for a scalar parameter,
+    (M, 6) for a per-axis one). Returns a system whose gains all have a trailing member axis:
+    each (6,) gain becomes (6, M), ``alpha`` and the region gains ``k`` become (M,), so that a
+    batch-last rollout (eta (6, M), ``auvjax.layout``) runs every member under its own gains
+    in one elementwise program. Gains that are not tuned are broadcast.
+    """
+    vals = decode(space, theta_m)
+    n = jax.tree.leaves(theta_m)[0].shape[0]
+    ctrl = system.ctrl
+    g = ctrl.gains
+    new_gains = {}
+    for f in dataclasses.fields(g):
+        ref = getattr(g, f.name)
+        v = vals.get(f.name)
+        if f.name == "alpha":
+            v = ref if v is None else v
+            new_gains[f.name] = jnp.broadcast_to(v.astype(ref.dtype), (n,))
+        elif v is None:
+            new_gains[f.name] = jnp.broadcast_to(ref[:, None], (6, n))
+        else:
+            v = v.astype(ref.dtype)
+            new_gains[f.name] = v.T if v.ndim == 2 else jnp.broadcast_to(v, (6, n))
+    regions = []
+    for i, r in enumerate(ctrl.regions):
+        name = next((k for k, j in REGION_INDEX.items() if j == i and k in vals), None)
+        k = r.k if name is None else vals[name].astype(r.k.dtype)
+        regions.append(dataclasses.replace(r, k=jnp.broadcast_to(k, (n,))))
+    ctrl = dataclasses.replace(
+        ctrl, gains=dataclasses.replace(g, **new_gains), regions=tuple(regions)
+    )
+    return dataclasses.replace(system, ctrl=ctrl)
+
+
 def as_config(space: Space, theta: Mapping[str, jax.Array], system: System) -> dict[str, dict]:
     """Tuned values in the scenario config's keys: ``{"controller": {k_d, k_v, lam, delta,
     alpha, k_filt}, "regions": {k1, k2}}`` (only the tuned ones). Scalars stay scalars."""

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from auvjax.vehicle import Vehicle
 
 #: Purposes of the seeded stream (the index is folded into the root key).
-STREAMS = ("train_poses", "heldout_poses", "train_models", "heldout_models")
+STREAMS = ("train_poses", "heldout_poses", "train_models", "heldout_models", "baseline")
 
 
 def stream(seed: int, purpose: str) -> jax.Array:

@@ -1,0 +1,242 @@
+"""The gradient optimisers, each a pure ``(init, step)`` pair over the flat unknowns.
+
+Every method works on ``x``, the flat vector of the unconstrained parameters
+(``jax.flatten_util.ravel_pytree(theta)``), and its state lives in the carry: ``init(x0)``
+gives the state, ``step(state, batch, fresh) -> (state, info)`` makes one iteration on the
+training batch ``batch = (eta0, plants)``. ``fresh`` is True when the batch differs from the
+previous iteration's (a refreshed common-random-number batch, the first iteration, a change of
+fidelity): values remembered from the previous batch are then not compared with the new one.
+``info`` is a dict of scalars for the history. Nothing is stored anywhere else, so a run
+resumes bit for bit from a saved state.
+
+* ``adam``: ``optax.apply_if_finite(optax.chain(optax.clip_by_global_norm, optax.adam))`` on
+  the batch gradient (one forward-mode linearisation per iteration, ``members.linearise``).
+* ``lbfgs``: ``optax.lbfgs`` with its zoom line search (strong Wolfe conditions) on a fixed
+  batch; the line search evaluates cost and gradient through the same forward-mode program,
+  wrapped as a ``jax.custom_vjp`` so that the line search's ``jax.value_and_grad`` needs no
+  reverse pass through the rollout.
+* ``lm``: Levenberg-Marquardt on the residual form of the cost (``cost.residuals``): the step
+  solves ``(2 J^T J + mu diag(2 J^T J)) dx = -grad`` with the Gauss-Newton matrix and gradient
+  of one linearisation; the trial point's linearisation is the iteration's one evaluation (its
+  cost decides acceptance, its Jacobian the next step), so an iteration costs one program call
+  whether or not the step is accepted. optimistix's ``LevenbergMarquardt`` would linearise the
+  rollout itself (``jax.linearize`` and a ``vmap`` of tangents, a second, larger program);
+  here the Jacobian comes from the member program that the other methods use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from tuning import members
+from tuning.config import OPTIMIZERS
+
+#: Global L2 norm of a pytree (``optax.tree.norm`` in recent optax, ``global_norm`` before).
+_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+
+#: Bounds of the Levenberg-Marquardt damping mu.
+LM_MU_MIN = 1e-7
+LM_MU_MAX = 1e7
+#: Ridge added to the damped Gauss-Newton matrix, relative to its largest diagonal entry: keeps
+#: the solve regular where a parameter sits at its bound (its sigmoid saturated, its column ~0).
+LM_RIDGE = 1e-6
+#: The most mu falls after an accepted step (Nielsen's rule), as a divisor.
+LM_DOWN = 3.0
+
+
+class Solver(NamedTuple):
+    """One optimiser as pure functions of its state (the carry).
+
+    init(x0) -> state; the first iteration linearises at x0.
+    update(state, lin, fresh, fresh_next) -> (state, info, point): ``lin`` is the
+    :class:`members.Linearisation` at this iteration's point on its batch; ``point`` is where
+    the next iteration linearises (``fresh_next``: whether its batch is fresh), so that the
+    proposal and the update are one small program and the point rides in the carry.
+    x(state) -> the current iterate.  step: None, or ``step(state, batch, fresh) -> (state,
+    info)`` for a method that evaluates inside its own update (the line search of ``lbfgs``),
+    which is then one program.  residual_form: whether its linearisation needs the residual
+    form (the Gauss-Newton matrix).
+    """
+
+    name: str
+    init: Callable[[jax.Array], Any]
+    update: Callable[..., tuple[Any, dict, jax.Array]] | None
+    x: Callable[[Any], jax.Array]
+    step: Callable[[Any, tuple, jax.Array], tuple[Any, dict]] | None = None
+    residual_form: bool = False
+
+
+def make_adam(learning_rate: float, clip_norm: float) -> optax.GradientTransformation:
+    """Adam after global-norm clipping; a step with a non-finite gradient is skipped."""
+    return optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate)),
+        max_consecutive_errors=5,
+    )
+
+
+def _info(lin, grad, cost=None) -> dict:
+    return dict(
+        train_cost=lin.cost if cost is None else cost,
+        grad_norm=_norm(grad),
+        skipped=~jnp.all(jnp.isfinite(grad)),
+        train_diverged=jnp.sum(lin.diverged.astype(jnp.int32)),
+        evaluations=jnp.ones((), jnp.int32),
+    )
+
+
+def adam(learning_rate: float, clip_norm: float) -> Solver:
+    """Adam (optax) on the batch gradient; ``fresh`` plays no part (it keeps no costs)."""
+    opt = make_adam(learning_rate, clip_norm)
+
+    def update(state, lin, fresh, fresh_next):
+        x, opt_state = state
+        updates, opt_state = opt.update(lin.grad, opt_state, x)
+        x = optax.apply_updates(x, updates)
+        return (x, opt_state), _info(lin, lin.grad), x
+
+    return Solver("adam", lambda x0: (x0, opt.init(x0)), update, lambda s: s[0])
+
+
+def _value_fn(problem, unravel):
+    """Mean batch cost ``f(x, eta0, plants)`` whose reverse-mode derivative is the forward-mode
+    gradient of :func:`members.linearise` (a ``jax.custom_vjp``), so optax's line search can
+    call ``jax.value_and_grad`` on it."""
+
+    def lin(x, eta0, plants):
+        mem = members.tangent_members(eta0, plants, x.shape[0], x.dtype)
+        return members.linearise(problem, x, unravel, *mem)
+
+    @jax.custom_vjp
+    def f(x, eta0, plants):
+        return lin(x, eta0, plants).cost
+
+    def fwd(x, eta0, plants):
+        out = lin(x, eta0, plants)
+        return out.cost, (out.grad, eta0, plants)
+
+    def bwd(res, ct):
+        grad, eta0, plants = res
+        return (ct * grad, *jax.tree.map(jnp.zeros_like, (eta0, plants)))
+
+    f.defvjp(fwd, bwd)
+    return f
+
+
+def lbfgs(problem, unravel, memory: int) -> Solver:
+    """optax.lbfgs (zoom line search) on the batch; ``fresh`` drops the stored value and
+    gradient, which belong to the previous batch (the curvature pairs are kept)."""
+    opt = optax.lbfgs(memory_size=memory)
+    value_fn = _value_fn(problem, unravel)
+    value_and_grad = optax.value_and_grad_from_state(value_fn)
+
+    def step(state, batch, fresh):
+        x, opt_state = state
+        stored = optax.tree.get(opt_state, "value")
+        recompute = fresh | ~jnp.isfinite(stored)
+        opt_state = optax.tree.set(opt_state, value=jnp.where(fresh, jnp.inf, stored))
+        eta0, plants = batch
+        value, grad = value_and_grad(x, eta0, plants, state=opt_state)
+        updates, opt_state = opt.update(
+            grad, opt_state, x, value=value, grad=grad, value_fn=value_fn, eta0=eta0, plants=plants
+        )
+        steps = optax.tree.get(opt_state, "num_linesearch_steps")
+        info = dict(
+            train_cost=value,
+            grad_norm=_norm(grad),
+            skipped=~jnp.all(jnp.isfinite(grad)),
+            train_diverged=jnp.zeros((), jnp.int32),
+            evaluations=steps.astype(jnp.int32) + recompute.astype(jnp.int32),
+        )
+        return (optax.apply_updates(x, updates), opt_state), info
+
+    return Solver("lbfgs", lambda x0: (x0, opt.init(x0)), None, lambda s: s[0], step=step)
+
+
+class LMState(NamedTuple):
+    """x: (P,) the accepted iterate.  cost: () its batch cost.  grad: (P,).  gn: (P, P) the
+    Gauss-Newton matrix at x.  mu: () damping.  nu: () Nielsen's growth factor of mu."""
+
+    x: jax.Array
+    cost: jax.Array
+    grad: jax.Array
+    gn: jax.Array
+    mu: jax.Array
+    nu: jax.Array
+
+
+def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
+    """The Levenberg-Marquardt step ``-(gn + mu diag(gn) + ridge I)^-1 grad`` (Marquardt's
+    scaling: each unknown damped in proportion to its own curvature)."""
+    d = jnp.diag(gn)
+    ridge = LM_RIDGE * jnp.maximum(jnp.max(d), jnp.finfo(gn.dtype).tiny)
+    a = gn + jnp.diag(mu * d + ridge)
+    return -jnp.linalg.solve(a, grad)
+
+
+def lm(mu0: float) -> Solver:
+    """Levenberg-Marquardt on the residual form (see the module docstring), with Nielsen's
+    update of the damping (H. B. Nielsen, IMM-REP-1999-05): after a step with gain ratio
+    ``rho`` (actual over predicted decrease) ``mu *= max(1/3, 1 - (2 rho - 1)^3)``; after a
+    rejected step ``mu *= nu``, ``nu *= 2``."""
+
+    def init(x0):
+        p = x0.shape[0]
+        return LMState(
+            x0,
+            jnp.full((), jnp.inf, x0.dtype),
+            jnp.zeros(p, x0.dtype),
+            jnp.zeros((p, p), x0.dtype),
+            jnp.full((), mu0, x0.dtype),
+            jnp.full((), 2.0, x0.dtype),
+        )
+
+    def direction(state, fresh):
+        # a fresh batch (or the first iteration) relinearises at x without moving
+        dx = lm_direction(state.grad, state.gn, state.mu)
+        keep = fresh | ~jnp.isfinite(state.cost) | ~jnp.all(jnp.isfinite(dx))
+        return jnp.where(keep, jnp.zeros_like(dx), dx)
+
+    def update(state, lin, fresh, fresh_next):
+        fresh = fresh | ~jnp.isfinite(state.cost)
+        dx = direction(state, fresh)
+        trial = state.x + dx
+        # the quadratic model's decrease: -(g dx + dx gn dx / 2)
+        predicted = -(state.grad @ dx + 0.5 * dx @ (state.gn @ dx))
+        ok = jnp.isfinite(lin.cost) & jnp.all(jnp.isfinite(lin.grad))
+        gain = (state.cost - lin.cost) / jnp.maximum(predicted, jnp.finfo(dx.dtype).tiny)
+        accept = fresh | (ok & (lin.cost < state.cost))
+        shrink = jnp.maximum(1.0 / LM_DOWN, 1.0 - (2.0 * jnp.clip(gain, 0.0, 1.0) - 1.0) ** 3)
+        mu = jnp.where(fresh, state.mu, jnp.where(accept, state.mu * shrink, state.mu * state.nu))
+        nu = jnp.where(fresh | accept, 2.0, 2.0 * state.nu)
+        mu = jnp.clip(mu, LM_MU_MIN, LM_MU_MAX).astype(state.mu.dtype)
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        new = LMState(
+            pick(trial, state.x),
+            pick(lin.cost, state.cost),
+            pick(lin.grad, state.grad),
+            pick(lin.gn, state.gn),
+            mu,
+            jnp.minimum(nu, LM_MU_MAX).astype(state.nu.dtype),
+        )
+        info = _info(lin, lin.grad, cost=new.cost)
+        info.update(mu=new.mu, accepted=accept)
+        return new, info, new.x + direction(new, fresh_next)
+
+    return Solver("lm", init, update, lambda s: s.x, residual_form=True)
+
+
+def make(name: str, problem, unravel, settings) -> Solver:
+    """The solver ``name`` (one of :data:`OPTIMIZERS`) with the run's settings
+    (``learning_rate``, ``clip_norm``, ``lbfgs_memory``, ``lm_damping``)."""
+    if name == "adam":
+        return adam(settings.learning_rate, settings.clip_norm)
+    if name == "lbfgs":
+        return lbfgs(problem, unravel, settings.lbfgs_memory)
+    if name == "lm":
+        return lm(settings.lm_damping)
+    raise ValueError(f"tuning.optimizer: expected one of {', '.join(OPTIMIZERS)}, got {name!r}")
