@@ -318,16 +318,18 @@ def test_heldout_figures_of_merit(small_problem):
     assert len(md) == 3 and all(line.count("|") == len(report.COLUMNS) + 2 for line in md)
 
 
-@pytest.mark.parametrize("method", ["cmaes", "random"])
+@pytest.mark.parametrize("method", ["cmaes", "pycma", "random"])
 def test_baseline_spends_the_budget_on_the_same_stream(small_problem, monkeypatch, method):
     from tuning import baseline
 
     pr, sec = small_problem
     rs = optimize.run_settings_from_config(sec)
-    if method == "random":  # what a machine without the optional cma package runs
+    # what a machine without the optional packages runs: cmaes falls back to pycma, then random
+    if method != "cmaes":
+        monkeypatch.setattr(baseline, "evosax_available", lambda: False)
+    if method == "random":
         monkeypatch.setattr(baseline, "cma_available", lambda: False)
-    elif not baseline.cma_available():
-        pytest.skip("optional extra cmaes (package cma) not installed")
+    assert baseline.resolve("cmaes") == method, "the test extra installs evosax and cma"
     lam = baseline.popsize(pr.space.size)
     res = baseline.run(pr, rs, budget=2 * lam, method="cmaes", batch=1, progress=False)
     assert res.method == method

@@ -113,13 +113,20 @@ def run(
     # every array kept where the evaluation program first saw it (optimize.placement)
     where = optimize.placement(lam * batch)
     jit = lambda fn: optimize.jit_placed(fn, where)  # noqa: E731
-    ho_eta, ho_plants = jit(lambda: optimize.heldout_draw(problem, rs))()
-    n_ho = ho_eta.shape[0]
     x0 = optimize.place(x0, where)
+    block = optimize.DRAW_BLOCK
 
-    def candidates_of(xs, g):
-        """The members of generation g: candidate c at pose b is member c * batch + b."""
-        eta0, plants = optimize.train_draw(problem, rs, g, batch)
+    @jit
+    def draws(blk):
+        """The held-out set and the poses of generations blk * DRAW_BLOCK + (0 ..), in one
+        program (as the gradient loop draws them)."""
+        gens = blk * block + jnp.arange(block)
+        train = jax.vmap(lambda g: optimize.train_draw(problem, rs, g, batch))(gens)
+        return optimize.heldout_draw(problem, rs), train
+
+    def candidates_of(xs, train, idx):
+        """The members of one generation: candidate c at pose b is member c * batch + b."""
+        eta0, plants = jax.tree.map(lambda a: a[idx], train)
         rep = lambda a: jnp.repeat(a, batch, axis=0)  # noqa: E731
         tile = lambda a: jnp.tile(a, (lam,) + (1,) * (a.ndim - 1))  # noqa: E731
         return jax.vmap(unravel)(rep(xs.astype(dtype))), tile(eta0), jax.tree.map(tile, plants)
@@ -128,16 +135,28 @@ def run(
         return jnp.mean(costs.reshape(lam, batch), axis=1)
 
     candidates = jit(candidates_of)
-    fitness = jit(fitness_of)
+    stack = {}
+
+    def train_of(g):
+        blk = g // block
+        if blk not in stack:
+            stack.clear()
+            stack[blk] = draws(optimize.place(np.int32(blk), where))
+        (ho_eta, ho_plants), train = stack[blk]
+        return ho_eta, ho_plants, train, optimize.place(np.int32(g % block), where)
+
+    ho_eta, ho_plants, _, _ = train_of(0)
+    n_ho = ho_eta.shape[0]
+    compile_s = {"draws": time.perf_counter() - t0}
 
     @jit
     def heldout_members(x):
         return members.broadcast(unravel(x.astype(dtype)), n_ho)
 
     def heldout(x) -> float:
-        return float(jnp.mean(ev(heldout_members(x), ho_eta, ho_plants).cost))
+        # the mean on the host: an eager mean would compile a program of its own
+        return float(np.mean(jax.device_get(ev(heldout_members(x), ho_eta, ho_plants).cost)))
 
-    compile_s = {}
     t = time.perf_counter()
     ev.lower(heldout_members(x0), ho_eta, ho_plants).compile()
     compile_s["evaluation"] = time.perf_counter() - t
@@ -176,13 +195,12 @@ def run(
 
         @jit
         def init():
-            state = es.init(jax.random.fold_in(key, 0), x0, es_params())
-            return optimize.strong(state)
+            return optimize.strong(es.init(jax.random.fold_in(key, 0), x0, es_params()))
 
         @jit
-        def ask(state, g):
+        def ask(state, g, train, idx):
             xs, state = es.ask(jax.random.fold_in(key, 2 * g + 1), state, es_params())
-            return xs, state, candidates_of(xs, g)
+            return xs, state, candidates_of(xs, train, idx)
 
         @jit
         def tell(state, xs, costs, g):
@@ -193,11 +211,12 @@ def run(
         state = init()
         rec = x0
         for g in range(n_gen):
-            gi = optimize.place(jnp.asarray(g, jnp.int32), where)
-            xs, state, mem = ask(state, gi)
+            _, _, train, idx = train_of(g)
+            gi = optimize.place(np.int32(g), where)
+            xs, state, mem = ask(state, gi, train, idx)
             state, fs = tell(state, xs, ev(*mem).cost, gi)
             rec = state.mean
-            record(g, fs, rec)
+            record(g, jax.device_get(fs), rec)
         best = rec
     elif method == "pycma":
         import cma
@@ -207,25 +226,27 @@ def run(
         )
         rec = x0
         for g in range(n_gen):
+            _, _, train, idx = train_of(g)
             xs = np.asarray(es.ask())
-            fs = np.asarray(fitness(ev(*candidates(jnp.asarray(xs), g)).cost), np.float64)
+            costs = jax.device_get(ev(*candidates(optimize.place(xs, where), train, idx)).cost)
+            fs = np.mean(np.asarray(costs, np.float64).reshape(lam, batch), axis=1)
             es.tell(list(xs), fs.tolist())
-            rec = jnp.asarray(es.result.xfavorite)
-            record(g, fs, rec)
+            rec = np.asarray(es.result.xfavorite)
+            record(g, fs, optimize.place(rec, where))
         best = rec
     else:
         rng = np.random.default_rng(rs.seed + 1)
         best = np.asarray(x0, np.float64)
+        x0_host = best.copy()
         for g in range(n_gen):
+            _, _, train, idx = train_of(g)
             xs = np.stack(
-                [best] + [np.asarray(x0) + sigma * rng.standard_normal(x0.size) for _ in range(lam - 1)]
+                [best] + [x0_host + sigma * rng.standard_normal(x0.size) for _ in range(lam - 1)]
             )
-            fs = np.asarray(fitness(ev(*candidates(jnp.asarray(xs), g)).cost))
+            costs = jax.device_get(ev(*candidates(optimize.place(xs, where), train, idx)).cost)
+            fs = np.mean(np.asarray(costs, np.float64).reshape(lam, batch), axis=1)
             best = xs[int(np.argmin(fs))]
-            record(g, fs, jnp.asarray(best))
+            record(g, fs, optimize.place(best, where))
     bar.close()
-    best_theta = unravel(jnp.asarray(best, dtype))
-    jax.block_until_ready(best_theta)
-    return BaselineResult(
-        method, best_theta, history, spent, time.perf_counter() - t0, compile_s
-    )
+    best_theta = jax.device_get(unravel(jnp.asarray(best, dtype)))
+    return BaselineResult(method, best_theta, history, spent, time.perf_counter() - t0, compile_s)

@@ -232,10 +232,13 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["coarse_dt"] = _number("coarse_dt", s["coarse_dt"])
     out["coarse_horizon"] = _number("coarse_horizon", s["coarse_horizon"])
     n_coarse = round(out["coarse_horizon"] / out["coarse_dt"])
-    if n_coarse < 1 or abs(n_coarse * out["coarse_dt"] - out["coarse_horizon"]) > 1e-9 * (
-        out["coarse_horizon"]
+    if (
+        n_coarse < 1
+        or abs(n_coarse * out["coarse_dt"] - out["coarse_horizon"]) > 1e-9 * (out["coarse_horizon"])
     ):
-        _fail("coarse_horizon", f"must be a whole number of steps of coarse_dt = {out['coarse_dt']}")
+        _fail(
+            "coarse_horizon", f"must be a whole number of steps of coarse_dt = {out['coarse_dt']}"
+        )
     for key in ("batch", "heldout"):
         if isinstance(s[key], int) and not isinstance(s[key], bool) and s[key] < 1:
             _fail(key, f"empty pose set ({s[key]} poses): need at least 1")

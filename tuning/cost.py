@@ -228,9 +228,7 @@ def residuals(system: System, eta0: jax.Array, cs: CostSettings) -> Residuals:
     inv_t = (1.0 / jnp.asarray(cs.torque_scale, dtype)).reshape((1, 6) + extra)
     eta_d = system.ctrl.eta_d.reshape((1, 6) + extra)
     g = jax.vmap(lambda e: restoring(system.model, e))(traj.eta)
-    r = jnp.concatenate(
-        [sw_e * (traj.eta - eta_d) * inv_e, sw_t * (traj.tau - g) * inv_t], axis=1
-    )
+    r = jnp.concatenate([sw_e * (traj.eta - eta_d) * inv_e, sw_t * (traj.tau - g) * inv_t], axis=1)
     bad = summ.diverged | ~jnp.all(jnp.isfinite(r), axis=(0, 1))
     # double where: a diverged member's frozen residuals must carry no tangent
     r = jnp.where(bad, jnp.zeros_like(r), r)

@@ -28,7 +28,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.flatten_util import ravel_pytree
 
 from auvjax import sharding
 from auvjax.closed_loop import is_ideal
@@ -96,9 +95,7 @@ def broadcast(theta, n: int):
 def evaluate(problem, theta_m, eta0: jax.Array, plants=None) -> cost_mod.MemberResult:
     """:func:`results` with the members split over the devices (the program of every
     evaluation: held-out sets, gradient-free candidates)."""
-    return sharding.map_members(
-        lambda _, m: results(problem, *m), None, (theta_m, eta0, plants)
-    )
+    return sharding.map_members(lambda _, m: results(problem, *m), None, (theta_m, eta0, plants))
 
 
 class Linearisation(NamedTuple):

@@ -117,7 +117,9 @@ def members_evaluator(problem: Problem) -> Callable:
     """jitted ``(theta_m (leading M axis), eta0 (M, 6), plants) -> MemberResult``: every member
     with its own gains (gradient-free candidates). Built once per problem."""
     if "eval_members" not in problem.cache:
-        problem.cache["eval_members"] = jax.jit(lambda th, e, p: members.evaluate(problem, th, e, p))
+        problem.cache["eval_members"] = jax.jit(
+            lambda th, e, p: members.evaluate(problem, th, e, p)
+        )
     return problem.cache["eval_members"]
 
 
@@ -394,15 +396,6 @@ class _Writer:
             f.result()  # re-raise a failed write
 
 
-class _Stage(NamedTuple):
-    """The programs of one fidelity: first iteration, problem, solver, jitted calls."""
-
-    start: int
-    problem: Problem
-    solver: solvers.Solver
-    calls: dict
-
-
 def placement(n_members: int):
     """Where a loop over programs of ``n_members`` members keeps its arrays: replicated over the
     mesh when the members are split over the devices (``sharding.use_mesh``), else None (the
@@ -430,45 +423,78 @@ def jit_placed(fn, where):
     return jax.jit(fn) if where is None else jax.jit(fn, out_shardings=where)
 
 
+#: Training draws made by one call of the draw program (a block of batches drawn together, so
+#: that a run compiles one draw program, not one per purpose).
+DRAW_BLOCK = 16
 
-def _stage_calls(problem, rs, solver, unravel, where) -> dict:
-    """The jitted calls of one fidelity: ``batch(j)`` (training draw j, as the members the
-    linearisation takes), ``lin`` (the large program) and ``update`` (the solver's), or
-    ``batch`` and ``step`` for a solver that is one program."""
-    if solver.step is not None:
-        return {
-            "batch": jit_placed(lambda j: train_draw(problem, rs, j), where),
-            "step": jit_placed(solver.step, where),
-        }
+
+class _Stage(NamedTuple):
+    """The programs of one fidelity: first iteration, problem, solver, jitted calls, and the
+    number of held-out entries at the front of each drawn stack."""
+
+    start: int
+    problem: Problem
+    solver: solvers.Solver
+    calls: dict
+    n_front: int
+
+
+def _stage_calls(problem, rs, solver, unravel, where, front) -> dict:
+    """The jitted calls of one fidelity.
+
+    ``draws(block)``: a stack of member sets (leading axis: entries), the ``front`` held-out
+    chunks first (poses with zero tangents; ``front`` is a function returning them, or None),
+    then the training batches ``block * DRAW_BLOCK + (0 .. DRAW_BLOCK - 1)``, as the members the
+    linearisation takes. ``lin(x, stack, idx)``: the large program, on entry ``idx``.
+    ``update``: the solver's. Or, for a solver that is one program, ``step(state, stack, idx,
+    fresh)``.
+    """
     p = problem.space.size
+    blocks = lambda block: block * DRAW_BLOCK + jnp.arange(DRAW_BLOCK)  # noqa: E731
+    pick = lambda stack, idx: jax.tree.map(lambda a: a[idx], stack)  # noqa: E731
+
+    if solver.step is not None or rs.grad_mode == "reverse":
+
+        def draws(block):
+            return jax.vmap(lambda j: train_draw(problem, rs, j))(blocks(block))
+
+    else:
+
+        def draws(block):
+            train = jax.vmap(
+                lambda j: members.tangent_members(*train_draw(problem, rs, j), p, problem.dtype)
+            )(blocks(block))
+            if front is None:
+                return train
+            return jax.tree.map(lambda *a: jnp.concatenate(a), front(), train)
+
+    calls = {"draws": jit_placed(draws, where)}
+    if solver.step is not None:
+        calls["step"] = jit_placed(
+            lambda state, stack, idx, fresh: solver.step(state, pick(stack, idx), fresh), where
+        )
+        return calls
     if rs.grad_mode == "reverse":
         reverse = _reverse_gradient(problem)
 
-        def lin(x, eta0, plants):
+        def lin(x, stack, idx):
+            eta0, plants = pick(stack, idx)
             c, g, res = reverse(unravel(x), eta0, plants)
             z = jnp.zeros((p, p), x.dtype)
             return members.Linearisation(
                 c, ravel_pytree(g)[0], z, res.cost, res.diverged, ~res.diverged
             )
 
-        def batch(j):
-            return train_draw(problem, rs, j)
-
     else:
 
-        def lin(x, eta_m, tangents, plants_m):
+        def lin(x, stack, idx):
             return members.linearise(
-                problem, x, unravel, eta_m, tangents, plants_m, solver.residual_form
+                problem, x, unravel, *pick(stack, idx), residual_form=solver.residual_form
             )
 
-        def batch(j):
-            return members.tangent_members(*train_draw(problem, rs, j), p, problem.dtype)
-
-    return {
-        "batch": jit_placed(batch, where),
-        "lin": jit_placed(lin, where),
-        "update": jit_placed(solver.update, where),
-    }
+    calls["lin"] = jit_placed(lin, where)
+    calls["update"] = jit_placed(solver.update, where)
+    return calls
 
 
 def _timed_compile(fn, *args) -> float:
@@ -511,49 +537,57 @@ def tune(
     def place_(tree):
         return place(tree, where)
 
-    first_full = min(rs.coarse_iterations, rs.iterations)
-    stages = []
-    for start, pr in ((0, coarse_problem(problem, rs)), (first_full, problem)):
-        if pr is problem or first_full > 0:
-            sv = solvers.make(rs.optimizer, pr, unravel, rs)
-            stages.append(_Stage(start, pr, sv, _stage_calls(pr, rs, sv, unravel, where)))
-    full_calls = stages[-1].calls
-
-    # one program for the draw (eagerly its dozen operations would each compile on their own)
-    ho_eta, ho_plants = jit_placed(lambda: heldout_draw(problem, rs), where)()
-    shared = "lin" in full_calls and rs.grad_mode == "forward" and (
+    one_program = rs.optimizer in ("lbfgs",) or rs.grad_mode == "reverse"
+    shared = not one_program and (
         rs.heldout_program == "shared"
         or (
             rs.heldout_program == "auto"
             and math.ceil(rs.heldout / m_lin) * m_lin <= SHARED_HELDOUT_WASTE * rs.heldout
         )
     )
-    if shared:
-        def chunks_of(eta, plants):
-            out = []
-            for i in range(0, rs.heldout, m_lin):
-                sl = lambda a, i=i: a[i : i + m_lin]  # noqa: E731
-                out.append(
-                    members.primal_members(
-                        sl(eta), jax.tree.map(sl, plants), m_lin, n_unknowns, problem.dtype
-                    )
+    sizes = [min(m_lin, rs.heldout - i) for i in range(0, rs.heldout, m_lin)]
+
+    def front():
+        """The held-out poses as chunks of primal members (zero tangents) of the linearisation
+        program, stacked."""
+        eta, plants = heldout_draw(problem, rs)
+        chunks = []
+        for i in range(0, rs.heldout, m_lin):
+            sl = lambda a, i=i: a[i : i + m_lin]  # noqa: E731
+            chunks.append(
+                members.primal_members(
+                    sl(eta), jax.tree.map(sl, plants), m_lin, n_unknowns, problem.dtype
                 )
-            return out
+            )
+        return jax.tree.map(lambda *a: jnp.stack(a), *chunks)
 
-        sizes = [min(m_lin, rs.heldout - i) for i in range(0, rs.heldout, m_lin)]
-        chunks = list(
-            zip(jit_placed(chunks_of, where)(ho_eta, ho_plants), sizes, strict=True)
+    # the programs are kept with the problem: a second run with the same settings (a resumed
+    # one) compiles nothing
+    key = (
+        "programs",
+        dataclasses.replace(rs, iterations=0, eval_every=1, patience=1, min_delta=0.0),
+        jax.tree.structure(theta),
+        tuple((np.shape(v), str(jnp.asarray(v).dtype)) for v in jax.tree.leaves(theta)),
+        where,
+    )
+    if key not in problem.cache:
+        progs = []
+        if rs.coarse_iterations > 0:
+            pc = coarse_problem(problem, rs)
+            sc = solvers.make(rs.optimizer, pc, unravel, rs)
+            progs.append((pc, sc, _stage_calls(pc, rs, sc, unravel, where, None), 0))
+        sf = solvers.make(rs.optimizer, problem, unravel, rs)
+        f = front if shared else None
+        progs.append(
+            (problem, sf, _stage_calls(problem, rs, sf, unravel, where, f), len(sizes) * shared)
         )
-
-        def heldout_cost(xx) -> jax.Array:
-            tot = sum(jnp.sum(full_calls["lin"](xx, *mem).costs[:n]) for mem, n in chunks)
-            return tot / rs.heldout
-
-    else:
-        ev = batch_evaluator(problem)
-
-        def heldout_cost(xx) -> jax.Array:
-            return jnp.mean(ev(unravel(xx), ho_eta, ho_plants).cost)
+        problem.cache[key] = progs
+    progs = problem.cache[key]
+    first_full = min(rs.coarse_iterations, rs.iterations)
+    stages = [_Stage(first_full, *progs[-1])]
+    if first_full > 0:
+        stages.insert(0, _Stage(0, *progs[0]))
+    full = stages[-1]
 
     # the carry: the solver's state and the point the next iteration linearises at
     carry = place_(strong((stages[0].solver.init(x), x)))
@@ -569,7 +603,6 @@ def tune(
                 f"{out} was written with different tuning settings or starting gains"
             )
         history = state["history"]
-        compile_s = {}
     else:
         best_x = x
         state = dict(
@@ -592,37 +625,78 @@ def tune(
                 values=_values(problem, theta),
             )
         ]
-        compile_s = {}
+    compile_s = {}
 
     def stage_of(i):
         return stages[-1] if i >= first_full else stages[0]
 
-    def batch_of(st, i):
-        return st.calls["batch"](jnp.asarray(i // rs.refresh_every, jnp.int32))
+    stacks = {}
+
+    def stack_of(st, block):
+        """The drawn stack of a stage and block (the last one of each stage kept)."""
+        key = (st.start, block)
+        if key not in stacks:
+            for k in [k for k in stacks if k[0] == st.start]:
+                del stacks[k]
+            stacks[key] = st.calls["draws"](place_(np.int32(block)))
+        return stacks[key]
+
+    # scalars go to the devices from NumPy (a jnp scalar would first compile a conversion)
+    def entry_of(st, k):
+        j = k // rs.refresh_every
+        return stack_of(st, j // DRAW_BLOCK), place_(np.int32(st.n_front + j % DRAW_BLOCK))
 
     def fresh_at(k):
         # a refreshed batch, or the first iteration of a fidelity: the solver drops what it
         # remembers of the previous batch's costs
-        return place_(jnp.asarray(k % rs.refresh_every == 0 or k == stage_of(k).start))
+        return place_(np.bool_(k % rs.refresh_every == 0 or k == stage_of(k).start))
+
+    if shared:
+
+        def heldout_cost(xx) -> float:
+            stack = next((v for k, v in stacks.items() if k[0] == full.start), None)
+            stack = stack_of(full, 0) if stack is None else stack
+            costs = [
+                full.calls["lin"](xx, stack, place_(np.int32(c))).costs for c in range(len(sizes))
+            ]
+            # summed on the host: an eager sum would compile a program of its own
+            costs = jax.device_get(costs)
+            return float(
+                sum(np.sum(c[:n], dtype=np.float64) for c, n in zip(costs, sizes, strict=True))
+                / rs.heldout
+            )
+
+    else:
+        ev = batch_evaluator(problem)
+        ho_eta, ho_plants = jit_placed(lambda: heldout_draw(problem, rs), where)()
+
+        def heldout_cost(xx) -> float:
+            return float(np.mean(jax.device_get(ev(unravel(xx), ho_eta, ho_plants).cost)))
 
     # the large programs compiled ahead of time, one after the other, each compile measured
-    # (the small ones, the solvers' updates, compile at their first call)
+    # (the draws and the solvers' updates compile at their first call)
     i0 = state["iteration"]
     if i0 < rs.iterations and not state["stopped_early"]:
-        for st in stages if i0 < first_full else stages[-1:]:
-            if st.start >= rs.iterations:
+        for st in stages:
+            if st.start >= rs.iterations or (st is not full and i0 >= first_full):
                 continue
             tag = "" if st.problem is problem else "coarse_"
-            b0 = batch_of(st, max(i0, st.start))
+            t = time.perf_counter()
+            stack, idx = entry_of(st, max(i0, st.start))
+            jax.block_until_ready(stack)
+            compile_s[f"{tag}draws"] = time.perf_counter() - t
             if "step" in st.calls:
-                fresh0 = place_(jnp.asarray(True))
-                compile_s[f"{tag}step"] = _timed_compile(st.calls["step"], carry[0], b0, fresh0)
+                compile_s[f"{tag}step"] = _timed_compile(
+                    st.calls["step"], carry[0], stack, idx, fresh_at(i0)
+                )
             else:
-                compile_s[f"{tag}linearisation"] = _timed_compile(st.calls["lin"], x, *b0)
+                compile_s[f"{tag}linearisation"] = _timed_compile(st.calls["lin"], x, stack, idx)
         if not shared:
             compile_s["heldout"] = _timed_compile(
                 batch_evaluator(problem), unravel(x), ho_eta, ho_plants
             )
+        if shared and full.start > 0:
+            stack_of(full, 0)
 
     writer = _Writer(out)
     bar = tqdm(
@@ -647,11 +721,11 @@ def tune(
             for k in range(i, end):
                 st = stage_of(k)
                 solver_state, pt = carry
-                batch = batch_of(st, k)
+                stack, idx = entry_of(st, k)
                 if "step" in st.calls:
-                    solver_state, info = st.calls["step"](solver_state, batch, fresh_at(k))
+                    solver_state, info = st.calls["step"](solver_state, stack, idx, fresh_at(k))
                 else:
-                    lin = st.calls["lin"](pt, *batch)
+                    lin = st.calls["lin"](pt, stack, idx)
                     solver_state, info, pt = st.calls["update"](
                         solver_state, lin, fresh_at(k), fresh_at(k + 1)
                     )
@@ -676,7 +750,7 @@ def tune(
                     rollouts=state["rollouts"],
                     grad_norm=float(info["grad_norm"]) if finite else None,
                     skipped=not finite,
-                    values=_values(problem, unravel(jnp.asarray(xk))),
+                    values=params.values_of_flat(problem.space, theta, xk),
                 )
                 for key in ("mu", "accepted"):
                     if key in info:

@@ -226,6 +226,21 @@ def as_config(space: Space, theta: Mapping[str, jax.Array], system: System) -> d
     return out
 
 
+def values_of_flat(space: Space, theta_like: Mapping, x) -> dict[str, list | float]:
+    """Values (plain floats and lists, for a history) of the flat unknowns ``x`` (P,), a NumPy
+    array in ``jax.flatten_util.ravel_pytree(theta_like)`` order; computed in NumPy, so a
+    history written on the host compiles nothing."""
+    x = np.asarray(x, np.float64)
+    out, i = {}, 0
+    for name in sorted(theta_like):
+        n = int(np.prod(np.shape(theta_like[name])))
+        th = x[i : i + n].reshape(np.shape(theta_like[name]))
+        i += n
+        lo, hi = space.bound(name)
+        out[name] = (lo * np.exp(math.log(hi / lo) / (1.0 + np.exp(-th)))).tolist()
+    return {n: out[n] for n in space.names}
+
+
 def describe(space: Space, theta: Mapping[str, jax.Array]) -> str:
     """Short text of the current values for a progress bar."""
     parts = []

@@ -34,13 +34,19 @@ def poses(key: jax.Array, n: int, eta_d, distance, angle: float, dtype=None) -> 
 
     Position offset: a uniformly random direction times a distance uniform in
     ``[distance[0], distance[1]]`` m. Each Euler-angle offset uniform in ``[-angle, angle]`` rad.
+
+    All seven numbers of a pose come from one uniform draw (the direction from three standard
+    normals by the inverse error function, as ``jax.random.normal`` makes them): every random
+    draw compiles into its own generator code, so one draw keeps the program small.
     """
     dt = jnp.result_type(float) if dtype is None else dtype
-    k_dir, k_dist, k_ang = jax.random.split(key, 3)
-    d = jax.random.normal(k_dir, (n, 3), dt)
+    u = jax.random.uniform(key, (n, 7), dt)
+    # normals from the open interval (-1, 1), as jax.random.normal draws them
+    v = jnp.maximum(2.0 * u[:, :3] - 1.0, jnp.nextafter(jnp.asarray(-1.0, dt), 0.0))
+    d = jnp.sqrt(jnp.asarray(2.0, dt)) * jax.scipy.special.erfinv(v)
     d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
-    r = jax.random.uniform(k_dist, (n, 1), dt, distance[0], distance[1])
-    a = jax.random.uniform(k_ang, (n, 3), dt, -angle, angle)
+    r = distance[0] + (distance[1] - distance[0]) * u[:, 3:4]
+    a = angle * (2.0 * u[:, 4:] - 1.0)
     return jnp.asarray(eta_d, dt)[None, :] + jnp.concatenate([r * d, a], axis=1)
 
 

@@ -1,0 +1,200 @@
+"""Tuning's solvers and loop: exact resume for every optimiser (and across the change of
+fidelity), the residual form and its Gauss-Newton matrix against central finite differences
+(float64), the Levenberg-Marquardt step and its acceptance on a problem with a known solution,
+one compile of the linearisation program per run, and the history's timing split."""
+
+import json
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from auvjax import make_system, odin, paper_controller
+from tuning import config as tconfig, cost, members, optimize, params, solvers
+
+tconfig.register()
+
+#: residual-form derivatives vs central finite differences, relative to the largest entry
+FD_RTOL = 1e-5
+#: central-difference step in the unconstrained parameters
+FD_STEP = 1e-5
+#: the two forms of the cost and gradient agree to round-off (float64)
+FORM_RTOL = 1e-10
+
+SMALL = dict(
+    horizon=1.0,
+    dt=0.05,
+    segment=5,
+    batch=2,
+    heldout=2,
+    iterations=6,
+    eval_every=2,
+    refresh_every=3,
+    patience=10,
+)
+
+
+def _problem(dtype, **over):
+    sec = tconfig.validate({**tconfig.DEFAULTS, **SMALL, **over})
+    system = make_system(odin(dtype), paper_controller("passive", "printed", dtype=dtype))
+    pr = optimize.make_problem(
+        system, params.space_from_config(sec), cost.settings_from_config(sec)
+    )
+    return pr, sec
+
+
+@pytest.fixture(scope="module")
+def small():
+    return _problem(jnp.float32)
+
+
+@pytest.mark.parametrize(
+    "over",
+    [
+        dict(optimizer="lm"),
+        dict(optimizer="lbfgs"),
+        dict(optimizer="adam"),
+        dict(optimizer="adam", refresh_every=1),
+        dict(optimizer="lm", coarse_iterations=3, coarse_dt=0.1, coarse_horizon=1.0),
+    ],
+    ids=["lm", "lbfgs", "adam", "adam-fresh-poses", "lm-multi-fidelity"],
+)
+def test_interrupted_run_resumes_to_bit_identical_gains(small, tmp_path, over):
+    pr, sec = small
+    rs = optimize.run_settings_from_config({**sec, **over})
+    full = optimize.tune(pr, rs, tmp_path / "full", progress=False)
+
+    def interrupt(entry):
+        if entry["iteration"] == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        optimize.tune(pr, rs, tmp_path / "cut", progress=False, callback=interrupt)
+    assert json.loads((tmp_path / "cut" / "checkpoint.json").read_text())["iteration"] == 4
+    resumed = optimize.tune(pr, rs, tmp_path / "cut", resume=True, progress=False)
+    assert resumed.iterations == full.iterations == SMALL["iterations"]
+    for k in full.best_theta:
+        np.testing.assert_array_equal(resumed.best_theta[k], full.best_theta[k])
+        np.testing.assert_array_equal(resumed.last_theta[k], full.last_theta[k])
+    key = ("train_cost", "heldout_cost", "values", "rollouts")
+    assert [{k: h[k] for k in key} for h in resumed.history] == [
+        {k: h[k] for k in key} for h in full.history
+    ]
+    assert full.history[-1]["values"] != full.history[0]["values"]  # the run moved
+
+
+@pytest.fixture(scope="module")
+def small64():
+    return _problem(jnp.float64, params="k_d k_v lam delta alpha k1")
+
+
+def _theta_off_paper(pr):
+    theta = optimize.initial_theta(pr)
+    # away from the paper's gains, so that no symmetry makes an entry vanish by accident
+    return {k: v + 0.1 * (i + 1) for i, (k, v) in enumerate(theta.items())}
+
+
+def test_residual_form_and_gauss_newton_matrix_equal_finite_differences(small64):
+    pr, _ = small64
+    theta = _theta_off_paper(pr)
+    x, unravel = ravel_pytree(theta)
+    p = x.shape[0]
+    target = np.asarray(pr.system.ctrl.eta_d)
+    eta0 = jnp.asarray(
+        np.stack([target + [3, -1.5, 2, 0.2, -0.15, 0.25], target + [-2, 1, 0, 0, 0.1, 0]])
+    )
+    mem = members.tangent_members(eta0, None, p, x.dtype)
+    lin_r = jax.jit(lambda xx: members.linearise(pr, xx, unravel, *mem, residual_form=True))(x)
+    lin_m = jax.jit(lambda xx: members.linearise(pr, xx, unravel, *mem))(x)
+
+    # the cost is the sum of squared residuals, and both forms give the same gradient
+    np.testing.assert_allclose(float(lin_r.cost), float(lin_m.cost), rtol=FORM_RTOL)
+    np.testing.assert_allclose(lin_r.grad, lin_m.grad, rtol=1e-8, atol=1e-12)
+
+    @jax.jit
+    def resid(xx):
+        th_m = members.broadcast(unravel(xx), eta0.shape[0])
+        return members.residuals(pr, th_m, eta0).r.reshape(-1) / jnp.sqrt(eta0.shape[0])
+
+    cols = []
+    for i in range(p):
+        e = np.zeros(p)
+        e[i] = FD_STEP
+        cols.append((np.asarray(resid(x + e)) - np.asarray(resid(x - e))) / (2 * FD_STEP))
+    jac = np.stack(cols, axis=1)
+    r = np.asarray(resid(x))
+    gn_fd, grad_fd = 2 * jac.T @ jac, 2 * jac.T @ r
+    assert np.all(np.isfinite(lin_r.gn)) and np.linalg.norm(grad_fd) > 1e-6
+    np.testing.assert_allclose(lin_r.gn, gn_fd, rtol=0, atol=FD_RTOL * np.abs(gn_fd).max())
+    np.testing.assert_allclose(lin_r.grad, grad_fd, rtol=0, atol=FD_RTOL * np.abs(grad_fd).max())
+    # the line search's value function differentiates to the same gradient (custom_vjp)
+    f = solvers._value_fn(pr, unravel)
+    g = jax.jit(jax.grad(f))(x, eta0, None)
+    np.testing.assert_allclose(g, lin_m.grad, rtol=1e-10, atol=1e-14)
+
+
+def test_lm_direction_solves_the_damped_normal_equations():
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((7, 4))
+    gn, grad, mu = 2 * a.T @ a, rng.standard_normal(4), 0.3
+    dx = np.asarray(solvers.lm_direction(jnp.asarray(grad), jnp.asarray(gn), jnp.asarray(mu)))
+    d = np.diag(gn)
+    lhs = (gn + np.diag(mu * d + solvers.LM_RIDGE * d.max())) @ dx
+    np.testing.assert_allclose(lhs, -grad, rtol=1e-5, atol=1e-6)
+
+
+def test_lm_solves_a_linear_least_squares_problem_and_rejects_bad_steps():
+    """Residuals r(x) = A x - b: one Gauss-Newton step is exact, so with little damping the
+    LM iterate reaches the solution within a few iterations; a step that raises the cost is
+    rejected and the damping grows."""
+    rng = np.random.default_rng(1)
+    a = jnp.asarray(rng.standard_normal((9, 3)))
+    b = jnp.asarray(rng.standard_normal(9))
+    x_star = np.linalg.lstsq(np.asarray(a), np.asarray(b), rcond=None)[0]
+
+    def lin_at(x):
+        r = a @ x - b
+        z = jnp.zeros(1, bool)
+        return members.Linearisation(r @ r, 2 * a.T @ r, 2 * a.T @ a, r @ r, z, ~z)
+
+    sv = solvers.lm(1e-6)
+    state, pt = sv.init(jnp.zeros(3)), jnp.zeros(3)
+    fresh = jnp.asarray(True)
+    for _ in range(4):
+        state, info, pt = sv.update(state, lin_at(pt), fresh, jnp.asarray(False))
+        fresh = jnp.asarray(False)
+    np.testing.assert_allclose(state.x, x_star, rtol=1e-4, atol=1e-5)
+    # a linearisation that claims a higher cost is rejected: x and cost stay, mu grows
+    worse = lin_at(pt)._replace(cost=state.cost + 1.0)
+    new, info, _ = sv.update(state, worse, fresh, fresh)
+    assert not bool(info["accepted"]) and float(new.mu) > float(state.mu)
+    np.testing.assert_array_equal(new.x, state.x)
+
+
+def test_linearisation_compiles_once_and_serves_the_heldout_set(caplog):
+    pr, sec = _problem(jnp.float32)  # a problem of its own: no program compiled before
+    rs = optimize.run_settings_from_config({**sec, "heldout_program": "shared"})
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        res = optimize.tune(pr, rs, progress=False)
+    compiled = [r.getMessage() for r in caplog.records if "jit(lin)" in r.getMessage()]
+    assert len([m for m in compiled if "Finished XLA compilation" in m]) == 1, compiled
+    assert "heldout" not in res.compile_s and res.compile_s["linearisation"] > 0
+    assert all(h["heldout_cost"] is not None for h in res.history if h["iteration"] % 2 == 0)
+
+
+def test_history_records_compile_times_and_the_split_of_each_iteration(small, tmp_path):
+    pr, sec = small
+    rs = optimize.run_settings_from_config(sec)
+    res = optimize.tune(pr, rs, tmp_path, progress=False)
+    saved = json.loads((tmp_path / "history.json").read_text())
+    assert saved["compile_s"] == pytest.approx(res.compile_s)
+    entries = saved["iterations"][1:]
+    assert len(entries) == SMALL["iterations"]
+    for h in entries:
+        assert set(h["split"]) == {"compute_s", "heldout_s", "host_s"}
+        assert all(v >= 0 for v in h["split"].values())
+    walls = [h["wall_s"] for h in saved["iterations"]]
+    assert walls == sorted(walls)
