@@ -92,9 +92,12 @@ def run(
     sigma: float = 0.5,
     progress: bool = True,
     eval_every: int = 1,
+    time_limit_s: float | None = None,
 ) -> BaselineResult:
     """Spend at most ``budget`` training rollouts (whole generations of ``popsize`` candidates
-    times ``batch`` poses); see the module docstring for the methods and their fall-backs."""
+    times ``batch`` poses), and stop after the generation that passes ``time_limit_s`` seconds
+    (None: no limit); see the module docstring for the methods and their fall-backs.
+    The history's ``heldout_s`` is the time spent on held-out evaluations so far."""
     if budget < 1:
         raise ValueError(f"tuning.baseline: budget must be positive, got {budget}")
     method = resolve(method)
@@ -153,24 +156,30 @@ def run(
     def heldout_members(x):
         return members.broadcast(unravel(x.astype(dtype)), n_ho)
 
+    heldout_time = [0.0]
+
     def heldout(x) -> float:
+        t = time.perf_counter()
         # the mean on the host: an eager mean would compile a program of its own
-        return float(np.mean(jax.device_get(ev(heldout_members(x), ho_eta, ho_plants).cost)))
+        h = float(np.mean(jax.device_get(ev(heldout_members(x), ho_eta, ho_plants).cost)))
+        heldout_time[0] += time.perf_counter() - t
+        return h
 
     t = time.perf_counter()
     ev.lower(heldout_members(x0), ho_eta, ho_plants).compile()
     compile_s["evaluation"] = time.perf_counter() - t
-    history = [
-        dict(generation=0, rollouts=0, train_cost=None, heldout_cost=heldout(x0), wall_s=None)
-    ]
-    history[0]["wall_s"] = time.perf_counter() - t0
+    history = [dict(generation=0, rollouts=0, train_cost=None, heldout_cost=heldout(x0))]
+    history[0].update(wall_s=time.perf_counter() - t0, heldout_s=heldout_time[0])
     spent = 0
     bar = tqdm(total=n_gen, desc=f"baseline {method}", unit="gen", disable=not progress)
 
-    def record(g, fs, rec):
+    def record(g, fs, rec) -> bool:
+        """Record generation g; True when the run must stop (the time limit passed)."""
         nonlocal spent
         spent += lam * batch
-        h = heldout(rec) if (g + 1) % eval_every == 0 or g + 1 == n_gen else None
+        over = time_limit_s is not None and time.perf_counter() - t0 >= time_limit_s
+        last = g + 1 == n_gen or over
+        h = heldout(rec) if (g + 1) % eval_every == 0 or last else None
         best = float(np.min(np.asarray(fs)))
         history.append(
             dict(
@@ -179,11 +188,13 @@ def run(
                 train_cost=best,
                 heldout_cost=h,
                 wall_s=time.perf_counter() - t0,
+                heldout_s=heldout_time[0],
             )
         )
         if h is not None:
             bar.set_postfix_str(f"held={h:.4g}")
         bar.update(1)
+        return over
 
     if method == "cmaes":
         es = CMA_ES(population_size=lam, solution=jnp.zeros_like(x0))
@@ -216,7 +227,8 @@ def run(
             xs, state, mem = ask(state, gi, train, idx)
             state, fs = tell(state, xs, ev(*mem).cost, gi)
             rec = state.mean
-            record(g, jax.device_get(fs), rec)
+            if record(g, jax.device_get(fs), rec):
+                break
         best = rec
     elif method == "pycma":
         import cma
@@ -232,7 +244,8 @@ def run(
             fs = np.mean(np.asarray(costs, np.float64).reshape(lam, batch), axis=1)
             es.tell(list(xs), fs.tolist())
             rec = np.asarray(es.result.xfavorite)
-            record(g, fs, optimize.place(rec, where))
+            if record(g, fs, optimize.place(rec, where)):
+                break
         best = rec
     else:
         rng = np.random.default_rng(rs.seed + 1)
@@ -246,7 +259,8 @@ def run(
             costs = jax.device_get(ev(*candidates(optimize.place(xs, where), train, idx)).cost)
             fs = np.mean(np.asarray(costs, np.float64).reshape(lam, batch), axis=1)
             best = xs[int(np.argmin(fs))]
-            record(g, fs, optimize.place(best, where))
+            if record(g, fs, optimize.place(best, where)):
+                break
     bar.close()
     best_theta = jax.device_get(unravel(jnp.asarray(best, dtype)))
     return BaselineResult(method, best_theta, history, spent, time.perf_counter() - t0, compile_s)

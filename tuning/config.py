@@ -73,9 +73,9 @@ DEFAULTS: dict[str, Any] = {
     "coarse_dt": 0.1,
     "coarse_horizon": 25.0,
     "grad_mode": "forward",
-    "eval_every": 2,
+    "eval_every": 5,
     "heldout_program": "auto",
-    "patience": 10,
+    "patience": 4,
     "min_delta": 1e-3,
     # gradient-free baseline
     "baseline": "none",

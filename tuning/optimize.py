@@ -752,7 +752,7 @@ def tune(
                     skipped=not finite,
                     values=params.values_of_flat(problem.space, theta, xk),
                 )
-                for key in ("mu", "accepted"):
+                for key in ("mu", "accepted", "scale", "trial_cost", "gain"):
                     if key in info:
                         entry[key] = info[key].item()
                 entries.append(entry)

@@ -47,6 +47,9 @@ LM_MU_MAX = 1e7
 LM_RIDGE = 1e-6
 #: The most mu falls after an accepted step (Nielsen's rule), as a divisor.
 LM_DOWN = 3.0
+#: Factor and bound of the stretch of the LM step after steps that gained more than predicted.
+LM_STRETCH = 2.0
+LM_STRETCH_MAX = 4.0
 
 
 class Solver(NamedTuple):
@@ -159,7 +162,8 @@ def lbfgs(problem, unravel, memory: int) -> Solver:
 
 class LMState(NamedTuple):
     """x: (P,) the accepted iterate.  cost: () its batch cost.  grad: (P,).  gn: (P, P) the
-    Gauss-Newton matrix at x.  mu: () damping.  nu: () Nielsen's growth factor of mu."""
+    Gauss-Newton matrix at x.  mu: () damping.  nu: () Nielsen's growth factor of mu.
+    scale: () the factor the next step is stretched by (1: the plain LM step)."""
 
     x: jax.Array
     cost: jax.Array
@@ -167,6 +171,7 @@ class LMState(NamedTuple):
     gn: jax.Array
     mu: jax.Array
     nu: jax.Array
+    scale: jax.Array
 
 
 def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
@@ -193,6 +198,7 @@ def lm(mu0: float) -> Solver:
             jnp.zeros((p, p), x0.dtype),
             jnp.full((), mu0, x0.dtype),
             jnp.full((), 2.0, x0.dtype),
+            jnp.ones((), x0.dtype),
         )
 
     def direction(state, fresh):
@@ -204,8 +210,8 @@ def lm(mu0: float) -> Solver:
     def update(state, lin, fresh, fresh_next):
         fresh = fresh | ~jnp.isfinite(state.cost)
         dx = direction(state, fresh)
-        trial = state.x + dx
-        # the quadratic model's decrease: -(g dx + dx gn dx / 2)
+        trial = state.x + state.scale * dx
+        # the quadratic model's decrease at its minimum dx: -(g dx + dx gn dx / 2)
         predicted = -(state.grad @ dx + 0.5 * dx @ (state.gn @ dx))
         ok = jnp.isfinite(lin.cost) & jnp.all(jnp.isfinite(lin.grad))
         gain = (state.cost - lin.cost) / jnp.maximum(predicted, jnp.finfo(dx.dtype).tiny)
@@ -214,6 +220,14 @@ def lm(mu0: float) -> Solver:
         mu = jnp.where(fresh, state.mu, jnp.where(accept, state.mu * shrink, state.mu * state.nu))
         nu = jnp.where(fresh | accept, 2.0, 2.0 * state.nu)
         mu = jnp.clip(mu, LM_MU_MIN, LM_MU_MAX).astype(state.mu.dtype)
+        # a step that gained more than the model's minimum promised: the model is short-sighted
+        # along this direction (Gauss-Newton overrates the curvature), so stretch the next one
+        scale = jnp.where(
+            gain >= 1.0,
+            jnp.minimum(LM_STRETCH * state.scale, LM_STRETCH_MAX),
+            jnp.where(gain < 0.25, jnp.maximum(state.scale / LM_STRETCH, 1.0), state.scale),
+        )
+        scale = jnp.where(fresh, state.scale, jnp.where(accept, scale, 1.0))
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         new = LMState(
             pick(trial, state.x),
@@ -222,10 +236,11 @@ def lm(mu0: float) -> Solver:
             pick(lin.gn, state.gn),
             mu,
             jnp.minimum(nu, LM_MU_MAX).astype(state.nu.dtype),
+            scale.astype(state.scale.dtype),
         )
         info = _info(lin, lin.grad, cost=new.cost)
-        info.update(mu=new.mu, accepted=accept)
-        return new, info, new.x + direction(new, fresh_next)
+        info.update(mu=new.mu, accepted=accept, scale=new.scale, trial_cost=lin.cost, gain=gain)
+        return new, info, new.x + new.scale * direction(new, fresh_next)
 
     return Solver("lm", init, update, lambda s: s.x, residual_form=True)
 

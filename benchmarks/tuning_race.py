@@ -1,0 +1,500 @@
+"""The tuning race: held-out cost against wall time, every run a cold start in a process of its
+own (compilation included), for each gradient method against CMA-ES and random search, on the
+paper's five scalar gains and on 25 per-axis unknowns, nominal and robust, over seeds.
+
+One command runs everything and writes the page::
+
+    python benchmarks/tuning_race.py                      # run, benchmark, write the page
+    python benchmarks/tuning_race.py run --seeds 0 1 2    # the races only (JSON under results/)
+    python benchmarks/tuning_race.py iteration            # one iteration against one gradient
+    python benchmarks/tuning_race.py page                 # docs/tuning-race.md from stored JSON
+
+Results are stored as JSON in ``benchmarks/results/`` (``tuning-race.json``, one record per run,
+each with the run's metadata: date, commit, JAX version, CPU, device count, load) and the page
+``docs/tuning-race.md`` with its figures under ``docs/figures/`` is generated from them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+RACE_JSON = RESULTS / "tuning-race.json"
+ITER_JSON = RESULTS / "tuning-iteration.json"
+PAGE = ROOT / "docs" / "tuning-race.md"
+FIGURES = ROOT / "docs" / "figures"
+
+#: The problems: tuned parameters and whether the plants are perturbed.
+PROBLEMS = {
+    "scalar-nominal": dict(per_axis="", robust=False),
+    "scalar-robust": dict(per_axis="", robust=True),
+    "per_axis-nominal": dict(per_axis="k_d k_v lam delta", robust=False),
+    "per_axis-robust": dict(per_axis="k_d k_v lam delta", robust=True),
+}
+#: Gradient methods: ``[tuning]`` overrides (the default optimizer first).
+GRADIENT = {
+    "lm": dict(optimizer="lm"),
+    "lbfgs": dict(optimizer="lbfgs"),
+    "adam": dict(optimizer="adam", refresh_every=1, iterations=100),
+    "lm-mf": dict(optimizer="lm", coarse_iterations=15, coarse_dt=0.1, coarse_horizon=25.0),
+}
+#: Gradient-free baselines (``tuning.baseline``), at the budget below.
+BASELINES = ("cmaes", "pycma", "random")
+BUDGET = 3200
+#: Iterations of the gradient runs (Adam's are set above).
+ITERATIONS = {"scalar": 40, "per_axis": 60}
+#: The race's held-out cadence: every iteration and every generation, so that curves are fine.
+RACE_SETTINGS = dict(eval_every=1, baseline_eval_every=1, patience=10_000)
+#: The CMA-ES run that gets three times the gradient's wall time (acceptance on 25 unknowns).
+LONG_FACTOR = 3.0
+
+
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (``uptime``), or None where not known."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
+    """One cold run in this process; returns its record (curve, compile times, metadata)."""
+    from auvjax.sharding import configure_host_devices
+
+    configure_host_devices()
+    import jax.numpy as jnp
+
+    from auvjax import config as scenario
+    from auvjax.io.results import run_metadata
+    from tuning import baseline, config as tconfig, cost, optimize, params
+
+    tconfig.register()
+    kind = problem.split("-")[0]
+    section = {**tconfig.DEFAULTS, **PROBLEMS[problem], **RACE_SETTINGS, "seed": seed}
+    section["iterations"] = ITERATIONS[kind]
+    if method in GRADIENT:
+        section.update(GRADIENT[method])
+    tsec = tconfig.validate(section)
+    cfg = scenario.load_config()
+    system = scenario.build_system(cfg, jnp.float32)
+    space = params.space_from_config(tsec)
+    pr = optimize.make_problem(system, space, cost.settings_from_config(tsec, cfg.get("settle")))
+    rs = optimize.run_settings_from_config(tsec)
+    load_before = load_average()
+    t0 = time.perf_counter()
+    if method in GRADIENT:
+        res = optimize.tune(pr, rs, progress=False)
+        wall = time.perf_counter() - t0
+        heldout_s, curve = 0.0, []
+        for h in res.history:
+            heldout_s += h.get("split", {}).get("heldout_s", 0.0)
+            if h.get("heldout_cost") is not None:
+                curve.append(
+                    dict(
+                        wall_s=h["wall_s"],
+                        heldout_cost=h["heldout_cost"],
+                        rollouts=h["rollouts"],
+                        step=h["iteration"],
+                        heldout_s=heldout_s,
+                    )
+                )
+        compile_s, ran = res.compile_s, rs.optimizer
+    else:
+        budget = BUDGET if time_limit is None else 10**9
+        res = baseline.run(
+            pr,
+            rs,
+            budget,
+            method,
+            tsec["baseline_batch"],
+            tsec["baseline_sigma"],
+            progress=False,
+            eval_every=1,
+            time_limit_s=time_limit,
+        )
+        wall = time.perf_counter() - t0
+        curve = [
+            dict(
+                wall_s=h["wall_s"],
+                heldout_cost=h["heldout_cost"],
+                rollouts=h["rollouts"],
+                step=h["generation"],
+                heldout_s=h["heldout_s"],
+            )
+            for h in res.history
+            if h.get("heldout_cost") is not None
+        ]
+        compile_s, ran = res.compile_s, res.method
+    meta = run_metadata(None, seed, jnp.float32)
+    meta.pop("config", None)
+    return dict(
+        method=method,
+        ran=ran,
+        problem=problem,
+        seed=seed,
+        unknowns=space.size,
+        time_limit_s=time_limit,
+        wall_s=wall,
+        compile_s=compile_s,
+        curve=curve,
+        load_before=load_before,
+        load_after=load_average(),
+        metadata=meta,
+    )
+
+
+def _subprocess(args: list[str]) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "one", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    if out.returncode != 0:
+        raise RuntimeError(f"{args}: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def reach_time(curve: list[dict], target: float) -> float | None:
+    """Wall time at which the curve first reaches ``target`` (None: never)."""
+    for p in curve:
+        if p["heldout_cost"] <= target:
+            return p["wall_s"]
+    return None
+
+
+def run_races(seeds, problems, methods, out: Path, tqdm) -> list[dict]:
+    """Every (problem, seed, method) as a cold subprocess, methods alternating within a seed;
+    records appended to ``out`` as they finish (a rerun skips those already stored)."""
+    records = json.loads(out.read_text()) if out.is_file() else []
+    done = {(r["problem"], r["seed"], r["method"]) for r in records}
+    jobs = [(p, s, m) for p in problems for s in seeds for m in methods]
+    if "per_axis-nominal" in problems:
+        jobs += [("per_axis-nominal", s, "cmaes-long") for s in seeds]
+    bar = tqdm(total=len(jobs), desc="tuning race", unit="run")
+    for problem, seed, method in jobs:
+        bar.update(1)
+        if (problem, seed, method) in done:
+            continue
+        args = ["--problem", problem, "--seed", str(seed), "--method", method]
+        if method == "cmaes-long":
+            lm = next(
+                (
+                    r
+                    for r in records
+                    if (r["problem"], r["seed"], r["method"]) == (problem, seed, "lm")
+                ),
+                None,
+            )
+            if lm is None:
+                continue
+            best = min(p["heldout_cost"] for p in lm["curve"])
+            limit = LONG_FACTOR * reach_time(lm["curve"], best)
+            args = ["--problem", problem, "--seed", str(seed), "--method", "cmaes"]
+            args += ["--time-limit", f"{limit:.3f}"]
+        bar.set_postfix_str(f"{problem} seed {seed} {method}")
+        rec = _subprocess(args)
+        rec["method"] = method
+        records.append(rec)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(records, indent=1) + "\n")
+    bar.close()
+    return records
+
+
+def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
+    """One training iteration of the default method against the batch gradient alone, in one
+    process after compilation: the linearisation program timed alone (median of ``repeats``
+    calls), then a default run whose per-iteration wall time (median over its sync intervals
+    after the first, which holds the small programs' compiles) includes the held-out
+    evaluation at the default cadence, the solver's update and the host's work."""
+    from auvjax.sharding import configure_host_devices
+
+    configure_host_devices()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.flatten_util import ravel_pytree
+
+    from auvjax import config as scenario
+    from auvjax.io.results import run_metadata
+    from tuning import config as tconfig, cost, optimize, params
+
+    tconfig.register()
+    tsec = tconfig.validate({**tconfig.DEFAULTS, "iterations": 60, "patience": 10_000})
+    cfg = scenario.load_config()
+    system = scenario.build_system(cfg, jnp.float32)
+    space = params.space_from_config(tsec)
+    pr = optimize.make_problem(system, space, cost.settings_from_config(tsec, cfg.get("settle")))
+    rs = optimize.run_settings_from_config(tsec)
+    load_before = load_average()
+    res = optimize.tune(pr, rs, progress=False)
+    # the run's own linearisation program, now compiled, timed alone on a training batch
+    (_, _, calls, n_front) = next(v for k, v in pr.cache.items() if k[0] == "programs")[-1]
+    x = ravel_pytree(optimize.initial_theta(pr))[0]
+    where = optimize.placement(rs.batch * space.size)
+    stack = calls["draws"](optimize.place(np.int32(0), where))
+    idx = optimize.place(np.int32(n_front), where)
+    x = optimize.place(x, where)
+    jax.block_until_ready(calls["lin"](x, stack, idx))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(calls["lin"](x, stack, idx))
+        times.append(time.perf_counter() - t)
+    grad_s = float(np.median(times))
+    hist = res.history[1:]
+    syncs = [h for h in hist if h["heldout_cost"] is not None]
+    per_it = []
+    for a, b in zip(syncs, syncs[1:], strict=False):
+        per_it.append((b["wall_s"] - a["wall_s"]) / (b["iteration"] - a["iteration"]))
+    iteration_s = float(np.median(per_it[1:]))
+    split = {
+        k: float(np.median([h["split"][k] for h in hist[rs.eval_every :]]))
+        for k in hist[0]["split"]
+    }
+    meta = run_metadata(None, rs.seed, jnp.float32)
+    meta.pop("config", None)
+    rec = dict(
+        optimizer=rs.optimizer,
+        eval_every=rs.eval_every,
+        batch=rs.batch,
+        unknowns=space.size,
+        gradient_s=grad_s,
+        iteration_s=iteration_s,
+        ratio=iteration_s / grad_s,
+        split_median_s=split,
+        compile_s=res.compile_s,
+        load_before=load_before,
+        load_after=load_average(),
+        metadata=meta,
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rec, indent=1) + "\n")
+    return rec
+
+
+# ---- the page ------------------------------------------------------------------------------
+
+
+def _median(vals):
+    vals = sorted(v if v is not None else math.inf for v in vals)
+    if not vals:
+        return None
+    m = (
+        vals[len(vals) // 2]
+        if len(vals) % 2
+        else 0.5 * (vals[len(vals) // 2 - 1] + vals[len(vals) // 2])
+    )
+    return None if math.isinf(m) else m
+
+
+def _fmt(v, f="{:.1f}"):
+    return "not reached" if v is None else f.format(v)
+
+
+def _meta_line(recs) -> str:
+    m = recs[0]["metadata"]
+    dates = sorted({r["metadata"]["created_utc"][:10] for r in recs})
+    commits = sorted({(r["metadata"]["git_commit"] or "?")[:12] for r in recs})
+    loads = [r["load_before"][0] for r in recs if r.get("load_before")]
+    load = f"load average {min(loads):.1f}-{max(loads):.1f} at the runs' starts" if loads else ""
+    return (
+        f"{', '.join(dates)}; commit {', '.join(commits)}; JAX {m['jax_version']}; "
+        f"CPU {m['cpu']}; {m['device_count']} {m['device']} devices; {load}"
+    )
+
+
+def race_table(recs, problem) -> tuple[list[str], dict]:
+    """Markdown rows of one problem and the per-method medians."""
+    seeds = sorted({r["seed"] for r in recs if r["problem"] == problem})
+    by = {(r["method"], r["seed"]): r for r in recs if r["problem"] == problem}
+    methods = [m for m in [*GRADIENT, *BASELINES, "cmaes-long"] if any((m, s) in by for s in seeds)]
+    targets = {}
+    for ref in ("cmaes", "pycma"):
+        for s in seeds:
+            if (ref, s) in by:
+                targets[(ref, s)] = by[(ref, s)]["curve"][-1]["heldout_cost"]
+    rows, med = [], {}
+    head = (
+        "| method | runs | compile s | wall s | final held-out | to CMA-ES (evosax) final, s "
+        "| to pycma final, s | rollouts |"
+    )
+    rows += [head, "|---|---|---|---|---|---|---|---|"]
+    for m in methods:
+        rs = [by[(m, s)] for s in seeds if (m, s) in by]
+        comp = _median([sum(r["compile_s"].values()) for r in rs])
+        wall = _median([r["wall_s"] for r in rs])
+        final = _median([min(p["heldout_cost"] for p in r["curve"]) for r in rs])
+        t_c = _median(
+            [
+                reach_time(r["curve"], targets[("cmaes", r["seed"])])
+                for r in rs
+                if ("cmaes", r["seed"]) in targets
+            ]
+        )
+        t_p = _median(
+            [
+                reach_time(r["curve"], targets[("pycma", r["seed"])])
+                for r in rs
+                if ("pycma", r["seed"]) in targets
+            ]
+        )
+        roll = _median([r["curve"][-1]["rollouts"] for r in rs])
+        med[m] = dict(compile=comp, wall=wall, final=final, to_cmaes=t_c, to_pycma=t_p)
+        name = {"cmaes-long": f"cmaes, {LONG_FACTOR:g}x the LM run's time"}.get(m, m)
+        rows.append(
+            f"| {name} | {len(rs)} | {_fmt(comp)} | {_fmt(wall)} | {_fmt(final, '{:.4f}')} | "
+            f"{_fmt(t_c)} | {_fmt(t_p)} | {_fmt(roll, '{:.0f}')} |"
+        )
+    return rows, med
+
+
+def race_figure(recs, path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    from auvjax.io.results import save_figure
+
+    problems = [p for p in PROBLEMS if any(r["problem"] == p for r in recs)]
+    fig = Figure(figsize=(6 * len(problems), 4.5))
+    axes = fig.subplots(1, len(problems), squeeze=False)[0]
+    colours = {m: f"C{i}" for i, m in enumerate([*GRADIENT, *BASELINES, "cmaes-long"])}
+    for ax, problem in zip(axes, problems, strict=True):
+        for r in sorted((r for r in recs if r["problem"] == problem), key=lambda r: r["seed"]):
+            xs = [p["wall_s"] for p in r["curve"]]
+            ys = [p["heldout_cost"] for p in r["curve"]]
+            first = r["seed"] == min(q["seed"] for q in recs if q["problem"] == problem)
+            ax.plot(
+                xs,
+                ys,
+                "-",
+                lw=1.2,
+                color=colours[r["method"]],
+                alpha=0.8,
+                label=r["method"] if first else None,
+            )
+        ax.set_xlabel("wall time from a cold start, s (compilation included)")
+        ax.set_ylabel("held-out cost")
+        ax.set_yscale("log")
+        ax.set_title(
+            f"{problem} ({next(r['unknowns'] for r in recs if r['problem'] == problem)} unknowns)"
+        )
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def write_page(race: list[dict], it: dict | None) -> None:
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    fig_path = FIGURES / "tuning_race.png"
+    race_figure(race, fig_path)
+    lines = [
+        "# The tuning race: gradient against sampling",
+        "",
+        "Held-out cost against wall time from a cold start (each run a fresh process, "
+        "compilation included), for each gradient method of `auvjax tune` against CMA-ES and "
+        "random search at the same held-out cadence (every iteration, every generation). "
+        "Generated by `python benchmarks/tuning_race.py` from the stored JSON in "
+        "`benchmarks/results/`; no number on this page is typed in.",
+        "",
+        f"![held-out cost against wall time](figures/{fig_path.name})",
+        "",
+        f"Runs: {_meta_line(race)}.",
+        "",
+    ]
+    for problem in PROBLEMS:
+        if not any(r["problem"] == problem for r in race):
+            continue
+        rows, _ = race_table(race, problem)
+        n = next(r["unknowns"] for r in race if r["problem"] == problem)
+        lines += [f"## {problem} ({n} unknowns)", "", "Medians over the seeds.", "", *rows, ""]
+    if it is not None:
+        im = it["metadata"]
+        lines += [
+            "## One iteration against one gradient",
+            "",
+            f"{im['created_utc'][:10]}; commit {(im['git_commit'] or '?')[:12]}; "
+            f"JAX {im['jax_version']}; CPU {im['cpu']}; "
+            f"{im['device_count']} {im['device']} devices; load average "
+            f"{it['load_before'][0] if it['load_before'] else '?'} at the start.",
+            "",
+            f"Default method ({it['optimizer']}, {it['unknowns']} unknowns, batch {it['batch']}, "
+            f"held-out every {it['eval_every']} iterations): the batch gradient alone (the "
+            f"linearisation program) takes {it['gradient_s']:.3f} s; one training iteration of "
+            f"the loop after compilation {it['iteration_s']:.3f} s, {it['ratio']:.2f}x the "
+            "gradient. Median split of an iteration (from `history.json`): "
+            + ", ".join(f"{k} {v:.3f} s" for k, v in it["split_median_s"].items())
+            + ".",
+            "",
+        ]
+    PAGE.parent.mkdir(parents=True, exist_ok=True)
+    PAGE.write_text("\n".join(lines).rstrip() + "\n")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd")
+    r = sub.add_parser("run", help="run the races (cold subprocesses), store JSON")
+    r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    r.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    r.add_argument("--methods", nargs="+", default=[*GRADIENT, *BASELINES])
+    r.add_argument("--out", type=Path, default=RACE_JSON)
+    o = sub.add_parser("one", help="one cold run in this process (prints its JSON record)")
+    o.add_argument("--method", required=True)
+    o.add_argument("--problem", required=True, choices=list(PROBLEMS))
+    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--time-limit", type=float, default=None)
+    i = sub.add_parser("iteration", help="one iteration against one batch gradient")
+    i.add_argument("--out", type=Path, default=ITER_JSON)
+    pg = sub.add_parser("page", help="write docs/tuning-race.md from the stored JSON")
+    pg.add_argument("--race", type=Path, default=RACE_JSON)
+    pg.add_argument("--iteration", type=Path, default=ITER_JSON)
+    args = p.parse_args(argv)
+    from tqdm.auto import tqdm
+
+    if args.cmd == "one":
+        print(json.dumps(one(args.method, args.problem, args.seed, args.time_limit)))
+        return 0
+    if args.cmd in (None, "run"):
+        seeds = getattr(args, "seeds", [0, 1, 2])
+        problems = getattr(args, "problems", list(PROBLEMS))
+        methods = getattr(args, "methods", [*GRADIENT, *BASELINES])
+        run_races(seeds, problems, methods, getattr(args, "out", RACE_JSON), tqdm)
+    if args.cmd in (None, "iteration"):
+        print(json.dumps(_subprocess_iteration(getattr(args, "out", ITER_JSON))))
+    if args.cmd in (None, "page"):
+        race = json.loads(Path(getattr(args, "race", RACE_JSON)).read_text())
+        it_path = Path(getattr(args, "iteration", ITER_JSON))
+        it = json.loads(it_path.read_text()) if it_path.is_file() else None
+        write_page(race, it)
+        print(f"wrote {PAGE.relative_to(ROOT)}")
+    return 0
+
+
+def _subprocess_iteration(out: Path) -> dict:
+    if os.environ.get("TUNING_RACE_INPROCESS"):
+        return iteration_benchmark(out)
+    res = subprocess.run(
+        [sys.executable, __file__, "iteration", "--out", str(out)],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "TUNING_RACE_INPROCESS": "1"},
+        capture_output=True,
+        text=True,
+    )
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr[-2000:])
+    return json.loads(out.read_text())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
