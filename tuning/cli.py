@@ -19,6 +19,8 @@ import json
 import time
 from pathlib import Path
 
+import jax
+
 from auvjax import config as scenario
 from auvjax.cli import add_common_arguments
 from auvjax.io.results import run_metadata, save_figure, write_json
@@ -121,15 +123,20 @@ def run(args: argparse.Namespace) -> int:
 
     baselines = []
     if tsec["baseline"] != "none":
+        # a cold start for the baseline too: its programs compile afresh, as in a process of
+        # its own, so that the wall times compare (docs/tuning-race.md)
+        jax.clear_caches()
+        cold = optimize.make_problem(system, space, problem.cs)
         baselines.append(
             baseline.run(
-                problem,
+                cold,
                 rs,
-                res.rollouts,
+                tsec["baseline_rollouts"] or res.rollouts,
                 tsec["baseline"],
                 tsec["baseline_batch"],
                 tsec["baseline_sigma"],
                 progress,
+                eval_every=tsec["baseline_eval_every"],
             )
         )
     # the starting gains are "paper" when the config leaves the paper's gains as they are
@@ -156,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
     )
     save_figure(fig2, out / "before_after.png")
     wall = time.perf_counter() - t0
+    race = report.race_rows(rs.optimizer, res, baselines)
     summary = dict(
         metadata=run_metadata(cfg, rs.seed, dtype),
         gains=gains,
@@ -166,16 +174,27 @@ def run(args: argparse.Namespace) -> int:
         tune_wall_s=res.wall_s,
         total_wall_s=wall,
         tables=tables,
+        compile_s=res.compile_s,
         baselines=[
-            dict(method=b.method, rollouts=b.rollouts, wall_s=b.wall_s, history=b.history)
+            dict(
+                method=b.method,
+                rollouts=b.rollouts,
+                wall_s=b.wall_s,
+                compile_s=b.compile_s,
+                history=b.history,
+            )
             for b in baselines
         ],
+        race=race,
     )
     write_json(out / "tune.json", summary)
     for label, rows in tables.items():
         print(f"{label.replace('_', ' ')} ({rs.heldout} poses):")
         print(report.format_table(rows))
     print(f"gains: {json.dumps(gains)}")
+    if baselines:
+        print("wall time from a cold start (compilation included):")
+        print(report.format_race(race))
     print(
         f"tuning: {res.iterations} iterations, {res.rollouts} rollouts, {res.wall_s:.1f} s; "
         f"total {wall:.1f} s"

@@ -106,7 +106,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "eval_every": 2,
         "baseline_batch": 2,
     },
-    "compare": {"baseline": "cmaes"},
+    # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
+    "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
     "robust": {"robust": True},
 }
 

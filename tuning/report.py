@@ -91,31 +91,108 @@ def format_markdown(rows: Mapping[str, Mapping]) -> str:
     return "\n".join([head, sep, *body])
 
 
+def _reached(points, target):
+    """Wall time of the first (wall_s, cost) point at or below target (None: never)."""
+    return next((t for t, c in points if c <= target), None)
+
+
+def race_rows(optimizer: str, res, baselines: Sequence = ()) -> list[dict]:
+    """The wall-time table of a run with baselines: one row per method (the gradient run
+    first) with its steps, rollouts, compile and wall seconds, final held-out cost, and the
+    wall time at which it first reached each baseline's final held-out cost."""
+    grad = [
+        (h["wall_s"], h["heldout_cost"]) for h in res.history if h.get("heldout_cost") is not None
+    ]
+    rows = [
+        dict(
+            method=f"gradient ({optimizer})",
+            steps=res.iterations,
+            rollouts=res.rollouts,
+            compile_s=sum(res.compile_s.values()),
+            wall_s=res.wall_s,
+            heldout=res.best_heldout,
+            points=grad,
+        )
+    ]
+    for b in baselines:
+        pts = [
+            (h["wall_s"], h["heldout_cost"]) for h in b.history if h.get("heldout_cost") is not None
+        ]
+        rows.append(
+            dict(
+                method=b.method,
+                steps=len(b.history) - 1,
+                rollouts=b.rollouts,
+                compile_s=sum(b.compile_s.values()),
+                wall_s=b.wall_s,
+                heldout=pts[-1][1],
+                points=pts,
+            )
+        )
+    for b, ref in zip(baselines, rows[1:], strict=True):
+        for row in rows:
+            row[f"reached_{b.method}_s"] = _reached(row["points"], ref["heldout"])
+    for row in rows:
+        row.pop("points")
+    return rows
+
+
+def format_race(rows: Sequence[Mapping]) -> str:
+    """Plain-text wall-time table of :func:`race_rows`."""
+    refs = [k for k in rows[0] if k.startswith("reached_")]
+    head = ["method", "steps", "rollouts", "compile s", "wall s", "held-out"]
+    head += [f"to {k[len('reached_') : -2]} final, s" for k in refs]
+    lines = []
+    for r in rows:
+        cells = [
+            r["method"],
+            str(r["steps"]),
+            str(r["rollouts"]),
+            f"{r['compile_s']:.1f}",
+            f"{r['wall_s']:.1f}",
+            f"{r['heldout']:.4f}",
+        ]
+        cells += ["not reached" if r[k] is None else f"{r[k]:.1f}" for k in refs]
+        lines.append(cells)
+    widths = [max(len(head[i]), *(len(c[i]) for c in lines)) for i in range(len(head))]
+    fmt_line = lambda cs: "  ".join(c.rjust(w) for c, w in zip(cs, widths, strict=True))  # noqa: E731
+    return "\n".join(
+        [fmt_line(head), fmt_line(["-" * w for w in widths])] + [fmt_line(c) for c in lines]
+    )
+
+
 def curve_figure(history: Sequence[Mapping], baselines: Sequence = ()):
     """Tuning curves: train and held-out cost vs iteration (left); held-out cost vs training
-    rollouts spent for the gradient run and each baseline (right)."""
-    fig = Figure(figsize=(11, 4))
-    ax1, ax2 = fig.subplots(1, 2)
+    rollouts spent (middle) and vs wall time from the start, compilation included (right), for
+    the gradient run and each baseline."""
+    fig = Figure(figsize=(16, 4))
+    ax1, ax2, ax3 = fig.subplots(1, 3)
     tr = [(h["iteration"], h["train_cost"]) for h in history if h.get("train_cost") is not None]
     ho = [(h["iteration"], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
     if tr:
-        ax1.plot(*zip(*tr, strict=True), ".-", lw=1, ms=3, label="train (fresh poses each step)")
+        ax1.plot(*zip(*tr, strict=True), ".-", lw=1, ms=3, label="train (its batch)")
     ax1.plot(*zip(*ho, strict=True), "o-", ms=4, label="held-out")
     ax1.set_xlabel("iteration")
     ax1.set_ylabel("cost")
     ax1.set_yscale("log")
     ax1.set_title("gradient tuning")
     ax1.legend()
-    hr = [(h["rollouts"], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
-    ax2.plot(*zip(*hr, strict=True), "o-", ms=4, label="gradient (Adam)")
-    for b in baselines:
-        pts = [(h["rollouts"], h["heldout_cost"]) for h in b.history]
-        ax2.plot(*zip(*pts, strict=True), "s-", ms=4, label=f"{b.method} (gradient-free)")
-    ax2.set_xlabel("training rollouts spent")
-    ax2.set_ylabel("held-out cost")
-    ax2.set_yscale("log")
-    ax2.set_title("held-out cost vs budget")
-    ax2.legend()
+    for ax, key, xlabel, title in (
+        (ax2, "rollouts", "training rollouts spent", "held-out cost vs budget"),
+        (ax3, "wall_s", "wall time, s (compilation included)", "held-out cost vs wall time"),
+    ):
+        hr = [(h[key], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
+        ax.plot(*zip(*hr, strict=True), "o-", ms=3, label="gradient")
+        for b in baselines:
+            pts = [
+                (h[key], h["heldout_cost"]) for h in b.history if h.get("heldout_cost") is not None
+            ]
+            ax.plot(*zip(*pts, strict=True), "s-", ms=3, label=f"{b.method} (gradient-free)")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("held-out cost")
+        ax.set_yscale("log")
+        ax.set_title(title)
+        ax.legend()
     fig.tight_layout()
     return fig
 
