@@ -320,3 +320,68 @@ def test_sigkill_during_a_chunk_write_then_resume(tmp_path, uninterrupted_consol
     assert target not in partial and any(n.startswith(f".{target}.") for n in partial), partial
     _console(*KILL_ARGS, "--out", str(cut), "--resume")
     _same_results(cut, uninterrupted_console)
+
+
+# ---- SIGKILL of gain tuning between its two checkpoint files ------------------------------------
+
+#: A real `auvjax tune` run, small: six iterations of the smoke preset.
+TUNE_ARGS = ["tune", "--preset", "smoke", "--set", "tuning.iterations=6", "--no-progress"]
+#: Runs the command with the rename of checkpoint.json held at its ``n``-th write: the process
+#: then sits after checkpoint.npz of that iteration reached the disk and before checkpoint.json
+#: did, so a SIGKILL lands between the two files.
+HOLD_CHECKPOINT_JSON = """
+import os, sys, time
+from pathlib import Path
+from auvjax.io import results
+real_replace, hold_at, seen = os.replace, int(sys.argv[1]), []
+def replace(src, dst):
+    if Path(dst).name == "checkpoint.json":
+        seen.append(1)
+        if len(seen) == hold_at:
+            (Path(dst).parent / "held").touch()  # the announcement the test waits for
+            time.sleep(600)
+    real_replace(src, dst)
+results.os.replace = replace
+from auvjax.cli import main
+sys.argv = ["auvjax", *sys.argv[2:]]
+sys.exit(main())
+"""
+
+
+def _tune_state(out):
+    with np.load(out / "checkpoint.npz") as z:
+        return json.loads(str(z["state_json"])), {k: z[k] for k in z.files if k != "state_json"}
+
+
+@pytest.mark.slow
+def test_sigkill_between_the_tuning_checkpoint_files_then_resume(tmp_path):
+    """SIGKILL after checkpoint.npz of a step was renamed into place and before checkpoint.json
+    was: the readable copy is a step behind, the resume reads the npz only, and the resumed
+    run's gains, history and checkpoint equal the uninterrupted run's bit for bit."""
+    import subprocess
+    import sys
+
+    full = tmp_path / "full"
+    _console(*TUNE_ARGS, "--out", str(full))
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD_CHECKPOINT_JSON, "3", *TUNE_ARGS, "--out", str(cut)],
+        stderr=subprocess.PIPE,
+    )
+    _kill_when(proc, cut / "held")
+    state, _ = _tune_state(cut)
+    readable = json.loads((cut / "checkpoint.json").read_text())
+    assert readable["iteration"] < state["iteration"]  # the kill fell between the two files
+    assert not (cut / "gains.json").exists()
+    _console(*TUNE_ARGS, "--out", str(cut), "--resume")
+    a, b = (json.loads((d / "gains.json").read_text()) for d in (full, cut))
+    assert a == b
+    ha, hb = (json.loads((d / "history.json").read_text())["iterations"] for d in (full, cut))
+    strip = ("wall_s", "split", "heldout_s", "seconds")
+    assert [{k: v for k, v in h.items() if k not in strip} for h in ha] == [
+        {k: v for k, v in h.items() if k not in strip} for h in hb
+    ]
+    (_, xa), (_, xb) = _tune_state(full), _tune_state(cut)
+    assert sorted(xa) == sorted(xb)
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)

@@ -123,13 +123,54 @@ def test_pose_and_model_draws_are_seeded_and_separate():
     d = np.linalg.norm(np.asarray(a[:, :3] - eta_d[:3]), axis=1)
     assert d.min() >= 1.0 - 1e-12 and d.max() <= 8.0 + 1e-12
     assert np.abs(np.asarray(a[:, 3:] - eta_d[3:])).max() <= 0.3
-    p = sampling.Perturbation(mass=0.02, added_mass=0.2, drag=0.3, buoyancy=0.02)
-    v = sampling.perturbed_vehicles(jax.random.PRNGKey(1), 200, system.plant, p)
-    f_m = np.asarray(v.mass) / float(system.plant.mass)
-    f_d = np.asarray(v.d_quad[:, 0]) / float(system.plant.d_quad[0])
-    assert 0.98 <= f_m.min() and f_m.max() <= 1.02 and f_m.std() > 0.005
-    assert 0.7 <= f_d.min() and f_d.max() <= 1.3 and f_d.std() > 0.05
-    np.testing.assert_allclose(v.d_lin[:, 0] / system.plant.d_lin[0], f_d, rtol=1e-12)
+
+
+#: Spreads of the perturbation test: distinct, so that a swapped spread fails.
+SPREADS = dict(mass=0.02, added_mass=0.2, drag=0.3, buoyancy=0.05)
+
+
+def test_perturbed_vehicles_draw_every_spread_uniformly_and_independently():
+    """Each of the four factors is uniform in [1 - x, 1 + x] for its own spread x: bounds held,
+    mean 1 and standard deviation x / sqrt(3) within four standard errors on both sides, every
+    field it scales scaled by the same factor, and the four factors uncorrelated (|r| < 4 /
+    sqrt(n)); the fields no factor touches stay nominal."""
+    system = _system()
+    nom = system.plant
+    n = 4000
+    p = sampling.Perturbation(**SPREADS)
+    v = sampling.perturbed_vehicles(jax.random.PRNGKey(1), n, nom, p)
+    factors = {
+        "mass": np.asarray(v.mass) / float(nom.mass),
+        "added_mass": np.asarray(v.m_a)[:, 0, 0] / float(nom.m_a[0, 0]),
+        "drag": np.asarray(v.d_quad)[:, 0] / float(nom.d_quad[0]),
+        "buoyancy": np.asarray(v.volume) / float(nom.volume),
+    }
+    scaled = {
+        "mass": [(v.i_g, nom.i_g)],
+        "added_mass": [(v.m_a, nom.m_a)],
+        "drag": [(v.d_lin, nom.d_lin), (v.d_quad, nom.d_quad)],
+        "buoyancy": [],
+    }
+    for name, f in factors.items():
+        x = SPREADS[name]
+        assert 1 - x - 1e-12 <= f.min() and f.max() <= 1 + x + 1e-12, name
+        sd = x / np.sqrt(3.0)
+        assert abs(f.mean() - 1.0) < 4 * sd / np.sqrt(n), name
+        # the sample variance of a uniform has relative standard error sqrt(0.8 / n)
+        assert abs(f.std() / sd - 1.0) < 4 * np.sqrt(0.8 / n) / 2, name
+        for field, base in scaled[name]:
+            b = np.asarray(base)
+            want = f.reshape((n,) + (1,) * b.ndim) * b
+            np.testing.assert_allclose(np.asarray(field), want, rtol=1e-12, atol=0, err_msg=name)
+    z = np.stack([(f - f.mean()) / f.std() for f in factors.values()])
+    corr = z @ z.T / n
+    off = corr[~np.eye(4, dtype=bool)]
+    assert np.all(np.abs(off) < 4 / np.sqrt(n)), corr
+    for field in ("r_g", "r_b", "rho"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(v, field)),
+            np.broadcast_to(np.asarray(getattr(nom, field)), np.shape(getattr(v, field))),
+        )
 
 
 # ---- determinism and resume (one small problem, compiled once for all tests) -------------------
@@ -173,7 +214,8 @@ def test_same_seed_same_gains_and_other_seed_differs(small_problem, tmp_path):
     # the held-out cost was recorded at the start and improved on these tiny runs
     hist = json.loads((tmp_path / "a" / "history.json").read_text())["iterations"]
     assert len(hist) == SMALL["iterations"] + 1 and hist[0]["iteration"] == 0
-    assert a.best_heldout <= hist[0]["heldout_cost"]
+    # strictly: the best can only fall, so "<=" would hold for a run that never improved
+    assert a.best_heldout < hist[0]["heldout_cost"]
 
 
 def test_resume_after_interruption_equals_uninterrupted(small_problem, tmp_path):

@@ -1,12 +1,16 @@
 """Gradients of the tuning cost (float64): reverse mode through the checkpointed scan equals
-forward mode, and both equal central finite differences, at a generic pose, on the region
-boundary (f = 0 at t = 0) and at eb = 0; every gradient is finite, also for a diverged member.
+forward mode to 1e-10 of the gradient's norm, and both equal central finite differences
+component by component, at a generic pose, on the region boundary (f = 0 at t = 0) and at
+eb = 0; every gradient is finite, also for a diverged member. The same holds for the problems
+the realistic tuning runs: 25 per-axis unknowns over perturbed plants (one per member) with
+noisy sampled sensing and a Gauss-Markov current, and thrusters in saturation.
 
 The horizon is short (2 s) and all eight tunable parameters are scalars: compiling the reverse
 pass dominates the run time, and it grows with the size of the step, not with the horizon. The
 pose-by-pose checks integrate with Euler steps; the default integrator, RK4, is checked in forward
 mode (the default gradient mode) against finite differences at the generic pose."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -14,10 +18,14 @@ import pytest
 from auvjax import make_system, odin, paper_controller
 from tuning import config as tconfig, cost, optimize, params
 
-#: reverse vs forward mode, relative to the gradient's norm
-MODE_RTOL = 1e-6
-#: either mode vs central finite differences, relative to the gradient's norm
-FD_RTOL = 1e-5
+#: reverse vs forward mode, relative to the gradient's norm: both are exact derivatives of the
+#: same float64 program and differ by rounding only
+MODE_RTOL = 1e-10
+#: either mode vs central finite differences, per component: the truncation error of the
+#: differences (FD_STEP^2 times the third derivative) is relative to the component; rounding of
+#: the cost (~1e-16 of it) over the step gives an absolute floor, FD_ATOL of the gradient's norm
+FD_RTOL = 1e-6
+FD_ATOL = 1e-8
 #: absolute floor for gradients that vanish (the pose at rest on the target)
 GRAD_ATOL = 1e-12
 #: central-difference step in the unconstrained parameters
@@ -106,8 +114,8 @@ def test_reverse_equals_forward_equals_finite_differences(problem, pose):
     scale = max(np.linalg.norm(fwd), GRAD_ATOL)
     np.testing.assert_allclose(rev, fwd, rtol=0, atol=MODE_RTOL * scale)
     fd = _central_differences(problem, theta, eta0)
-    np.testing.assert_allclose(fwd, fd, rtol=0, atol=FD_RTOL * scale + GRAD_ATOL)
-    np.testing.assert_allclose(rev, fd, rtol=0, atol=FD_RTOL * scale + GRAD_ATOL)
+    np.testing.assert_allclose(fwd, fd, rtol=FD_RTOL, atol=FD_ATOL * scale + GRAD_ATOL)
+    np.testing.assert_allclose(rev, fd, rtol=FD_RTOL, atol=FD_ATOL * scale + GRAD_ATOL)
     if pose == "eb_zero":
         assert np.all(np.abs(fwd) <= GRAD_ATOL)
     else:
@@ -136,4 +144,119 @@ def test_rk4_forward_mode_equals_finite_differences(problem_rk4):
     fwd = _flat(g, problem_rk4.space.names)
     assert np.all(np.isfinite(fwd)) and np.linalg.norm(fwd) > 1e-6
     fd = _central_differences(problem_rk4, theta, eta0)
-    np.testing.assert_allclose(fwd, fd, rtol=0, atol=FD_RTOL * np.linalg.norm(fwd))
+    np.testing.assert_allclose(fwd, fd, rtol=FD_RTOL, atol=FD_ATOL * np.linalg.norm(fwd))
+
+
+# ---- the realistic problems: per-axis, perturbed plants, sensing, current, thrusters ----------
+
+
+def _realistic_problem(overrides, params_per_axis=""):
+    """A 2 s Euler-step tuning problem on the system that ``overrides`` (dotted config keys)
+    build from the paper scenario, in float64."""
+    from auvjax import config as scenario
+
+    cfg = scenario.builtin("paper")
+    for key, value in overrides.items():
+        section, name = key.split(".")
+        cfg[section][name] = value
+    scenario.validate(cfg)
+    system = scenario.build_system(cfg, jnp.float64)
+    sec = tconfig.validate(
+        {
+            **tconfig.DEFAULTS,
+            "horizon": 2.0,
+            "dt": 0.01,
+            "segment": 2,
+            "method": "euler",
+            "params": "k_d k_v lam delta alpha",
+            "per_axis": params_per_axis,
+        }
+    )
+    space = params.space_from_config(sec)
+    return optimize.make_problem(system, space, cost.settings_from_config(sec)), sec
+
+
+def _check_modes_and_differences(problem, theta, eta0, plants):
+    names = problem.space.names
+    c_rev, g_rev, res = optimize.batch_gradient(problem, "reverse")(theta, eta0, plants)
+    c_fwd, g_fwd, _ = optimize.batch_gradient(problem, "forward")(theta, eta0, plants)
+    rev, fwd = _flat(g_rev, names), _flat(g_fwd, names)
+    assert rev.shape == (problem.space.size,)
+    assert np.all(np.isfinite(rev)) and np.all(np.isfinite(fwd))
+    assert not np.any(np.asarray(res.diverged))
+    assert float(c_rev) == pytest.approx(float(c_fwd), rel=1e-12)
+    scale = np.linalg.norm(fwd)
+    assert scale > 1e-6  # a real gradient is compared
+    np.testing.assert_allclose(rev, fwd, rtol=0, atol=MODE_RTOL * scale)
+    ev = optimize.batch_evaluator(problem)
+    fd = []
+    for n in names:
+        base = np.asarray(theta[n])
+        for idx in np.ndindex(base.shape or ()):
+            e = np.zeros_like(base)
+            e[idx] = FD_STEP
+            cp = float(ev({**theta, n: jnp.asarray(base + e)}, eta0, plants).cost.mean())
+            cm = float(ev({**theta, n: jnp.asarray(base - e)}, eta0, plants).cost.mean())
+            fd.append((cp - cm) / (2 * FD_STEP))
+    fd = np.asarray(fd)
+    np.testing.assert_allclose(fwd, fd, rtol=FD_RTOL, atol=FD_ATOL * scale)
+    np.testing.assert_allclose(rev, fd, rtol=FD_RTOL, atol=FD_ATOL * scale)
+    return res
+
+
+@pytest.mark.slow
+def test_realistic_problem_gradient():
+    """The problem the vehicle tuning solves, in one program: 25 unknowns (K_d, K_v, lambda,
+    delta per axis, alpha shared); two members, each on its own perturbed plant; 50 Hz noisy
+    sampled pose; a Gauss-Markov current (noise and current fixed by each member's key, so the
+    cost is a smooth function of the gains); ODIN's thrusters with lag and a hard clip far below
+    what the region force commands at the start (most thrusters at their limit).
+
+    With the clip the cost is piecewise smooth in the gains: where a thruster enters or leaves
+    its limit at a step, a difference would straddle two pieces. FD_STEP (1e-5 in the logits)
+    moves the switching instants by far less than a step here, so every difference stays inside
+    one piece; the allocation is a table product with rounding of ~eps |f| (no solve noise that
+    would need a larger step)."""
+    from auvjax import actuators, closed_loop
+    from tuning import sampling
+
+    problem, _ = _realistic_problem(
+        {
+            "sensing.position_std": 0.02,
+            "sensing.attitude_std": 0.005,
+            "sensing.period": 2,
+            "current.velocity": [0.2, -0.1, 0.0],
+            "current.sigma": [0.05, 0.05, 0.01],
+            "current.time_constant": 5.0,
+            "actuators.thrusters": "odin",
+            "actuators.saturation": "clip",
+            "actuators.thrust_max": 60.0,
+            "actuators.lag": True,
+        },
+        params_per_axis="k_d k_v lam delta",
+    )
+    assert problem.space.size == 25
+    theta = optimize.initial_theta(problem)
+    rng = np.random.default_rng(4)
+    theta = {k: v + jnp.asarray(rng.uniform(-0.3, 0.3, np.shape(v))) for k, v in theta.items()}
+    eta0 = jnp.asarray([POSES["generic"], TARGET + np.array([-2.0, 2.5, -1.0, -0.2, 0.1, 0.3])])
+    plants = sampling.perturbed_vehicles(
+        jax.random.PRNGKey(2), 2, problem.system.plant, sampling.Perturbation()
+    )
+    assert float(plants.mass[0]) != float(plants.mass[1])
+    # the thrust commanded at t = 0 (at rest, eps = 0): the ideal loop's force, allocated
+    sys = params.apply(problem.space, theta, problem.system)
+    ideal = closed_loop.make_system(sys.plant, sys.ctrl, sys.model)
+    for e in eta0:
+        tau0 = rollout_first_sample(ideal, closed_loop.initial_state(ideal, e))
+        f0 = np.asarray(actuators.commanded_thrust(sys.actuator, jnp.asarray(tau0)[:, None]))
+        assert np.isclose(np.abs(f0[:, 0]), 60.0, rtol=1e-12).sum() >= 4, f0
+    _check_modes_and_differences(problem, theta, eta0, plants)
+
+
+def rollout_first_sample(system, x0):
+    """The first stored sample of a one-step rollout: its body force tau(0) (6,)."""
+    import auvjax as A
+
+    traj, _ = A.rollout(system, x0, dt=0.01, n_steps=1)
+    return np.asarray(traj.tau)[0]

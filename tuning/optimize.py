@@ -699,6 +699,10 @@ def tune(
             stack_of(full, 0)
 
     writer = _Writer(out)
+    if resume:
+        # a kill can fall between the checkpoint's npz and the readable files: rewrite those from
+        # the npz, so that they match it even where no iteration is left to run
+        writer.submit(_write_all, out, (state, x, best_x, carry), metadata, dict(compile_s))
     bar = tqdm(
         total=rs.iterations,
         initial=state["iteration"],
