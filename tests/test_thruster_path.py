@@ -227,3 +227,40 @@ def test_rollout_gradient_through_thrusters_agrees():
     assert np.all(np.isfinite(fwd)) and np.any(fwd != 0)
     np.testing.assert_allclose(rev, fwd, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(fd, fwd, rtol=ROLLOUT_RTOL, atol=ROLLOUT_ATOL)
+
+
+@pytest.mark.parametrize("scale", [1.0, 3.0])
+def test_float32_allocation_under_heavy_saturation(scale):
+    """float32 against float64 where 38 % (scale 1) and 84 % (scale 3) of the thrusts end at a
+    limit, over 20,000 random forces of size ``scale`` f_max per axis:
+
+    - every limit holds exactly in float32 (the final clip);
+    - where float64 reaches tau (B f = tau), float32 does too, to 1e-6 of |tau| (~10 eps32
+      times the layout's condition);
+    - where both end with the same thrusters at a limit, the thrusts agree to 1 % of f_max: the
+      float32 table is damped by sqrt(eps32) = 3.5e-4 (float64: 1.5e-8), and a free set that
+      spans its axes weakly amplifies that bias (0.64 % the largest seen);
+    - the redistribution is discontinuous where a thruster lands on its limit within rounding,
+      so float32 may fix another thruster first and end on another valid allocation: fewer than
+      1 % of the forces do."""
+    t64 = actuators.load_thrusters("odin", jnp.float64)
+    t32 = actuators.load_thrusters("odin", jnp.float32)
+    f_max = float(np.max(np.asarray(t64.f_max)))
+    tau = np.random.default_rng(0).normal(size=(6, 20000)) * f_max * scale
+    alloc = jax.jit(actuators.allocate)
+    f64 = np.asarray(alloc(t64, jnp.asarray(tau)))
+    f32_raw = np.asarray(alloc(t32, jnp.asarray(tau, jnp.float32)))
+    f32 = f32_raw.astype(np.float64)
+    lo32, hi32 = np.asarray(t32.f_min)[:, None], np.asarray(t32.f_max)[:, None]
+    assert np.all(f32_raw <= hi32) and np.all(f32_raw >= lo32)
+    at64 = np.isclose(np.abs(f64), f_max, rtol=1e-6)
+    at32 = np.isclose(np.abs(f32), f_max, rtol=1e-6)
+    assert at64.mean() > 0.3
+    b = np.asarray(t64.b)
+    size = np.abs(tau).max(axis=0)
+    reach = np.abs(b @ f64 - tau).max(axis=0) <= 1e-9 * size
+    assert reach.sum() >= 10
+    np.testing.assert_array_less(np.abs(b @ f32 - tau).max(axis=0)[reach], 1e-6 * size[reach])
+    same = np.all(at64 == at32, axis=0)
+    assert np.abs(f32 - f64).max(axis=0)[same].max() <= 0.01 * f_max
+    assert same.mean() > 0.99
