@@ -8,6 +8,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from auvjax.analysis import statistics
 from tuning import optimize
 
 #: Columns of the before/after table: (key, header, format).
@@ -27,23 +28,27 @@ COLUMNS = (
 def evaluate(problem: optimize.Problem, theta, eta0, plants=None) -> dict:
     """Figures of merit of ``theta`` over the poses ``eta0`` (N, 6) (and plants, if given).
 
+    The settling time and the percentiles are those of the Monte Carlo
+    (:mod:`auvjax.analysis.statistics`, the one home of the definitions), over the tuning's
+    horizon and step, with the scenario's ``[settle]`` tolerances: a test holds both reports to
+    the same numbers on the same members.
+
     cost, error_term, torque_term: means over members. settle_p50_s / settle_p90_s: percentiles of
-    the settling time (time after which the pose stays within the settling tolerance; a member that
-    has not settled by the horizon counts as infinitely slow, so a percentile is None when more
-    members than that did not settle). pXX is the sorted sample at rank ceil(XX/100 (n - 1))
-    (counting from 0; numpy's "higher"): no interpolation. peak_force_N / peak_moment_Nm: the
-    largest |tau| component over members (translational / rotational axes). success_rate:
-    fraction settled and not diverged.
+    the settling time over the members that did not diverge (one outside the tolerance at the
+    horizon counts as never settled: ``inf``, reported as None). peak_force_N / peak_moment_Nm:
+    the largest |tau| component over members (translational / rotational axes). success_rate:
+    the fraction settled in the tolerance ball and not diverged, which is the Monte Carlo's
+    ``settled_rate`` (its ``success_rate`` also counts members inside the paper's target set).
     """
     r = optimize.batch_evaluator(problem)(theta, eta0, plants)
     r = {k: np.asarray(v) for k, v in r._asdict().items()}
     dt = problem.cs.dt
     # last sample outside the tolerance at t -> settled from t + dt; never outside -> 0
     entered = np.where(r["settle_time"] < 0, 0.0, r["settle_time"] + dt)
-    settle = np.where(r["settled"], entered, np.inf)
+    settle = np.where(r["settled"], entered, np.inf)[~r["diverged"].astype(bool)]
 
     def pct(q):
-        v = float(np.percentile(settle, q, method="higher"))
+        v = statistics.percentile(settle, q)
         return v if math.isfinite(v) else None
 
     return dict(
