@@ -5,7 +5,7 @@ The state is ``State(eta, nu, zf)``; the static model is ``System(plant, ctrl, m
 mismatch says otherwise). Integration lives in ``integrators``; this module never steps in time.
 
 Optional realistic conditions, all off (None) by default, in which case the code path is exactly
-the ideal one of the seed paper: ``System.actuator`` (saturation, thrusters, lag; ``actuators``),
+the ideal one of the paper: ``System.actuator`` (saturation, thrusters, lag; ``actuators``),
 ``System.sensor`` (noisy, slow pose measurement; ``sensing``) and ``System.current`` (ocean
 current; ``currents``). Their state rides along in ``State``: ``thrust`` (continuous, integrated
 with the rest: the thruster lag) and ``held`` (discrete, updated by the rollout between steps and
@@ -65,7 +65,7 @@ class State(NamedTuple):
 @dataclasses.dataclass(frozen=True)
 class System:
     """Everything static about one closed loop: the plant, the controller and its model, and
-    the optional actuator, sensor and current (None = ideal, as in the seed paper).
+    the optional actuator, sensor and current (None = ideal, as in the paper).
 
     plant: the simulated :class:`Vehicle`.  model: the vehicle the controller believes in (its
     g(eta) is compensated; differs from the plant under model mismatch).
@@ -98,7 +98,7 @@ def needs_held(system: System) -> bool:
 
 
 def is_ideal(system: System) -> bool:
-    """True for the seed paper's closed loop: no actuator, sensor or current."""
+    """True for the paper's closed loop: no actuator, sensor or current."""
     return system.actuator is None and not needs_held(system)
 
 

@@ -1,10 +1,10 @@
-"""Region-reaching controller without velocity measurement (seed eqs. (12)-(14); SPEC 4).
+"""Region-reaching controller without velocity measurement (paper eqs. (12)-(14); docs/model.md).
 
 Pure functions: :func:`init` gives the filter state, :func:`update` gives the generalised force and
 the filter's time derivative. Nothing is stored between calls; the filter state lives in the
 rollout's scan carry.
 
-Filter (seed eq. (14)) ``eps' = -alpha K eps + K eb'`` is realised without differentiating the
+Filter (paper eq. (14)) ``eps' = -alpha K eps + K eb'`` is realised without differentiating the
 measured pose: ``eps = zf + K eb``, ``zf' = -alpha K eps``, with ``eps(0) = 0``.
 """
 
@@ -86,8 +86,8 @@ class Controller:
     """Static controller description: gains, regions, target and law.
 
     eta_d: (6,) target pose (NED, rad), at rest.  regions: tuple of regions (see ``regions``).
-    law: "passive" (tau = g - J^T u, the law Theorem 1 is about), "printed" (seed eq. (13) as
-    printed) or "measured" (seed eq. (12) plus velocity damping, needs nu).
+    law: "passive" (tau = g - J^T u, the law Theorem 1 is about), "printed" (paper eq. (13) as
+    printed) or "measured" (paper eq. (12) plus velocity damping, needs nu).
     """
 
     gains: Gains
@@ -117,8 +117,9 @@ PAPER_TARGET = (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
 
 
 def paper_controller(law: Law = "passive", inner: regions.InnerForm = "printed", dtype=None):
-    """The seed's Section V controller (SPEC 6): K_d = 300, K_v = 400, Lambda = Delta = K = 1,
-    alpha = 0.5, k1 = 18, k2 = 9.4, r1 = r2 = 1 m, target [8, 0, 5, 0.2, 0.15, 0.2]."""
+    """The paper's Section V controller (docs/paper.md): K_d = 300, K_v = 400,
+    Lambda = Delta = K = 1, alpha = 0.5, k1 = 18, k2 = 9.4, r1 = r2 = 1 m,
+    target [8, 0, 5, 0.2, 0.15, 0.2]."""
     return make_controller(
         make_gains(dtype=dtype),
         regions.paper_regions(PAPER_TARGET, inner=inner, dtype=dtype),
@@ -140,7 +141,7 @@ def init(ctrl: Controller, eta0: jax.Array) -> jax.Array:
 
 
 def filtered_error(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> jax.Array:
-    """eps = zf + K eb: the high-pass-filtered pose error (seed eq. (14)), (6, *batch). eta:
+    """eps = zf + K eb: the high-pass-filtered pose error (paper eq. (14)), (6, *batch). eta:
     (6, *batch) NED pose, m and rad; zf: (6, *batch) filter state."""
     return zf + columns(ctrl.gains.k_filt, eta) * pose_error(ctrl, eta)
 

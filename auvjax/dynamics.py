@@ -1,4 +1,4 @@
-"""Dynamics: M nu' + C(nu) nu + D(nu) nu + g(eta) = tau (seed eq. (3), Fossen (2021) eq. 7.190).
+"""Dynamics: M nu' + C(nu) nu + D(nu) nu + g(eta) = tau (paper eq. (3), Fossen (2021) eq. 7.190).
 
 Force forms take one vehicle's state (6,) or a batch (6, N) (component axis first, see
 ``layout``); the vehicle's parameters are shared by the batch (``vmap`` for one vehicle per
@@ -86,7 +86,7 @@ def damping_force(vehicle: Vehicle, nu: jax.Array) -> jax.Array:
 
 
 def restoring(vehicle: Vehicle, eta: jax.Array, tr: kinematics.Trig | None = None) -> jax.Array:
-    """g(eta): gravity and buoyancy in the body frame (seed eq. (5)), (6, *batch), N and N m.
+    """g(eta): gravity and buoyancy in the body frame (paper eq. (5)), (6, *batch), N and N m.
     eta: (6, *batch) NED pose, m, rad (only the angles matter); tr: ``kinematics.trig(eta)`` if
     already computed."""
     w, b = vehicle.weight, vehicle.buoyancy

@@ -1,4 +1,4 @@
-"""Kinematics: eta' = J(eta) nu with ZYX Euler angles (seed eq. (1)-(2), Fossen (2021) eq. 2.40).
+"""Kinematics: eta' = J(eta) nu with ZYX Euler angles (paper eq. (1)-(2), Fossen (2021) eq. 2.40).
 
 Functions take one vehicle's pose (6,) or a batch (6, N) (component axis first, see ``layout``).
 The products ``J nu`` and ``J^T u`` are written out component by component: tiny matrix products
@@ -168,7 +168,7 @@ def _apply_transpose(rows, v):
 
 
 def eta_dot(eta: jax.Array, nu: jax.Array, tr: Trig | None = None) -> jax.Array:
-    """eta' = J(eta) nu (seed eq. (2)), (6, *batch) m/s and rad/s. eta: (6, *batch) NED pose, m,
+    """eta' = J(eta) nu (paper eq. (2)), (6, *batch) m/s and rad/s. eta: (6, *batch) NED pose, m,
     rad; nu: (6, *batch) body velocity, m/s and rad/s; tr: ``trig(eta)`` if already computed."""
     tr = trig(eta) if tr is None else tr
     r, t = _rotation_entries(tr), _transfer_entries(tr)

@@ -1,4 +1,4 @@
-"""Lyapunov function of Theorem 1 (seed eq. (16), written out in SPEC 5).
+"""Lyapunov function of Theorem 1 (paper eq. (16), written out in docs/model.md).
 
 V = 1/2 nu^T M nu + sum_i (kd_i/lam_i) ln cosh(lam_i eb_i)
     + sum_i (kv_i/(k_i delta_i)) ln cosh(delta_i eps_i) + sum of region potentials.
@@ -45,7 +45,7 @@ def lyapunov(
     zf: jax.Array,
     m: jax.Array | None = None,
 ) -> jax.Array:
-    """V(eta, nu, zf) in J (seed eq. (16)), shape batch. eta: (6, *batch) NED pose, m and rad;
+    """V(eta, nu, zf) in J (paper eq. (16)), shape batch. eta: (6, *batch) NED pose, m and rad;
     nu: (6, *batch) body velocity, m/s and rad/s; zf: (6, *batch) filter state. m: (6, 6)
     precomputed M = M_RB + M_A (optional)."""
     m = mass_matrix(vehicle) if m is None else m
@@ -64,7 +64,7 @@ def lyapunov(
 def lyapunov_rate(
     vehicle: Vehicle, ctrl: controller.Controller, eta: jax.Array, nu: jax.Array, zf: jax.Array
 ) -> jax.Array:
-    """The passive law's V' = -nu^T D(nu) nu - alpha sum kv eps tanh(delta eps) (seed eq. (19)),
+    """The passive law's V' = -nu^T D(nu) nu - alpha sum kv eps tanh(delta eps) (paper eq. (19)),
     in W, shape batch. eta, nu, zf: (6, *batch) as in :func:`lyapunov`."""
     g = ctrl.gains
     eps = controller.filtered_error(ctrl, eta, zf)

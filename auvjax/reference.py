@@ -1,13 +1,14 @@
 """Independent plain-NumPy reference implementation of the auvjax model and controller.
 
-Written only from the equations of the project specification (SPEC sections 1-6) and of the paper
+Written only from the equations of the model as the documentation states it (docs/model.md)
+and of the paper
 "Region Reaching Controller for Autonomous Underwater Vehicle without Velocity Measurement"; it
 imports nothing from the rest of ``auvjax`` and nothing from JAX, so that it can serve as an
 independent check of the JAX implementation and as a NumPy throughput baseline.
 
 Everything is float64 and SI (m, rad, kg, N, N m, s).
 
-Conventions (SPEC 1):
+Conventions (docs/model.md):
 
 - ``eta = [x, y, z, phi, theta, psi]``: pose in the earth-fixed NED frame (z down), ZYX Euler
   angles; m, rad.
@@ -27,29 +28,30 @@ LAWS = ("passive", "printed", "measured")
 INNER_FORMS = ("printed", "repulsive")
 
 # |cos(theta)| below this means the Euler-angle transfer matrix T is numerically singular
-# (|theta| within about 1e-6 rad of pi/2); SPEC 2 asks to report this, not return garbage.
+# (|theta| within about 1e-6 rad of pi/2); the model asks to report this, not return garbage.
 COS_THETA_MIN = 1e-6
 
-# SPEC 2.1 seed numbers (the paper gives m, r_G, rho, rho_v, g; the rest are SPEC assumptions).
+# The paper's numbers (it gives m, r_G, rho, rho_v, g; the rest: assumptions, docs/model.md).
 ODIN_MASS = 125.0  # kg
 ODIN_R_G = (0.0, 0.0, 0.05)  # m, centre of gravity in the body frame
 ODIN_R_B = (0.0, 0.0, 0.0)  # m, sphere centre = body origin
 RHO_WATER = 1000.0  # kg/m^3
 RHO_VEHICLE = 965.0  # kg/m^3
 GRAVITY = 9.81  # m/s^2
-# Assumed (SPEC 2.1): sphere drag coefficient, linear drag from appendages/thrusters and a
+# Assumed (docs/model.md): sphere drag coefficient, linear drag from appendages/thrusters and a
 # rotational quadratic drag, chosen so that D(nu) is strictly positive definite (paper Property 3).
 DRAG_COEFFICIENT = 0.5
 D_LIN_ASSUMED = (5.0, 5.0, 5.0, 1.0, 1.0, 1.0)  # N s/m (rows 0-2), N m s/rad (rows 3-5)
 D_QUAD_ROT_ASSUMED = 4.0  # N m s^2/rad^2
 
-# Measured-velocity law (SPEC 4): the paper gives no velocity gain; 100 on all axes is this
+# Measured-velocity law (docs/model.md): the paper gives no velocity gain; 100 on all axes is this
 # reference's documented default (N s/m on translation, N m s/rad on rotation).
 K_NU_DEFAULT = 100.0
 
 
 def odin_params() -> dict:
-    """ODIN modelled as a sphere, SPEC 2.1; every derived value is computed from the seed numbers.
+    """ODIN modelled as a sphere (docs/model.md); every derived value is computed from the
+    paper's numbers.
 
     Returns a dict:
         mass: float, kg.
@@ -101,7 +103,7 @@ def skew(a) -> np.ndarray:
 
 
 def rotation(eta) -> np.ndarray:
-    """Body-to-NED rotation R = Rz(psi) Ry(theta) Rx(phi), (3,3); eta (6,) in m, rad (SPEC 2)."""
+    """Body-to-NED rotation R = Rz(psi) Ry(theta) Rx(phi), (3,3); eta (6,) in m, rad."""
     phi, th, psi = np.asarray(eta, dtype=float)[3:6]
     cf, sf = np.cos(phi), np.sin(phi)
     ct, st = np.cos(th), np.sin(th)
@@ -116,7 +118,7 @@ def rotation(eta) -> np.ndarray:
 
 
 def transfer(eta) -> np.ndarray:
-    """Euler-rate transfer T(phi, theta), (3,3): [phi', theta', psi'] = T [p, q, r] (SPEC 2).
+    """Euler-rate transfer T(phi, theta), (3,3): [phi', theta', psi'] = T [p, q, r] (docs/model.md).
 
     Raises ValueError at the gimbal-lock singularity |cos(theta)| < COS_THETA_MIN.
     """
@@ -142,7 +144,7 @@ def jacobian(eta) -> np.ndarray:
 
 
 def rigid_body_mass(p: dict) -> np.ndarray:
-    """Rigid-body inertia M_RB about the body origin, (6,6), kg and kg m (SPEC 2)."""
+    """Rigid-body inertia M_RB about the body origin, (6,6), kg and kg m (docs/model.md)."""
     m = p["mass"]
     s = skew(p["r_g"])
     return np.block(
@@ -178,7 +180,7 @@ def coriolis(p: dict, nu) -> np.ndarray:
 
 
 def damping(p: dict, nu) -> np.ndarray:
-    """D(nu) = D_lin + diag(d_quad |nu|), (6,6), diagonal and positive definite (SPEC 2)."""
+    """D(nu) = D_lin + diag(d_quad |nu|), (6,6), diagonal and positive definite (docs/model.md)."""
     nu = np.asarray(nu, dtype=float)
     return np.diag(p["d_lin"] + p["d_quad"] * np.abs(nu))
 
@@ -212,7 +214,7 @@ def nu_dot(p: dict, eta, nu, tau) -> np.ndarray:
 
 
 def paper_controller() -> dict:
-    """Gains of the paper's scenario (SPEC 6) as a dict.
+    """Gains of the paper's scenario (docs/paper.md) as a dict.
 
     k1, k2: region gains (paper Ks1 = diag[18], Ks2 = diag[9.4]); r1, r2: radii, m.
     k_d, k_v, lam, delta, k_filt: (6,) diagonals of K_d, K_v, Lambda, Delta and the filter's K.
@@ -248,7 +250,7 @@ def _check_law(law: str) -> None:
 
 
 def region_force(c: dict, eta, inner: str = "printed") -> np.ndarray:
-    """Sum of outer and inner region forces, (3,), earth frame, N (paper eqs. 10-11, SPEC 3).
+    """Sum of outer and inner region forces, (3,), earth frame, N (paper eqs. 10-11, docs/model.md).
 
     Each region contributes k max(0, f) (df/deb)^T with df/dp = 2 (p - p_d):
     outer f1 = |p - p_d|^2 - r1^2; inner "printed" f2 = |p - p_d|^2 - r2^2 (eq. 9 as printed,
@@ -268,7 +270,7 @@ def region_force(c: dict, eta, inner: str = "printed") -> np.ndarray:
 
 
 def region_potential(c: dict, eta, inner: str = "printed") -> float:
-    """P1 + P2 = k1/2 max(0, f1)^2 + k2/2 max(0, +-f2)^2, J (paper eqs. 8-9, SPEC 3)."""
+    """P1 + P2 = k1/2 max(0, f1)^2 + k2/2 max(0, +-f2)^2, J (paper eqs. 8-9, docs/model.md)."""
     _check_inner(inner)
     dp = np.asarray(eta, dtype=float)[:3] - c["eta_d"][:3]
     d2 = dp @ dp
@@ -279,7 +281,7 @@ def region_potential(c: dict, eta, inner: str = "printed") -> float:
 
 
 def control(p: dict, c: dict, eta, zf, law: str = "passive", inner: str = "printed", nu=None):
-    """Control force and filter derivative (paper eqs. 12-14, SPEC 4).
+    """Control force and filter derivative (paper eqs. 12-14, docs/model.md).
 
     eta: (6,) pose; zf: (6,) filter state; nu: (6,) measured body velocity, used by "measured" only.
     Filter: eps = zf + K eb, zf' = -alpha K eps (so eps' = -alpha K eps + K eb', paper eq. 14).
@@ -319,7 +321,7 @@ def _ln_cosh(x):
 
 
 def lyapunov(p: dict, c: dict, eta, nu, zf, inner: str = "printed") -> float:
-    """Lyapunov function of paper eq. (16) as written out in SPEC 5, J.
+    """Lyapunov function of paper eq. (16) as written out in docs/model.md, J.
 
     V = 1/2 nu^T M nu + sum kd/lam ln cosh(lam eb) + sum kv/(k delta) ln cosh(delta eps) + P1 + P2.
     """

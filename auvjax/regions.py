@@ -1,4 +1,4 @@
-"""Regions defined by potential energy (seed Section III, eqs. (6)-(11); SPEC 3).
+"""Regions defined by potential energy (paper Section III, eqs. (6)-(11); docs/model.md).
 
 Every region is a scalar function ``f(p)`` of the NED position ``p`` and a gain ``k``. Its potential
 is ``P = k/2 max(0, f)^2`` (zero on the desired side, where ``f <= 0``) and its force, the gradient
@@ -33,7 +33,7 @@ class Sphere:
     """Ball of ``radius`` () m about ``center`` (3,) NED, m; ``k`` () gain of its penalty
     k/2 max(0, f)^2 (force k max(0, f) df/dp, N, so k is in N/m^3).
 
-    mode "attract": desired set is inside (f = |p-c|^2 - r^2, active outside; seed eq. (6), (9)).
+    mode "attract": desired set is inside (f = |p-c|^2 - r^2, active outside; paper eq. (6), (9)).
     mode "repel": desired set is outside (f = r^2 - |p-c|^2, active inside): the inner region as the
     seed's text describes it, or an exclusion ball around an obstacle.
     """
@@ -144,7 +144,7 @@ def potential(regions, p: jax.Array) -> jax.Array:
 
 
 def force(regions, p: jax.Array) -> jax.Array:
-    """Sum of k max(0, f) df/dp over the regions (seed eqs. (10)-(11) times k): (3, *batch), N.
+    """Sum of k max(0, f) df/dp over the regions (paper eqs. (10)-(11) times k): (3, *batch), N.
     p: (3, *batch) NED position, m."""
     total = jnp.zeros_like(p)
     for r in regions:

@@ -34,7 +34,7 @@ ODIN_RHO_WATER = 1000.0  # kg/m^3
 ODIN_RHO_VEHICLE = 965.0  # kg/m^3
 GRAVITY = 9.81  # m/s^2
 
-#: SPEC 2.1 modelling assumptions for ODIN (no public coefficient table exists).
+#: docs/model.md modelling assumptions for ODIN (no public coefficient table exists).
 ODIN_DRAG_COEFFICIENT = 0.5  # sphere drag coefficient Cd, translational quadratic drag
 ODIN_ROTATIONAL_QUAD_DRAG = 4.0  # N m s^2/rad^2, assumed (appendages, thrusters)
 ODIN_LINEAR_DRAG = (5.0, 5.0, 5.0, 1.0, 1.0, 1.0)  # N s/m, N m s/rad, assumed
@@ -207,7 +207,7 @@ def _rigid_body_mass_np(mass: float, r_g: np.ndarray, i_g: np.ndarray) -> np.nda
 
 
 def odin_spec() -> dict[str, Any]:
-    """The ODIN-derived sphere of SPEC 2.1 as plain numbers, every derived value computed."""
+    """The ODIN-derived sphere of docs/model.md as plain numbers, every derived value computed."""
     volume = ODIN_MASS / ODIN_RHO_VEHICLE
     radius = (3.0 * volume / (4.0 * math.pi)) ** (1.0 / 3.0)
     i_cg = 0.4 * ODIN_MASS * radius**2
@@ -230,7 +230,7 @@ def odin_spec() -> dict[str, Any]:
 
 
 def odin(dtype: Any = None) -> Vehicle:
-    """ODIN-derived preset (the seed paper's vehicle modelled as a sphere, SPEC 2.1)."""
+    """ODIN-derived preset (the paper's vehicle modelled as a sphere, docs/model.md)."""
     return make_vehicle(**odin_spec(), dtype=dtype)
 
 

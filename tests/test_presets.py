@@ -10,7 +10,7 @@ import pytest
 from auvjax import cli, dynamics, vehicle
 from auvjax.io import presets as vehicles_cli
 
-#: SPEC 2.1's table prints 6-7 significant digits.
+#: The ODIN table of docs/model.md prints 6-7 significant digits.
 TABLE_RTOL = 5e-6
 #: Numbers derived here from the same published inputs: rounding only.
 EXACT_RTOL = 1e-12
@@ -21,7 +21,7 @@ D_LIN_RTOL = 5e-6
 
 
 def test_odin_matches_spec_table():
-    """SPEC 2.1: the ODIN-derived sphere from the paper's m, r_G, rho, rho_v, g."""
+    """docs/model.md: the ODIN-derived sphere from the paper's m, r_G, rho, rho_v, g."""
     v = vehicle.odin()
     np.testing.assert_allclose(float(v.volume), 0.129534, rtol=TABLE_RTOL)
     np.testing.assert_allclose(float(v.weight), 1226.25, rtol=TABLE_RTOL)

@@ -1,4 +1,5 @@
-"""The plain-NumPy reference reproduces the independent test vectors (SPEC 10) to 1e-9 relative."""
+"""The plain-NumPy reference reproduces the independent test vectors (docs/development.md) to
+1e-9 relative."""
 
 import json
 from pathlib import Path
@@ -8,7 +9,7 @@ import pytest
 
 from auvjax import reference as ref
 
-# SPEC 10: the vectors are float64 values from an independent implementation.
+# docs/development.md: the vectors are float64 values from an independent implementation.
 RTOL = 1e-9
 # Entries that are analytically zero come out as ~1e-15 round-off in either implementation.
 ATOL = 1e-9
@@ -103,7 +104,7 @@ def test_simulate_batch_equals_loop(params, gains, law):
     n = 3
     eta0 = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0]) + rng.normal(scale=0.5, size=(n, 6))
     nu0 = rng.normal(scale=0.2, size=(n, 6))
-    # eps(0) = 0, i.e. zf(0) = -K eb(0) (SPEC 4).
+    # eps(0) = 0, i.e. zf(0) = -K eb(0) (docs/model.md).
     zf0 = -gains["k_filt"] * (eta0 - gains["eta_d"])
     x0 = np.concatenate([eta0, nu0, zf0], axis=1)
     dt, n_steps = 0.01, 50

@@ -1,4 +1,4 @@
-"""Gain tuning for auvjax controllers (imports auvjax; auvjax never imports it). SPEC 8.
+"""Gain tuning for auvjax controllers (imports auvjax; auvjax never imports it). docs/tuning.md.
 
 Modules: ``config`` (the ``[tuning]`` section), ``params`` (bounded log-sigmoid parametrisation),
 ``sampling`` (seeded poses and perturbed vehicles), ``cost`` (the cost as a rollout monitor),

@@ -34,8 +34,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "tune",
         help="tune the controller gains by gradient over a batch of initial poses",
-        description="Gradient-based gain tuning (SPEC 8). The [tuning] config section sets the "
-        "cost, the tuned parameters and their bounds, the optimiser, the baseline and robust "
+        description="Gradient-based gain tuning (docs/tuning.md). The [tuning] config section sets "
+        "the cost, the tuned parameters and their bounds, the optimiser, the baseline and robust "
         "tuning; see 'auvjax config show'.",
     )
     add_common_arguments(p)

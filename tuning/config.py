@@ -1,4 +1,4 @@
-"""The ``[tuning]`` config section: defaults, presets and validation (SPEC 8).
+"""The ``[tuning]`` config section: defaults, presets and validation (docs/tuning.md).
 
 Keys are flat so that every value can be set with ``--set tuning.key=value``. Validation raises a
 ``ValueError`` whose message starts with ``tuning.<key>``, so the CLI reports the offending key.
@@ -20,7 +20,7 @@ from auvjax.rollouts import GRAD_MODES
 
 #: Parameters that can be tuned, in the order they are reported.
 TUNABLE = ("k_d", "k_v", "lam", "delta", "alpha", "k_filt", "k1", "k2")
-#: Parameters that may be tuned per axis (the others are scalars by definition, SPEC 4).
+#: Parameters that may be tuned per axis (the others are scalars by definition, docs/model.md).
 PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt")
 
 
@@ -31,7 +31,7 @@ OPTIMIZERS = ("lm", "lbfgs", "adam")
 HELDOUT_PROGRAMS = ("auto", "shared", "primal")
 
 DEFAULTS: dict[str, Any] = {
-    # what is tuned (SPEC 8: K_d, K_v, alpha, lambda, delta by default; K, k1, k2 optional)
+    # what is tuned (K_d, K_v, alpha, lambda, delta by default; K, k1, k2 optional)
     "params": "k_d k_v lam delta alpha",
     "per_axis": "",
     # box of each parameter [lo, hi], 0 < lo < hi; the parametrisation never leaves it
@@ -91,7 +91,10 @@ DEFAULTS: dict[str, Any] = {
     "perturb_buoyancy": 0.02,
 }
 
-DOC = "Gradient-based gain tuning (SPEC 8): cost, parameters, optimiser, baseline, robust models."
+DOC = (
+    "Gradient-based gain tuning (docs/tuning.md): cost, parameters, optimiser, baseline, robust "
+    "models."
+)
 
 #: Named sets of overrides for ``--preset``.
 PRESETS: dict[str, dict[str, Any]] = {

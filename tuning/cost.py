@@ -1,4 +1,4 @@
-"""The tuning cost (SPEC 8), computed as a rollout Monitor so nothing per step is stored.
+"""The tuning cost (docs/tuning.md), computed as a rollout Monitor so nothing per step is stored.
 
 For one initial pose and horizon ``T`` the cost is::
 

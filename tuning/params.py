@@ -4,12 +4,12 @@ Each tuned parameter ``v`` is written as a log-scaled sigmoid of an unconstraine
 
     v = lo * (hi / lo) ** sigmoid(theta)            lo < v < hi, for every real theta
 
-so positivity and the config's bounds hold by construction (SPEC 8: never by clipping), the
+so positivity and the config's bounds hold by construction (never by clipping), the
 optimiser works on a log scale (gains that span orders of magnitude move by ratios, and one Adam
 step changes ``K_d = 300`` and ``lambda = 1`` by similar factors), and the map is smooth with a
 smooth inverse inside the box. ``theta`` is a dict ``{name: () or (6,) array}``: a scalar entry is
 shared by all six axes, a (6,) entry is one value per axis ``[x, y, z, phi, theta, psi]``.
-``alpha``, ``k1`` and ``k2`` are scalars by definition (SPEC 4).
+``alpha``, ``k1`` and ``k2`` are scalars by definition (docs/model.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""``auvjax paper``: the seed paper's scenario, its trajectory, summary and figures."""
+"""``auvjax paper``: the paper's scenario, its trajectory, summary and figures."""
 
 from __future__ import annotations
 
@@ -50,8 +50,8 @@ def register(subparsers) -> None:
     """Add ``auvjax paper``."""
     p = subparsers.add_parser(
         "paper",
-        help="the seed paper's scenario: trajectory, summary and Figs. 5-13",
-        description="Run the seed paper's scenario (SPEC 6: ODIN preset, paper gains, target "
+        help="the paper's scenario: trajectory, summary and Figs. 5-13",
+        description="Run the paper's scenario (docs/paper.md: ODIN preset, paper gains, target "
         "[8, 0, 5, 0.2, 0.15, 0.2], start [1.5, 0, 1, 0, 0, 0] at rest; default passive law, "
         "printed inner region, dt 0.01 s, 60 s, float32) and write trajectory.npz, summary.json "
         "and the paper's figures (PNG).",

@@ -1,7 +1,7 @@
 """Scenario configuration: TOML files of sections, merged over built-in defaults, validated, and
 turned into a closed loop.
 
-The built-in default is the seed paper's scenario (SPEC 6). :mod:`~auvjax.config.schema` holds the
+The built-in default is the paper's scenario (docs/paper.md). :mod:`~auvjax.config.schema` holds the
 registry of sections and the value machinery, :mod:`~auvjax.config.sections` every built-in
 section in the order ``config show`` writes them, :mod:`~auvjax.config.realism` the parsers of the
 realistic-condition sections, :mod:`~auvjax.config.build` the system, dtype and monitors a config

@@ -1,7 +1,7 @@
 """Parsers of the realistic-condition sections: ``[actuators]``, ``[sensing]``, ``[current]``,
 ``[mismatch]``. Each turns its section into the core object (through the core's validated
 constructor) and has an ``apply_*`` hook that ``build_system`` calls; a section left at its
-defaults leaves the system ideal, exactly as the seed paper's closed loop.
+defaults leaves the system ideal, exactly as the paper's closed loop.
 """
 
 from __future__ import annotations

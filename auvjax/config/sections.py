@@ -1,6 +1,6 @@
 """The built-in config sections, in the order ``config show`` writes them, and their checks.
 
-Core sections first (``[vehicle]`` ... ``[settle]``: the seed paper's scenario, SPEC 6), then the
+Core sections first (``[vehicle]`` ... ``[settle]``: the paper's scenario, docs/paper.md), then the
 realistic conditions (``[actuators]``, ``[current]``, ``[sensing]``, ``[mismatch]``, all off by
 default). :func:`validate` checks values beyond their types (choices, lengths, signs,
 finiteness); :func:`load_config` is the usual entry point.
@@ -61,7 +61,7 @@ register_section(
         "alpha": 0.5,
         "k_nu": 100.0,
     },
-    "Velocity-free region-reaching controller (seed eqs. (13)-(14)); gains are a number or 6 "
+    "Velocity-free region-reaching controller (paper eqs. (13)-(14)); gains are a number or 6 "
     "values [x, y, z, phi, theta, psi].",
     kinds={k: "gain" for k in GAIN_NAMES},
     key_docs={
@@ -79,7 +79,7 @@ register_section(
 register_section(
     "regions",
     {"inner": "printed", "k1": 18.0, "k2": 9.4, "r1": 1.0, "r2": 1.0, "extra": []},
-    "Regions about the target position (seed eqs. (6)-(11)) plus extra regions.",
+    "Regions about the target position (paper eqs. (6)-(11)) plus extra regions.",
     kinds={"extra": "tables"},
     key_docs={
         "inner": "inner sphere: printed (eq. (9) as printed: attractive) | repulsive (as the "
@@ -166,7 +166,7 @@ register_section(
         "lag": False,
         "t_lag": 0.0,
     },
-    "Actuators (off by default: the ideal force of the seed paper): per-axis saturation of tau, "
+    "Actuators (off by default: the ideal force of the paper): per-axis saturation of tau, "
     "a thruster layout with pseudo-inverse allocation and limits, optional first-order lag.",
     realism.apply_actuators,
     kinds={"tau_max": "gain"},
@@ -365,7 +365,7 @@ def _extra_region_args(where: str, table: Mapping[str, Any]) -> tuple[str, dict[
 
 #: Built-in scenarios: name -> (description, overrides of the defaults).
 BUILTIN: dict[str, tuple[str, dict[str, dict[str, Any]]]] = {
-    "paper": ("the seed paper's scenario (SPEC 6), the default", {}),
+    "paper": ("the paper's scenario (docs/paper.md), the default", {}),
     "paper-repulsive": (
         "the paper's scenario with the inner region repulsive, as the seed's text describes it",
         {"regions": {"inner": "repulsive"}},

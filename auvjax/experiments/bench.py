@@ -1,10 +1,10 @@
 """``auvjax bench``: throughput, compile time, gradient cost and memory of a fixed workload.
 
-Workload (fixed, so numbers compare across machines and versions): the paper scenario (SPEC 6:
-ODIN preset, paper gains and regions, passive law), RK4, ``dt = 0.01`` s, 2000 steps (20 s),
-batches of N = 1, 64, 1024, 8192 members from random poses about the paper's start pose, in
-float32 and float64, summaries only (``store=False``). Every number is the median of repeated
-runs in one process, after a separate first call.
+Workload (fixed, so numbers compare across machines and versions): the paper scenario
+(docs/paper.md: ODIN preset, paper gains and regions, passive law), RK4, ``dt = 0.01`` s,
+2000 steps (20 s), batches of N = 1, 64, 1024, 8192 members from random poses about the paper's
+start pose, in float32 and float64, summaries only (``store=False``). Every number is the median
+of repeated runs in one process, after a separate first call.
 
 - forward: vehicle-steps per second = N * steps / wall time of one batch rollout.
 - compile: ahead-of-time ``lower(...).compile()`` of the jitted program (tracing included).

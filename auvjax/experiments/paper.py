@@ -1,9 +1,10 @@
-"""The seed paper's scenario (SPEC 6): one rollout, its trajectory, summary and figures.
+"""The paper's scenario (docs/paper.md): one rollout, its trajectory, summary and figures.
 
 ``auvjax paper`` runs the scenario of the built-in config (ODIN preset, paper gains, target
 [8, 0, 5, 0.2, 0.15, 0.2], start [1.5, 0, 1, 0, 0, 0] at rest, 60 s at dt = 0.01 s, float32) and
-writes ``trajectory.npz`` (SPEC 9, every integration step unless ``--decimate``), ``summary.json``
-and the paper's Figs. 5-13 plus V(t) as PNGs. ``--compare`` overlays the passive and printed laws.
+writes ``trajectory.npz`` (docs/paper.md, every integration step unless ``--decimate``),
+``summary.json`` and the paper's Figs. 5-13 plus V(t) as PNGs. ``--compare`` overlays the
+passive and printed laws.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Vehicle presets as text: each preset as TOML, and a one-line description (``auvjax vehicles``).
 
 A preset shipped as a file is printed verbatim (with its ``[source]`` table and citations); the
-ODIN-derived preset, which is computed from the formulas of SPEC 2.1, is printed as the TOML
+ODIN-derived preset, which is computed from the formulas of docs/model.md, is printed as the TOML
 ``[vehicle]`` table those formulas give. Either output can be saved and loaded back with
 ``[vehicle] file = "..."`` or :func:`auvjax.vehicle.load_vehicle_toml`.
 """
@@ -16,7 +16,7 @@ from auvjax import vehicle
 
 ODIN_HEADER = """\
 # ODIN-derived preset (the vehicle of "Region Reaching Controller for Autonomous Underwater
-# Vehicle without Velocity Measurement"), modelled as the sphere its numbers imply (SPEC 2.1).
+# Vehicle without Velocity Measurement"), modelled as the sphere its numbers imply (docs/model.md).
 # Stated in the paper: m = 125 kg, r_G = [0, 0, 0.05] m, rho = 1000 kg/m^3, vehicle density
 # 965 kg/m^3, g = 9.81 m/s^2. Derived: V = m / rho_v, a = (3 V / (4 pi))^(1/3),
 # I_g = (2/5) m a^2 I3, M_A = rho V / 2 on the translational axes (potential flow around a
@@ -59,7 +59,7 @@ def describe(name: str) -> str:
     """One line about a preset: its mass, weight and buoyancy, and its description."""
     v = vehicle.preset(name)
     if name == "odin":
-        desc = "the seed paper's vehicle as a sphere (SPEC 2.1; drag partly assumed)"
+        desc = "the paper's vehicle as a sphere (docs/model.md; drag partly assumed)"
     else:
         table = tomllib.loads(preset_toml(name)).get("vehicle", {})
         desc = table.get("description", "").split(". ")[0]
