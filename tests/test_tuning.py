@@ -349,8 +349,9 @@ def test_heldout_figures_of_merit(small_problem):
     eta0 = jnp.asarray(np.stack([eta_d, eta_d + [6.0, 0, 0, 0, 0, 0]]))
     m = report.evaluate(pr, optimize.initial_theta(pr), eta0)
     assert m["n"] == 2 and m["success_rate"] == 0.5 and m["diverged"] == 0
-    # "higher" percentiles of [0, inf]: both land on the member that did not settle
-    assert m["settle_p50_s"] is None and m["settle_p90_s"] is None
+    # percentiles of [0, inf] (inverted CDF, as the Monte Carlo's): p50 is the settled member's,
+    # p90 the one that did not settle
+    assert m["settle_p50_s"] == 0.0 and m["settle_p90_s"] is None
     settled = report.evaluate(pr, optimize.initial_theta(pr), eta0[:1])
     assert settled["settle_p50_s"] == 0.0 and settled["success_rate"] == 1.0
     assert m["peak_force_N"] > 1e3  # the far start's region force

@@ -107,10 +107,14 @@ def config_table() -> str:
 
 def newest_bench(folder: Path = RESULTS) -> tuple[Path, dict]:
     """The stored run in ``folder`` with the latest ``metadata.created_utc`` (file name breaks
-    ties)."""
+    ties). A stored run is named by its date (``YYYY-MM-DD-<host>-<devices>dev.json``) and holds
+    one JSON object with its ``metadata``; the other result files kept beside them (the tuning
+    race, the realistic timings, ...) have pages of their own."""
     runs = []
-    for path in sorted(folder.glob("*.json")):
+    for path in sorted(folder.glob("[0-9][0-9][0-9][0-9]-[0-9][0-9]-[0-9][0-9]-*.json")):
         res = json.loads(path.read_text())
+        if not isinstance(res, dict) or "metadata" not in res:
+            continue
         runs.append((res.get("metadata", {}).get("created_utc") or "", path.name, path, res))
     if not runs:
         raise RuntimeError(f"no stored run in {folder}")
