@@ -9,7 +9,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from auvjax import sharding
+from auvjax import integrators, sharding
 from auvjax.closed_loop import State, System, initial_state
 from auvjax.kinematics import check_pose
 from auvjax.rollouts import rollout
@@ -42,6 +42,8 @@ def initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None = None
         "for_gradient",
         "batched_system",
         "shard",
+        "rtol",
+        "atol",
     ),
 )
 def rollout_batch(
@@ -58,6 +60,8 @@ def rollout_batch(
     for_gradient: bool | None = None,
     batched_system: bool = False,
     shard: bool | str = "auto",
+    rtol: float = integrators.DEFAULT_RTOL,
+    atol: float = integrators.DEFAULT_ATOL,
 ):
     """:func:`auvjax.rollouts.rollout` of every member of ``x0`` (leading batch axis), jitted.
 
@@ -75,6 +79,8 @@ def rollout_batch(
     :mod:`auvjax.sharding`): padded with copies of the last member to a multiple of the device
     count, each device rolling out its own members (``sharding.map_members``), and trimmed
     back, so results do not depend on the device count beyond float round-off.
+    An adaptive ``method`` (``rtol``, ``atol``: its tolerances) runs as a ``vmap`` of
+    one-vehicle rollouts, so each member's substeps are chosen by its own error alone.
     ``shard="auto"`` (default) does the same except on CPU host devices when a device would get
     fewer than ``sharding.MIN_MEMBERS_PER_HOST_DEVICE`` members (small batches ran slower split
     than on one device). On one device all three are the plain batch.
@@ -86,11 +92,14 @@ def rollout_batch(
         monitors=monitors,
         checkpoint=checkpoint,
         for_gradient=for_gradient,
+        rtol=rtol,
+        atol=atol,
     )
+    per_member_steps = integrators.is_adaptive(method)
 
     def members(shared, per_member):
         (dt, shared_system), (member_system, x0) = shared, per_member
-        if not batched_system:
+        if not batched_system and not per_member_steps:
             x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
             out = rollout(shared_system, x_last, dt, n_steps, **kw)
             return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), out)

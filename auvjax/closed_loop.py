@@ -25,7 +25,7 @@ from auvjax import actuators, controller, currents, dynamics, kinematics
 from auvjax.actuators import Actuator
 from auvjax.controller import Controller
 from auvjax.currents import Current
-from auvjax.layout import fence
+from auvjax.layout import block, fence
 from auvjax.sensing import Sensor
 from auvjax.vehicle import Vehicle
 
@@ -50,7 +50,9 @@ class State(NamedTuple):
 
     eta (6,) NED pose, m, rad; nu (6,) body velocity, m/s, rad/s; zf (6,) filter state.
     thrust: (n,) thrusts of a lagged thruster set, N, or None.  held: :class:`Held` or None (only
-    with a sensor or a current). ``State(eta, nu, zf)`` is the ideal closed loop. A batch has
+    with a sensor or a current). quat: (4,) unit quaternion [w, x, y, z] body to NED in
+    quaternion attitude, else None; the angles of ``eta`` are then derived from it after every
+    step (:func:`project`). ``State(eta, nu, zf)`` is the ideal closed loop. A batch has
     the batch axes last on every leaf (eta (6, N), thrust (n, N)).
     """
 
@@ -59,6 +61,7 @@ class State(NamedTuple):
     zf: jax.Array
     thrust: jax.Array | None = None
     held: Held | None = None
+    quat: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -68,7 +71,10 @@ class System:
     the optional actuator, sensor and current (None = ideal, as in the seed paper).
 
     plant: the simulated :class:`Vehicle`.  model: the vehicle the controller believes in (its
-    g(eta) is compensated; differs from the plant under model mismatch).
+    g(eta) is compensated; differs from the plant under model mismatch).  attitude (static):
+    "euler" (the plant integrates the Euler angles, the seed paper's model) or "quaternion"
+    (the plant integrates a unit quaternion; the controller reads the Euler angles derived
+    from it), see ``kinematics.ATTITUDES``.
     """
 
     plant: Vehicle
@@ -77,6 +83,7 @@ class System:
     actuator: Actuator | None = None
     sensor: Sensor | None = None
     current: Current | None = None
+    attitude: str = dataclasses.field(default="euler", metadata=dict(static=True))
 
 
 def make_system(
@@ -87,9 +94,36 @@ def make_system(
     actuator: Actuator | None = None,
     sensor: Sensor | None = None,
     current: Current | None = None,
+    attitude: kinematics.Attitude = "euler",
 ) -> System:
-    """Closed loop of ``plant`` under ``ctrl``; ``model`` defaults to the plant (exact g(eta))."""
-    return System(plant, ctrl, plant if model is None else model, actuator, sensor, current)
+    """Closed loop of ``plant`` under ``ctrl``; ``model`` defaults to the plant (exact g(eta));
+    ``attitude``: see :class:`System`."""
+    if attitude not in kinematics.ATTITUDES:
+        raise ValueError(
+            f"attitude: unknown value {attitude!r} (expected one of {kinematics.ATTITUDES})"
+        )
+    return System(
+        plant, ctrl, plant if model is None else model, actuator, sensor, current, attitude
+    )
+
+
+def with_attitude(system: System, attitude: kinematics.Attitude) -> System:
+    """``system`` with another attitude representation (see :class:`System`)."""
+    if attitude not in kinematics.ATTITUDES:
+        raise ValueError(
+            f"attitude: unknown value {attitude!r} (expected one of {kinematics.ATTITUDES})"
+        )
+    return dataclasses.replace(system, attitude=attitude)
+
+
+def project(system: System, x: State) -> State:
+    """``x`` after an integration step: in quaternion attitude the quaternion renormalised to
+    unit length and the Euler angles of ``eta`` recomputed from it; otherwise ``x`` itself."""
+    if system.attitude != "quaternion":
+        return x
+    q = kinematics.normalize_quat(x.quat)
+    angles = kinematics.euler_from_rotation(kinematics.quat_rotation(q))
+    return x._replace(eta=jnp.concatenate([block(x.eta, 0, 3), angles]), quat=q)
 
 
 def needs_held(system: System) -> bool:
@@ -127,11 +161,14 @@ def initial_state(
     nu0 = jnp.zeros_like(eta0) if nu0 is None else jnp.asarray(nu0, eta0.dtype)
     zf0 = controller.init(system.ctrl, eta0)
     thrust0 = actuators.initial_thrust(system.actuator, eta0.dtype)
+    quat0 = None
+    if system.attitude == "quaternion":
+        quat0 = kinematics.quat_from_euler(block(eta0, 3, 6))
     if not needs_held(system):
-        return State(eta0, nu0, zf0, thrust0)
+        return State(eta0, nu0, zf0, thrust0, quat=quat0)
     key = _pose_key(eta0) if key is None else jnp.asarray(key, jnp.uint32)
     cur = None if system.current is None else system.current.mean
-    return State(eta0, nu0, zf0, thrust0, Held(eta0, nu0, cur, key))
+    return State(eta0, nu0, zf0, thrust0, Held(eta0, nu0, cur, key), quat0)
 
 
 def _pose_key(eta0: jax.Array) -> jax.Array:
@@ -168,7 +205,14 @@ def rhs(
     if needs_held(system) and x.held is None:
         raise ValueError("state: this closed loop needs State.held (use initial_state)")
     terms = dynamics.inertia_terms(system.plant) if terms is None else terms
-    tr = kinematics.trig(x.eta, token)
+    quaternion = system.attitude == "quaternion"
+    if quaternion:
+        # the pose the controller and the figures read: position and the quaternion's Euler
+        # angles (the angles stored in x.eta are those of the step's start only)
+        angles, tr = kinematics.quat_trig(x.quat, token)
+        x = x._replace(eta=jnp.concatenate([block(x.eta, 0, 3), angles]))
+    else:
+        tr = kinematics.trig(x.eta, token)
     if system.sensor is None:
         eta_m, nu_m, tr_m = x.eta, x.nu, tr
     else:
@@ -190,11 +234,20 @@ def rhs(
     # every fence above stands alone (none inside another's function): nested conditionals
     # multiplied the work of tracing and differentiating the program
     def derivative():
+        if quaternion:
+            # the attitude moves through the quaternion; eta's angle rows are recomputed from
+            # it after the step (project), so their rate here is zero
+            v = kinematics.rotation_apply(tr, block(x.nu, 0, 3))
+            eta_rate = jnp.concatenate([v, jnp.zeros_like(v)])
+            quat_rate = kinematics.quat_rate(x.quat, block(x.nu, 3, 6))
+        else:
+            eta_rate, quat_rate = kinematics.eta_dot(x.eta, x.nu, tr), None
         return State(
-            kinematics.eta_dot(x.eta, x.nu, tr),
+            eta_rate,
             dynamics.acceleration(terms, net),
             controller.filter_rate(system.ctrl, eta_m, x.zf),
             thrust_dot,
+            quat=quat_rate,
         )
 
     return fence(derivative, token), tau

@@ -93,8 +93,22 @@ def restoring(vehicle: Vehicle, eta: jax.Array, tr: kinematics.Trig | None = Non
     xg, yg, zg = vehicle.r_g[0], vehicle.r_g[1], vehicle.r_g[2]
     xb, yb, zb = vehicle.r_b[0], vehicle.r_b[1], vehicle.r_b[2]
     tr = kinematics.trig(eta) if tr is None else tr
-    sf, cf, st, ct, _, _ = tr.entries()
     wb = w - b
+    if tr.rot is not None:
+        # the third row of R(q) = [-s(th), c(th) s(phi), c(th) c(phi)], exact at any attitude
+        r31, ctsf, ctcf = rows(rows(tr.rot)[2])
+        st = -r31
+        return jnp.stack(
+            [
+                wb * st,
+                -wb * ctsf,
+                -wb * ctcf,
+                -(yg * w - yb * b) * ctcf + (zg * w - zb * b) * ctsf,
+                (zg * w - zb * b) * st + (xg * w - xb * b) * ctcf,
+                -(xg * w - xb * b) * ctsf - (yg * w - yb * b) * st,
+            ]
+        )
+    sf, cf, st, ct, _, _ = tr.entries()
     return jnp.stack(
         [
             wb * st,

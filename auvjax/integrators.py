@@ -1,20 +1,34 @@
-"""Fixed-step integrators as pure functions ``x_next = step(f, x, dt)``.
+"""Integrators as pure functions ``x_next = step(f, x, dt)``.
 
 ``f`` is any right-hand side ``x -> x'`` over a pytree state. With ``has_aux=True``, ``f`` returns
 ``(x', aux)`` and the step returns ``(x_next, aux)`` with ``aux`` taken at the step's start (used to
 report the control force at each sample without evaluating the controller twice).
+
+Fixed step: explicit Euler and RK4. Adaptive (``tsit5``, ``dopri5``): one step of ``dt`` is
+integrated by diffrax with error control (:func:`adaptive`), so a rollout keeps its output grid
+while the integration inside each interval takes as many steps as the tolerances need.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Literal, get_args
 
+import diffrax
 import jax
 import jax.numpy as jnp
+import optimistix as optx
 
-Method = Literal["rk4", "euler"]
+Method = Literal["rk4", "euler", "tsit5", "dopri5"]
 METHODS = get_args(Method)
+
+#: Default tolerances of the adaptive methods (``sim.rtol``, ``sim.atol``).
+DEFAULT_RTOL = 1e-6
+DEFAULT_ATOL = 1e-8
+#: Most accepted plus rejected steps of an adaptive method within one output step; beyond it
+#: the step's result is NaN (and the rollout flags the member as diverged).
+MAX_SUBSTEPS = 4096
 
 
 def _axpy(a, dx, x):
@@ -92,9 +106,69 @@ def rk4_unrolled(f: Callable, x, dt, has_aux: bool = False):
     return (x_next, aux) if has_aux else x_next
 
 
-def get(method: str, unrolled: bool = False) -> Callable:
+_SOLVERS = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
+
+
+def is_adaptive(method: str) -> bool:
+    """True for a method with error control (:func:`adaptive`)."""
+    return method in _SOLVERS
+
+
+def adaptive(
+    f: Callable,
+    x,
+    dt,
+    has_aux: bool = False,
+    *,
+    solver: str = "tsit5",
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    reverse: bool = False,
+):
+    """One interval of ``dt`` integrated by diffrax's ``solver`` (Tsit5 or Dopri5, order 5 with
+    an embedded order-4 error estimate) under a PI step-size controller.
+
+    The first substep tries the whole interval; the controller shrinks it where the local error
+    estimate exceeds ``atol + rtol |x|``, measured in the largest component over the whole state
+    (a batch-last state is then integrated at the step its hardest member needs). An interval
+    that needs more than :data:`MAX_SUBSTEPS` substeps gives NaN. ``aux`` is taken at the
+    interval's start. ``reverse``: differentiable in reverse mode (diffrax's checkpointed
+    adjoint); otherwise in forward mode (a plain loop, also the faster one to evaluate).
+    """
+    fa = f if has_aux else (lambda y: (f(y), None))
+    _, aux = fa(x)
+    dt = jnp.asarray(dt)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, args: fa(y)[0]),
+        _SOLVERS[solver](),
+        t0=jnp.zeros_like(dt),
+        t1=dt,
+        dt0=dt,
+        y0=x,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=optx.max_norm),
+        max_steps=MAX_SUBSTEPS,
+        throw=False,
+        adjoint=diffrax.RecursiveCheckpointAdjoint() if reverse else diffrax.ForwardMode(),
+    )
+    ok = sol.result == diffrax.RESULTS.successful
+    x_next = jax.tree.map(lambda a: jnp.where(ok, a[0], jnp.nan), sol.ys)
+    return (x_next, aux) if has_aux else x_next
+
+
+def get(
+    method: str,
+    unrolled: bool = False,
+    *,
+    rtol: float = DEFAULT_RTOL,
+    atol: float = DEFAULT_ATOL,
+    reverse: bool = False,
+) -> Callable:
     """The integrator for a method name (``unrolled``: RK4's stages written out, see
-    :func:`rk4_unrolled`); ValueError for an unknown one."""
+    :func:`rk4_unrolled`; ``rtol``, ``atol``, ``reverse``: of an adaptive method, see
+    :func:`adaptive`); ValueError for an unknown one."""
+    if is_adaptive(method):
+        return functools.partial(adaptive, solver=method, rtol=rtol, atol=atol, reverse=reverse)
     table = {"euler": euler, "rk4": rk4_unrolled if unrolled else rk4}
     if method not in table:
         raise ValueError(f"integrator: unknown method {method!r} (expected one of {METHODS})")

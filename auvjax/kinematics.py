@@ -10,7 +10,7 @@ consumer (J, J^T, g(eta)).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +22,11 @@ from auvjax.layout import block, fence, fences, rows
 #: 1/cos(theta)); a rollout flags a member as diverged there, and inputs are rejected.
 PITCH_LIMIT = math.pi / 2 - 1e-2
 
+#: How the plant carries its attitude: ZYX Euler angles (the seed paper's model, singular at
+#: theta = +-pi/2) or a unit quaternion (singularity-free; the Euler angles are derived from it).
+Attitude = Literal["euler", "quaternion"]
+ATTITUDES = get_args(Attitude)
+
 
 class Trig(NamedTuple):
     """Sines and cosines of the Euler angles (phi, theta, psi) of one pose or a batch.
@@ -29,9 +34,13 @@ class Trig(NamedTuple):
     sc: (2, 3, *batch), sines in row 0 and cosines in row 1. One array, read by
     :meth:`entries` where it is used: a fence that closes over it then takes one operand, where
     six separate rows would each be copied into a buffer of their own.
+    rot: (3, 3, *batch) the rotation matrix R taken from a unit quaternion, or None (R is then
+    built from ``sc``). With it, R and g(eta) are exact through theta = +-pi/2, while ``sc``
+    still serves the Euler-angle rates T of the controller's J^T.
     """
 
     sc: jax.Array
+    rot: jax.Array | None = None
 
     def entries(self) -> tuple:
         """(sin phi, cos phi, sin theta, cos theta, sin psi, cos psi), each of shape batch."""
@@ -118,6 +127,8 @@ def trig(eta: jax.Array, token=None) -> Trig:
 
 
 def _rotation_entries(tr: Trig):
+    if tr.rot is not None:
+        return tuple(rows(r) for r in rows(tr.rot))
     sf, cf, st, ct, sp, cp = tr.entries()
     return (
         (cp * ct, -sp * cf + cp * st * sf, sp * sf + cp * cf * st),
@@ -176,6 +187,12 @@ def eta_dot(eta: jax.Array, nu: jax.Array, tr: Trig | None = None) -> jax.Array:
     return jnp.stack(_apply(r, v[:3]) + _apply(t, v[3:]))
 
 
+def rotation_apply(tr: Trig, v: jax.Array) -> jax.Array:
+    """R v, (3, *batch): a body-frame 3-vector v (3, *batch) in NED coordinates (same unit),
+    with R from ``tr`` (its quaternion rotation when it has one)."""
+    return jnp.stack(_apply(_rotation_entries(tr), rows(v)))
+
+
 def jacobian_transpose_apply(eta: jax.Array, u: jax.Array, tr: Trig | None = None) -> jax.Array:
     """J(eta)^T u, (6, *batch): a force/torque u (6, *batch) in NED/Euler coordinates (N, N m)
     mapped to the body frame. eta: (6, *batch) NED pose, m, rad; tr: ``trig(eta)`` if known."""
@@ -221,3 +238,89 @@ def check_pose(eta, field: str = "eta0", pitch_limit: float = PITCH_LIMIT) -> np
             f"member {idx} has {np.atleast_1d(theta)[idx]:.4f}"
         )
     return arr
+
+
+# ---- unit quaternions (attitude = "quaternion") -----------------------------------------------
+# q = [w, x, y, z] (scalar first), body to NED, component axis first: (4, *batch).
+
+
+def quat_from_euler(angles: jax.Array) -> jax.Array:
+    """The unit quaternion (4, *batch) of ZYX Euler angles (3, *batch) [phi, theta, psi], rad:
+    q = q_z(psi) q_y(theta) q_x(phi), so that R(q) = R(phi, theta, psi)."""
+    sf, st, sp = rows(jnp.sin(0.5 * angles))
+    cf, ct, cp = rows(jnp.cos(0.5 * angles))
+    return jnp.stack(
+        [
+            cf * ct * cp + sf * st * sp,
+            sf * ct * cp - cf * st * sp,
+            cf * st * cp + sf * ct * sp,
+            cf * ct * sp - sf * st * cp,
+        ]
+    )
+
+
+def quat_rotation(q: jax.Array) -> jax.Array:
+    """R(q), (3, 3, *batch): body to NED, for a unit quaternion q (4, *batch)."""
+    w, x, y, z = rows(q)
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
+
+
+def euler_from_rotation(rot: jax.Array) -> jax.Array:
+    """ZYX Euler angles (3, *batch) [phi, theta, psi] of a rotation matrix (3, 3, *batch), with
+    theta in [-pi/2, pi/2] and phi, psi in (-pi, pi].
+
+    theta = atan2(-R31, sqrt(R32^2 + R33^2)) is well conditioned at every attitude (an arcsin of
+    R31 is not near theta = +-pi/2). At theta = +-pi/2 itself phi and psi are not unique (only
+    their difference or sum is): the pair atan2 picks then is one of them.
+    """
+    (r11, _, _), (r21, _, _), (r31, r32, r33) = (rows(r) for r in rows(rot))
+    return jnp.stack(
+        [
+            jnp.arctan2(r32, r33),
+            jnp.arctan2(-r31, jnp.sqrt(r32 * r32 + r33 * r33)),
+            jnp.arctan2(r21, r11),
+        ]
+    )
+
+
+def quat_rate(q: jax.Array, omega: jax.Array) -> jax.Array:
+    """q' = q (x) [0, omega] / 2, (4, *batch): the quaternion's rate for body angular rates
+    omega (3, *batch) [p, q, r], rad/s (Fossen (2021) eq. 2.87)."""
+    w, x, y, z = rows(q)
+    p, qr, r = rows(omega)
+    return 0.5 * jnp.stack(
+        [
+            -x * p - y * qr - z * r,
+            w * p + y * r - z * qr,
+            w * qr + z * p - x * r,
+            w * r + x * qr - y * p,
+        ]
+    )
+
+
+def normalize_quat(q: jax.Array) -> jax.Array:
+    """q / |q|, (4, *batch): the projection back onto the unit sphere that a rollout applies
+    after every step (an integrator keeps |q| = 1 only to its truncation error)."""
+    w, x, y, z = rows(q)
+    return q / jnp.sqrt(w * w + x * x + y * y + z * z)
+
+
+def quat_trig(q: jax.Array, token=None) -> tuple[jax.Array, Trig]:
+    """(Euler angles (3, *batch), :class:`Trig` with ``rot`` = R(q)) of a unit quaternion q
+    (4, *batch): what the closed loop reads in quaternion attitude. ``token``: see
+    :func:`auvjax.layout.fence`."""
+
+    def compute():
+        rot = quat_rotation(q)
+        angles = euler_from_rotation(rot)
+        return angles, rot
+
+    angles, rot = fence(compute, token)
+    fn = sincos if fences(token) else (lambda a: (jnp.sin(a), jnp.cos(a)))
+    return angles, Trig(fence(lambda: jnp.stack(fn(angles)), token), rot)

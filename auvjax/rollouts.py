@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from auvjax import controller, currents, dynamics, integrators, kinematics, sensing
-from auvjax.closed_loop import State, System, rhs
+from auvjax.closed_loop import State, System, project, rhs
 from auvjax.layout import Token, batch_shape
 from auvjax.lyapunov import lyapunov
 
@@ -52,7 +52,8 @@ _rhs = jax.jit(rhs)
 class Sample(NamedTuple):
     """What a rollout reports at one instant: t (), eta (6,), nu (6,), tau (6,) body control force,
     eps (6,) filtered error, v () Lyapunov function; current (3,) the NED ocean current acting
-    during the step that starts here, m/s (None without a current)."""
+    during the step that starts here, m/s (None without a current); quat (4,) the attitude's
+    unit quaternion [w, x, y, z] in quaternion attitude (None in Euler attitude)."""
 
     t: jax.Array
     eta: jax.Array
@@ -61,6 +62,7 @@ class Sample(NamedTuple):
     eps: jax.Array
     v: jax.Array
     current: jax.Array | None = None
+    quat: jax.Array | None = None
 
 
 class Monitor(NamedTuple):
@@ -77,8 +79,9 @@ class Monitor(NamedTuple):
 class Summary(NamedTuple):
     """Per-rollout results that need no stored trajectory.
 
-    diverged: () bool, non-finite state or |theta| >= PITCH_LIMIT at some step (the state is then
-    frozen at the last good value).  diverged_step: () int, first bad step, -1 if none.
+    diverged: () bool, non-finite state or (Euler attitude only) |theta| >= PITCH_LIMIT at some
+    step (the state is then frozen at the last good value).  diverged_step: () int, first bad
+    step, -1 if none.
     v_max_increase: () largest V(k+1) - V(k) between consecutive steps.  peak_tau: (6,) max |tau|.
     final: the final Sample.  monitors: tuple of the extra monitors' final states.
     """
@@ -138,6 +141,8 @@ def rollout(
     monitors: tuple[Monitor, ...] = (),
     checkpoint: bool = False,
     for_gradient: bool | None = None,
+    rtol: float = integrators.DEFAULT_RTOL,
+    atol: float = integrators.DEFAULT_ATOL,
 ) -> tuple[Sample | None, Summary]:
     """Simulate one closed loop for ``n_steps`` steps of ``dt`` seconds from ``x0``.
 
@@ -152,7 +157,12 @@ def rollout(
     compiles more slowly but differentiates faster in either mode; False runs the stages as a
     loop with fences that compute inside, which compiles faster and evaluates faster.
     ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint``, ``for_gradient`` and
-    ``monitors`` are static.
+    ``monitors`` are static. ``rtol``, ``atol`` (static): tolerances of an adaptive ``method``
+    (``integrators.adaptive``; reverse-mode differentiable when ``checkpoint``, else forward
+    mode), which integrates each step of ``dt`` with as many substeps as they need.
+    In quaternion attitude (``System.attitude``) the quaternion is renormalised after every step
+    and ``eta``'s angles are recomputed from it (``closed_loop.project``); a member then counts as
+    diverged only where its state is non-finite.
 
     x0: one vehicle's state (eta (6,)), or a batch with the batch axes last (eta (6, N), every
     other leaf likewise); every output leaf then ends with the batch axes (``t`` is broadcast).
@@ -166,7 +176,7 @@ def rollout(
     # for gradients: the stages written out and the fences by value, the fast form to
     # differentiate (integrators.rk4_unrolled, layout.Token)
     grad_form = checkpoint if for_gradient is None else bool(for_gradient)
-    step_fn = integrators.get(method, unrolled=grad_form)
+    step_fn = integrators.get(method, unrolled=grad_form, rtol=rtol, atol=atol, reverse=checkpoint)
     terms = dynamics.inertia_terms(system.plant)
     m = terms.m_rb + system.plant.m_a
     dt = jnp.asarray(dt, x0.eta.dtype)
@@ -205,15 +215,18 @@ def rollout(
         eps = controller.filtered_error(system.ctrl, x.eta, x.zf)
         v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
         current = None if x.held is None else x.held.current
-        return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current)
+        return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current, x.quat)
 
     def step(carry, _):
         x, k, div, div_k, ms = carry
         x, x_next, tau = advance(x, k)
+        x_next = project(system, x_next)
         s = sample_of(k, x, tau)
         w = jnp.where(k == 0, 0.5 * dt, dt)
         ms = tuple(mon.update(st, s, w) for mon, st in zip(all_monitors, ms, strict=True))
-        bad = ~_finite(x_next) | kinematics.near_singular(x_next.eta)
+        bad = ~_finite(x_next)
+        if system.attitude == "euler":
+            bad = bad | kinematics.near_singular(x_next.eta)
         keep = bad | div
         x_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), x, x_next)
         div_k = jnp.where(bad & ~div, k + 1, div_k)

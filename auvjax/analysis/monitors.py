@@ -159,6 +159,32 @@ def settling_monitors_of(spec: MonitorSpec, system) -> tuple[Monitor, Monitor]:
     return settle_monitor(*spec.settle), v_check_monitor_traced(spec.v_rtol, atol)
 
 
+class AttitudeState(NamedTuple):
+    """pitch () the largest |theta| seen, rad; rate () the largest body angular speed
+    sqrt(p^2 + q^2 + r^2) seen, rad/s."""
+
+    pitch: jax.Array
+    rate: jax.Array
+
+
+def attitude_monitor() -> Monitor:
+    """Monitor of the largest |pitch| and the largest angular speed over every sample: what
+    Monte-Carlo verification reads to flag a member that came near the Euler singularity or
+    turned too fast for its step (:mod:`auvjax.analysis.verification`)."""
+
+    def init(s: Sample) -> AttitudeState:
+        z = jnp.zeros_like(s.t)
+        return AttitudeState(z, z)
+
+    def update(state: AttitudeState, s: Sample, w) -> AttitudeState:
+        w_sq = s.nu[3] * s.nu[3] + s.nu[4] * s.nu[4] + s.nu[5] * s.nu[5]
+        return AttitudeState(
+            jnp.maximum(state.pitch, jnp.abs(s.eta[4])), jnp.maximum(state.rate, jnp.sqrt(w_sq))
+        )
+
+    return Monitor(init, update)
+
+
 class ChatterState(NamedTuple):
     """prev (6,) last force; sq (6,) running sum of (d tau)^2 / dt; t () elapsed time."""
 

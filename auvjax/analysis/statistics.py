@@ -9,7 +9,8 @@ Definitions (the Monte Carlo, the studies and ``summary.json`` use exactly these
   ``|eb_i| <= pos_tol`` (x, y, z) or ``ang_tol`` (angles) alone.
 - *Target set*: the paper's desired region (inside the outer sphere ``r1``; with the repulsive inner
   form also outside ``r2``). *Success*: settled in the tolerance ball or in the target set, and not
-  diverged.
+  diverged; with Monte-Carlo verification (:mod:`auvjax.analysis.verification`) a re-run member
+  counts by its confirmed result and an unresolved one never counts.
 - *V check*: an increase ``V(k+1) - V(k) > v_rtol * max(V(0), 1) + v_atol`` between consecutive
   steps counts as a violation of Theorem 1 beyond integration and rounding error; ``v_atol =
   v_ulps * eps * S`` allows for the rounding of V's log-cosh terms near the target (eps: float
@@ -59,11 +60,12 @@ def statistics(
     v_count: np.ndarray,
     v_tol: np.ndarray,
     diverged: np.ndarray,
+    unresolved: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Batch statistics for ``summary.json`` from per-member results (leading axis N).
 
     Percentiles are over the members that did not diverge; rates are over all N (a diverged
-    member is a failure).
+    member is a failure, and so is an ``unresolved`` one (N,) bool, if given).
     """
     diverged = np.asarray(diverged, bool)
     n = diverged.size
@@ -76,6 +78,8 @@ def statistics(
     settled = np.isfinite(ball) & ok
     in_set = np.isfinite(region) & ok
     success = settled | in_set
+    if unresolved is not None:
+        success = success & ~np.asarray(unresolved, bool)
     v_bad = (np.asarray(v_count) > 0) & ok
     return {
         "n": n,

@@ -63,6 +63,8 @@ def config_of_args(args: argparse.Namespace) -> dict:
             cfg = config.merge(cfg, {"montecarlo": {key: val}}, f"--{key}")
     if args.save_every is not None:
         cfg = config.merge(cfg, {"montecarlo": {"save_every": args.save_every}}, "--save-every")
+    if getattr(args, "no_verify", False):
+        cfg = config.merge(cfg, {"montecarlo": {"verify": False}}, "--no-verify")
     config.validate(cfg)
     return cfg
 
@@ -99,9 +101,20 @@ def run(args: argparse.Namespace) -> int:
         f"settling time p50/p90/p99 = "
         + "/".join(_fmt(s["settling_time_s"][f"p{q}"]) for q in montecarlo.PERCENTILES)
         + f" s, diverged {s['diverged']['count']}, V increases beyond tolerance "
-        f"{s['v_check']['members_with_increase_beyond_tolerance']}; wrote {study.out}"
+        f"{s['v_check']['members_with_increase_beyond_tolerance']}"
+        + _verification_text(s.get("verification"))
+        + f"; wrote {study.out}"
     )
     return 0
+
+
+def _verification_text(v: dict | None) -> str:
+    if v is None:
+        return " (not verified)"
+    return (
+        f"; verified {v['flagged']} flagged members: {v['resolved']} confirmed, "
+        f"{v['unresolved']} unresolved"
+    )
 
 
 def _fmt(x: float) -> str:
@@ -136,6 +149,11 @@ def register(subparsers) -> None:
         action="store_true",
         help="continue an interrupted run in --out (same settings): finished chunks are kept in "
         "DIR/partial and skipped",
+    )
+    p.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="do not re-run suspect members with the adaptive integrator (montecarlo.verify)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_common_arguments(p)

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import controller, regions, vehicle
+from auvjax import controller, integrators, regions, vehicle
 from auvjax.analysis import monitors
 from auvjax.closed_loop import make_system
 from auvjax.config.schema import _check_pose, sections
@@ -89,7 +89,7 @@ def build_controller(cfg: Mapping[str, Any], dtype=None):
 def build_system(cfg: Mapping[str, Any], dtype=None):
     """The closed loop the config describes, then every registered section's ``apply`` hook."""
     plant = build_vehicle(cfg, dtype)
-    system = make_system(plant, build_controller(cfg, dtype))
+    system = make_system(plant, build_controller(cfg, dtype), attitude=cfg["sim"]["attitude"])
     for name, sec in sections().items():
         if sec.apply is not None:
             system = _prefixed(
@@ -117,7 +117,10 @@ def summary_settings(cfg: Mapping[str, Any], dtype: Any, **extra: Any) -> dict[s
         "t_final": sim["t_final"],
         "method": sim["method"],
         "dtype": str(np.dtype(dtype)),
+        "attitude": sim["attitude"],
     }
+    if integrators.is_adaptive(sim["method"]):
+        settings.update(rtol=sim["rtol"], atol=sim["atol"])
     settings.update(extra)
     settings["settle"] = cfg["settle"]
     return settings

@@ -13,7 +13,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from auvjax import controller, integrators, regions, vehicle
+from auvjax import controller, integrators, kinematics, regions, vehicle
 from auvjax._toml import read_toml
 from auvjax.config import realism
 from auvjax.config.schema import (
@@ -38,6 +38,7 @@ GAIN_NAMES = ("k_d", "k_v", "lam", "delta", "k_filt", "k_nu")
 LAW_NAMES = controller.LAWS
 INNER_NAMES = regions.INNER_FORMS
 METHOD_NAMES = integrators.METHODS
+ATTITUDE_NAMES = kinematics.ATTITUDES
 DTYPE_NAMES = ("float32", "float64")
 
 register_section(
@@ -110,14 +111,28 @@ register_section(
 )
 register_section(
     "sim",
-    {"dt": 0.01, "t_final": 60.0, "method": "rk4", "dtype": "float32", "save_every": 1},
+    {
+        "dt": 0.01,
+        "t_final": 60.0,
+        "method": "rk4",
+        "dtype": "float32",
+        "save_every": 1,
+        "attitude": "euler",
+        "rtol": integrators.DEFAULT_RTOL,
+        "atol": integrators.DEFAULT_ATOL,
+    },
     "Time integration.",
     key_docs={
-        "dt": "fixed step, s",
+        "dt": "fixed step, s (adaptive methods: the output step, integrated in substeps)",
         "t_final": "horizon, s (a multiple of dt)",
-        "method": "rk4 | euler",
+        "method": "rk4 | euler (fixed step) | tsit5 | dopri5 (adaptive, diffrax)",
         "dtype": "float32 | float64 (--x64 forces float64)",
         "save_every": "store every n-th step of single runs (1: every step)",
+        "attitude": "euler (the plant integrates ZYX Euler angles, the seed's model; singular "
+        "at pitch +-pi/2) | quaternion (the plant integrates a unit quaternion, renormalised "
+        "after every step; the controller reads the Euler angles derived from it)",
+        "rtol": "relative tolerance of the adaptive methods",
+        "atol": "absolute tolerance of the adaptive methods",
     },
 )
 register_section(
@@ -129,13 +144,36 @@ register_section(
 )
 register_section(
     "montecarlo",
-    {"n": 1000, "seed": 0, "chunk": 2000, "save_every": 25},
-    "Monte-Carlo batch.",
+    {
+        "n": 1000,
+        "seed": 0,
+        "chunk": 2000,
+        "save_every": 25,
+        "verify": True,
+        "verify_pitch_margin": 0.05,
+        "verify_max_rotation": 0.25,
+        "verify_rtol": 1e-4,
+        "verify_levels": 3,
+        "verify_agree": 1e-3,
+    },
+    "Monte-Carlo batch. Verification re-runs the members a fixed step cannot vouch for (V rose "
+    "beyond tolerance, diverged, came near the Euler singularity, or turned too fast for the "
+    "step) with the adaptive tsit5 at tightening tolerances, in quaternion attitude when the "
+    "singularity is a cause, until two tolerances agree.",
     key_docs={
         "n": "number of initial poses",
         "seed": "random seed of the pose draw",
         "chunk": "poses per jitted vmapped call (memory vs speed)",
         "save_every": "stored grid: every n-th step (the final time is always stored)",
+        "verify": "verify suspect members and replace their results (false: off, for timing)",
+        "verify_pitch_margin": "flag a member whose |pitch| comes within this of pi/2, rad",
+        "verify_max_rotation": "flag a member whose largest angular speed times dt exceeds this, "
+        "rad",
+        "verify_rtol": "relative tolerance of the first re-run (each further one: a tenth; "
+        "atol = rtol / 100)",
+        "verify_levels": "most re-runs per member (at least 2: confirmation takes two that agree)",
+        "verify_agree": "two re-runs agree when their final positions are within this, m (and "
+        "their settling times within 1.5 dt)",
     },
 )
 register_section(
@@ -281,6 +319,9 @@ def validate(cfg: Mapping[str, Mapping[str, Any]]) -> None:
     _check_positive("sim.t_final", s["t_final"])
     _check_choice("sim.method", s["method"], METHOD_NAMES)
     _check_choice("sim.dtype", s["dtype"], DTYPE_NAMES)
+    _check_choice("sim.attitude", s["attitude"], ATTITUDE_NAMES)
+    _check_positive("sim.rtol", s["rtol"])
+    _check_positive("sim.atol", s["atol"])
     if s["save_every"] < 1:
         raise ValueError(f"sim.save_every: must be >= 1, got {s['save_every']}")
     n_steps(cfg)
@@ -295,6 +336,10 @@ def validate(cfg: Mapping[str, Mapping[str, Any]]) -> None:
             raise ValueError(f"montecarlo.{k}: must be >= 1, got {m[k]}")
     if m["seed"] < 0:
         raise ValueError(f"montecarlo.seed: must be >= 0, got {m['seed']}")
+    for k in ("verify_pitch_margin", "verify_max_rotation", "verify_rtol", "verify_agree"):
+        _check_positive(f"montecarlo.{k}", m[k])
+    if m["verify_levels"] < 2:
+        raise ValueError(f"montecarlo.verify_levels: must be >= 2, got {m['verify_levels']}")
     for k in ("pos_tol", "ang_tol", "v_rtol32", "v_rtol64", "v_ulps"):
         _check_positive(f"settle.{k}", cfg["settle"][k])
 

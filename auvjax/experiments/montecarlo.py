@@ -23,15 +23,18 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from auvjax import batch, config
+from auvjax import batch, config, rollouts
+from auvjax.analysis import verification
 from auvjax.analysis.monitors import (
     SettleState as SettleState,
+    attitude_monitor,
     settle_monitor as settle_monitor,
     settling_monitors_of,
     v_check_monitor as v_check_monitor,
     v_tolerance,
 )
 from auvjax.analysis.statistics import PERCENTILES as PERCENTILES, statistics
+from auvjax.closed_loop import with_attitude
 from auvjax.config import (
     monitor_spec,
     settling_monitors as settling_monitors,
@@ -72,40 +75,151 @@ RESULT_KEYS = (
     "settle_time_axis",
     "target_set_time",
     "v_increase_count",
+    "pitch_max",
+    "rate_max",
 )
 #: Arrays that may hold ``inf`` (never settled).
 NONFINITE_OK = ("settle_time", "settle_time_axis", "target_set_time")
 
 
-@functools.partial(jax.jit, static_argnames=("n_steps", "method", "save_every", "spec"))
-def _batch_jit(system, x0, dt, n_steps, method, save_every, spec):
+@functools.partial(
+    jax.jit, static_argnames=("n_steps", "method", "save_every", "spec", "rtol", "atol")
+)
+def _batch_jit(system, x0, dt, n_steps, method, save_every, spec, rtol, atol):
     # monitors built from the traced gains: a new gain set (same shapes) does not recompile
-    monitors = settling_monitors_of(spec, system)
+    monitors = (*settling_monitors_of(spec, system), attitude_monitor())
     return batch.rollout_batch(
-        system, x0, dt, n_steps, method=method, save_every=save_every, monitors=monitors
+        system,
+        x0,
+        dt,
+        n_steps,
+        method=method,
+        save_every=save_every,
+        monitors=monitors,
+        rtol=rtol,
+        atol=atol,
     )
 
 
 def _run_chunk(system, eta0_chunk, cfg: dict, dtype, steps: int, save_every: int) -> dict:
     """Roll out one (padded) chunk of poses ``eta0_chunk`` (C, 6); NumPy arrays of
-    :data:`RESULT_KEYS` (leading axis C) plus ``t`` (T',)."""
+    :data:`RESULT_KEYS` (leading axis C) plus ``t`` (T',), and ``quat`` (C, T', 4) in
+    quaternion attitude."""
     x0 = batch.initial_states(system, jnp.asarray(eta0_chunk, dtype))
+    sim = cfg["sim"]
     traj, summ = _batch_jit(
         system,
         x0,
-        cfg["sim"]["dt"],
+        sim["dt"],
         steps,
-        cfg["sim"]["method"],
+        sim["method"],
         save_every,
         monitor_spec(cfg, dtype),
+        sim["rtol"],
+        sim["atol"],
     )
     return result_arrays(traj, summ)
 
 
+#: The adaptive integrator of the verification re-runs.
+VERIFY_METHOD = "tsit5"
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "save_every", "spec"))
+def _verify_jit(system, x0, dt, rtol, atol, n_steps, save_every, spec):
+    # the tolerances are traced: every level of the re-runs shares one compilation
+    monitors = (*settling_monitors_of(spec, system), attitude_monitor())
+
+    def one(x):
+        return rollouts.rollout(
+            system,
+            x,
+            dt,
+            n_steps,
+            method=VERIFY_METHOD,
+            save_every=save_every,
+            monitors=monitors,
+            rtol=rtol,
+            atol=atol,
+        )
+
+    return jax.vmap(one)(x0)
+
+
+def _rerun(system, eta0: np.ndarray, cfg: dict, dtype, level: int) -> dict[str, np.ndarray]:
+    """The members ``eta0`` (K, 6) rolled out by :data:`VERIFY_METHOD` at verification level
+    ``level`` (rtol = verify_rtol / 10^level, atol = rtol / 100); arrays of
+    :func:`result_arrays`. Padded to a power of two (at least 8), so few sizes compile."""
+    k = eta0.shape[0]
+    size = max(8, 1 << (k - 1).bit_length())
+    idx = np.minimum(np.arange(size), k - 1)
+    x0 = batch.initial_states(system, jnp.asarray(eta0[idx], dtype))
+    mc = cfg["montecarlo"]
+    rtol = mc["verify_rtol"] * 10.0**-level
+    traj, summ = _verify_jit(
+        system,
+        x0,
+        jnp.asarray(cfg["sim"]["dt"], dtype),
+        jnp.asarray(rtol, dtype),
+        jnp.asarray(rtol * 1e-2, dtype),
+        config.n_steps(cfg),
+        mc["save_every"],
+        monitor_spec(cfg, dtype),
+    )
+    out = result_arrays(traj, summ)
+    return {key: (v if key == "t" else v[:k]) for key, v in out.items()}
+
+
+def verify_members(system, eta0: np.ndarray, res: dict[str, np.ndarray], cfg: dict, dtype):
+    """Re-run the flagged members of the batch ``res`` until confirmed and replace their results
+    (criteria and confirmation: :mod:`auvjax.analysis.verification`).
+
+    Members flagged for the Euler singularity are re-run in quaternion attitude, the others in
+    the run's own. Level j uses :data:`VERIFY_METHOD` at rtol = ``montecarlo.verify_rtol`` /
+    10^j; a member is confirmed when levels j - 1 and j agree, and takes level j's results.
+    Returns the batch with the replaced members and ``verification`` (N,) int8: 0 not flagged,
+    1 resolved, 2 unresolved (its results then are those of the last level tried).
+    """
+    mc, sim = cfg["montecarlo"], cfg["sim"]
+    dt = sim["dt"]
+    flags = verification.flag(
+        res, dt, sim["attitude"], mc["verify_pitch_margin"], mc["verify_max_rotation"]
+    )
+    res = dict(res)
+    status = np.where(flags.flagged, verification.UNRESOLVED, verification.NOT_FLAGGED)
+    status = status.astype(np.int8)
+    keys = [k for k in (*RESULT_KEYS, "quat") if k in res]
+    for singular in (False, True):
+        idx = np.flatnonzero(flags.flagged & (flags.singular == singular))
+        if not idx.size:
+            continue
+        sys_v = with_attitude(system, "quaternion") if singular else system
+        prev = _rerun(sys_v, eta0[idx], cfg, dtype, 0)
+        final = {k: np.array(prev[k]) for k in keys}
+        open_ = np.arange(idx.size)
+        for level in range(1, mc["verify_levels"]):
+            cur = _rerun(sys_v, eta0[idx[open_]], cfg, dtype, level)
+            ok = verification.agree(prev, cur, dt, mc["verify_agree"])
+            for k in keys:
+                final[k][open_] = cur[k]
+            status[idx[open_[ok]]] = verification.RESOLVED
+            open_ = open_[~ok]
+            prev = {k: v if k == "t" else v[~ok] for k, v in cur.items()}
+            if not open_.size:
+                break
+        for k in keys:
+            res[k] = np.array(res[k])
+            res[k][idx] = final[k].astype(res[k].dtype)
+    res["verification"] = status
+    return res
+
+
 def result_arrays(traj, summ) -> dict[str, np.ndarray]:
-    """A batch rollout's trajectory and summary (monitors of :func:`settling_monitors_of`) as
-    the NumPy arrays of :data:`RESULT_KEYS` (leading axis: members) plus ``t`` (T',)."""
-    settle, vcheck = summ.monitors
+    """A batch rollout's trajectory and summary (monitors of :func:`settling_monitors_of`, then
+    :func:`~auvjax.analysis.monitors.attitude_monitor`) as the NumPy arrays of
+    :data:`RESULT_KEYS` (leading axis: members; ``pitch_max`` and ``rate_max`` only with the
+    attitude monitor) plus ``t`` (T',) and, in quaternion attitude, ``quat`` (N, T', 4)."""
+    settle, vcheck = summ.monitors[:2]
     out = {
         "eta": traj.eta,
         "nu": traj.nu,
@@ -123,6 +237,11 @@ def result_arrays(traj, summ) -> dict[str, np.ndarray]:
         "v_increase_count": vcheck.count,
         "t": traj.t[0],
     }
+    if len(summ.monitors) > 2:
+        att = summ.monitors[2]
+        out.update(pitch_max=att.pitch, rate_max=att.rate)
+    if traj.quat is not None:
+        out["quat"] = traj.quat
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -130,6 +249,7 @@ def batch_statistics(res: dict[str, np.ndarray], cfg: dict, dtype) -> dict[str, 
     """The statistics of ``summary.json`` (:func:`auvjax.analysis.statistics.statistics`) of the
     batch ``res`` (the arrays of :func:`simulate_batch`) under the config's tolerances."""
     v_tol = v_tolerance(res["V"][:, 0], *v_tolerances_of(cfg, dtype))
+    status = res.get("verification")
     stats = statistics(
         eta_final=res["eta_final"],
         eta_d=np.asarray(cfg["target"]["eta_d"], float),
@@ -139,8 +259,11 @@ def batch_statistics(res: dict[str, np.ndarray], cfg: dict, dtype) -> dict[str, 
         v_count=res["v_increase_count"],
         v_tol=v_tol,
         diverged=res["diverged"],
+        unresolved=None if status is None else status == verification.UNRESOLVED,
     )
     stats["v_check"]["tolerance"] = v_rule(cfg, dtype)
+    if status is not None:
+        stats["verification"] = verification.summary(status)
     return stats
 
 
@@ -299,7 +422,8 @@ def simulate_batch(
                 on_chunk(i, len(starts))
     finally:
         bar.close()
-    res = {k: np.concatenate([p[k] for p in parts], axis=0) for k in RESULT_KEYS}
+    keys = RESULT_KEYS + (("quat",) if "quat" in parts[0] else ())
+    res = {k: np.concatenate([p[k] for p in parts], axis=0) for k in keys}
     res["t"] = parts[0]["t"]
     return res
 
@@ -390,8 +514,9 @@ def prepare(cfg: dict, dtype, out: str | Path, resume: bool = False) -> Study:
 
 
 def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, np.ndarray]:
-    """:func:`simulate_batch` of the study's poses, each finished chunk kept in its folder."""
-    return simulate_batch(
+    """:func:`simulate_batch` of the study's poses, each finished chunk kept in its folder,
+    then (``montecarlo.verify``) :func:`verify_members`."""
+    res = simulate_batch(
         study.system,
         study.eta0,
         study.cfg,
@@ -400,6 +525,9 @@ def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, 
         partial=study.partial,
         on_chunk=on_chunk,
     )
+    if study.cfg["montecarlo"]["verify"]:
+        res = verify_members(study.system, study.eta0, res, study.cfg, study.dtype)
+    return res
 
 
 def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool = True) -> dict:
@@ -416,6 +544,7 @@ def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool 
         seed=mc["seed"],
         n=mc["n"],
         stored_every_steps=mc["save_every"],
+        verify=mc["verify"],
     )
     summary = {
         "settings": settings,

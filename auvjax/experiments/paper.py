@@ -16,7 +16,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from auvjax import config, rollouts
+from auvjax import config, integrators, rollouts
 from auvjax.analysis.monitors import settling_monitors_of, v_tolerance
 from auvjax.closed_loop import initial_state
 from auvjax.config import monitor_spec, v_rule, v_tolerances_of
@@ -27,20 +27,31 @@ from auvjax.vehicle import AXES, FORCE_AXES
 COMPARE_LAWS = ("passive", "printed")
 
 
-@functools.partial(jax.jit, static_argnames=("n_steps", "method", "save_every", "spec"))
-def _rollout_jit(system, x0, dt, n_steps, method, save_every, spec):
+@functools.partial(
+    jax.jit, static_argnames=("n_steps", "method", "save_every", "spec", "rtol", "atol")
+)
+def _rollout_jit(system, x0, dt, n_steps, method, save_every, spec, rtol, atol):
     # the monitors are built here, from the traced gains: a new gain set of the same shapes
     # reuses this compilation (only ``spec``, free of gains, is static)
     monitors = settling_monitors_of(spec, system)
     return rollouts.rollout(
-        system, x0, dt, n_steps, method=method, save_every=save_every, monitors=monitors
+        system,
+        x0,
+        dt,
+        n_steps,
+        method=method,
+        save_every=save_every,
+        monitors=monitors,
+        rtol=rtol,
+        atol=atol,
     )
 
 
 def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
     """One rollout of the config's scenario.
 
-    Returns a dict with ``trajectory`` (NumPy arrays t (T,), eta, nu, tau, eps (T, 6), V (T,)),
+    Returns a dict with ``trajectory`` (NumPy arrays t (T,), eta, nu, tau, eps (T, 6), V (T,),
+    and in quaternion attitude quat (T, 4)),
     ``summary`` (final errors, settling times, peak torques, V checks; JSON-ready) and the
     ``system``. ``save_every`` (default ``sim.save_every``) decimates the stored trajectory; the
     statistics always see every step.
@@ -55,8 +66,9 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
             f"decimate: {save_every} must be a positive divisor of the number of steps {steps}"
         )
     spec = monitor_spec(cfg, dtype)
+    sim = cfg["sim"]
     traj, summ = _rollout_jit(
-        system, x0, cfg["sim"]["dt"], steps, cfg["sim"]["method"], save_every, spec
+        system, x0, sim["dt"], steps, sim["method"], save_every, spec, sim["rtol"], sim["atol"]
     )
     traj = trajectory_arrays(traj)
     return {"trajectory": traj, "summary": summarize(traj, summ, cfg, dtype), "system": system}
@@ -64,8 +76,9 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
 
 def trajectory_arrays(traj) -> dict[str, np.ndarray]:
     """A rollout's :class:`~auvjax.rollouts.Sample` trajectory as the NumPy arrays every result
-    uses: t (T,), eta, nu, tau, eps (T, 6), V (T,)."""
-    return {
+    uses: t (T,), eta, nu, tau, eps (T, 6), V (T,); in quaternion attitude also quat (T, 4),
+    the unit quaternion [w, x, y, z] (``eta`` then holds the Euler angles derived from it)."""
+    out = {
         "t": np.asarray(traj.t),
         "eta": np.asarray(traj.eta),
         "nu": np.asarray(traj.nu),
@@ -73,6 +86,9 @@ def trajectory_arrays(traj) -> dict[str, np.ndarray]:
         "eps": np.asarray(traj.eps),
         "V": np.asarray(traj.v),
     }
+    if traj.quat is not None:
+        out["quat"] = np.asarray(traj.quat)
+    return out
 
 
 def summarize(traj: dict[str, np.ndarray], summ, cfg: dict, dtype) -> dict[str, Any]:
@@ -113,7 +129,8 @@ def summarize(traj: dict[str, np.ndarray], summ, cfg: dict, dtype) -> dict[str, 
     }
     if diverged:
         summary["warning"] = (
-            "the rollout diverged (non-finite state or |theta| near pi/2) at step "
+            "the rollout diverged (non-finite state, or in Euler attitude |theta| near pi/2) at "
+            "step "
             f"{int(summ.diverged_step)}; the state is frozen from there"
         )
     return summary
@@ -136,6 +153,12 @@ def settings_of(cfg: dict, dtype) -> dict[str, Any]:
         "t_final": cfg["sim"]["t_final"],
         "method": cfg["sim"]["method"],
         "dtype": str(np.dtype(dtype)),
+        "attitude": cfg["sim"]["attitude"],
+        **(
+            {"rtol": cfg["sim"]["rtol"], "atol": cfg["sim"]["atol"]}
+            if integrators.is_adaptive(cfg["sim"]["method"])
+            else {}
+        ),
         "settle": cfg["settle"],
     }
 
