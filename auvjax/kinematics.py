@@ -273,18 +273,22 @@ def quat_rotation(q: jax.Array) -> jax.Array:
 
 def euler_from_rotation(rot: jax.Array) -> jax.Array:
     """ZYX Euler angles (3, *batch) [phi, theta, psi] of a rotation matrix (3, 3, *batch), with
-    theta in [-pi/2, pi/2] and phi, psi in (-pi, pi].
+    theta in [-pi/2, pi/2] and phi, psi in (-pi, pi], such that R(phi, theta, psi) = rot.
 
-    theta = atan2(-R31, sqrt(R32^2 + R33^2)) is well conditioned at every attitude (an arcsin of
-    R31 is not near theta = +-pi/2). At theta = +-pi/2 itself phi and psi are not unique (only
-    their difference or sum is): the pair atan2 picks then is one of them.
+    theta = atan2(-R31, sqrt(R11^2 + R21^2)) is well conditioned at every attitude (an arcsin
+    of R31 is not near theta = +-pi/2). psi = atan2(R21, R11); phi is then taken from the
+    entries that stay of order one at vertical pitch, sin(phi) = s(psi) R13 - c(psi) R23 and
+    cos(phi) = c(psi) R22 - s(psi) R12, so the three angles rebuild ``rot`` even at
+    theta = +-pi/2, where only phi -+ psi is determined and psi is whatever R21, R11 say.
     """
-    (r11, _, _), (r21, _, _), (r31, r32, r33) = (rows(r) for r in rows(rot))
+    (r11, r12, r13), (r21, r22, r23), (r31, _, _) = (rows(r) for r in rows(rot))
+    psi = jnp.arctan2(r21, r11)
+    sp, cp = jnp.sin(psi), jnp.cos(psi)
     return jnp.stack(
         [
-            jnp.arctan2(r32, r33),
-            jnp.arctan2(-r31, jnp.sqrt(r32 * r32 + r33 * r33)),
-            jnp.arctan2(r21, r11),
+            jnp.arctan2(sp * r13 - cp * r23, cp * r22 - sp * r12),
+            jnp.arctan2(-r31, jnp.sqrt(r11 * r11 + r21 * r21)),
+            psi,
         ]
     )
 
