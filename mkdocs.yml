@@ -46,6 +46,7 @@ nav:
   - The paper: paper.md
   - Configuration: configuration.md
   - Monte Carlo: montecarlo.md
+  - Violent transients: attitude.md
   - Realistic conditions: realistic.md
   - Tuning gains: tuning.md
   - Adding a vehicle: vehicles.md
@@ -85,6 +86,7 @@ nav:
       - auvjax.analysis:
           - auvjax.analysis.monitors: api/analysis/monitors.md
           - auvjax.analysis.statistics: api/analysis/statistics.md
+          - auvjax.analysis.verification: api/analysis/verification.md
       - auvjax.config:
           - auvjax.config.schema: api/config/schema.md
           - auvjax.config.sections: api/config/sections.md

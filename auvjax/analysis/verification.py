@@ -16,8 +16,8 @@ attitude when the singularity is a cause) until two successive tolerances *agree
 (:func:`agree`): the same divergence status, final positions within ``tol`` m and settling times
 within 1.5 ``dt`` of each other (or both never settled). The result of the tighter one then
 replaces the member's; a member whose tolerances never agree is *unresolved*: reported, and not
-counted as a success. The re-runs themselves are in :mod:`auvjax.experiments.montecarlo`; the
-findings over the paper's pose ball are on the docs page ``attitude.md``.
+counted as a success. The re-runs themselves are in :mod:`auvjax.experiments.montecarlo`; what
+they find over the paper's pose ball: docs/attitude.md#findings.
 """
 
 from __future__ import annotations
