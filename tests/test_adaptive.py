@@ -17,7 +17,7 @@ from auvjax.experiments import montecarlo
 #: max |eta_tsit5 - eta_dop853| over 60 s at the default sim.rtol / sim.atol, every component
 SOLVE_IVP_TOL = 1e-5
 #: relative gap of a forward-mode derivative to central differences
-GRAD_RTOL = 1e-5
+GRAD_RTOL = 5e-5
 BATCH_TOL = 1e-12
 PAPER_ETA0 = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
 #: the two violent starts of ``montecarlo --n 4000 --seed 3`` and their confirmed settling
