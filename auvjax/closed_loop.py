@@ -72,7 +72,7 @@ class System:
 
     plant: the simulated :class:`Vehicle`.  model: the vehicle the controller believes in (its
     g(eta) is compensated; differs from the plant under model mismatch).  attitude (static):
-    "euler" (the plant integrates the Euler angles, the seed paper's model) or "quaternion"
+    "euler" (the plant integrates the Euler angles, the paper's model) or "quaternion"
     (the plant integrates a unit quaternion; the controller reads the Euler angles derived
     from it), see ``kinematics.ATTITUDES``.
     """

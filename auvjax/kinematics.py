@@ -22,7 +22,7 @@ from auvjax.layout import block, fence, fences, rows
 #: 1/cos(theta)); a rollout flags a member as diverged there, and inputs are rejected.
 PITCH_LIMIT = math.pi / 2 - 1e-2
 
-#: How the plant carries its attitude: ZYX Euler angles (the seed paper's model, singular at
+#: How the plant carries its attitude: ZYX Euler angles (the paper's model, singular at
 #: theta = +-pi/2) or a unit quaternion (singularity-free; the Euler angles are derived from it).
 #: How the paper's law behaves near vertical pitch: docs/attitude.md#the-papers-law-near-theta-pi2.
 Attitude = Literal["euler", "quaternion"]

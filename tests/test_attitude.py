@@ -41,7 +41,7 @@ def test_quaternion_kinematics_match_euler_forms(seed):
     rot = kinematics.quat_rotation(q)
     np.testing.assert_allclose(rot, reference.rotation(eta), atol=KIN_TOL)
     np.testing.assert_allclose(kinematics.euler_from_rotation(rot), angles, atol=1e-10)
-    # d/dt of the Euler angles of q(t) equals T(eta) omega (seed eq. (2))
+    # d/dt of the Euler angles of q(t) equals T(eta) omega (paper eq. (2))
     q_dot = kinematics.quat_rate(q, jnp.asarray(omega))
     h = 1e-6
 
