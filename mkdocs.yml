@@ -48,6 +48,7 @@ nav:
   - Monte Carlo: montecarlo.md
   - Violent transients: attitude.md
   - Realistic conditions: realistic.md
+  - Realistic performance: realistic-performance.md
   - Tuning gains: tuning.md
   - Adding a vehicle: vehicles.md
   - Notebooks:
