@@ -42,7 +42,9 @@ def test_readme_is_a_front_page():
 
 
 def _newest_bench() -> dict:
-    runs = [json.loads(p.read_text()) for p in sorted((ROOT / "benchmarks/results").glob("*.json"))]
+    # the dated bench runs (the other result files beside them have pages of their own)
+    dated = sorted((ROOT / "benchmarks/results").glob("[0-9][0-9][0-9][0-9]-*.json"))
+    runs = [json.loads(p.read_text()) for p in dated]
     assert runs, "no stored bench run"
     return max(runs, key=lambda r: r["metadata"]["created_utc"])
 
