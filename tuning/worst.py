@@ -1,0 +1,673 @@
+"""Worst-case search: the start, current and plant in a bounded set that maximise an objective of
+one rollout of fixed gains.
+
+The searched case is a flat vector ``z`` (d,): the initial pose ``eta0`` (6,) (at rest, eps(0) =
+0), then, when searched, the NED current (3,) m/s, then the plant factors (4,) of mass and
+inertia, added mass, drag and buoyancy (``tuning.sampling.Perturbation``: each factor in
+``[1 - x, 1 + x]``, the controller's model stays nominal). The set (:class:`SearchSpace`) is the
+tuning's pose set (position offset from the target at a distance in ``[lo, hi]`` m, each Euler
+angle within ``+- angle`` rad of the target's), a box of currents and the box of factors;
+:func:`project` maps any ``z`` back into it (radially for the position, clipping for the rest).
+
+Objectives of one rollout (:data:`OBJECTIVES`; all of them are computed by monitors in one scan):
+
+* ``cost``: the tuning cost of ``tuning.cost``;
+* ``settle``: a smooth surrogate of the settling time, the time-weighted excess beyond the
+  settling tolerance ``(2/T^2) int t h(e(t) - 1) dt`` with ``e = |(dp / pos_tol, da / ang_tol)|``
+  and ``h(x) = softplus(SETTLE_SHARPNESS x) / SETTLE_SHARPNESS``: it grows with the time spent
+  outside the tolerance and with how far outside, and it is differentiable everywhere (the
+  settling time itself is piecewise constant in the start);
+* ``peak_thrust``: the largest ``|f_i| / f_max,i`` of ``f = B^+ tau``, the least-norm thrusts of
+  the force that acted (a thruster layout is needed);
+* ``peak_tau``: the largest ``|tau_i| / torque_scale_i`` over time and axes;
+* ``final_error``: ``|eb(T) / error_scale|``.
+
+A diverged rollout scores ``divergence_cost`` (zero gradient), and is flagged. Sensor noise and a
+Gauss-Markov current draw from one fixed key (``noise_seed``), the same for every case, so the
+objective is a deterministic function of ``z``.
+
+Methods, all spending the same number of rollouts in calls of ``batch`` cases each: projected
+gradient ascent (optax Adam in unit coordinates of the set, ``batch`` starts ascending together,
+the gradient by reverse mode through the checkpointed scan, each gradient of a case counted as one
+rollout), random search (uniform draws from the set), CMA-ES (evosax, jitted; ``pycma``: the
+``cma`` package) in the same unit coordinates, evaluating the projection of each candidate.
+The worst case of each method is then simulated again by the plain :func:`auvjax.rollout` with
+the trajectory stored, and its objective recomputed from the trajectory in float64 NumPy.
+Measured comparisons: docs/worst-case.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from matplotlib.figure import Figure
+from tqdm.auto import tqdm
+
+from auvjax import rollouts
+from auvjax.closed_loop import System, initial_state
+from auvjax.currents import Current
+from auvjax.dynamics import restoring
+from auvjax.layout import sum_rows
+from auvjax.rollouts import Monitor, Sample
+from auvjax.vehicle import Vehicle
+from tuning import cost as cost_mod, sampling
+from tuning.baseline import CMA_ES, cma_available, evosax_available
+
+OBJECTIVES = ("cost", "settle", "peak_thrust", "peak_tau", "final_error")
+METHODS = ("gradient", "random", "cmaes", "pycma")
+#: Slope of the smooth hinge of the settling surrogate (per unit of scaled excess).
+SETTLE_SHARPNESS = 10.0
+#: Added under square roots (scaled, dimensionless) so that their gradients stay finite at zero.
+SQRT_FLOOR = 1e-12
+#: Weight of the squared distance of a CMA-ES candidate from its projection (unit coordinates):
+#: the candidates are ranked by the objective at their projection, minus this penalty.
+CMA_PENALTY = 1.0
+#: Time constant of a current created for the search where the config has none, s (unused:
+#: the searched current is constant).
+DEFAULT_T_C = 60.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchSpace:
+    """The searched set (static, hashable).
+
+    eta_d: (6,) target pose.  distance: (lo, hi) of the start's distance from the target, m.
+    angle: half-width of each Euler-angle offset, rad.  current_lo, current_hi: (3,) NED box of
+    the current, m/s, or None (not searched).  plant: relative spreads of the plant factors, or
+    None (not searched).
+    """
+
+    eta_d: tuple
+    distance: tuple
+    angle: float
+    current_lo: tuple | None = None
+    current_hi: tuple | None = None
+    plant: sampling.Perturbation | None = None
+
+    @property
+    def search_current(self) -> bool:
+        """True when the current is part of the searched case."""
+        return self.current_lo is not None
+
+    @property
+    def dim(self) -> int:
+        """Length d of the searched vector z."""
+        return 6 + 3 * self.search_current + 4 * (self.plant is not None)
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi) (d,) bounds of the box part of z (the position entries are the target's
+        plus or minus ``distance[1]``; the ball is enforced by :func:`project`)."""
+        ed = np.asarray(self.eta_d, np.float64)
+        r = self.distance[1]
+        lo = [ed[:3] - r, ed[3:] - self.angle]
+        hi = [ed[:3] + r, ed[3:] + self.angle]
+        if self.search_current:
+            lo.append(np.asarray(self.current_lo, np.float64))
+            hi.append(np.asarray(self.current_hi, np.float64))
+        if self.plant is not None:
+            s = np.asarray(_spreads(self.plant))
+            lo.append(1.0 - s)
+            hi.append(1.0 + s)
+        return np.concatenate(lo), np.concatenate(hi)
+
+
+def _spreads(p: sampling.Perturbation) -> tuple:
+    return (p.mass, p.added_mass, p.drag, p.buoyancy)
+
+
+def make_space(
+    eta_d: Sequence[float],
+    distance: Sequence[float],
+    angle: float,
+    current_lo: Sequence[float] | None = None,
+    current_hi: Sequence[float] | None = None,
+    plant: sampling.Perturbation | None = None,
+) -> SearchSpace:
+    """Validated :class:`SearchSpace`; ValueError naming the bound that is wrong."""
+    dlo, dhi = (float(v) for v in distance)
+    if not (0 <= dlo <= dhi) or not math.isfinite(dhi):
+        raise ValueError(f"tuning.pose_distance: expected 0 <= lo <= hi, got {[dlo, dhi]}")
+    if not (0 <= angle < 1.2):
+        raise ValueError(f"tuning.pose_angle: expected 0 <= angle < 1.2 rad, got {angle}")
+    if (current_lo is None) != (current_hi is None):
+        raise ValueError("--current-lo/--current-hi: give both bounds of the current, or neither")
+    if current_lo is not None:
+        lo = np.asarray(current_lo, np.float64)
+        hi = np.asarray(current_hi, np.float64)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo + hi)):
+            raise ValueError(
+                f"--current-lo/--current-hi: expected 3 finite values each, got "
+                f"{lo.tolist()} and {hi.tolist()}"
+            )
+        if np.any(lo > hi):
+            raise ValueError(
+                f"--current-lo/--current-hi: lo must be <= hi on every axis, got lo "
+                f"{lo.tolist()} and hi {hi.tolist()}"
+            )
+        current_lo, current_hi = tuple(lo.tolist()), tuple(hi.tolist())
+    return SearchSpace(
+        tuple(float(v) for v in eta_d), (dlo, dhi), float(angle), current_lo, current_hi, plant
+    )
+
+
+def project(space: SearchSpace, z: jax.Array) -> jax.Array:
+    """z (..., d) mapped into the set: the position offset scaled radially onto the shell
+    ``lo <= |p - p_d| <= hi`` (a zero offset goes to ``lo`` along +x), every other entry clipped
+    to its box. The identity on the set; differentiable wherever the offset is not zero."""
+    dtype = z.dtype
+    lo, hi = (jnp.asarray(b, dtype) for b in space.box())
+    p_d = jnp.asarray(space.eta_d[:3], dtype)
+    off = z[..., :3] - p_d
+    r2 = jnp.sum(off * off, axis=-1, keepdims=True)
+    pos = r2 > 0
+    # double where: the norm's gradient at a zero offset would be NaN
+    r = jnp.sqrt(jnp.where(pos, r2, 1.0))
+    dlo, dhi = space.distance
+    scale = jnp.clip(r, dlo, dhi) / r
+    e_x = jnp.asarray([dlo, 0.0, 0.0], dtype)
+    off = jnp.where(pos, off * scale, e_x)
+    rest = jnp.clip(z[..., 3:], lo[3:], hi[3:])
+    return jnp.concatenate([p_d + off, rest], axis=-1)
+
+
+def unit_scale(space: SearchSpace) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, half-width) (d,) of the unit coordinates ``u = (z - centre) / half``: the
+    position offset in units of ``distance[1]``, each other entry in units of its half-range (1
+    where the range is empty)."""
+    lo, hi = space.box()
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    return centre, np.where(half > 0, half, 1.0)
+
+
+def from_unit(space: SearchSpace, u: jax.Array) -> jax.Array:
+    """z (..., d) of unit coordinates u (..., d) (not projected)."""
+    c, h = unit_scale(space)
+    return jnp.asarray(c, u.dtype) + jnp.asarray(h, u.dtype) * u
+
+
+def to_unit(space: SearchSpace, z: jax.Array) -> jax.Array:
+    """Unit coordinates (..., d) of z (..., d)."""
+    c, h = unit_scale(space)
+    return (z - jnp.asarray(c, z.dtype)) / jnp.asarray(h, z.dtype)
+
+
+def draw(space: SearchSpace, key: jax.Array, n: int, dtype) -> jax.Array:
+    """n cases (n, d) from the set: poses as ``tuning.sampling.poses`` draws them (a random
+    direction, a distance uniform in [lo, hi], angles uniform), the rest uniform in its box."""
+    k1, k2 = jax.random.split(key)
+    eta0 = sampling.poses(k1, n, space.eta_d, space.distance, space.angle, dtype)
+    lo, hi = space.box()
+    if space.dim == 6:
+        return eta0
+    u = jax.random.uniform(k2, (n, space.dim - 6), dtype)
+    rest = jnp.asarray(lo[6:], dtype) + jnp.asarray(hi[6:] - lo[6:], dtype) * u
+    return jnp.concatenate([eta0, rest], axis=1)
+
+
+def perturbed_plant(nominal: Vehicle, f: jax.Array) -> Vehicle:
+    """The plant with factors f (4,): mass and inertia, added mass, drag (linear and
+    quadratic), displaced volume (as ``tuning.sampling.perturbed_vehicles``)."""
+    return dataclasses.replace(
+        nominal,
+        mass=nominal.mass * f[0],
+        i_g=nominal.i_g * f[0],
+        m_a=nominal.m_a * f[1],
+        d_lin=nominal.d_lin * f[2],
+        d_quad=nominal.d_quad * f[2],
+        volume=nominal.volume * f[3],
+    )
+
+
+class Values(NamedTuple):
+    """Every objective (see the module docstring) and report figures of a batch of cases, each
+    (M,): cost, settle, peak_thrust (NaN without thrusters), peak_tau, final_error; diverged
+    (bool); settle_time (s, last time outside the tolerance, -1 if never)."""
+
+    cost: jax.Array
+    settle: jax.Array
+    peak_thrust: jax.Array
+    peak_tau: jax.Array
+    final_error: jax.Array
+    diverged: jax.Array
+    settle_time: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """One worst-case search: the closed loop (its gains are searched against), the cost
+    settings (horizon, dt, scales), the objective, the set and the noise key's seed. Build with
+    :func:`make_problem`."""
+
+    system: System
+    cs: cost_mod.CostSettings
+    objective: str
+    space: SearchSpace
+    noise_seed: int = 0
+    monitors: tuple = dataclasses.field(default=(), compare=False, repr=False)
+
+    @property
+    def dtype(self):
+        """Float dtype of the closed loop."""
+        return self.system.ctrl.eta_d.dtype
+
+
+def _thrusters(system: System):
+    act = system.actuator
+    return None if act is None else act.thrusters
+
+
+def _settle_surrogate_monitor(eta_d, cs: cost_mod.CostSettings) -> Monitor:
+    def init(s: Sample):
+        return jnp.zeros((), s.t.dtype)
+
+    def update(acc, s: Sample, w):
+        eb = s.eta - eta_d
+        dp, da = eb[:3] / cs.settle_position, eb[3:] / cs.settle_angle
+        e = jnp.sqrt(sum_rows(dp * dp) + sum_rows(da * da) + SQRT_FLOOR)
+        h = jax.nn.softplus(SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
+        return acc + w * s.t * h
+
+    return Monitor(init, update)
+
+
+def _peak_thrust_monitor(system: System) -> Monitor:
+    thr = _thrusters(system)
+    inv_f = 1.0 / jnp.maximum(jnp.abs(thr.f_min), jnp.abs(thr.f_max))
+
+    def init(s: Sample):
+        return jnp.zeros((), s.t.dtype)
+
+    def update(peak, s: Sample, w):
+        f = thr.b_pinv @ s.tau
+        return jnp.maximum(peak, jnp.max(jnp.abs(f) * inv_f))
+
+    return Monitor(init, update)
+
+
+def make_problem(
+    system: System,
+    cs: cost_mod.CostSettings,
+    objective: str,
+    space: SearchSpace,
+    noise_seed: int = 0,
+) -> Problem:
+    """:class:`Problem` with its monitors built once; ValueError for an unknown objective or
+    ``peak_thrust`` without a thruster layout."""
+    if objective not in OBJECTIVES:
+        raise ValueError(
+            f"--objective: unknown objective {objective!r} (known: {', '.join(OBJECTIVES)})"
+        )
+    if objective == "peak_thrust" and _thrusters(system) is None:
+        raise ValueError(
+            "--objective: peak_thrust needs a thruster layout (set actuators.thrusters)"
+        )
+    eta_d = system.ctrl.eta_d
+    mons = [
+        cost_mod.cost_monitor(eta_d, system.model, cs),
+        cost_mod.settle_monitor(eta_d, cs),
+        _settle_surrogate_monitor(eta_d, cs),
+    ]
+    if _thrusters(system) is not None:
+        mons.append(_peak_thrust_monitor(system))
+    return Problem(system, cs, objective, space, int(noise_seed), tuple(mons))
+
+
+def noise_key(problem: Problem) -> jax.Array:
+    """The raw PRNG key (2,) every case's sensor noise and current drift draw from."""
+    return jax.random.PRNGKey(problem.noise_seed)
+
+
+def system_of(problem: Problem, z: jax.Array, system: System | None = None) -> System:
+    """The closed loop of one case z (d,): its current and plant factors applied."""
+    sys = problem.system if system is None else system
+    sp = problem.space
+    i = 6
+    if sp.search_current:
+        c = z[i : i + 3]
+        cur = sys.current
+        if cur is None:
+            zero = jnp.zeros(3, z.dtype)
+            cur = Current(c, zero, jnp.asarray(DEFAULT_T_C, z.dtype))
+        else:
+            cur = dataclasses.replace(cur, mean=c)
+        sys = dataclasses.replace(sys, current=cur)
+        i += 3
+    if sp.plant is not None:
+        sys = dataclasses.replace(sys, plant=perturbed_plant(sys.plant, z[i : i + 4]))
+    return sys
+
+
+def values(
+    problem: Problem, z: jax.Array, for_gradient: bool = False, system: System | None = None
+) -> Values:
+    """:class:`Values` of M cases z (M, d) (traceable). ``for_gradient``: the rollout's form
+    for reverse mode (checkpointed segments of ``cs.segment`` steps). ``system``: the closed
+    loop to use instead of ``problem.system`` (the same structure; min-max tuning passes the
+    gains being tuned). One shared closed loop runs as one batch-last rollout; a searched
+    current or plant as a ``vmap`` of one-vehicle rollouts."""
+    cs = problem.cs
+    key = noise_key(problem)
+    base = problem.system if system is None else system
+    kw = dict(
+        method=cs.method,
+        save_every=cs.segment if for_gradient else 1,
+        store=False,
+        monitors=problem.monitors,
+        checkpoint=for_gradient,
+        for_gradient=for_gradient,
+    )
+    if problem.space.dim == 6:
+        x0 = jax.vmap(lambda e: initial_state(base, e, key=key))(z)
+        x0 = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
+        _, summ = rollouts.rollout(base, x0, cs.dt, cs.n_steps, **kw)
+        summ = jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), summ)
+    else:
+
+        def one(zz):
+            sys = system_of(problem, zz, base)
+            x0 = initial_state(sys, zz[:6], key=key)
+            return rollouts.rollout(sys, x0, cs.dt, cs.n_steps, **kw)[1]
+
+        summ = jax.vmap(one)(z)
+    return _values_of(problem, summ)
+
+
+def _values_of(problem: Problem, summ) -> Values:
+    cs = problem.cs
+    t_final = cs.n_steps * cs.dt
+    terms, last_out, surrogate = summ.monitors[:3]
+    raw = cs.w_error * 2.0 / t_final**2 * terms.error + cs.w_torque / t_final * terms.torque
+    settle = 2.0 / t_final**2 * surrogate
+    if len(summ.monitors) > 3:
+        peak_f = summ.monitors[3]
+    else:
+        peak_f = jnp.full_like(raw, jnp.nan)
+    inv_t = 1.0 / jnp.asarray(cs.torque_scale, raw.dtype)
+    peak_tau = jnp.max(summ.peak_tau * inv_t, axis=-1)
+    inv_e = 1.0 / jnp.asarray(cs.error_scale, raw.dtype)
+    eb = (summ.final.eta - problem.system.ctrl.eta_d) * inv_e
+    final = jnp.sqrt(jnp.sum(eb * eb, axis=-1) + SQRT_FLOOR)
+    div = jnp.asarray(cs.divergence_cost, raw.dtype)
+    bad = summ.diverged
+
+    def guard(v):
+        # double where: a diverged case's frozen state must carry no gradient
+        b = bad | ~jnp.isfinite(v)
+        return jnp.where(b, div, jnp.where(b, jnp.zeros_like(v), v))
+
+    peak_f = peak_f if _thrusters(problem.system) is None else guard(peak_f)
+    return Values(guard(raw), guard(settle), peak_f, guard(peak_tau), guard(final), bad, last_out)
+
+
+def objective_of(problem: Problem, v: Values) -> jax.Array:
+    """The searched objective (M,) of :class:`Values`."""
+    return getattr(v, problem.objective)
+
+
+def objective_fn(problem: Problem, for_gradient: bool = True):
+    """``u (M, d) -> objective (M,)`` of unit coordinates, through the projection: the function
+    the gradient search differentiates (its sum; the cases are independent)."""
+
+    def f(u):
+        z = project(problem.space, from_unit(problem.space, u))
+        return objective_of(problem, values(problem, z, for_gradient))
+
+    return f
+
+
+class MethodResult(NamedTuple):
+    """method: its name.  worst: the objective of the worst case found.  z: (d,) that case.
+    values: every objective at it (dict).  rollouts: rollouts spent.  wall_s: seconds,
+    compilation included.  curve: [[rollouts, worst so far], ...] after each call."""
+
+    method: str
+    worst: float
+    z: np.ndarray
+    values: dict
+    rollouts: int
+    wall_s: float
+    curve: list
+
+
+def _values_row(v: Values, i: int) -> dict:
+    return {k: np.asarray(getattr(v, k))[i].item() for k in Values._fields}
+
+
+class _Tracker:
+    """Best case so far and the worst-found-vs-budget curve."""
+
+    def __init__(self, name: str, n_calls: int, progress: bool):
+        self.best, self.z, self.vals, self.spent, self.curve = -math.inf, None, None, 0, []
+        self.bar = tqdm(total=n_calls, desc=f"worst {name}", unit="call", disable=not progress)
+
+    def add(self, z, v: Values, obj) -> None:
+        obj = np.asarray(obj, np.float64)
+        i = int(np.argmax(obj))
+        if obj[i] > self.best:
+            self.best, self.z, self.vals = float(obj[i]), np.asarray(z)[i], _values_row(v, i)
+        self.spent += obj.shape[0]
+        self.curve.append([self.spent, self.best])
+        self.bar.set_postfix_str(f"worst={self.best:.5g}")
+        self.bar.update(1)
+
+
+def search(
+    problem: Problem,
+    method: str,
+    budget: int,
+    batch: int = 8,
+    seed: int = 0,
+    learning_rate: float = 0.1,
+    sigma: float = 0.5,
+    progress: bool = True,
+) -> MethodResult:
+    """Spend ``budget // batch`` calls of ``batch`` cases each with ``method`` (see the module
+    docstring) and return its worst case. ``seed`` picks the starts and draws."""
+    if method not in METHODS:
+        raise ValueError(f"--methods: unknown method {method!r} (known: {', '.join(METHODS)})")
+    if budget < 1:
+        raise ValueError(f"--budget: must be >= 1 rollout, got {budget}")
+    if batch < 1:
+        raise ValueError(f"--batch: must be >= 1, got {batch}")
+    batch = min(batch, budget)
+    n_calls = budget // batch
+    t0 = time.perf_counter()
+    sp, dtype = problem.space, problem.dtype
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), METHODS.index(method))
+    tr = _Tracker(method, n_calls, progress)
+    d = sp.dim
+    if method == "gradient":
+        schedule = optax.cosine_decay_schedule(learning_rate, max(n_calls, 1), alpha=0.1)
+        opt = optax.adam(schedule)
+
+        @jax.jit
+        def step(u, state):
+            (_, (obj, vals)), g = jax.value_and_grad(total, has_aux=True)(u)
+            # ascent: optax minimises, so it is given the negated gradient
+            g = jnp.where(jnp.isfinite(g), g, 0.0)
+            upd, state = opt.update(-g, state, u)
+            u_new = to_unit(sp, project(sp, from_unit(sp, optax.apply_updates(u, upd))))
+            return u_new, state, obj, vals
+
+        def total(uu):
+            v = values(problem, project(sp, from_unit(sp, uu)), for_gradient=True)
+            obj = objective_of(problem, v)
+            return jnp.sum(obj), (obj, v)
+
+        u = to_unit(sp, draw(sp, key, batch, dtype))
+        state = opt.init(u)
+        for _ in range(n_calls):
+            z = jax.device_get(project(sp, from_unit(sp, u)))
+            u, state, obj, vals = step(u, state)
+            tr.add(z, vals, obj)
+    elif method == "random":
+        ev = jax.jit(lambda z: values(problem, z))
+        for c in range(n_calls):
+            z = draw(sp, jax.random.fold_in(key, c), batch, dtype)
+            v = ev(z)
+            tr.add(z, v, objective_of(problem, v))
+    elif method == "cmaes":
+        if not evosax_available():
+            raise ValueError("--methods: cmaes needs the evosax package (extra cmaes)")
+        es = CMA_ES(population_size=batch, solution=jnp.zeros(d, dtype))
+
+        def es_params():
+            return es.default_params.replace(std_init=jnp.asarray(sigma))
+
+        @jax.jit
+        def gen(state, g):
+            xs, state = es.ask(jax.random.fold_in(key, 2 * g + 1), state, es_params())
+            z = project(sp, from_unit(sp, xs.astype(dtype)))
+            v = values(problem, z)
+            obj = objective_of(problem, v)
+            gap = xs - to_unit(sp, z)
+            fit = -obj + CMA_PENALTY * jnp.sum(gap * gap, axis=1)
+            state, _ = es.tell(jax.random.fold_in(key, 2 * g + 2), xs, fit, state, es_params())
+            return state, z, v, obj
+
+        state = jax.jit(lambda: es.init(jax.random.fold_in(key, 0), jnp.zeros(d), es_params()))()
+        for g in range(n_calls):
+            state, z, v, obj = gen(state, np.int32(g))
+            tr.add(z, v, obj)
+    else:
+        if not cma_available():
+            raise ValueError("--methods: pycma needs the cma package (extra cmaes)")
+        import cma
+
+        es = cma.CMAEvolutionStrategy(
+            np.zeros(d), sigma, {"seed": seed + 1, "popsize": batch, "verbose": -9}
+        )
+        ev = jax.jit(lambda xs: _cma_eval(problem, xs))
+        for _ in range(n_calls):
+            xs = np.asarray(es.ask())
+            z, v, obj, fit = ev(jnp.asarray(xs, dtype))
+            es.tell(list(xs), np.asarray(fit, np.float64).tolist())
+            tr.add(z, v, obj)
+    tr.bar.close()
+    return MethodResult(
+        method, tr.best, tr.z, tr.vals, tr.spent, time.perf_counter() - t0, tr.curve
+    )
+
+
+def _cma_eval(problem: Problem, xs):
+    sp = problem.space
+    z = project(sp, from_unit(sp, xs))
+    v = values(problem, z)
+    obj = objective_of(problem, v)
+    gap = xs - to_unit(sp, z)
+    return z, v, obj, -obj + CMA_PENALTY * jnp.sum(gap * gap, axis=1)
+
+
+def resimulate(problem: Problem, z: np.ndarray) -> dict:
+    """Every objective of the case z (d,) from the plain :func:`auvjax.rollout` with the
+    trajectory stored, computed from the trajectory in float64 NumPy (trapezoid weights, as
+    the monitors integrate): an independent check of the value the search reported."""
+    cs = problem.cs
+    zz = jnp.asarray(z, problem.dtype)
+    sys = system_of(problem, zz)
+    x0 = initial_state(sys, zz[:6], key=noise_key(problem))
+    run = jax.jit(
+        lambda s, x: rollouts.rollout(s, x, cs.dt, cs.n_steps, method=cs.method, store=True)
+    )
+    traj, summ = run(sys, x0)
+    g = np.asarray(jax.vmap(lambda e: restoring(sys.model, e))(traj.eta), np.float64)
+    t = np.asarray(traj.t, np.float64)
+    eta = np.asarray(traj.eta, np.float64)
+    tau = np.asarray(traj.tau, np.float64)
+    n, t_final = cs.n_steps, cs.n_steps * cs.dt
+    w = np.full(n + 1, cs.dt)
+    w[0] = w[-1] = 0.5 * cs.dt
+    eb = eta - np.asarray(sys.ctrl.eta_d, np.float64)
+    e_s = eb / np.asarray(cs.error_scale)
+    u_s = (tau - g) / np.asarray(cs.torque_scale)
+    cost = cs.w_error * 2.0 / t_final**2 * np.sum(w * t * np.sum(e_s**2, axis=1))
+    cost += cs.w_torque / t_final * np.sum(w * np.sum(u_s**2, axis=1))
+    dp, da = eb[:, :3] / cs.settle_position, eb[:, 3:] / cs.settle_angle
+    e = np.sqrt(np.sum(dp**2, axis=1) + np.sum(da**2, axis=1) + SQRT_FLOOR)
+    h = np.logaddexp(0.0, SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
+    out = dict(
+        cost=cost,
+        settle=2.0 / t_final**2 * np.sum(w * t * h),
+        peak_thrust=math.nan,
+        peak_tau=float(np.max(np.abs(tau) / np.asarray(cs.torque_scale))),
+        final_error=float(np.sqrt(np.sum(e_s[-1] ** 2) + SQRT_FLOOR)),
+    )
+    thr = _thrusters(sys)
+    if thr is not None:
+        f = tau @ np.asarray(thr.b_pinv, np.float64).T
+        f_lim = np.maximum(np.abs(np.asarray(thr.f_min)), np.abs(np.asarray(thr.f_max)))
+        out["peak_thrust"] = float(np.max(np.abs(f) / f_lim))
+    diverged = bool(summ.diverged)
+    if diverged:
+        out = {k: cs.divergence_cost for k in out}
+    return {k: float(v) for k, v in out.items()} | {"diverged": diverged}
+
+
+def case_dict(problem: Problem, z: np.ndarray) -> dict:
+    """The case z (d,) as named entries: eta0 (6,), and current (3,) and plant factors when
+    searched."""
+    z = np.asarray(z, np.float64)
+    out = {"eta0": z[:6].tolist()}
+    i = 6
+    if problem.space.search_current:
+        out["current"] = z[i : i + 3].tolist()
+        i += 3
+    if problem.space.plant is not None:
+        names = ("mass", "added_mass", "drag", "buoyancy")
+        out["plant"] = dict(zip(names, z[i : i + 4].tolist(), strict=True))
+    return out
+
+
+def method_entry(problem: Problem, res: MethodResult) -> dict:
+    """The ``methods.<name>`` entry of ``worst.json``: the worst case, the values at it, the
+    re-simulated objective and its relative difference, the budget spent and the curve."""
+    re = resimulate(problem, res.z)
+    again = re[problem.objective]
+    rel = abs(again - res.worst) / max(abs(res.worst), np.finfo(np.float64).tiny)
+    return dict(
+        worst_cost=res.worst,
+        **case_dict(problem, res.z),
+        rollouts=res.rollouts,
+        wall_s=res.wall_s,
+        values=res.values,
+        resimulated=again,
+        resimulated_values=re,
+        rel_diff=rel,
+        curve=res.curve,
+    )
+
+
+def curve_figure(curves: dict, objective: str, title: str = ""):
+    """Worst objective found against rollouts spent, one line per method (``curves``: name ->
+    [[rollouts, worst], ...], or name -> list of such curves, one per seed)."""
+    fig = Figure(figsize=(6.4, 3.8))
+    ax = fig.subplots()
+    for i, (name, cs) in enumerate(curves.items()):
+        runs = cs if cs and isinstance(cs[0][0], (list, tuple)) else [cs]
+        for j, c in enumerate(runs):
+            x, y = zip(*c, strict=True)
+            ax.plot(
+                x,
+                y,
+                color=f"C{i}",
+                lw=1.2,
+                alpha=0.85,
+                ls=("-", "--", ":", "-.")[j % 4],
+                label=name if j == 0 else None,
+                gid=f"{name}:{j}",
+            )
+    ax.set_xlabel("rollouts spent")
+    ax.set_ylabel(f"worst {objective} found")
+    ax.set_title(title or f"worst-case search: {objective}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    return fig
