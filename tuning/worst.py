@@ -26,11 +26,12 @@ A diverged rollout scores ``divergence_cost`` (zero gradient), and is flagged. S
 Gauss-Markov current draw from one fixed key (``noise_seed``), the same for every case, so the
 objective is a deterministic function of ``z``.
 
-Methods, all spending the same number of rollouts in calls of ``batch`` cases each: projected
-gradient ascent (optax Adam in unit coordinates of the set, ``batch`` starts ascending together,
-the gradient by reverse mode through the checkpointed scan, each gradient of a case counted as one
-rollout), random search (uniform draws from the set), CMA-ES (evosax, jitted; ``pycma``: the
-``cma`` package) in the same unit coordinates, evaluating the projection of each candidate.
+Methods, all spending the same number of rollouts: projected gradient ascent (optax Adam in unit
+coordinates of the set, cosine-decayed, ``starts`` cases ascending together, the gradient by
+reverse mode through the checkpointed scan, each case's gradient counted as one rollout), random
+search (uniform draws from the set, ``batch`` per call), CMA-ES (evosax, jitted; ``pycma``: the
+``cma`` package; population ``batch``) in the same unit coordinates, evaluating the projection of
+each candidate.
 The worst case of each method is then simulated again by the plain :func:`auvjax.rollout` with
 the trajectory stored, and its objective recomputed from the trajectory in float64 NumPy.
 Measured comparisons: docs/worst-case.md.
@@ -459,24 +460,34 @@ class _Tracker:
         self.bar.update(1)
 
 
+def check_budget(budget: int, batch: int, name: str = "--batch") -> None:
+    """ValueError naming ``--budget`` or ``name`` (the cases per call) unless both are >= 1."""
+    if budget < 1:
+        raise ValueError(f"--budget: must be >= 1 rollout, got {budget}")
+    if batch < 1:
+        raise ValueError(f"{name}: must be >= 1, got {batch}")
+
+
 def search(
     problem: Problem,
     method: str,
     budget: int,
     batch: int = 8,
     seed: int = 0,
-    learning_rate: float = 0.1,
+    learning_rate: float = 0.2,
     sigma: float = 0.5,
     progress: bool = True,
+    starts: int = 16,
 ) -> MethodResult:
     """Spend ``budget // batch`` calls of ``batch`` cases each with ``method`` (see the module
-    docstring) and return its worst case. ``seed`` picks the starts and draws."""
+    docstring; the gradient ascends from ``starts`` cases, ``budget // starts`` steps) and return
+    its worst case. ``seed`` picks the starts and draws."""
     if method not in METHODS:
         raise ValueError(f"--methods: unknown method {method!r} (known: {', '.join(METHODS)})")
-    if budget < 1:
-        raise ValueError(f"--budget: must be >= 1 rollout, got {budget}")
-    if batch < 1:
-        raise ValueError(f"--batch: must be >= 1, got {batch}")
+    check_budget(budget, batch)
+    if method == "gradient":
+        check_budget(budget, starts, "--starts")
+        batch = starts
     batch = min(batch, budget)
     n_calls = budget // batch
     t0 = time.perf_counter()

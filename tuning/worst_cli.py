@@ -109,15 +109,8 @@ def _methods(text: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the search described by ``args``; returns the exit status."""
-    if args.budget < 1:
-        raise ValueError(f"--budget: must be >= 1 rollout, got {args.budget}")
-    if args.batch < 1:
-        raise ValueError(f"--batch: must be >= 1, got {args.batch}")
-    if args.objective not in worst.OBJECTIVES:
-        raise ValueError(
-            f"--objective: unknown objective {args.objective!r} "
-            f"(known: {', '.join(worst.OBJECTIVES)})"
-        )
+    worst.check_budget(args.budget, args.batch)
+    worst.check_budget(args.budget, args.starts, "--starts")
     methods = _methods(args.methods)
     cfg, dtype, problem = problem_from_args(args)
     out = Path(args.out)
@@ -133,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
             args.learning_rate,
             args.sigma,
             progress=not args.no_progress,
+            starts=args.starts,
         )
         entries[m] = worst.method_entry(problem, res)
     best = max(entries, key=lambda m: entries[m]["worst_cost"])
@@ -141,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         objective=args.objective,
         budget=args.budget,
         batch=min(args.batch, args.budget),
+        starts=min(args.starts, args.budget),
         noise_seed=args.noise_seed,
         space=dict(
             eta_d=problem.space.eta_d,

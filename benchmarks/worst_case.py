@@ -1,0 +1,197 @@
+"""Worst-case search and tuning against it: the measurements of docs/worst-case.md.
+
+    python benchmarks/worst_case.py acceptance   # 3 seeds x 3 methods at 256 rollouts
+    python benchmarks/worst_case.py minmax       # nominal, robust and min-max gains
+    python benchmarks/worst_case.py vehicle      # the vehicle preset: paper against tuned
+    python benchmarks/worst_case.py page         # the page's tables and figures from the JSON
+
+Each measurement writes one JSON file under ``benchmarks/results/`` (``worst-case*.json``, with
+the run metadata: date, commit, JAX version, CPU, device count, load averages); ``page`` fills
+the generated blocks of ``docs/worst-case.md`` and draws ``docs/figures/worst-case-*.png`` from
+those files alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+RESULTS = ROOT / "benchmarks" / "results"
+ACCEPT_JSON = RESULTS / "worst-case.json"
+MINMAX_JSON = RESULTS / "worst-case-minmax.json"
+VEHICLE_JSON = RESULTS / "worst-case-vehicle.json"
+PAGE = ROOT / "docs" / "worst-case.md"
+FIGURES = ROOT / "docs" / "figures"
+METHODS = ("gradient", "random", "cmaes")
+
+
+def _setup():
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    from auvjax.sharding import configure_host_devices
+
+    configure_host_devices()
+
+
+def _load() -> list[float]:
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+def _problem(objective="cost", overrides=(), preset=None, x64=False):
+    from tuning import worst_cli
+
+    args = argparse.Namespace(
+        config=None,
+        overrides=list(overrides),
+        x64=x64,
+        preset=preset,
+        objective=objective,
+        current_lo=None,
+        current_hi=None,
+        search_plant=False,
+        noise_seed=0,
+    )
+    return worst_cli.problem_from_args(args)
+
+
+def acceptance(seeds=(0, 1, 2), budget=256, batch=8, starts=16, objective="cost") -> None:
+    """Every method at the same budget on the paper's gains and pose set, per seed."""
+    from auvjax.io.results import run_metadata, write_json
+    from tuning import worst
+
+    cfg, dtype, problem = _problem(objective)
+    runs = []
+    load0 = _load()
+    for seed in seeds:
+        for m in METHODS:
+            res = worst.search(problem, m, budget, batch, seed, progress=False, starts=starts)
+            entry = worst.method_entry(problem, res)
+            entry.update(seed=seed, method=m, load=_load())
+            runs.append(entry)
+            print(
+                f"seed {seed} {m:<9} worst {entry['worst_cost']:.6g} "
+                f"re-simulated {entry['resimulated']:.6g} rel {entry['rel_diff']:.1e} "
+                f"{entry['wall_s']:.1f} s",
+                flush=True,
+            )
+    write_json(
+        ACCEPT_JSON,
+        dict(
+            metadata=run_metadata(cfg, None, dtype),
+            objective=objective,
+            budget=budget,
+            batch=batch,
+            starts=starts,
+            seeds=list(seeds),
+            load_start=load0,
+            load_end=_load(),
+            runs=runs,
+        ),
+    )
+
+
+def _meta_line(meta: dict, load=None) -> str:
+    commit = (meta.get("git_commit") or "unknown")[:7]
+    text = (
+        f"{meta['created_utc'][:10]}, commit `{commit}`, JAX {meta['jax_version']}, "
+        f"{meta.get('cpu') or 'unknown CPU'}, {meta['device_count']} {meta['device']} device(s), "
+        f"{meta['dtype']}"
+    )
+    if load:
+        text += f", load average {load[0]}-{load[1]}"
+    return text
+
+
+def _acceptance_block(data: dict) -> str:
+    from auvjax.io.results import save_figure
+    from tuning import worst
+
+    runs = data["runs"]
+    seeds = data["seeds"]
+    rows = [
+        "| method | " + " | ".join(f"seed {s}" for s in seeds) + " | max re-simulation rel. diff "
+        "| median wall [s] |",
+        "|---|" + "---|" * (len(seeds) + 2),
+    ]
+    for m in METHODS:
+        rs = {r["seed"]: r for r in runs if r["method"] == m}
+        walls = sorted(r["wall_s"] for r in rs.values())
+        rows.append(
+            f"| {m} | "
+            + " | ".join(f"{rs[s]['worst_cost']:.4f}" for s in seeds)
+            + f" | {max(r['rel_diff'] for r in rs.values()):.1e} | {walls[len(walls) // 2]:.1f} |"
+        )
+    wins = all(
+        next(r for r in runs if r["seed"] == s and r["method"] == "gradient")["worst_cost"]
+        >= max(r["worst_cost"] for r in runs if r["seed"] == s)
+        for s in seeds
+    )
+    curves = {m: [r["curve"] for r in runs if r["method"] == m] for m in METHODS}
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    save_figure(
+        worst.curve_figure(curves, data["objective"], "worst tuning cost found, 3 seeds"),
+        FIGURES / "worst-case-curves.png",
+    )
+    best = max(runs, key=lambda r: r["worst_cost"])
+    eta0 = ", ".join(f"{v:.3f}" for v in best["eta0"])
+    return "\n".join(
+        [
+            f"Worst {data['objective']} found with {data['budget']} rollouts per method "
+            f"(random search and CMA-ES {data['batch']} cases per call, the gradient "
+            f"{data['starts']} starts), paper gains, the default pose set; "
+            f"{_meta_line(data['metadata'], [data['load_start'][0], data['load_end'][0]])}:",
+            "",
+            *rows,
+            "",
+            f"The gradient search finds the highest worst case on "
+            f"{'every' if wins else 'not every'} seed. The worst start of all runs "
+            f"({best['method']}, seed {best['seed']}): eta0 = [{eta0}], cost "
+            f"{best['worst_cost']:.4f}, re-simulated by the plain rollout to "
+            f"{best['resimulated']:.4f} (relative difference {best['rel_diff']:.1e}). The wall "
+            "times include compilation (each run compiles its own programs) and come from a "
+            "shared machine.",
+            "",
+            "![worst found against rollouts](figures/worst-case-curves.png)",
+        ]
+    )
+
+
+def _fill(text: str, name: str, block: str) -> str:
+    pat = re.compile(rf"(<!-- generated: {name} -->\n).*?(\n<!-- end: {name} -->)", re.S)
+    if not pat.search(text):
+        raise SystemExit(f"{PAGE}: no generated block {name!r}")
+    return pat.sub(lambda m: m.group(1) + block + m.group(2), text)
+
+
+def page() -> None:
+    """Fill the page's generated blocks from the stored JSON."""
+    text = PAGE.read_text()
+    if ACCEPT_JSON.is_file():
+        text = _fill(text, "acceptance", _acceptance_block(json.loads(ACCEPT_JSON.read_text())))
+    PAGE.write_text(text)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("what", choices=("acceptance", "page"))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--budget", type=int, default=256)
+    a = p.parse_args(argv)
+    _setup()
+    t = time.perf_counter()
+    if a.what == "acceptance":
+        acceptance(tuple(a.seeds), a.budget)
+    else:
+        page()
+    print(f"{a.what}: {time.perf_counter() - t:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

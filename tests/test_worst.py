@@ -1,0 +1,240 @@
+"""Worst-case search (``tuning.worst``, ``auvjax worst``): the projection keeps cases in the set,
+the gradient the search ascends (through the projection, and through the thruster path with a
+searched current and plant) equals forward mode and central differences in float64, the worst
+case re-simulates to its reported value, ``worst.json`` has its keys, and bad input gets one line
+and exit status 2."""
+
+import json
+import tomllib
+from importlib import metadata
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import cli, config as scenario
+from tuning import config as tconfig, cost, sampling, worst
+
+tconfig.register()
+
+ROOT = Path(__file__).resolve().parents[1]
+#: Central-difference step in unit coordinates (1 unit = 8 m of position, 0.3 rad of angle) and
+#: the tolerance relative to the gradient's norm: truncation ~ step^2, rounding ~ eps / step.
+FD_STEP = 1e-5
+GRAD_RTOL = 1e-6
+#: The worst case simulated again (a different program form, float32): round-off only.
+RESIM_RTOL = 1e-4
+#: A short horizon keeps each compile and rollout to seconds.
+SHORT = dict(horizon=2.0, dt=0.05, segment=10)
+
+
+@pytest.fixture
+def entry_points(monkeypatch):
+    """``auvjax`` commands from the entry points this tree's pyproject.toml declares (the
+    installed metadata may predate them)."""
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
+    eps = declared[cli.ENTRY_POINT_GROUP]
+    assert eps["worst"] == "tuning.worst_cli:register"
+
+    def entry_points(group):
+        return metadata.EntryPoints(metadata.EntryPoint(n, v, group) for n, v in eps.items())
+
+    monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
+
+
+def _problem(
+    objective="cost",
+    dtype=jnp.float64,
+    actuated=False,
+    current=False,
+    plant=False,
+    gains=None,
+):
+    cfg = scenario.load_config()
+    if actuated:
+        cfg = scenario.merge(
+            cfg,
+            {
+                "actuators": {
+                    "thrusters": "odin",
+                    "lag": True,
+                    "saturation": "tanh",
+                    "tau_max": [424.0, 424.0, 600.0, 120.0, 120.0, 240.0],
+                }
+            },
+        )
+    if gains:
+        cfg = scenario.merge(cfg, {"controller": gains})
+    tsec = tconfig.validate({**cfg["tuning"], **SHORT})
+    system = scenario.build_system(cfg, dtype)
+    space = worst.make_space(
+        cfg["target"]["eta_d"],
+        tsec["pose_distance"],
+        tsec["pose_angle"],
+        (-0.3, -0.2, 0.0) if current else None,
+        (0.3, 0.2, 0.1) if current else None,
+        sampling.Perturbation() if plant else None,
+    )
+    cs = cost.settings_from_config(tsec, cfg["settle"])
+    return worst.make_problem(system, cs, objective, space)
+
+
+def _vector_fn(pr, objectives):
+    """u (d,) -> the objectives (k,) of the case at unit coordinates u, through the projection;
+    and the same for a batch of cases (n, d) -> (n, k), the central differences' one call."""
+
+    def batch(u):
+        z = worst.project(pr.space, worst.from_unit(pr.space, u))
+        v = worst.values(pr, z, for_gradient=True)
+        return jnp.stack([getattr(v, o) for o in objectives], axis=-1)
+
+    return (lambda u: batch(u[None])[0]), batch
+
+
+def _jacobians(pr, objectives, u):
+    """(reverse, forward, central differences) Jacobians (k, d) of the objectives at u."""
+    one, batch = _vector_fn(pr, objectives)
+    rev = jax.jit(jax.jacrev(one))(u)
+    fwd = jax.jit(jax.jacfwd(one))(u)
+    eye = np.eye(u.shape[0])
+    pts = jnp.concatenate([u + FD_STEP * eye, u - FD_STEP * eye])
+    vals = np.asarray(jax.jit(batch)(pts))
+    d = u.shape[0]
+    cd = ((vals[:d] - vals[d:]) / (2 * FD_STEP)).T
+    return np.asarray(rev), np.asarray(fwd), cd
+
+
+def _check(rev, fwd, cd):
+    """Row by row (one objective each), relative to that row's norm."""
+    assert np.all(np.isfinite(rev))
+    for r, f, c in zip(rev, fwd, cd, strict=True):
+        scale = np.linalg.norm(r)
+        assert scale > 0
+        np.testing.assert_allclose(f, r, rtol=0, atol=GRAD_RTOL * scale)
+        np.testing.assert_allclose(c, r, rtol=0, atol=GRAD_RTOL * scale)
+
+
+def test_projection_keeps_cases_in_the_set():
+    pr = _problem(current=True, plant=True)
+    sp = pr.space
+    rng = np.random.default_rng(0)
+    z = jnp.asarray(worst.from_unit(sp, jnp.asarray(3.0 * rng.standard_normal((200, sp.dim)))))
+    p = np.asarray(worst.project(sp, z))
+    r = np.linalg.norm(p[:, :3] - np.asarray(sp.eta_d[:3]), axis=1)
+    lo, hi = sp.box()
+    assert np.all(r >= sp.distance[0] - 1e-12) and np.all(r <= sp.distance[1] + 1e-12)
+    assert np.all(p[:, 3:] >= lo[3:] - 1e-12) and np.all(p[:, 3:] <= hi[3:] + 1e-12)
+    # the direction of the offset is kept, and the projection is the identity on the set
+    off, off_p = np.asarray(z)[:, :3] - sp.eta_d[:3], p[:, :3] - sp.eta_d[:3]
+    cos = np.sum(off * off_p, axis=1) / (np.linalg.norm(off, axis=1) * r)
+    np.testing.assert_allclose(cos, 1.0, atol=1e-12)
+    inside = worst.draw(sp, jax.random.PRNGKey(1), 50, jnp.float64)
+    np.testing.assert_allclose(np.asarray(worst.project(sp, inside)), inside, atol=1e-12)
+    # a zero offset goes to the near edge of the shell, not to NaN
+    at_target = jnp.asarray(np.r_[sp.eta_d, np.ones(sp.dim - 6)])[None]
+    q = np.asarray(worst.project(sp, at_target))
+    assert np.isfinite(q).all()
+    assert np.isclose(np.linalg.norm(q[0, :3] - sp.eta_d[:3]), sp.distance[0])
+
+
+def test_projected_search_gradient_equals_forward_and_differences():
+    """The gradient of the ascent's step, through the projection (the start lies outside the
+    shell: the radial projection is active), at a generic point, for three objectives."""
+    objectives = ("cost", "settle", "final_error")
+    pr = _problem("cost")
+    u = jnp.asarray([1.1, -0.45, 0.6, 0.37, -0.52, 0.21])
+    assert np.linalg.norm(worst.from_unit(pr.space, u)[:3] - np.asarray(pr.space.eta_d[:3])) > 8
+    rev, fwd, cd = _jacobians(pr, objectives, u)
+    _check(rev, fwd, cd)
+    # the radial component is projected away: no gradient along the offset outside the shell
+    radial = np.asarray(u[:3]) / np.linalg.norm(u[:3])
+    for r in rev:
+        assert abs(r[:3] @ radial) < GRAD_RTOL * np.linalg.norm(r)
+
+
+def test_objective_gradients_through_the_thruster_path():
+    """ODIN-like thrusters with lag behind the smooth per-axis limit, a searched current and
+    plant (the vmap path): forward = reverse = central differences at a generic case."""
+    objectives = ("cost", "settle", "peak_thrust", "final_error")
+    pr = _problem("cost", actuated=True, current=True, plant=True, gains=dict(k_d=20.0))
+    z = jnp.asarray([8.9, 0.7, 5.4, 0.31, 0.05, 0.27, 0.11, -0.07, 0.04, 1.01, 0.93, 1.12, 0.995])
+    u = worst.to_unit(pr.space, z)
+    np.testing.assert_allclose(worst.project(pr.space, z), z)  # an interior point
+    rev, fwd, cd = _jacobians(pr, objectives, u)
+    _check(rev, fwd, cd)
+    v = worst.values(pr, z[None])
+    # the thrusters stay inside their limits here, so the check is of the smooth path
+    assert float(v.peak_thrust[0]) < 1.0
+
+
+def test_worst_case_resimulates_to_the_reported_value():
+    pr = _problem("cost", dtype=jnp.float32)
+    for method in ("gradient", "random"):
+        res = worst.search(pr, method, budget=8, batch=4, progress=False)
+        assert res.rollouts == 8 and len(res.curve) == 2
+        e = worst.method_entry(pr, res)
+        assert e["rel_diff"] < RESIM_RTOL, e
+        # the reported case lies in the set and its curve never decreases
+        r = np.linalg.norm(np.asarray(e["eta0"][:3]) - np.asarray(pr.space.eta_d[:3]))
+        assert pr.space.distance[0] - 1e-5 <= r <= pr.space.distance[1] + 1e-5
+        ys = [c[1] for c in e["curve"]]
+        assert ys == sorted(ys) and ys[-1] == e["worst_cost"]
+
+
+def test_gradient_ascent_climbs():
+    """A few projected steps from one start raise the objective above the start's."""
+    pr = _problem("cost", dtype=jnp.float32)
+    res = worst.search(pr, "gradient", budget=6, batch=1, learning_rate=0.1, progress=False)
+    assert res.curve[-1][1] > res.curve[0][1]
+
+
+def test_worst_json(tmp_path, entry_points):
+    out = tmp_path / "w"
+    argv = ["worst", "--budget", "4", "--batch", "2", "--no-progress", "--out", str(out)]
+    argv += ["--methods", "gradient,random,cmaes", "--current-lo", "-0.2", "-0.2", "0"]
+    argv += ["--current-hi", "0.2", "0.2", "0", "--search-plant"]
+    for k, v in SHORT.items():
+        argv += ["--set", f"tuning.{k}={v}"]
+    assert cli.main(argv) == 0
+    d = json.loads((out / "worst.json").read_text())
+    assert {"metadata", "objective", "budget", "space", "methods"} <= set(d)
+    assert {"git_commit", "device_count", "cpu", "created_utc"} <= set(d["metadata"])
+    assert set(d["methods"]) == {"gradient", "random", "cmaes"}
+    for e in d["methods"].values():
+        assert {"worst_cost", "eta0", "rollouts", "current", "plant", "curve"} <= set(e)
+        assert e["rollouts"] == 4 and len(e["eta0"]) == 6 and len(e["current"]) == 3
+        assert set(e["plant"]) == {"mass", "added_mass", "drag", "buoyancy"}
+        assert e["rel_diff"] < RESIM_RTOL
+    assert (out / "worst_curve.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "extra, key",
+    [
+        (["--budget", "0"], "--budget"),
+        (["--objective", "overshoot"], "--objective"),
+        (["--current-lo", "0", "0", "0", "--current-hi", "-1", "0", "0"], "--current-lo"),
+        (["--set", "tuning.pose_distance=[3.0, 1.0]"], "tuning.pose_distance"),
+        (["--methods", "gradient,annealing"], "--methods"),
+        (["--objective", "peak_thrust"], "--objective"),
+    ],
+)
+def test_bad_input_one_line_exit_2(tmp_path, capsys, entry_points, extra, key):
+    status = cli.main(["worst", "--no-progress", "--out", str(tmp_path / "o"), *extra])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert len(err.splitlines()) == 1 and err.startswith(f"auvjax: error: {key}"), err
+    assert not (tmp_path / "o" / "worst.json").exists()
+
+
+def test_peak_thrust_is_the_least_norm_thrust_of_the_force():
+    """The monitor's peak thrust equals max |B^+ tau| / f_max over the stored trajectory."""
+    pr = _problem("peak_thrust", actuated=True, gains=dict(k_d=20.0))
+    z = jnp.asarray([[8.9, 0.7, 5.4, 0.31, 0.05, 0.27]])
+    v = worst.values(pr, z)
+    again = worst.resimulate(pr, np.asarray(z[0]))
+    np.testing.assert_allclose(float(v.peak_thrust[0]), again["peak_thrust"], rtol=1e-10)
+    np.testing.assert_allclose(float(v.cost[0]), again["cost"], rtol=1e-10)
+    np.testing.assert_allclose(float(v.settle[0]), again["settle"], rtol=1e-10)
