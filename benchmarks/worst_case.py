@@ -174,12 +174,14 @@ def page() -> None:
     text = PAGE.read_text()
     if ACCEPT_JSON.is_file():
         text = _fill(text, "acceptance", _acceptance_block(json.loads(ACCEPT_JSON.read_text())))
+    if VEHICLE_JSON.is_file():
+        text = _fill(text, "vehicle", _vehicle_block(json.loads(VEHICLE_JSON.read_text())))
     PAGE.write_text(text)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("acceptance", "page"))
+    p.add_argument("what", choices=("acceptance", "vehicle", "page"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--budget", type=int, default=256)
     a = p.parse_args(argv)
@@ -187,6 +189,8 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     if a.what == "acceptance":
         acceptance(tuple(a.seeds), a.budget)
+    elif a.what == "vehicle":
+        vehicle()
     else:
         page()
     print(f"{a.what}: {time.perf_counter() - t:.0f} s")
@@ -195,3 +199,160 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _rows_of(wp, z, systems: dict) -> dict:
+    """Success, settling and peak thrust of each closed loop over the cases z (the table)."""
+    import jax
+    import numpy as np
+
+    from tuning import worst
+
+    ev = jax.jit(lambda zz, s: worst.values(wp, zz, system=s))
+    t_final, dt = wp.cs.n_steps * wp.cs.dt, wp.cs.dt
+    f_lim = float(np.max(np.abs(np.asarray(wp.system.actuator.thrusters.f_max))))
+    out = {}
+    for name, closed in systems.items():
+        v = jax.device_get(ev(z, closed))
+        settled = (~v.diverged) & (v.settle_time < t_final - 0.5 * dt)
+        entered = np.where(v.settle_time < 0, 0.0, v.settle_time + dt)
+        settle = np.where(settled, entered, np.inf)
+
+        def pct(q, settle=settle):
+            s = float(np.percentile(settle, q, method="higher"))
+            return s if np.isfinite(s) else None
+
+        out[name] = dict(
+            n=int(z.shape[0]),
+            cost=float(np.mean(v.cost)),
+            success_rate=float(np.mean(settled)),
+            settle_p50_s=pct(50),
+            settle_p90_s=pct(90),
+            peak_thrust_N=float(np.max(v.peak_thrust)) * f_lim,
+            diverged=int(np.sum(v.diverged)),
+        )
+    return out
+
+
+def vehicle(heldout=32, budget=64, starts=8, seed=0) -> None:
+    """``tune --preset vehicle``, then paper against tuned gains on a held-out set of poses and
+    perturbed plants under the same conditions, and at the worst case a gradient search finds
+    against each."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from auvjax import config as scenario
+    from auvjax.io.results import run_metadata, write_json
+    from tuning import cli as tune_cli, cost, optimize, params, sampling, worst
+
+    args = argparse.Namespace(config=None, overrides=[], x64=False, preset="vehicle")
+    cfg, tsec = tune_cli.load_settings(args)
+    dtype = scenario.dtype_of(cfg)
+    system = scenario.build_system(cfg, dtype)
+    space = params.space_from_config(tsec)
+    cs = cost.settings_from_config(tsec, cfg["settle"])
+    problem = optimize.make_problem(system, space, cs)
+    rs = optimize.run_settings_from_config(tsec)
+    load0 = _load()
+    res = optimize.tune(problem, rs, progress=False)
+    print(f"tuned: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
+    thetas = {"paper": optimize.initial_theta(problem), "tuned": res.best_theta}
+    systems = {k: params.apply(space, th, system) for k, th in thetas.items()}
+    wsp = worst.make_space(
+        cfg["target"]["eta_d"],
+        tsec["pose_distance"],
+        tsec["pose_angle"],
+        plant=sampling.perturbation_from_config(tsec),
+    )
+    wp = worst.make_problem(system, cs, "cost", wsp, noise_seed=1000 + seed)
+    # held out: a draw of its own (another seed than the tuning's streams)
+    z = worst.draw(wsp, jax.random.PRNGKey(1000 + seed), heldout, dtype)
+    table = _rows_of(wp, z, systems)
+    print(json.dumps(table, indent=1), flush=True)
+    adversarial = {}
+    for name, closed in systems.items():
+        wpg = dataclasses.replace(wp, system=closed)
+        r = worst.search(wpg, "gradient", budget, seed=seed, progress=False, starts=starts)
+        e = worst.method_entry(wpg, r)
+        row = _rows_of(wpg, jax.numpy.asarray(r.z)[None], {name: closed})[name]
+        adversarial[name] = dict(
+            worst_cost=e["worst_cost"],
+            resimulated=e["resimulated"],
+            rel_diff=e["rel_diff"],
+            eta0=e["eta0"],
+            plant=e["plant"],
+            rollouts=e["rollouts"],
+            **{k: row[k] for k in ("success_rate", "settle_p50_s", "peak_thrust_N")},
+        )
+        print(name, json.dumps(adversarial[name]), flush=True)
+    write_json(
+        VEHICLE_JSON,
+        dict(
+            metadata=run_metadata(cfg, rs.seed, dtype),
+            gains={k: params.as_config(space, th, system) for k, th in thetas.items()},
+            iterations=res.iterations,
+            rollouts=res.rollouts,
+            tune_wall_s=res.wall_s,
+            history=[
+                {k: h.get(k) for k in ("iteration", "train_cost", "heldout_cost", "rollouts")}
+                for h in res.history
+            ],
+            heldout=table,
+            heldout_n=heldout,
+            adversarial=adversarial,
+            adversarial_budget=budget,
+            load_start=load0,
+            load_end=_load(),
+            peak_thrust_limit_N=float(np.max(np.asarray(system.actuator.thrusters.f_max))),
+        ),
+    )
+
+
+def _fmt(v, f="{:.2f}"):
+    return "n/a" if v is None else f.format(v)
+
+
+def _vehicle_block(data: dict) -> str:
+    g = data["gains"]
+    rows = [
+        "| gains | cost | success | settle p50 [s] | settle p90 [s] | peak thrust [N] | diverged |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in data["heldout"].items():
+        rows.append(
+            f"| {name} | {r['cost']:.4f} | {r['success_rate']:.3f} | {_fmt(r['settle_p50_s'])} "
+            f"| {_fmt(r['settle_p90_s'])} | {r['peak_thrust_N']:.1f} | {r['diverged']} |"
+        )
+    adv = [
+        "| gains | worst cost found | re-simulated (rel. diff) | settled | settle [s] "
+        "| peak thrust [N] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in data["adversarial"].items():
+        adv.append(
+            f"| {name} | {r['worst_cost']:.4f} | {r['resimulated']:.4f} ({r['rel_diff']:.1e}) "
+            f"| {'yes' if r['success_rate'] == 1.0 else 'no'} | {_fmt(r['settle_p50_s'])} "
+            f"| {r['peak_thrust_N']:.1f} |"
+        )
+    t = g["tuned"]["controller"]
+    tuned = ", ".join(f"`{k}` {v:.4g}" for k, v in t.items())
+    return "\n".join(
+        [
+            f"`auvjax tune --preset vehicle`: {data['iterations']} iterations, "
+            f"{data['rollouts']} training rollouts, {data['tune_wall_s']:.0f} s of tuning; "
+            f"{_meta_line(data['metadata'], [data['load_start'][0], data['load_end'][0]])}. "
+            f"Tuned gains: {tuned}.",
+            "",
+            f"Held-out set under the same conditions ({data['heldout_n']} poses, each with its "
+            "own perturbed plant, a draw of its own):",
+            "",
+            *rows,
+            "",
+            f"At the worst case a gradient search finds against each ({data['adversarial_budget']} "
+            "rollouts, poses and plants):",
+            "",
+            *adv,
+        ]
+    )

@@ -44,7 +44,8 @@ def register(subparsers) -> None:
         choices=tuple(tconfig.PRESETS),
         default=None,
         help="named [tuning] settings (smoke: a tiny run for a first try; compare: with the "
-        "CMA-ES baseline; robust: over perturbed vehicles); --set still wins",
+        "CMA-ES baseline; robust: over perturbed vehicles; vehicle: thrusters, noisy 50 Hz "
+        "sensing and perturbed vehicles, docs/worst-case.md); --set still wins",
     )
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     p.add_argument(
@@ -65,6 +66,13 @@ def load_settings(args: argparse.Namespace) -> tuple[dict, dict]:
     Order: defaults, the config file, the preset, then every --set (a --set always wins).
     """
     cfg = scenario.config_from_args(args)
+    extra = tconfig.SCENARIO_PRESETS.get(args.preset or "default")
+    if extra:
+        cfg = scenario.merge(cfg, extra, "--preset")
+        for text in getattr(args, "overrides", ()) or ():
+            sec, key, value = scenario.parse_override(text)
+            if sec != "tuning":
+                cfg = scenario.merge(cfg, {sec: {key: value}}, "--set")
     section = dict(cfg["tuning"])
     section.update(tconfig.PRESETS.get(args.preset or "default", {}))
     for text in getattr(args, "overrides", ()) or ():

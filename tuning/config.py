@@ -25,6 +25,8 @@ PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt")
 
 
 BASELINES = ("cmaes", "pycma", "random", "none")
+#: What the cost's effort term charges (``tuning.cost``).
+EFFORTS = ("torque", "thrust")
 #: Gradient optimisers (``tuning.solvers``).
 OPTIMIZERS = ("lm", "lbfgs", "adam")
 #: Ways of evaluating the held-out cost (``tuning.optimize``).
@@ -54,6 +56,9 @@ DEFAULTS: dict[str, Any] = {
     "error_scale": [1.0, 1.0, 1.0, 0.1, 0.1, 0.1],
     "torque_scale": [1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0],
     "divergence_cost": 100.0,
+    # what the effort term charges: the force beyond gravity compensation, or the thrusters
+    "effort": "torque",
+    "w_saturation": 0.0,
     # pose distribution: offset from the target, distance uniform in [lo, hi] m along a uniformly
     # random direction, each Euler angle offset uniform in [-angle, angle] rad
     "pose_distance": [1.0, 8.0],
@@ -109,6 +114,38 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
     "robust": {"robust": True},
+    # the vehicle as it is (with SCENARIO_PRESETS["vehicle"]): thrusters charged, 50 Hz sensing
+    # (one sample per step of dt), perturbed plants; a short run (docs/worst-case.md)
+    "vehicle": {
+        "robust": True,
+        "dt": 0.02,
+        "segment": 25,
+        "effort": "thrust",
+        "w_torque": 0.1,
+        "w_saturation": 1.0,
+        "iterations": 12,
+        "batch": 8,
+        "heldout": 16,
+        "eval_every": 2,
+        "patience": 3,
+    },
+}
+
+#: Scenario sections a preset sets besides ``[tuning]`` (a --set still wins). ``vehicle``: the
+#: ODIN-like thrusters with their limits and lag behind a smooth per-axis limit at what the
+#: layout can deliver on each axis alone, and a noisy pose sensor sampled every step; the
+#: settling tolerance is widened to what that noise allows.
+SCENARIO_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "vehicle": {
+        "actuators": {
+            "thrusters": "odin",
+            "lag": True,
+            "saturation": "tanh",
+            "tau_max": [424.0, 424.0, 600.0, 120.0, 120.0, 240.0],
+        },
+        "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 1},
+        "settle": {"pos_tol": 0.2, "ang_tol": 0.1},
+    },
 }
 
 
@@ -213,6 +250,8 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["error_scale"] = _vector("error_scale", s["error_scale"], 6)
     out["torque_scale"] = _vector("torque_scale", s["torque_scale"], 6)
     out["divergence_cost"] = _number("divergence_cost", s["divergence_cost"])
+    out["effort"] = _choice("effort", s["effort"], EFFORTS)
+    out["w_saturation"] = _number("w_saturation", s["w_saturation"], allow_zero=True)
     d = s["pose_distance"]
     if not isinstance(d, (list, tuple)) or len(d) != 2:
         _fail("pose_distance", f"expected [lo, hi] in m, got {d!r}")
@@ -289,6 +328,9 @@ KEY_DOCS = {
     "error_scale": "pose-error scales [m, m, m, rad, rad, rad]",
     "torque_scale": "effort scales [N, N, N, N m, N m, N m]",
     "divergence_cost": "cost of a rollout that diverged (its gradient counts as zero)",
+    "effort": "torque (tau - g over torque_scale) | thrust (the thrusters' B^+ tau over their "
+    "limits, plus the saturation term; needs actuators.thrusters)",
+    "w_saturation": "weight of the saturation term (1/T) int sum (f/f_lim)^8 dt (effort thrust)",
     "pose_distance": "[lo, hi] distance of the start from the target, m (random direction)",
     "pose_angle": "each start Euler angle is the target's +- up to this, rad",
     "optimizer": "lm (Levenberg-Marquardt on the residuals) | lbfgs (optax, zoom line search) | "

@@ -15,6 +15,17 @@ For one initial pose and horizon ``T`` the cost is::
   ``tau - g_model(eta)`` (the compensation is needed whatever the gains), scaled per axis by
   ``s_tau`` (N, N m), normalised by ``T`` so it too is a time average.
 
+With ``effort = "thrust"`` (a thruster layout is needed) the effort term charges the thrusters
+instead of an ideal actuator's force, and a saturation term is added::
+
+    + w_torque     * (1 / T) * int sum_i (f_i(t) / f_lim,i)^2 dt
+    + w_saturation * (1 / T) * int sum_i (f_i(t) / f_lim,i)^(2 SATURATION_POWER) dt
+
+where ``f = B^+ tau`` are the least-norm thrusts of the force that acted and ``f_lim,i`` the
+larger of thruster i's two limits. The high power is a smooth count of thruster-seconds spent near
+a limit (a thruster at its limit adds one per second, one at half its limit adds 0.4 %), so the
+term reads as the fraction of the horizon the thrusters spend saturated, summed over thrusters.
+
 Integrals use the rollout's trapezoid weights. A diverged member (non-finite state or pitch at the
 singularity) costs ``divergence_cost`` instead, a finite constant: the batch mean stays finite, and
 the optimiser computes that member's gradient as zero rather than NaN (see ``optimize``).
@@ -41,7 +52,9 @@ class CostSettings(NamedTuple):
     horizon: T, s.  dt: step, s.  method: integrator.  segment: steps per checkpointed segment.
     w_error, w_torque: weights.  error_scale: (6,) m, m, m, rad, rad, rad.  torque_scale: (6,)
     N, N, N, N m, N m, N m.  divergence_cost: cost of a diverged member.  settle_position (m),
-    settle_angle (rad): tolerances of the settling metrics.
+    settle_angle (rad): tolerances of the settling metrics.  effort: "torque" (the force beyond
+    gravity compensation) or "thrust" (the thrusts and their saturation, see the module
+    docstring).  w_saturation: weight of the saturation term (effort "thrust" only).
     """
 
     horizon: float = 25.0
@@ -55,6 +68,8 @@ class CostSettings(NamedTuple):
     divergence_cost: float = 100.0
     settle_position: float = 0.1
     settle_angle: float = 0.05
+    effort: str = "torque"
+    w_saturation: float = 0.0
 
     @property
     def n_steps(self) -> int:
@@ -78,33 +93,63 @@ def settings_from_config(section, settle=None) -> CostSettings:
         divergence_cost=float(section["divergence_cost"]),
         settle_position=float(settle.get("pos_tol", 0.1)),
         settle_angle=float(settle.get("ang_tol", 0.05)),
+        effort=section.get("effort", "torque"),
+        w_saturation=float(section.get("w_saturation", 0.0)),
     )
 
 
+#: Power of the saturation term: ``(f / f_lim)^(2 SATURATION_POWER)``.
+SATURATION_POWER = 4
+
+
 class Terms(NamedTuple):
-    """Running integrals: error () = int t |eb/s_e|^2 dt, torque () = int |(tau-g)/s_tau|^2 dt."""
+    """Running integrals: error () = int t |eb/s_e|^2 dt, torque () = int |(tau-g)/s_tau|^2 dt
+    (effort "thrust": int |f/f_lim|^2 dt), saturation () = int sum (f/f_lim)^8 dt (0 for effort
+    "torque")."""
 
     error: jax.Array
     torque: jax.Array
+    saturation: jax.Array = 0.0
 
 
-def cost_monitor(eta_d: jax.Array, model, cs: CostSettings) -> Monitor:
-    """Monitor folding in the two integrals of the cost (see the module docstring).
+def thrust_ratio(thrusters, tau: jax.Array) -> jax.Array:
+    """``B^+ tau / f_lim`` (n, *batch): the least-norm thrusts of the force tau (6, *batch)
+    over each thruster's larger limit."""
+    f_lim = jnp.maximum(jnp.abs(thrusters.f_min), jnp.abs(thrusters.f_max))
+    f = jnp.einsum("ij,j...->i...", thrusters.b_pinv, tau)
+    return f / f_lim.reshape(f_lim.shape + (1,) * (tau.ndim - 1))
 
-    eta_d: (6,) target pose.  model: the controller's model vehicle (for g_model).
+
+def cost_monitor(eta_d: jax.Array, model, cs: CostSettings, thrusters=None) -> Monitor:
+    """Monitor folding in the integrals of the cost (see the module docstring).
+
+    eta_d: (6,) target pose.  model: the controller's model vehicle (for g_model).  thrusters:
+    the layout charged by effort "thrust" (``auvjax.actuators.Thrusters``; needed then).
     """
     dtype = eta_d.dtype
     inv_e = 1.0 / jnp.asarray(cs.error_scale, dtype)
     inv_t = 1.0 / jnp.asarray(cs.torque_scale, dtype)
+    if cs.effort == "thrust" and thrusters is None:
+        raise ValueError("tuning.effort: 'thrust' needs a thruster layout (actuators.thrusters)")
 
     def init(s: Sample) -> Terms:
         z = jnp.zeros((), s.t.dtype)
-        return Terms(z, z)
+        return Terms(z, z, z)
 
     def update(state: Terms, s: Sample, w: jax.Array) -> Terms:
         e = (s.eta - eta_d) * inv_e
-        u = (s.tau - restoring(model, s.eta)) * inv_t
-        return Terms(state.error + w * s.t * sum_rows(e * e), state.torque + w * sum_rows(u * u))
+        if cs.effort == "thrust":
+            u = thrust_ratio(thrusters, s.tau)
+            u2 = u * u
+            sat = sum_rows(u2**SATURATION_POWER)
+        else:
+            u = (s.tau - restoring(model, s.eta)) * inv_t
+            u2, sat = u * u, jnp.zeros_like(s.t)
+        return Terms(
+            state.error + w * s.t * sum_rows(e * e),
+            state.torque + w * sum_rows(u2),
+            state.saturation + w * sat,
+        )
 
     return Monitor(init, update)
 
@@ -186,6 +231,8 @@ def member(
     t_final = cs.n_steps * cs.dt
     err = cs.w_error * 2.0 / t_final**2 * terms.error
     tq = cs.w_torque / t_final * terms.torque
+    if cs.effort == "thrust":
+        tq = tq + cs.w_saturation / t_final * terms.saturation
     raw = err + tq
     bad = summ.diverged | ~jnp.isfinite(raw)
     # double where: the unselected branch must not carry a non-finite value into the gradient
@@ -201,7 +248,10 @@ class Residuals(NamedTuple):
     r: (n_steps + 1, 12, *batch) weighted residuals per sample: rows 0-5 the convergence term's
     ``sqrt(w_error 2 w_k t_k / T^2) eb_i / s_e,i``, rows 6-11 the effort term's
     ``sqrt(w_torque w_k / T) (tau_i - g_i) / s_tau,i`` (``w_k`` the trapezoid weight of sample
-    k), zero for a diverged member.  diverged: (*batch) bool (its cost is ``divergence_cost``).
+    k), zero for a diverged member. Effort "thrust": (n_steps + 1, 6 + 2 n, *batch), the
+    effort rows ``sqrt(w_torque w_k / T) u_i`` and the saturation rows
+    ``sqrt(w_saturation w_k / T) u_i^SATURATION_POWER`` of the n thrusters, ``u = f / f_lim``.
+    diverged: (*batch) bool (its cost is ``divergence_cost``).
     """
 
     r: jax.Array
@@ -227,8 +277,14 @@ def residuals(system: System, eta0: jax.Array, cs: CostSettings) -> Residuals:
     inv_e = (1.0 / jnp.asarray(cs.error_scale, dtype)).reshape((1, 6) + extra)
     inv_t = (1.0 / jnp.asarray(cs.torque_scale, dtype)).reshape((1, 6) + extra)
     eta_d = system.ctrl.eta_d.reshape((1, 6) + extra)
-    g = jax.vmap(lambda e: restoring(system.model, e))(traj.eta)
-    r = jnp.concatenate([sw_e * (traj.eta - eta_d) * inv_e, sw_t * (traj.tau - g) * inv_t], axis=1)
+    if cs.effort == "thrust":
+        u = jax.vmap(lambda tau: thrust_ratio(system.actuator.thrusters, tau))(traj.tau)
+        sw_s = jnp.sqrt(cs.w_saturation / t_final * w).reshape((n + 1, 1) + extra)
+        effort = [sw_t * u, sw_s * u**SATURATION_POWER]
+    else:
+        g = jax.vmap(lambda e: restoring(system.model, e))(traj.eta)
+        effort = [sw_t * (traj.tau - g) * inv_t]
+    r = jnp.concatenate([sw_e * (traj.eta - eta_d) * inv_e, *effort], axis=1)
     bad = summ.diverged | ~jnp.all(jnp.isfinite(r), axis=(0, 1))
     # double where: a diverged member's frozen residuals must carry no tangent
     r = jnp.where(bad, jnp.zeros_like(r), r)

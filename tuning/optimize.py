@@ -89,9 +89,14 @@ def make_problem(system: System, space: params.Space, cs: CostSettings) -> Probl
         system,
         space,
         cs,
-        cost_mod.cost_monitor(eta_d, system.model, cs),
+        cost_mod.cost_monitor(eta_d, system.model, cs, thrusters_of(system)),
         cost_mod.settle_monitor(eta_d, cs),
     )
+
+
+def thrusters_of(system: System):
+    """The closed loop's thruster layout, or None (the effort "thrust" of the cost charges it)."""
+    return None if system.actuator is None else system.actuator.thrusters
 
 
 def initial_theta(problem: Problem) -> dict[str, jax.Array]:

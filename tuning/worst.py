@@ -312,7 +312,7 @@ def make_problem(
         )
     eta_d = system.ctrl.eta_d
     mons = [
-        cost_mod.cost_monitor(eta_d, system.model, cs),
+        cost_mod.cost_monitor(eta_d, system.model, cs, _thrusters(system)),
         cost_mod.settle_monitor(eta_d, cs),
         _settle_surrogate_monitor(eta_d, cs),
     ]
@@ -386,6 +386,8 @@ def _values_of(problem: Problem, summ) -> Values:
     t_final = cs.n_steps * cs.dt
     terms, last_out, surrogate = summ.monitors[:3]
     raw = cs.w_error * 2.0 / t_final**2 * terms.error + cs.w_torque / t_final * terms.torque
+    if cs.effort == "thrust":
+        raw = raw + cs.w_saturation / t_final * terms.saturation
     settle = 2.0 / t_final**2 * surrogate
     if len(summ.monitors) > 3:
         peak_f = summ.monitors[3]
@@ -598,9 +600,17 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     w[0] = w[-1] = 0.5 * cs.dt
     eb = eta - np.asarray(sys.ctrl.eta_d, np.float64)
     e_s = eb / np.asarray(cs.error_scale)
-    u_s = (tau - g) / np.asarray(cs.torque_scale)
     cost = cs.w_error * 2.0 / t_final**2 * np.sum(w * t * np.sum(e_s**2, axis=1))
-    cost += cs.w_torque / t_final * np.sum(w * np.sum(u_s**2, axis=1))
+    thr = _thrusters(sys)
+    if cs.effort == "thrust":
+        f_lim = np.maximum(np.abs(np.asarray(thr.f_min)), np.abs(np.asarray(thr.f_max)))
+        u = tau @ np.asarray(thr.b_pinv, np.float64).T / f_lim
+        cost += cs.w_torque / t_final * np.sum(w * np.sum(u**2, axis=1))
+        sat = np.sum(u ** (2 * cost_mod.SATURATION_POWER), axis=1)
+        cost += cs.w_saturation / t_final * np.sum(w * sat)
+    else:
+        u_s = (tau - g) / np.asarray(cs.torque_scale)
+        cost += cs.w_torque / t_final * np.sum(w * np.sum(u_s**2, axis=1))
     dp, da = eb[:, :3] / cs.settle_position, eb[:, 3:] / cs.settle_angle
     e = np.sqrt(np.sum(dp**2, axis=1) + np.sum(da**2, axis=1) + SQRT_FLOOR)
     h = np.logaddexp(0.0, SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
@@ -611,7 +621,6 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
         peak_tau=float(np.max(np.abs(tau) / np.asarray(cs.torque_scale))),
         final_error=float(np.sqrt(np.sum(e_s[-1] ** 2) + SQRT_FLOOR)),
     )
-    thr = _thrusters(sys)
     if thr is not None:
         f = tau @ np.asarray(thr.b_pinv, np.float64).T
         f_lim = np.maximum(np.abs(np.asarray(thr.f_min)), np.abs(np.asarray(thr.f_max)))
