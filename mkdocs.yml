@@ -48,6 +48,7 @@ nav:
   - Monte Carlo: montecarlo.md
   - Realistic conditions: realistic.md
   - Tuning gains: tuning.md
+  - Worst case: worst-case.md
   - Adding a vehicle: vehicles.md
   - Notebooks:
       - notebooks.md
@@ -109,3 +110,5 @@ nav:
           - tuning.baseline: api/tuning/baseline.md
           - tuning.report: api/tuning/report.md
           - tuning.cli: api/tuning/cli.md
+          - tuning.worst: api/tuning/worst.md
+          - tuning.worst_cli: api/tuning/worst_cli.md

@@ -104,7 +104,7 @@ def _meta_line(meta: dict, load=None) -> str:
         f"{meta['dtype']}"
     )
     if load:
-        text += f", load average {load[0]}-{load[1]}"
+        text += f", load average {load[0]} at the start and {load[1]} at the end (2 cores shared)"
     return text
 
 
@@ -163,10 +163,10 @@ def _acceptance_block(data: dict) -> str:
 
 
 def _fill(text: str, name: str, block: str) -> str:
-    pat = re.compile(rf"(<!-- generated: {name} -->\n).*?(\n<!-- end: {name} -->)", re.S)
+    pat = re.compile(rf"(<!-- generated: {name} -->\n).*?(<!-- end: {name} -->)", re.S)
     if not pat.search(text):
         raise SystemExit(f"{PAGE}: no generated block {name!r}")
-    return pat.sub(lambda m: m.group(1) + block + m.group(2), text)
+    return pat.sub(lambda m: m.group(1) + block + "\n" + m.group(2), text)
 
 
 def page() -> None:
@@ -195,10 +195,6 @@ def main(argv=None) -> int:
         page()
     print(f"{a.what}: {time.perf_counter() - t:.0f} s")
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
 
 
 def _rows_of(wp, z, systems: dict) -> dict:
@@ -356,3 +352,7 @@ def _vehicle_block(data: dict) -> str:
             *adv,
         ]
     )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
