@@ -252,6 +252,8 @@ def vehicle(heldout=32, budget=64, starts=8, seed=0) -> None:
     problem = optimize.make_problem(system, space, cs)
     rs = optimize.run_settings_from_config(tsec)
     load0 = _load()
+    # taken before the run: the commit that ran, whatever the tree holds when it ends
+    meta = run_metadata(cfg, rs.seed, dtype)
     res = optimize.tune(problem, rs, progress=False)
     print(f"tuned: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
     thetas = {"paper": optimize.initial_theta(problem), "tuned": res.best_theta}
@@ -286,7 +288,7 @@ def vehicle(heldout=32, budget=64, starts=8, seed=0) -> None:
     write_json(
         VEHICLE_JSON,
         dict(
-            metadata=run_metadata(cfg, rs.seed, dtype),
+            metadata=meta,
             gains={k: params.as_config(space, th, system) for k, th in thetas.items()},
             iterations=res.iterations,
             rollouts=res.rollouts,
