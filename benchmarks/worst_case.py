@@ -230,7 +230,7 @@ def _rows_of(wp, z, systems: dict) -> dict:
     return out
 
 
-def vehicle(heldout=32, budget=64, starts=8, seed=0) -> None:
+def vehicle(heldout=32, budget=48, starts=8, seed=0) -> None:
     """``tune --preset vehicle``, then paper against tuned gains on a held-out set of poses and
     perturbed plants under the same conditions, and at the worst case a gradient search finds
     against each."""

@@ -24,7 +24,7 @@ import jax
 from auvjax import config as scenario
 from auvjax.cli import add_common_arguments
 from auvjax.io.results import run_metadata, save_figure, write_json
-from tuning import baseline, config as tconfig, cost, optimize, params, report
+from tuning import baseline, config as tconfig, cost, minmax, optimize, params, report
 
 tconfig.register()
 
@@ -44,8 +44,9 @@ def register(subparsers) -> None:
         choices=tuple(tconfig.PRESETS),
         default=None,
         help="named [tuning] settings (smoke: a tiny run for a first try; compare: with the "
-        "CMA-ES baseline; robust: over perturbed vehicles; vehicle: thrusters, noisy 50 Hz "
-        "sensing and perturbed vehicles, docs/worst-case.md); --set still wins",
+        "CMA-ES baseline; robust: over perturbed vehicles; minmax: against an adversarial "
+        "pool of starts; vehicle: thrusters, noisy 50 Hz sensing and perturbed vehicles; "
+        "docs/worst-case.md); --set still wins",
     )
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     p.add_argument(
@@ -117,14 +118,25 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
 
-    res = optimize.tune(
-        problem,
-        rs,
-        out,
-        resume=args.resume,
-        progress=progress,
-        metadata=run_metadata(cfg, rs.seed, dtype),
-    )
+    if tsec["minmax_every"]:
+        res = minmax.tune(
+            problem,
+            rs,
+            tsec["minmax_every"],
+            tsec["minmax_pool"],
+            tsec["minmax_steps"],
+            tsec["minmax_lr"],
+            progress,
+        )
+    else:
+        res = optimize.tune(
+            problem,
+            rs,
+            out,
+            resume=args.resume,
+            progress=progress,
+            metadata=run_metadata(cfg, rs.seed, dtype),
+        )
     gains = params.as_config(space, res.best_theta, system)
     write_json(out / "gains.json", gains)
     (out / "gains.toml").write_text(scenario.config_to_toml(gains, comments=False))

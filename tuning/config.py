@@ -88,6 +88,11 @@ DEFAULTS: dict[str, Any] = {
     "baseline_batch": 8,
     "baseline_sigma": 0.5,
     "baseline_eval_every": 1,
+    # min-max tuning against an adversarial pool of starts (tuning.minmax; 0: off)
+    "minmax_every": 0,
+    "minmax_pool": 16,
+    "minmax_steps": 3,
+    "minmax_lr": 0.2,
     # robust tuning over perturbed vehicles (plant perturbed, controller model nominal)
     "robust": False,
     "perturb_mass": 0.02,
@@ -114,8 +119,19 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
     "robust": {"robust": True},
+    # min-max: the pool refreshed by 3 ascent steps every 5 Adam steps (docs/worst-case.md)
+    "minmax": {
+        "minmax_every": 5,
+        "optimizer": "adam",
+        "grad_mode": "forward",
+        "iterations": 40,
+        "batch": 16,
+        "learning_rate": 0.1,
+    },
     # the vehicle as it is (with SCENARIO_PRESETS["vehicle"]): thrusters charged, 50 Hz sensing
     # (one sample per step of dt), perturbed plants; a short run (docs/worst-case.md)
+    # K_d and K_v per axis: the rotational axes (a few kg m^2 of inertia behind 50 Hz samples
+    # and lagged thrusters) need far lower gains than the translational ones (125 kg)
     "vehicle": {
         "robust": True,
         "dt": 0.02,
@@ -123,11 +139,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         "effort": "thrust",
         "w_torque": 0.1,
         "w_saturation": 1.0,
-        "iterations": 12,
-        "batch": 8,
+        "per_axis": "k_d k_v",
+        "optimizer": "adam",
+        "learning_rate": 0.3,
+        "iterations": 15,
+        "batch": 4,
         "heldout": 16,
-        "eval_every": 2,
-        "patience": 3,
+        "eval_every": 3,
+        "patience": 8,
     },
 }
 
@@ -297,6 +316,12 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["baseline_batch"] = _integer("baseline_batch", s["baseline_batch"], 1)
     out["baseline_eval_every"] = _integer("baseline_eval_every", s["baseline_eval_every"], 1)
     out["baseline_sigma"] = _number("baseline_sigma", s["baseline_sigma"])
+    out["minmax_every"] = _integer("minmax_every", s["minmax_every"], 0)
+    out["minmax_pool"] = _integer("minmax_pool", s["minmax_pool"], 1)
+    out["minmax_steps"] = _integer("minmax_steps", s["minmax_steps"], 1)
+    out["minmax_lr"] = _number("minmax_lr", s["minmax_lr"])
+    if out["minmax_every"] and (s["robust"] is True or out["optimizer"] != "adam"):
+        _fail("minmax_every", "min-max tuning runs with optimizer = adam on nominal plants")
     if not isinstance(s["robust"], bool):
         _fail("robust", f"expected true or false, got {s['robust']!r}")
     out["robust"] = s["robust"]
@@ -360,6 +385,10 @@ KEY_DOCS = {
     "baseline_eval_every": "held-out evaluation every n baseline generations",
     "baseline_sigma": "initial step of the baseline in the unconstrained parameters",
     "robust": "train over perturbed vehicles (controller model stays nominal)",
+    "minmax_every": "min-max tuning: refresh the adversarial pool every n steps (0: off)",
+    "minmax_pool": "starts in the adversarial pool",
+    "minmax_steps": "projected ascent steps of the pool per refresh",
+    "minmax_lr": "Adam step of the pool's ascent, in unit coordinates of the pose set",
     "perturb_mass": "relative spread of mass and inertia (uniform +-)",
     "perturb_added_mass": "relative spread of the added mass",
     "perturb_drag": "relative spread of linear and quadratic drag",
@@ -376,5 +405,6 @@ def register() -> bool:
     kinds.update({"baseline_batch": "int", "baseline_rollouts": "int"})
     kinds.update({"baseline_eval_every": "int", "refresh_every": "int", "lbfgs_memory": "int"})
     kinds["coarse_iterations"] = "int"
+    kinds.update({"minmax_every": "int", "minmax_pool": "int", "minmax_steps": "int"})
     scenario.register_section("tuning", DEFAULTS, DOC, kinds=kinds, key_docs=KEY_DOCS)
     return True

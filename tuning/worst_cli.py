@@ -57,8 +57,13 @@ def register(subparsers) -> None:
         default="gradient,random,cmaes",
         help=f"comma-separated, of {', '.join(worst.METHODS)} (default gradient,random,cmaes)",
     )
-    p.add_argument("--batch", type=int, default=8, help="cases per call of every method")
-    p.add_argument("--learning-rate", type=float, default=0.1, help="Adam's step, unit coordinates")
+    p.add_argument(
+        "--batch", type=int, default=8, help="cases per call of random search and CMA-ES"
+    )
+    p.add_argument(
+        "--starts", type=int, default=16, help="cases the gradient ascent moves together"
+    )
+    p.add_argument("--learning-rate", type=float, default=0.2, help="Adam's step, unit coordinates")
     p.add_argument("--sigma", type=float, default=0.5, help="CMA-ES initial step, unit coords")
     p.add_argument(
         "--current-lo",
