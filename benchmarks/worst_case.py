@@ -174,6 +174,8 @@ def page() -> None:
     text = PAGE.read_text()
     if ACCEPT_JSON.is_file():
         text = _fill(text, "acceptance", _acceptance_block(json.loads(ACCEPT_JSON.read_text())))
+    if MINMAX_JSON.is_file():
+        text = _fill(text, "minmax", _minmax_block(json.loads(MINMAX_JSON.read_text())))
     if VEHICLE_JSON.is_file():
         text = _fill(text, "vehicle", _vehicle_block(json.loads(VEHICLE_JSON.read_text())))
     PAGE.write_text(text)
@@ -181,7 +183,7 @@ def page() -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("what", choices=("acceptance", "vehicle", "page"))
+    p.add_argument("what", choices=("acceptance", "vehicle", "minmax", "page"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--budget", type=int, default=256)
     a = p.parse_args(argv)
@@ -191,6 +193,8 @@ def main(argv=None) -> int:
         acceptance(tuple(a.seeds), a.budget)
     elif a.what == "vehicle":
         vehicle()
+    elif a.what == "minmax":
+        minmax()
     else:
         page()
     print(f"{a.what}: {time.perf_counter() - t:.0f} s")
@@ -352,6 +356,139 @@ def _vehicle_block(data: dict) -> str:
             "rollouts, poses and plants):",
             "",
             *adv,
+        ]
+    )
+
+
+def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
+    """Nominal, robust and min-max gains (each ``iterations`` steps from the paper's gains): the
+    worst case a fresh gradient search (other seeds, a larger budget) finds against each, and
+    the held-out average cost."""
+    import numpy as np
+
+    from auvjax import config as scenario
+    from auvjax.io.results import run_metadata, write_json
+    from tuning import cli as tune_cli, cost, minmax as mm, optimize, params, report, worst
+
+    runs = {"nominal": None, "robust": "robust", "minmax": "minmax"}
+    load0 = _load()
+    meta, out = None, {}
+    for name, preset in runs.items():
+        args = argparse.Namespace(
+            config=None,
+            overrides=[f"tuning.iterations={iterations}"],
+            x64=False,
+            preset=preset,
+        )
+        cfg, tsec = tune_cli.load_settings(args)
+        dtype = scenario.dtype_of(cfg)
+        system = scenario.build_system(cfg, dtype)
+        space = params.space_from_config(tsec)
+        problem = optimize.make_problem(
+            system, space, cost.settings_from_config(tsec, cfg["settle"])
+        )
+        rs = optimize.run_settings_from_config(tsec)
+        meta = meta or run_metadata(cfg, rs.seed, dtype)
+        if tsec["minmax_every"]:
+            res = mm.tune(
+                problem,
+                rs,
+                tsec["minmax_every"],
+                tsec["minmax_pool"],
+                tsec["minmax_steps"],
+                tsec["minmax_lr"],
+                progress=False,
+            )
+        else:
+            res = optimize.tune(problem, rs, progress=False)
+        out[name] = dict(
+            gains=params.as_config(space, res.best_theta, system),
+            iterations=res.iterations,
+            rollouts=res.rollouts,
+            tune_wall_s=res.wall_s,
+            theta=res.best_theta,
+            cfg_problem=problem,
+            rs=rs,
+        )
+        print(f"{name}: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
+    rows = {}
+    base = out["nominal"]
+    problem, rs = base["cfg_problem"], base["rs"]
+    out = {"paper": dict(theta=optimize.initial_theta(problem), gains=None), **out}
+    eta_ho, _ = optimize.heldout_draw(problem, rs, perturbed=False)
+    for name, r in out.items():
+        avg = report.evaluate(problem, r["theta"], eta_ho)
+        sys_ = params.apply(problem.space, r["theta"], problem.system)
+        space = worst.make_space(
+            np.asarray(problem.system.ctrl.eta_d), rs.pose_distance, rs.pose_angle
+        )
+        wp = worst.make_problem(sys_, problem.cs, "cost", space)
+        found = []
+        for seed in seeds:
+            w = worst.search(wp, "gradient", budget, seed=seed, progress=False, starts=starts)
+            e = worst.method_entry(wp, w)
+            found.append(
+                dict(
+                    seed=seed,
+                    worst_cost=e["worst_cost"],
+                    resimulated=e["resimulated"],
+                    rel_diff=e["rel_diff"],
+                    eta0=e["eta0"],
+                )
+            )
+        rows[name] = dict(
+            gains=r["gains"],
+            iterations=r.get("iterations"),
+            rollouts=r.get("rollouts"),
+            tune_wall_s=r.get("tune_wall_s"),
+            average_cost=avg["cost"],
+            success_rate=avg["success_rate"],
+            heldout_worst=max(f["worst_cost"] for f in found),
+            searches=found,
+        )
+        print(name, json.dumps({k: rows[name][k] for k in ("average_cost", "heldout_worst")}))
+    write_json(
+        MINMAX_JSON,
+        dict(
+            metadata=meta,
+            iterations=iterations,
+            budget=budget,
+            starts=starts,
+            seeds=list(seeds),
+            heldout_n=int(eta_ho.shape[0]),
+            rows=rows,
+            load_start=load0,
+            load_end=_load(),
+        ),
+    )
+
+
+def _minmax_block(data: dict) -> str:
+    rows = [
+        "| gains | held-out worst cost | average cost | success (average set) | tuning rollouts |",
+        "|---|---|---|---|---|",
+    ]
+    for name, r in data["rows"].items():
+        rows.append(
+            f"| {name} | {r['heldout_worst']:.4f} | {r['average_cost']:.4f} | "
+            f"{r['success_rate']:.3f} | {r['rollouts'] if r['rollouts'] is not None else '-'} |"
+        )
+    nom, mm = data["rows"]["nominal"], data["rows"]["minmax"]
+    d_worst = (mm["heldout_worst"] - nom["heldout_worst"]) / nom["heldout_worst"]
+    d_avg = (mm["average_cost"] - nom["average_cost"]) / nom["average_cost"]
+    return "\n".join(
+        [
+            f"Each set of gains tuned for {data['iterations']} iterations from the paper's; the "
+            f"held-out worst case is the highest cost a fresh gradient search finds against "
+            f"each (seeds {', '.join(map(str, data['seeds']))}, {data['budget']} rollouts, "
+            f"{data['starts']} starts; the tuning used other seeds), the average cost that of "
+            f"the {data['heldout_n']} held-out random starts; "
+            f"{_meta_line(data['metadata'], [data['load_start'][0], data['load_end'][0]])}:",
+            "",
+            *rows,
+            "",
+            f"Min-max against nominal gains: held-out worst case {100 * d_worst:+.1f} %, "
+            f"average case {100 * d_avg:+.1f} %.",
         ]
     )
 
