@@ -260,6 +260,7 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0) -> None:
     meta = run_metadata(cfg, rs.seed, dtype)
     res = optimize.tune(problem, rs, progress=False)
     print(f"tuned: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
+    print(params.as_config(space, res.best_theta, system), flush=True)
     thetas = {"paper": optimize.initial_theta(problem), "tuned": res.best_theta}
     systems = {k: params.apply(space, th, system) for k, th in thetas.items()}
     wsp = worst.make_space(
