@@ -186,13 +186,15 @@ def main(argv=None) -> int:
     p.add_argument("what", choices=("acceptance", "vehicle", "minmax", "page"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--budget", type=int, default=256)
+    p.add_argument("--set", dest="overrides", action="append", default=[], help="vehicle: --set")
+    p.add_argument("--json", type=Path, default=None, help="vehicle: the JSON file to write")
     a = p.parse_args(argv)
     _setup()
     t = time.perf_counter()
     if a.what == "acceptance":
         acceptance(tuple(a.seeds), a.budget)
     elif a.what == "vehicle":
-        vehicle()
+        vehicle(overrides=a.overrides, out=a.json or VEHICLE_JSON)
     elif a.what == "minmax":
         minmax()
     else:
@@ -234,7 +236,7 @@ def _rows_of(wp, z, systems: dict) -> dict:
     return out
 
 
-def vehicle(heldout=32, budget=48, starts=8, seed=0) -> None:
+def vehicle(heldout=32, budget=48, starts=8, seed=0, overrides=(), out=VEHICLE_JSON) -> None:
     """``tune --preset vehicle``, then paper against tuned gains on a held-out set of poses and
     perturbed plants under the same conditions, and at the worst case a gradient search finds
     against each."""
@@ -247,7 +249,7 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0) -> None:
     from auvjax.io.results import run_metadata, write_json
     from tuning import cli as tune_cli, cost, optimize, params, sampling, worst
 
-    args = argparse.Namespace(config=None, overrides=[], x64=False, preset="vehicle")
+    args = argparse.Namespace(config=None, overrides=list(overrides), x64=False, preset="vehicle")
     cfg, tsec = tune_cli.load_settings(args)
     dtype = scenario.dtype_of(cfg)
     system = scenario.build_system(cfg, dtype)
@@ -291,7 +293,7 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0) -> None:
         )
         print(name, json.dumps(adversarial[name]), flush=True)
     write_json(
-        VEHICLE_JSON,
+        out,
         dict(
             metadata=meta,
             gains={k: params.as_config(space, th, system) for k, th in thetas.items()},
@@ -308,6 +310,7 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0) -> None:
             adversarial_budget=budget,
             load_start=load0,
             load_end=_load(),
+            overrides=list(overrides),
             peak_thrust_limit_N=float(np.max(np.asarray(system.actuator.thrusters.f_max))),
         ),
     )

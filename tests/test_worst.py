@@ -238,3 +238,37 @@ def test_peak_thrust_is_the_least_norm_thrust_of_the_force():
     np.testing.assert_allclose(float(v.peak_thrust[0]), again["peak_thrust"], rtol=1e-10)
     np.testing.assert_allclose(float(v.cost[0]), again["cost"], rtol=1e-10)
     np.testing.assert_allclose(float(v.settle[0]), again["settle"], rtol=1e-10)
+
+
+def test_thrust_cost_monitor_equals_its_residuals():
+    """Effort "thrust" (the vehicle preset's cost): the monitor's cost equals the sum of the
+    squared residuals the Levenberg-Marquardt solver works on (float64), and it charges the
+    saturation term."""
+    from tuning import members, optimize, params
+
+    cfg = scenario.merge(
+        scenario.load_config(),
+        {"actuators": {"thrusters": "odin", "lag": True, "saturation": "tanh", "tau_max": 500.0}},
+    )
+    tsec = tconfig.validate({**cfg["tuning"], **SHORT, "effort": "thrust", "w_saturation": 2.0})
+    system = scenario.build_system(cfg, jnp.float64)
+    space = params.space_from_config(tsec)
+    cs = cost.settings_from_config(tsec, cfg["settle"])
+    pr = optimize.make_problem(system, space, cs)
+    theta = optimize.initial_theta(pr)
+    eta0 = jnp.asarray([[9.5, 1.0, 5.5, 0.3, 0.1, 0.25], [6.0, -2.0, 4.0, 0.0, 0.3, 0.1]])
+    res = members.results(pr, members.broadcast(theta, 2), eta0)
+    r = members.residuals(pr, members.broadcast(theta, 2), eta0)
+    assert r.r.shape[-1] == 6 + 2 * system.actuator.thrusters.n
+    np.testing.assert_allclose(res.cost, np.sum(np.asarray(r.r) ** 2, axis=(1, 2)), rtol=1e-10)
+    no_sat = optimize.make_problem(system, space, cs._replace(w_saturation=0.0))
+    lower = members.results(no_sat, members.broadcast(theta, 2), eta0).cost
+    assert np.all(np.asarray(res.cost) > np.asarray(lower))
+
+
+def test_minmax_preset_refuses_a_robust_or_non_adam_run(tmp_path, capsys):
+    status = cli.main(
+        ["tune", "--preset", "minmax", "--set", "tuning.robust=true", "--out", str(tmp_path)]
+    )
+    err = capsys.readouterr().err.strip()
+    assert status == 2 and err.startswith("auvjax: error: tuning.minmax_every"), err

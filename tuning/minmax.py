@@ -77,7 +77,16 @@ def tune(
     ho_eta, _ = optimize.heldout_draw(problem, rs, perturbed=False)
     history, rollouts = [], 0
     h0 = float(np.mean(jax.device_get(ev(theta, ho_eta, None).cost)))
-    history.append(dict(iteration=0, heldout_cost=h0, rollouts=0, pool_worst=None))
+    history.append(
+        dict(
+            iteration=0,
+            train_cost=None,
+            heldout_cost=h0,
+            rollouts=0,
+            pool_worst=None,
+            wall_s=time.perf_counter() - t0,
+        )
+    )
     bar = tqdm(total=rs.iterations, desc="tune minmax", unit="it", disable=not progress)
     pool_worst = None
     for i in range(rs.iterations):
