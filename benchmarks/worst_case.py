@@ -27,6 +27,9 @@ RESULTS = ROOT / "benchmarks" / "results"
 ACCEPT_JSON = RESULTS / "worst-case.json"
 MINMAX_JSON = RESULTS / "worst-case-minmax.json"
 VEHICLE_JSON = RESULTS / "worst-case-vehicle.json"
+#: The same with the effort weighted less (``--set tuning.w_torque=0.01 --set
+#: tuning.w_saturation=0.1``).
+VEHICLE_EFFORT_JSON = RESULTS / "worst-case-vehicle-effort.json"
 PAGE = ROOT / "docs" / "worst-case.md"
 FIGURES = ROOT / "docs" / "figures"
 METHODS = ("gradient", "random", "cmaes")
@@ -178,6 +181,9 @@ def page() -> None:
         text = _fill(text, "minmax", _minmax_block(json.loads(MINMAX_JSON.read_text())))
     if VEHICLE_JSON.is_file():
         text = _fill(text, "vehicle", _vehicle_block(json.loads(VEHICLE_JSON.read_text())))
+    if VEHICLE_EFFORT_JSON.is_file():
+        data = json.loads(VEHICLE_EFFORT_JSON.read_text())
+        text = _fill(text, "vehicle-effort", _vehicle_block(data))
     PAGE.write_text(text)
 
 
@@ -344,9 +350,10 @@ def _vehicle_block(data: dict) -> str:
         )
     t = g["tuned"]["controller"]
     tuned = ", ".join(f"`{k}` {v:.4g}" for k, v in t.items())
+    sets = "".join(f" --set {o}" for o in data.get("overrides", []))
     return "\n".join(
         [
-            f"`auvjax tune --preset vehicle`: {data['iterations']} iterations, "
+            f"`auvjax tune --preset vehicle{sets}`: {data['iterations']} iterations, "
             f"{data['rollouts']} training rollouts, {data['tune_wall_s']:.0f} s of tuning; "
             f"{_meta_line(data['metadata'], [data['load_start'][0], data['load_end'][0]])}. "
             f"Tuned gains: {tuned}.",

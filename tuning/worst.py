@@ -287,7 +287,7 @@ def _peak_thrust_monitor(system: System) -> Monitor:
         return jnp.zeros((), s.t.dtype)
 
     def update(peak, s: Sample, w):
-        f = thr.b_pinv @ jax.lax.stop_gradient(s.tau)
+        f = thr.b_pinv @ s.tau
         return jnp.maximum(peak, jnp.max(jnp.abs(f) * inv_f))
 
     return Monitor(init, update)
