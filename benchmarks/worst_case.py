@@ -349,7 +349,11 @@ def _vehicle_block(data: dict) -> str:
             f"| {r['peak_thrust_N']:.1f} |"
         )
     t = g["tuned"]["controller"]
-    tuned = ", ".join(f"`{k}` {v:.4g}" for k, v in t.items())
+
+    def num(v):
+        return "[" + ", ".join(f"{x:.3g}" for x in v) + "]" if isinstance(v, list) else f"{v:.3g}"
+
+    tuned = ", ".join(f"`{k}` {num(v)}" for k, v in t.items())
     sets = "".join(f" --set {o}" for o in data.get("overrides", []))
     return "\n".join(
         [
