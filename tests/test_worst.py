@@ -172,7 +172,7 @@ def test_objective_gradients_through_the_thruster_path():
 def test_worst_case_resimulates_to_the_reported_value():
     pr = _problem("cost", dtype=jnp.float32)
     for method in ("gradient", "random"):
-        res = worst.search(pr, method, budget=8, batch=4, progress=False)
+        res = worst.search(pr, method, budget=8, batch=4, progress=False, starts=4)
         assert res.rollouts == 8 and len(res.curve) == 2
         e = worst.method_entry(pr, res)
         assert e["rel_diff"] < RESIM_RTOL, e
@@ -186,7 +186,7 @@ def test_worst_case_resimulates_to_the_reported_value():
 def test_gradient_ascent_climbs():
     """A few projected steps from one start raise the objective above the start's."""
     pr = _problem("cost", dtype=jnp.float32)
-    res = worst.search(pr, "gradient", budget=6, batch=1, learning_rate=0.1, progress=False)
+    res = worst.search(pr, "gradient", budget=6, learning_rate=0.1, progress=False, starts=1)
     assert res.curve[-1][1] > res.curve[0][1]
 
 
