@@ -50,6 +50,7 @@ nav:
   - Realistic conditions: realistic.md
   - Realistic performance: realistic-performance.md
   - Tuning gains: tuning.md
+  - Worst case: worst-case.md
   - Adding a vehicle: vehicles.md
   - Notebooks:
       - notebooks.md
@@ -112,3 +113,5 @@ nav:
           - tuning.baseline: api/tuning/baseline.md
           - tuning.report: api/tuning/report.md
           - tuning.cli: api/tuning/cli.md
+          - tuning.worst: api/tuning/worst.md
+          - tuning.worst_cli: api/tuning/worst_cli.md

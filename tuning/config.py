@@ -25,6 +25,8 @@ PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt")
 
 
 BASELINES = ("cmaes", "pycma", "random", "none")
+#: What the cost's effort term charges (``tuning.cost``).
+EFFORTS = ("torque", "thrust")
 #: Gradient optimisers (``tuning.solvers``).
 OPTIMIZERS = ("lm", "lbfgs", "adam")
 #: Ways of evaluating the held-out cost (``tuning.optimize``).
@@ -54,6 +56,9 @@ DEFAULTS: dict[str, Any] = {
     "error_scale": [1.0, 1.0, 1.0, 0.1, 0.1, 0.1],
     "torque_scale": [1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0],
     "divergence_cost": 100.0,
+    # what the effort term charges: the force beyond gravity compensation, or the thrusters
+    "effort": "torque",
+    "w_saturation": 0.0,
     # pose distribution: offset from the target, distance uniform in [lo, hi] m along a uniformly
     # random direction, each Euler angle offset uniform in [-angle, angle] rad
     "pose_distance": [1.0, 8.0],
@@ -83,6 +88,11 @@ DEFAULTS: dict[str, Any] = {
     "baseline_batch": 8,
     "baseline_sigma": 0.5,
     "baseline_eval_every": 1,
+    # min-max tuning against an adversarial pool of starts (tuning.minmax; 0: off)
+    "minmax_every": 0,
+    "minmax_pool": 16,
+    "minmax_steps": 3,
+    "minmax_lr": 0.2,
     # robust tuning over perturbed vehicles (plant perturbed, controller model nominal)
     "robust": False,
     "perturb_mass": 0.02,
@@ -112,6 +122,52 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
     "robust": {"robust": True},
+    # min-max: the pool refreshed by 3 ascent steps every 5 Adam steps (docs/worst-case.md)
+    "minmax": {
+        "minmax_every": 5,
+        "optimizer": "adam",
+        "grad_mode": "forward",
+        "iterations": 40,
+        "batch": 16,
+        "learning_rate": 0.1,
+    },
+    # the vehicle as it is (with SCENARIO_PRESETS["vehicle"]): thrusters charged, 50 Hz sensing
+    # (one sample per step of dt), perturbed plants; a short run (docs/worst-case.md)
+    # K_d and K_v per axis: the rotational axes (a few kg m^2 of inertia behind 50 Hz samples
+    # and lagged thrusters) need far lower gains than the translational ones (125 kg)
+    "vehicle": {
+        "robust": True,
+        "dt": 0.02,
+        "segment": 25,
+        "effort": "thrust",
+        "w_torque": 0.1,
+        "w_saturation": 1.0,
+        "per_axis": "k_d k_v",
+        "optimizer": "adam",
+        "learning_rate": 0.5,
+        "iterations": 30,
+        "batch": 4,
+        "heldout": 16,
+        "eval_every": 3,
+        "patience": 8,
+    },
+}
+
+#: Scenario sections a preset sets besides ``[tuning]`` (a --set still wins). ``vehicle``: the
+#: ODIN-like thrusters with their limits and lag behind a smooth per-axis limit at what the
+#: layout can deliver on each axis alone, and a noisy pose sensor sampled every step; the
+#: settling tolerance is widened to what that noise allows.
+SCENARIO_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "vehicle": {
+        "actuators": {
+            "thrusters": "odin",
+            "lag": True,
+            "saturation": "tanh",
+            "tau_max": [424.0, 424.0, 600.0, 120.0, 120.0, 240.0],
+        },
+        "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 1},
+        "settle": {"pos_tol": 0.2, "ang_tol": 0.1},
+    },
 }
 
 
@@ -216,6 +272,8 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["error_scale"] = _vector("error_scale", s["error_scale"], 6)
     out["torque_scale"] = _vector("torque_scale", s["torque_scale"], 6)
     out["divergence_cost"] = _number("divergence_cost", s["divergence_cost"])
+    out["effort"] = _choice("effort", s["effort"], EFFORTS)
+    out["w_saturation"] = _number("w_saturation", s["w_saturation"], allow_zero=True)
     d = s["pose_distance"]
     if not isinstance(d, (list, tuple)) or len(d) != 2:
         _fail("pose_distance", f"expected [lo, hi] in m, got {d!r}")
@@ -261,6 +319,12 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["baseline_batch"] = _integer("baseline_batch", s["baseline_batch"], 1)
     out["baseline_eval_every"] = _integer("baseline_eval_every", s["baseline_eval_every"], 1)
     out["baseline_sigma"] = _number("baseline_sigma", s["baseline_sigma"])
+    out["minmax_every"] = _integer("minmax_every", s["minmax_every"], 0)
+    out["minmax_pool"] = _integer("minmax_pool", s["minmax_pool"], 1)
+    out["minmax_steps"] = _integer("minmax_steps", s["minmax_steps"], 1)
+    out["minmax_lr"] = _number("minmax_lr", s["minmax_lr"])
+    if out["minmax_every"] and (s["robust"] is True or out["optimizer"] != "adam"):
+        _fail("minmax_every", "min-max tuning runs with optimizer = adam on nominal plants")
     if not isinstance(s["robust"], bool):
         _fail("robust", f"expected true or false, got {s['robust']!r}")
     out["robust"] = s["robust"]
@@ -292,6 +356,9 @@ KEY_DOCS = {
     "error_scale": "pose-error scales [m, m, m, rad, rad, rad]",
     "torque_scale": "effort scales [N, N, N, N m, N m, N m]",
     "divergence_cost": "cost of a rollout that diverged (its gradient counts as zero)",
+    "effort": "torque (tau - g over torque_scale) | thrust (the thrusters' B^+ tau over their "
+    "limits, plus the saturation term; needs actuators.thrusters)",
+    "w_saturation": "weight of the saturation term (1/T) int sum (f/f_lim)^8 dt (effort thrust)",
     "pose_distance": "[lo, hi] distance of the start from the target, m (random direction)",
     "pose_angle": "each start Euler angle is the target's +- up to this, rad",
     "optimizer": "lm (Levenberg-Marquardt on the residuals) | lbfgs (optax, zoom line search) | "
@@ -321,6 +388,10 @@ KEY_DOCS = {
     "baseline_eval_every": "held-out evaluation every n baseline generations",
     "baseline_sigma": "initial step of the baseline in the unconstrained parameters",
     "robust": "train over perturbed vehicles (controller model stays nominal)",
+    "minmax_every": "min-max tuning: refresh the adversarial pool every n steps (0: off)",
+    "minmax_pool": "starts in the adversarial pool",
+    "minmax_steps": "projected ascent steps of the pool per refresh",
+    "minmax_lr": "Adam step of the pool's ascent, in unit coordinates of the pose set",
     "perturb_mass": "relative spread of mass and inertia (uniform +-)",
     "perturb_added_mass": "relative spread of the added mass",
     "perturb_drag": "relative spread of linear and quadratic drag",
@@ -337,5 +408,6 @@ def register() -> bool:
     kinds.update({"baseline_batch": "int", "baseline_rollouts": "int"})
     kinds.update({"baseline_eval_every": "int", "refresh_every": "int", "lbfgs_memory": "int"})
     kinds["coarse_iterations"] = "int"
+    kinds.update({"minmax_every": "int", "minmax_pool": "int", "minmax_steps": "int"})
     scenario.register_section("tuning", DEFAULTS, DOC, kinds=kinds, key_docs=KEY_DOCS)
     return True
