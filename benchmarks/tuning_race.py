@@ -164,11 +164,12 @@ def _subprocess(args: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def reach_time(curve: list[dict], target: float) -> float | None:
-    """Wall time at which the curve first reaches ``target`` (None: never)."""
+def reach_time(curve: list[dict], target: float, net: bool = False) -> float | None:
+    """Wall time at which the curve first reaches ``target`` (None: never); ``net``: less the
+    time spent on held-out evaluations until then."""
     for p in curve:
         if p["heldout_cost"] <= target:
-            return p["wall_s"]
+            return p["wall_s"] - (p["heldout_s"] if net else 0.0)
     return None
 
 
@@ -329,32 +330,31 @@ def race_table(recs, problem) -> tuple[list[str], dict]:
         "| method | runs | compile s | wall s | final held-out | to CMA-ES (evosax) final, s "
         "| to pycma final, s | rollouts |"
     )
-    rows += [head, "|---|---|---|---|---|---|---|---|"]
+    rows += [head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m in methods:
         rs = [by[(m, s)] for s in seeds if (m, s) in by]
         comp = _median([sum(r["compile_s"].values()) for r in rs])
         wall = _median([r["wall_s"] for r in rs])
         final = _median([min(p["heldout_cost"] for p in r["curve"]) for r in rs])
-        t_c = _median(
-            [
-                reach_time(r["curve"], targets[("cmaes", r["seed"])])
-                for r in rs
-                if ("cmaes", r["seed"]) in targets
-            ]
-        )
-        t_p = _median(
-            [
-                reach_time(r["curve"], targets[("pycma", r["seed"])])
-                for r in rs
-                if ("pycma", r["seed"]) in targets
-            ]
-        )
+
+        def to(ref, net=False, rs=rs):
+            return _median(
+                [
+                    reach_time(r["curve"], targets[(ref, r["seed"])], net)
+                    for r in rs
+                    if (ref, r["seed"]) in targets
+                ]
+            )
+
+        t_c, t_p = to("cmaes"), to("pycma")
+        n_c, n_p = to("cmaes", True), to("pycma", True)
         roll = _median([r["curve"][-1]["rollouts"] for r in rs])
         med[m] = dict(compile=comp, wall=wall, final=final, to_cmaes=t_c, to_pycma=t_p)
         name = {"cmaes-long": f"cmaes, {LONG_FACTOR:g}x the LM run's time"}.get(m, m)
+        both = lambda a, b: _fmt(a) if a is None else f"{_fmt(a)} ({_fmt(b)})"  # noqa: E731
         rows.append(
             f"| {name} | {len(rs)} | {_fmt(comp)} | {_fmt(wall)} | {_fmt(final, '{:.4f}')} | "
-            f"{_fmt(t_c)} | {_fmt(t_p)} | {_fmt(roll, '{:.0f}')} |"
+            f"{both(t_c, n_c)} | {both(t_p, n_p)} | {_fmt(roll, '{:.0f}')} |"
         )
     return rows, med
 
@@ -417,7 +417,16 @@ def write_page(race: list[dict], it: dict | None) -> None:
             continue
         rows, _ = race_table(race, problem)
         n = next(r["unknowns"] for r in race if r["problem"] == problem)
-        lines += [f"## {problem} ({n} unknowns)", "", "Medians over the seeds.", "", *rows, ""]
+        lines += [
+            f"## {problem} ({n} unknowns)",
+            "",
+            "Medians over the seeds. *To ... final*: the wall time at which a method first "
+            "reached that baseline's final held-out cost on the same seed (in brackets: less the "
+            "time it spent evaluating its held-out set until then).",
+            "",
+            *rows,
+            "",
+        ]
     if it is not None:
         im = it["metadata"]
         lines += [

@@ -198,3 +198,32 @@ def test_history_records_compile_times_and_the_split_of_each_iteration(small, tm
         assert all(v >= 0 for v in h["split"].values())
     walls = [h["wall_s"] for h in saved["iterations"]]
     assert walls == sorted(walls)
+
+
+def test_race_table_reports_the_time_each_method_reached_each_baseline():
+    from tuning import report
+    from tuning.baseline import BaselineResult
+    from tuning.optimize import TuneResult
+
+    hist = [
+        dict(iteration=i, wall_s=10.0 + i, heldout_cost=c) for i, c in enumerate([1.0, 0.8, 0.7])
+    ]
+    res = TuneResult({}, {}, hist, 0.7, 2, False, 64, 12.5, {"linearisation": 9.0})
+    base = BaselineResult(
+        "cmaes",
+        {},
+        [
+            dict(generation=g, wall_s=2.0 * g + 5, heldout_cost=c)
+            for g, c in enumerate([1.0, 0.9, 0.75])
+        ],
+        128,
+        9.0,
+        {"evaluation": 4.0},
+    )
+    rows = report.race_rows("lm", res, [base])
+    assert [r["method"] for r in rows] == ["gradient (lm)", "cmaes"]
+    # the gradient reached CMA-ES's final 0.75 at its second point; CMA-ES at its last
+    assert rows[0]["reached_cmaes_s"] == 12.0 and rows[1]["reached_cmaes_s"] == 9.0
+    assert rows[0]["compile_s"] == 9.0 and rows[1]["heldout"] == 0.75
+    text = report.format_race(rows).splitlines()
+    assert len(text) == 4 and "to cmaes final, s" in text[0] and "12.0" in text[2]

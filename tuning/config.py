@@ -105,6 +105,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "heldout": 4,
         "eval_every": 2,
         "baseline_batch": 2,
+        "baseline_rollouts": 0,
     },
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
