@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 RACE_JSON = RESULTS / "tuning-race.json"
 ITER_JSON = RESULTS / "tuning-iteration.json"
+COMPILE_JSON = RESULTS / "tuning-compile.json"
 PAGE = ROOT / "docs" / "tuning-race.md"
 FIGURES = ROOT / "docs" / "figures"
 
@@ -151,9 +152,9 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
     )
 
 
-def _subprocess(args: list[str]) -> dict:
+def _subprocess(args: list[str], sub: str = "one") -> dict:
     out = subprocess.run(
-        [sys.executable, __file__, "one", *args],
+        [sys.executable, __file__, sub, *args],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -243,7 +244,7 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     (_, _, calls, n_front) = next(v for k, v in pr.cache.items() if k[0] == "programs")[-1]
     x = ravel_pytree(optimize.initial_theta(pr))[0]
     where = optimize.placement(rs.batch * space.size)
-    stack = calls["draws"](optimize.place(np.int32(0), where))
+    stack = calls["draws"](0)
     idx = optimize.place(np.int32(n_front), where)
     x = optimize.place(x, where)
     jax.block_until_ready(calls["lin"](x, stack, idx))
@@ -282,6 +283,64 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rec, indent=1) + "\n")
     return rec
+
+
+def compile_profile(method: str, problem: str = "scalar-nominal", seed: int = 0) -> dict:
+    """Every program one cold run of ``method`` compiles, in this process: name, tracing and
+    lowering seconds, backend compile seconds (``jax.log_compiles``), and the wall time from
+    the run's start to its first held-out point and to its first step."""
+    import logging
+    import re
+
+    import jax
+
+    compiled, traced = [], []
+    pat_c = re.compile(r"Finished XLA compilation of (.+?) in ([0-9.eE+-]+) sec")
+    pat_t = re.compile(
+        r"Finished tracing \+? ?(?:transforming )?(.+?) for \w+ in ([0-9.eE+-]+) sec"
+    )
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            msg = record.getMessage()
+            if m := pat_c.search(msg):
+                compiled.append((m.group(1), float(m.group(2))))
+            elif m := pat_t.search(msg):
+                traced.append((m.group(1), float(m.group(2))))
+
+    handler = Catch(level=logging.DEBUG)
+    logging.getLogger("jax").addHandler(handler)
+    jax.config.update("jax_log_compiles", True)
+    rec = one(method, problem, seed, None)
+    jax.config.update("jax_log_compiles", False)
+    logging.getLogger("jax").removeHandler(handler)
+    big = sorted(compiled, key=lambda c: -c[1])
+    return dict(
+        method=method,
+        problem=problem,
+        seed=seed,
+        programs=len(compiled),
+        compile_total_s=sum(c[1] for c in compiled),
+        trace_total_s=sum(t[1] for t in traced),
+        largest=[dict(name=n, compile_s=c) for n, c in big[:6]],
+        first_point_s=rec["curve"][0]["wall_s"],
+        first_step_s=rec["curve"][1]["wall_s"] if len(rec["curve"]) > 1 else None,
+        compile_s=rec["compile_s"],
+        load_before=rec["load_before"],
+        load_after=rec["load_after"],
+        metadata=rec["metadata"],
+    )
+
+
+def compile_profiles(methods, out: Path, repeats: int) -> list[dict]:
+    """:func:`compile_profile` of each method, each a cold process, methods alternating."""
+    recs = []
+    for _ in range(repeats):
+        for m in methods:
+            recs.append(_subprocess(["--method", m], sub="compile-one"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(recs, indent=1) + "\n")
+    return recs
 
 
 # ---- the page ------------------------------------------------------------------------------
@@ -394,7 +453,32 @@ def race_figure(recs, path: Path) -> None:
     save_figure(fig, path)
 
 
-def write_page(race: list[dict], it: dict | None) -> None:
+def compile_table(recs: list[dict]) -> list[str]:
+    """Markdown rows of the compile profiles: medians over the cold runs of each method."""
+    rows = [
+        "| method | runs | programs compiled | compile s, all | largest program, s "
+        "| first held-out point, s | first step, s | load average |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for m in dict.fromkeys(r["method"] for r in recs):
+        rs = [r for r in recs if r["method"] == m]
+        big = {}
+        for r in rs:
+            big.setdefault(r["largest"][0]["name"], []).append(r["largest"][0]["compile_s"])
+        name, vals = max(big.items(), key=lambda kv: len(kv[1]))
+        loads = [r["load_before"][0] for r in rs if r.get("load_before")]
+        rows.append(
+            f"| {m} | {len(rs)} | {_fmt(_median([r['programs'] for r in rs]), '{:.0f}')} | "
+            f"{_fmt(_median([r['compile_total_s'] for r in rs]))} | "
+            f"{_fmt(_median(vals))} (`{name}`) | "
+            f"{_fmt(_median([r['first_point_s'] for r in rs]))} | "
+            f"{_fmt(_median([r['first_step_s'] for r in rs]))} | "
+            f"{min(loads):.1f}-{max(loads):.1f} |"
+        )
+    return rows
+
+
+def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None) -> None:
     FIGURES.mkdir(parents=True, exist_ok=True)
     fig_path = FIGURES / "tuning_race.png"
     race_figure(race, fig_path)
@@ -446,6 +530,24 @@ def write_page(race: list[dict], it: dict | None) -> None:
             + ".",
             "",
         ]
+    if comp:
+        lines += [
+            "## Compile time",
+            "",
+            f"{_meta_line(comp)}.",
+            "",
+            "What a cold run compiles before it can take its first step, from "
+            "`python benchmarks/tuning_race.py compile` (each run a fresh process; "
+            "`jax.log_compiles` counts every program, the small ones an eager operation compiles "
+            "included). The "
+            "gradient's one large program is the linearisation (a `jax.jvp` with the tangents in "
+            "the member axis, which also evaluates the held-out set); CMA-ES compiles its member "
+            "evaluation and evosax's ask and tell. Training and held-out poses are drawn with "
+            "NumPy on the host, so no run compiles a draw. Medians over the runs.",
+            "",
+            *compile_table(comp),
+            "",
+        ]
     PAGE.parent.mkdir(parents=True, exist_ok=True)
     PAGE.write_text("\n".join(lines).rstrip() + "\n")
 
@@ -465,12 +567,25 @@ def main(argv=None) -> int:
     o.add_argument("--time-limit", type=float, default=None)
     i = sub.add_parser("iteration", help="one iteration against one batch gradient")
     i.add_argument("--out", type=Path, default=ITER_JSON)
+    c = sub.add_parser("compile", help="the programs a cold run compiles, per method")
+    c.add_argument("--methods", nargs="+", default=["lm", "cmaes"])
+    c.add_argument("--repeats", type=int, default=3)
+    c.add_argument("--out", type=Path, default=COMPILE_JSON)
+    co = sub.add_parser("compile-one", help="one compile profile in this process (prints JSON)")
+    co.add_argument("--method", required=True)
     pg = sub.add_parser("page", help="write docs/tuning-race.md from the stored JSON")
     pg.add_argument("--race", type=Path, default=RACE_JSON)
     pg.add_argument("--iteration", type=Path, default=ITER_JSON)
     args = p.parse_args(argv)
     from tqdm.auto import tqdm
 
+    if args.cmd == "compile-one":
+        print(json.dumps(compile_profile(args.method)))
+        return 0
+    if args.cmd == "compile":
+        for r in compile_profiles(args.methods, args.out, args.repeats):
+            print(r["method"], r["programs"], f"{r['compile_total_s']:.1f}", r["load_before"])
+        return 0
     if args.cmd == "one":
         print(json.dumps(one(args.method, args.problem, args.seed, args.time_limit)))
         return 0
@@ -485,7 +600,8 @@ def main(argv=None) -> int:
         race = json.loads(Path(getattr(args, "race", RACE_JSON)).read_text())
         it_path = Path(getattr(args, "iteration", ITER_JSON))
         it = json.loads(it_path.read_text()) if it_path.is_file() else None
-        write_page(race, it)
+        comp = json.loads(COMPILE_JSON.read_text()) if COMPILE_JSON.is_file() else None
+        write_page(race, it, comp)
         print(f"wrote {PAGE.relative_to(ROOT)}")
     return 0
 

@@ -124,7 +124,7 @@ def test_pose_and_model_draws_are_seeded_and_separate():
     assert d.min() >= 1.0 - 1e-12 and d.max() <= 8.0 + 1e-12
     assert np.abs(np.asarray(a[:, 3:] - eta_d[3:])).max() <= 0.3
     p = sampling.Perturbation(mass=0.02, added_mass=0.2, drag=0.3, buoyancy=0.02)
-    v = sampling.perturbed_vehicles(jax.random.PRNGKey(1), 200, system.plant, p)
+    v = sampling.perturbed_vehicles(sampling.stream(1, "train_models"), 200, system.plant, p)
     f_m = np.asarray(v.mass) / float(system.plant.mass)
     f_d = np.asarray(v.d_quad[:, 0]) / float(system.plant.d_quad[0])
     assert 0.98 <= f_m.min() and f_m.max() <= 1.02 and f_m.std() > 0.005

@@ -119,13 +119,15 @@ def run(
     x0 = optimize.place(x0, where)
     block = optimize.DRAW_BLOCK
 
-    @jit
-    def draws(blk):
-        """The held-out set and the poses of generations blk * DRAW_BLOCK + (0 ..), in one
-        program (as the gradient loop draws them)."""
-        gens = blk * block + jnp.arange(block)
-        train = jax.vmap(lambda g: optimize.train_draw(problem, rs, g, batch))(gens)
-        return optimize.heldout_draw(problem, rs), train
+    def draws(blk: int):
+        """The held-out set and the poses of generations blk * DRAW_BLOCK + (0 ..), drawn on the
+        host (as the gradient loop draws them) and placed on the devices."""
+        train = [
+            optimize.train_draw(problem, rs, g, batch)
+            for g in range(blk * block, (blk + 1) * block)
+        ]
+        train = jax.tree.map(lambda *a: np.stack(a), *train)
+        return optimize.place((optimize.heldout_draw(problem, rs), train), where)
 
     def candidates_of(xs, train, idx):
         """The members of one generation: candidate c at pose b is member c * batch + b."""
@@ -144,13 +146,13 @@ def run(
         blk = g // block
         if blk not in stack:
             stack.clear()
-            stack[blk] = draws(optimize.place(np.int32(blk), where))
+            stack[blk] = draws(blk)
         (ho_eta, ho_plants), train = stack[blk]
         return ho_eta, ho_plants, train, optimize.place(np.int32(g % block), where)
 
     ho_eta, ho_plants, _, _ = train_of(0)
     n_ho = ho_eta.shape[0]
-    compile_s = {"draws": time.perf_counter() - t0}
+    compile_s = {}
 
     @jit
     def heldout_members(x):
@@ -198,7 +200,7 @@ def run(
 
     if method == "cmaes":
         es = CMA_ES(population_size=lam, solution=jnp.zeros_like(x0))
-        key = sampling.stream(rs.seed, "baseline")
+        key = sampling.device_key(rs.seed, "baseline")
 
         def es_params():
             # built inside the programs: eagerly, each of its operations would compile alone

@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from auvjax import sharding
 from auvjax.closed_loop import is_ideal
@@ -116,24 +117,37 @@ class Linearisation(NamedTuple):
     usable: jax.Array
 
 
+def _xp(a):
+    """The array module of ``a``: NumPy for a host array (no program to compile), else jnp."""
+    return np if isinstance(a, np.ndarray) else jnp
+
+
 def tangent_members(eta0: jax.Array, plants, p: int, dtype):
     """(poses (B P, 6), one-hot tangents (B P, P), plants) of the tangent members of B poses:
-    member ``b * P + p`` starts at pose b with the tangent e_p."""
+    member ``b * P + p`` starts at pose b with the tangent e_p. NumPy inputs give NumPy
+    outputs (drawn on the host), traced ones traced outputs."""
+    xp = _xp(eta0)
     b = eta0.shape[0]
-    tangents = jnp.tile(jnp.eye(p, dtype=dtype), (b, 1))
-    rep = lambda a: jnp.repeat(a, p, axis=0)  # noqa: E731
+    tangents = xp.tile(xp.eye(p, dtype=dtype), (b, 1))
+    rep = lambda a: xp.repeat(a, p, axis=0)  # noqa: E731
     return rep(eta0), tangents, jax.tree.map(rep, plants)
 
 
 def primal_members(eta0: jax.Array, plants, n_members: int, p: int, dtype):
     """(poses, zero tangents, plants) filling ``n_members`` members with the poses ``eta0``
     (N <= n_members, padded with copies of the last): a plain evaluation of N poses through the
-    linearisation program (its tangents are then zero and its ``costs[:N]`` are the poses')."""
+    linearisation program (its tangents are then zero and its ``costs[:N]`` are the poses').
+    NumPy inputs give NumPy outputs, as :func:`tangent_members`."""
+    xp = _xp(eta0)
     n = eta0.shape[0]
     if n > n_members:
         raise ValueError(f"heldout: {n} poses do not fit the program's {n_members} members")
-    pad = lambda a: sharding.pad_batch(a, n_members)  # noqa: E731
-    return pad(eta0), jnp.zeros((n_members, p), dtype), jax.tree.map(pad, plants)
+
+    def pad(a):
+        tail = xp.broadcast_to(a[-1:], (n_members - n, *a.shape[1:]))
+        return xp.concatenate([a, tail], axis=0)
+
+    return pad(eta0), xp.zeros((n_members, p), dtype), jax.tree.map(pad, plants)
 
 
 def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False):

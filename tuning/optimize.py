@@ -247,9 +247,9 @@ def run_settings_from_config(section: Mapping) -> RunSettings:
     )
 
 
-def train_draw(problem: Problem, rs: RunSettings, iteration, n: int | None = None):
-    """Training poses (n, 6) and plants (or None) of one draw of the seeded stream (traceable in
-    ``iteration``)."""
+def train_draw(problem: Problem, rs: RunSettings, iteration: int, n: int | None = None):
+    """Training poses (n, 6) and plants (or None) of one draw of the seeded stream, NumPy arrays
+    drawn on the host (``tuning.sampling``)."""
     n = rs.batch if n is None else n
     eta0 = sampling.poses(
         sampling.iteration_key(rs.seed, "train_poses", iteration),
@@ -272,7 +272,7 @@ def train_draw(problem: Problem, rs: RunSettings, iteration, n: int | None = Non
 
 def heldout_draw(problem: Problem, rs: RunSettings, perturbed: bool | None = None):
     """The fixed held-out poses (heldout, 6) and, for robust runs (or ``perturbed=True``), the
-    fixed held-out perturbed plants; a separate draw from the training stream."""
+    fixed held-out perturbed plants; a separate draw from the training stream (NumPy arrays)."""
     eta0 = sampling.poses(
         sampling.stream(rs.seed, "heldout_poses"),
         rs.heldout,
@@ -330,10 +330,6 @@ def _fingerprint(problem: Problem, rs: RunSettings, theta0) -> str:
         sort_keys=True,
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _values(problem: Problem, theta) -> dict:
-    return {k: np.asarray(v).tolist() for k, v in params.decode(problem.space, theta).items()}
 
 
 def _save_checkpoint(out: Path, state: dict, x, best_x, carry, metadata) -> None:
@@ -423,8 +419,7 @@ def jit_placed(fn, where):
     return jax.jit(fn) if where is None else jax.jit(fn, out_shardings=where)
 
 
-#: Training draws made by one call of the draw program (a block of batches drawn together, so
-#: that a run compiles one draw program, not one per purpose).
+#: Training batches drawn on the host and sent to the devices together, as one stack.
 DRAW_BLOCK = 16
 
 
@@ -442,33 +437,30 @@ class _Stage(NamedTuple):
 def _stage_calls(problem, rs, solver, unravel, where, front) -> dict:
     """The jitted calls of one fidelity.
 
-    ``draws(block)``: a stack of member sets (leading axis: entries), the ``front`` held-out
-    chunks first (poses with zero tangents; ``front`` is a function returning them, or None),
-    then the training batches ``block * DRAW_BLOCK + (0 .. DRAW_BLOCK - 1)``, as the members the
-    linearisation takes. ``lin(x, stack, idx)``: the large program, on entry ``idx``.
+    ``draws(block)``: a stack of member sets (leading axis: entries), drawn on the host and
+    placed on the devices, the ``front`` held-out chunks first (poses with zero tangents;
+    ``front`` is a function returning them as NumPy arrays, or None), then the training batches
+    ``block * DRAW_BLOCK + (0 .. DRAW_BLOCK - 1)``, as the members the linearisation takes.
+    ``lin(x, stack, idx)``: the large program, on entry ``idx``.
     ``update``: the solver's. Or, for a solver that is one program, ``step(state, stack, idx,
     fresh)``.
     """
     p = problem.space.size
-    blocks = lambda block: block * DRAW_BLOCK + jnp.arange(DRAW_BLOCK)  # noqa: E731
     pick = lambda stack, idx: jax.tree.map(lambda a: a[idx], stack)  # noqa: E731
+    front_stack = None if front is None else front()
 
-    if solver.step is not None or rs.grad_mode == "reverse":
+    def draws(block: int):
+        batches = [
+            train_draw(problem, rs, j) for j in range(block * DRAW_BLOCK, (block + 1) * DRAW_BLOCK)
+        ]
+        if solver.step is None and rs.grad_mode != "reverse":
+            batches = [members.tangent_members(*b, p, problem.dtype) for b in batches]
+        stack = jax.tree.map(lambda *a: np.stack(a), *batches)
+        if front_stack is not None:
+            stack = jax.tree.map(lambda *a: np.concatenate(a), front_stack, stack)
+        return place(stack, where)
 
-        def draws(block):
-            return jax.vmap(lambda j: train_draw(problem, rs, j))(blocks(block))
-
-    else:
-
-        def draws(block):
-            train = jax.vmap(
-                lambda j: members.tangent_members(*train_draw(problem, rs, j), p, problem.dtype)
-            )(blocks(block))
-            if front is None:
-                return train
-            return jax.tree.map(lambda *a: jnp.concatenate(a), front(), train)
-
-    calls = {"draws": jit_placed(draws, where)}
+    calls = {"draws": draws}
     if solver.step is not None:
         calls["step"] = jit_placed(
             lambda state, stack, idx, fresh: solver.step(state, pick(stack, idx), fresh), where
@@ -559,7 +551,7 @@ def tune(
                     sl(eta), jax.tree.map(sl, plants), m_lin, n_unknowns, problem.dtype
                 )
             )
-        return jax.tree.map(lambda *a: jnp.stack(a), *chunks)
+        return jax.tree.map(lambda *a: np.stack(a), *chunks)
 
     # the programs are kept with the problem: a second run with the same settings (a resumed
     # one) compiles nothing
@@ -589,8 +581,9 @@ def tune(
         stages.insert(0, _Stage(0, *progs[0]))
     full = stages[-1]
 
-    # the carry: the solver's state and the point the next iteration linearises at
-    carry = place_(strong((stages[0].solver.init(x), x)))
+    # the carry: the solver's state and the point the next iteration linearises at, built by
+    # one program (its operations run eagerly would each compile a program of their own)
+    carry = jit_placed(lambda x0: strong((stages[0].solver.init(x0), x0)), where)(x)
     x = place_(x)
     if resume:
         if out is None:
@@ -622,7 +615,7 @@ def tune(
                 rollouts=0,
                 grad_norm=None,
                 skipped=False,
-                values=_values(problem, theta),
+                values=params.values_of_flat(problem.space, theta, np.asarray(x)),
             )
         ]
     compile_s = {}
@@ -638,7 +631,7 @@ def tune(
         if key not in stacks:
             for k in [k for k in stacks if k[0] == st.start]:
                 del stacks[k]
-            stacks[key] = st.calls["draws"](place_(np.int32(block)))
+            stacks[key] = st.calls["draws"](block)
         return stacks[key]
 
     # scalars go to the devices from NumPy (a jnp scalar would first compile a conversion)
@@ -668,23 +661,20 @@ def tune(
 
     else:
         ev = batch_evaluator(problem)
-        ho_eta, ho_plants = jit_placed(lambda: heldout_draw(problem, rs), where)()
+        ho_eta, ho_plants = place_(heldout_draw(problem, rs))
 
         def heldout_cost(xx) -> float:
             return float(np.mean(jax.device_get(ev(unravel(xx), ho_eta, ho_plants).cost)))
 
     # the large programs compiled ahead of time, one after the other, each compile measured
-    # (the draws and the solvers' updates compile at their first call)
+    # (the solvers' updates compile at their first call)
     i0 = state["iteration"]
     if i0 < rs.iterations and not state["stopped_early"]:
         for st in stages:
             if st.start >= rs.iterations or (st is not full and i0 >= first_full):
                 continue
             tag = "" if st.problem is problem else "coarse_"
-            t = time.perf_counter()
             stack, idx = entry_of(st, max(i0, st.start))
-            jax.block_until_ready(stack)
-            compile_s[f"{tag}draws"] = time.perf_counter() - t
             if "step" in st.calls:
                 compile_s[f"{tag}step"] = _timed_compile(
                     st.calls["step"], carry[0], stack, idx, fresh_at(i0)

@@ -1,9 +1,14 @@
 """Seeded draws of initial poses and of perturbed vehicles.
 
-Every draw is a pure function of a JAX PRNG key, so a run is reproduced from its seed alone and a
-resumed run draws exactly the poses the uninterrupted one would have drawn. The stream is split
-once into independent purposes (training poses, held-out poses, training models, held-out models,
-baseline) and the training stream is folded with the iteration number.
+Every draw is a pure function of a seed, so a run is reproduced from its seed alone and a resumed
+run draws exactly the poses the uninterrupted one would have drawn. The stream is split once into
+independent purposes (training poses, held-out poses, training models, held-out models, baseline)
+and the training stream is keyed with the iteration number as well.
+
+Poses and plants are drawn with NumPy on the host (``numpy.random.SeedSequence`` of seed, purpose
+and index): a draw made by a JAX program would be a program of its own to compile at the start of
+every run, and the draws are small next to the rollouts they feed. The baseline's CMA-ES, which
+runs on the device, takes its JAX key from :func:`device_key`.
 """
 
 from __future__ import annotations
@@ -11,43 +16,43 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
 from auvjax.vehicle import Vehicle
 
-#: Purposes of the seeded stream (the index is folded into the root key).
+#: Purposes of the seeded stream (the index enters every draw's seed).
 STREAMS = ("train_poses", "heldout_poses", "train_models", "heldout_models", "baseline")
 
 
-def stream(seed: int, purpose: str) -> jax.Array:
-    """Root key of one purpose; independent of every other purpose."""
+def stream(seed: int, purpose: str) -> np.random.Generator:
+    """Generator of one purpose; independent of every other purpose."""
+    return np.random.default_rng([seed, STREAMS.index(purpose)])
+
+
+def iteration_key(seed: int, purpose: str, iteration: int) -> np.random.Generator:
+    """Generator of one iteration's draw (the same whether or not the run was resumed)."""
+    return np.random.default_rng([seed, STREAMS.index(purpose), 1, int(iteration)])
+
+
+def device_key(seed: int, purpose: str) -> jax.Array:
+    """JAX PRNG key of one purpose, for a method that draws on the device (evosax's CMA-ES)."""
     return jax.random.fold_in(jax.random.PRNGKey(seed), STREAMS.index(purpose))
 
 
-def iteration_key(seed: int, purpose: str, iteration: int) -> jax.Array:
-    """Key of one iteration's draw (the same whether or not the run was resumed)."""
-    return jax.random.fold_in(stream(seed, purpose), iteration)
+def poses(rng: np.random.Generator, n: int, eta_d, distance, angle: float, dtype=None):
+    """n initial poses (n, 6), a NumPy array, about the target ``eta_d`` (6,).
 
-
-def poses(key: jax.Array, n: int, eta_d, distance, angle: float, dtype=None) -> jax.Array:
-    """n initial poses (n, 6) about the target ``eta_d`` (6,).
-
-    Position offset: a uniformly random direction times a distance uniform in
-    ``[distance[0], distance[1]]`` m. Each Euler-angle offset uniform in ``[-angle, angle]`` rad.
-
-    All seven numbers of a pose come from one uniform draw (the direction from three standard
-    normals by the inverse error function, as ``jax.random.normal`` makes them): every random
-    draw compiles into its own generator code, so one draw keeps the program small.
+    Position offset: a uniformly random direction (normalised standard normals) times a distance
+    uniform in ``[distance[0], distance[1]]`` m. Each Euler-angle offset uniform in
+    ``[-angle, angle]`` rad. Drawn in float64, returned in ``dtype`` (default float64).
     """
-    dt = jnp.result_type(float) if dtype is None else dtype
-    u = jax.random.uniform(key, (n, 7), dt)
-    # normals from the open interval (-1, 1), as jax.random.normal draws them
-    v = jnp.maximum(2.0 * u[:, :3] - 1.0, jnp.nextafter(jnp.asarray(-1.0, dt), 0.0))
-    d = jnp.sqrt(jnp.asarray(2.0, dt)) * jax.scipy.special.erfinv(v)
-    d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
-    r = distance[0] + (distance[1] - distance[0]) * u[:, 3:4]
-    a = angle * (2.0 * u[:, 4:] - 1.0)
-    return jnp.asarray(eta_d, dt)[None, :] + jnp.concatenate([r * d, a], axis=1)
+    d = rng.standard_normal((n, 3))
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    u = rng.uniform(size=(n, 4))
+    r = distance[0] + (distance[1] - distance[0]) * u[:, :1]
+    a = angle * (2.0 * u[:, 1:] - 1.0)
+    eta = np.asarray(eta_d, np.float64)[None, :] + np.concatenate([r * d, a], axis=1)
+    return eta.astype(np.float64 if dtype is None else dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,22 +79,24 @@ def perturbation_from_config(section) -> Perturbation:
     )
 
 
-def perturbed_vehicles(key: jax.Array, n: int, nominal: Vehicle, p: Perturbation) -> Vehicle:
-    """n perturbed copies of ``nominal`` stacked along a leading axis (for vmap)."""
-    dt = nominal.mass.dtype
-    u = jax.random.uniform(key, (n, 4), dt, -1.0, 1.0)
-    spread = jnp.asarray([p.mass, p.added_mass, p.drag, p.buoyancy], dt)
-    f = 1.0 + u * spread
+def perturbed_vehicles(rng: np.random.Generator, n: int, nominal: Vehicle, p: Perturbation):
+    """n perturbed copies of ``nominal`` stacked along a leading axis (for vmap), as NumPy
+    arrays in the nominal's dtype."""
+    f = 1.0 + rng.uniform(-1.0, 1.0, (n, 4)) * np.asarray(
+        [p.mass, p.added_mass, p.drag, p.buoyancy]
+    )
+    stacked = jax.tree.map(lambda a: np.broadcast_to(np.asarray(a), (n, *np.shape(a))), nominal)
 
-    def one(fi):
-        return dataclasses.replace(
-            nominal,
-            mass=nominal.mass * fi[0],
-            i_g=nominal.i_g * fi[0],
-            m_a=nominal.m_a * fi[1],
-            d_lin=nominal.d_lin * fi[2],
-            d_quad=nominal.d_quad * fi[2],
-            volume=nominal.volume * fi[3],
-        )
+    def scaled(name, col):
+        a = np.asarray(getattr(nominal, name))
+        return (a[None] * f[:, col].reshape((n,) + (1,) * a.ndim)).astype(a.dtype)
 
-    return jax.vmap(one)(f)
+    return dataclasses.replace(
+        stacked,
+        mass=scaled("mass", 0),
+        i_g=scaled("i_g", 0),
+        m_a=scaled("m_a", 1),
+        d_lin=scaled("d_lin", 2),
+        d_quad=scaled("d_quad", 2),
+        volume=scaled("volume", 3),
+    )

@@ -176,11 +176,15 @@ class LMState(NamedTuple):
 
 def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
     """The Levenberg-Marquardt step ``-(gn + mu diag(gn) + ridge I)^-1 grad`` (Marquardt's
-    scaling: each unknown damped in proportion to its own curvature)."""
+    scaling: each unknown damped in proportion to its own curvature).
+
+    The damped matrix is symmetric positive definite (a Gauss-Newton matrix plus a positive
+    diagonal), so a Cholesky solve serves: it compiles to a far smaller program than the general
+    ``jnp.linalg.solve`` (docs/tuning-race.md#compile-time)."""
     d = jnp.diag(gn)
     ridge = LM_RIDGE * jnp.maximum(jnp.max(d), jnp.finfo(gn.dtype).tiny)
     a = gn + jnp.diag(mu * d + ridge)
-    return -jnp.linalg.solve(a, grad)
+    return -jax.scipy.linalg.solve(a, grad, assume_a="pos")
 
 
 def lm(mu0: float) -> Solver:
