@@ -174,13 +174,19 @@ def test_lm_solves_a_linear_least_squares_problem_and_rejects_bad_steps():
     np.testing.assert_array_equal(new.x, state.x)
 
 
-def test_linearisation_compiles_once_and_serves_the_heldout_set(caplog):
+def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles(caplog):
     pr, sec = _problem(jnp.float32)  # a problem of its own: no program compiled before
     rs = optimize.run_settings_from_config({**sec, "heldout_program": "shared"})
     with jax.log_compiles(True), caplog.at_level(logging.WARNING):
         res = optimize.tune(pr, rs, progress=False)
-    compiled = [r.getMessage() for r in caplog.records if "jit(lin)" in r.getMessage()]
-    assert len([m for m in compiled if "Finished XLA compilation" in m]) == 1, compiled
+    programs = [
+        r.getMessage().split(" of ")[1].split(" in ")[0]
+        for r in caplog.records
+        if r.getMessage().startswith("Finished XLA compilation of ")
+    ]
+    assert programs.count("jit(lin)") == 1, programs
+    # the poses are drawn on the host: no program of the run draws them
+    assert not any("draw" in p for p in programs), programs
     assert "heldout" not in res.compile_s and res.compile_s["linearisation"] > 0
     assert all(h["heldout_cost"] is not None for h in res.history if h["iteration"] % 2 == 0)
 
@@ -227,3 +233,40 @@ def test_race_table_reports_the_time_each_method_reached_each_baseline():
     assert rows[0]["compile_s"] == 9.0 and rows[1]["heldout"] == 0.75
     text = report.format_race(rows).splitlines()
     assert len(text) == 4 and "to cmaes final, s" in text[0] and "12.0" in text[2]
+
+
+def test_heldout_set_is_evaluated_once_per_point(monkeypatch):
+    """A step that leaves the iterate where it was (the first iteration's linearisation, a
+    rejected LM step) reuses the held-out cost of that point: the held-out chunk is rolled out
+    once per distinct point of the history, and the history is that of every evaluation."""
+    calls = []
+    stage_calls = optimize._stage_calls
+
+    def counting(*args, **kwargs):
+        c = stage_calls(*args, **kwargs)
+        lin = c["lin"]
+
+        def wrapped(x, stack, idx):
+            calls.append(int(idx))
+            return lin(x, stack, idx)
+
+        wrapped.lower = lin.lower
+        c["lin"] = wrapped
+        return c
+
+    monkeypatch.setattr(optimize, "_stage_calls", counting)
+    pr, sec = _problem(jnp.float32, iterations=8)
+    rs = optimize.run_settings_from_config(
+        {**sec, "optimizer": "lm", "heldout_program": "shared", "eval_every": 1}
+    )
+    res = optimize.tune(pr, rs, progress=False)
+    values = [h["values"] for h in res.history]
+    distinct = 1 + sum(a != b for a, b in zip(values, values[1:], strict=False))
+    assert distinct < len(values)  # the first iteration does not move
+    # entry 0 of the stack is the held-out chunk; the rest are training batches
+    assert calls.count(0) == distinct, (calls, distinct)
+    assert len(calls) - calls.count(0) == rs.iterations
+    costs = [h["heldout_cost"] for h in res.history]
+    for a, b, ca, cb in zip(values, values[1:], costs, costs[1:], strict=False):
+        if a == b:
+            assert ca == cb

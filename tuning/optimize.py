@@ -697,9 +697,20 @@ def tune(
         disable=not progress,
         dynamic_ncols=True,
     )
+    # the point of the last held-out evaluation and its cost: a step that left x where it was
+    # (a rejected LM step, a fresh batch's relinearisation) has the same held-out cost
+    last_eval = (None, None)
+
+    def heldout_at(xx) -> float:
+        nonlocal last_eval
+        x_host = np.asarray(jax.device_get(xx))
+        if last_eval[0] is None or not np.array_equal(last_eval[0], x_host):
+            last_eval = (x_host, float(heldout_cost(xx)))
+        return last_eval[1]
+
     try:
         if history[0]["heldout_cost"] is None:
-            h0 = float(heldout_cost(x))
+            h0 = heldout_at(x)
             history[0]["heldout_cost"] = h0
             history[0]["wall_s"] = time.perf_counter() - t_start
             state["best_heldout"] = h0
@@ -725,7 +736,7 @@ def tune(
             x = xs[-1]
             jax.block_until_ready(x)
             t1 = time.perf_counter()
-            h = float(heldout_cost(x))
+            h = heldout_at(x)
             t2 = time.perf_counter()
             infos, xs_host = jax.device_get((infos, xs))
             entries = []
