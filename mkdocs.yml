@@ -48,6 +48,7 @@ nav:
   - Monte Carlo: montecarlo.md
   - Realistic conditions: realistic.md
   - Tuning gains: tuning.md
+  - The tuning race: tuning-race.md
   - Adding a vehicle: vehicles.md
   - Notebooks:
       - notebooks.md
