@@ -50,6 +50,7 @@ nav:
   - Realistic conditions: realistic.md
   - Realistic performance: realistic-performance.md
   - Tuning gains: tuning.md
+  - The tuning race: tuning-race.md
   - Worst case: worst-case.md
   - Adding a vehicle: vehicles.md
   - Notebooks:

@@ -7,10 +7,12 @@ One command runs everything and writes the page::
     python benchmarks/tuning_race.py                      # run, benchmark, write the page
     python benchmarks/tuning_race.py run --seeds 0 1 2    # the races only (JSON under results/)
     python benchmarks/tuning_race.py iteration            # one iteration against one gradient
+    python benchmarks/tuning_race.py compile              # what a cold run compiles, per method
     python benchmarks/tuning_race.py page                 # docs/tuning-race.md from stored JSON
 
-Results are stored as JSON in ``benchmarks/results/`` (``tuning-race.json``, one record per run,
-each with the run's metadata: date, commit, JAX version, CPU, device count, load) and the page
+Results are stored as JSON in ``benchmarks/results/tuning/`` (``tuning-race.json``, one record
+per run, each with the run's metadata: date, commit, JAX version, CPU, device count, load; apart
+from the bench records that docs/performance.md is made from) and the page
 ``docs/tuning-race.md`` with its figures under ``docs/figures/`` is generated from them.
 """
 
@@ -27,8 +29,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-RACE_JSON = RESULTS / "tuning-race.json"
-ITER_JSON = RESULTS / "tuning-iteration.json"
+RACE_JSON = RESULTS / "tuning" / "tuning-race.json"
+ITER_JSON = RESULTS / "tuning" / "tuning-iteration.json"
+COMPILE_JSON = RESULTS / "tuning" / "tuning-compile.json"
 PAGE = ROOT / "docs" / "tuning-race.md"
 FIGURES = ROOT / "docs" / "figures"
 
@@ -151,9 +154,9 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
     )
 
 
-def _subprocess(args: list[str]) -> dict:
+def _subprocess(args: list[str], sub: str = "one") -> dict:
     out = subprocess.run(
-        [sys.executable, __file__, "one", *args],
+        [sys.executable, __file__, sub, *args],
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -164,11 +167,12 @@ def _subprocess(args: list[str]) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def reach_time(curve: list[dict], target: float) -> float | None:
-    """Wall time at which the curve first reaches ``target`` (None: never)."""
+def reach_time(curve: list[dict], target: float, net: bool = False) -> float | None:
+    """Wall time at which the curve first reaches ``target`` (None: never); ``net``: less the
+    time spent on held-out evaluations until then."""
     for p in curve:
         if p["heldout_cost"] <= target:
-            return p["wall_s"]
+            return p["wall_s"] - (p["heldout_s"] if net else 0.0)
     return None
 
 
@@ -242,7 +246,7 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     (_, _, calls, n_front) = next(v for k, v in pr.cache.items() if k[0] == "programs")[-1]
     x = ravel_pytree(optimize.initial_theta(pr))[0]
     where = optimize.placement(rs.batch * space.size)
-    stack = calls["draws"](optimize.place(np.int32(0), where))
+    stack = calls["draws"](0)
     idx = optimize.place(np.int32(n_front), where)
     x = optimize.place(x, where)
     jax.block_until_ready(calls["lin"](x, stack, idx))
@@ -281,6 +285,64 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rec, indent=1) + "\n")
     return rec
+
+
+def compile_profile(method: str, problem: str = "scalar-nominal", seed: int = 0) -> dict:
+    """Every program one cold run of ``method`` compiles, in this process: name, tracing and
+    lowering seconds, backend compile seconds (``jax.log_compiles``), and the wall time from
+    the run's start to its first held-out point and to its first step."""
+    import logging
+    import re
+
+    import jax
+
+    compiled, traced = [], []
+    pat_c = re.compile(r"Finished XLA compilation of (.+?) in ([0-9.eE+-]+) sec")
+    pat_t = re.compile(
+        r"Finished tracing \+? ?(?:transforming )?(.+?) for \w+ in ([0-9.eE+-]+) sec"
+    )
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            msg = record.getMessage()
+            if m := pat_c.search(msg):
+                compiled.append((m.group(1), float(m.group(2))))
+            elif m := pat_t.search(msg):
+                traced.append((m.group(1), float(m.group(2))))
+
+    handler = Catch(level=logging.DEBUG)
+    logging.getLogger("jax").addHandler(handler)
+    jax.config.update("jax_log_compiles", True)
+    rec = one(method, problem, seed, None)
+    jax.config.update("jax_log_compiles", False)
+    logging.getLogger("jax").removeHandler(handler)
+    big = sorted(compiled, key=lambda c: -c[1])
+    return dict(
+        method=method,
+        problem=problem,
+        seed=seed,
+        programs=len(compiled),
+        compile_total_s=sum(c[1] for c in compiled),
+        trace_total_s=sum(t[1] for t in traced),
+        largest=[dict(name=n, compile_s=c) for n, c in big[:6]],
+        first_point_s=rec["curve"][0]["wall_s"],
+        first_step_s=rec["curve"][1]["wall_s"] if len(rec["curve"]) > 1 else None,
+        compile_s=rec["compile_s"],
+        load_before=rec["load_before"],
+        load_after=rec["load_after"],
+        metadata=rec["metadata"],
+    )
+
+
+def compile_profiles(methods, out: Path, repeats: int) -> list[dict]:
+    """:func:`compile_profile` of each method, each a cold process, methods alternating."""
+    recs = []
+    for _ in range(repeats):
+        for m in methods:
+            recs.append(_subprocess(["--method", m], sub="compile-one"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(recs, indent=1) + "\n")
+    return recs
 
 
 # ---- the page ------------------------------------------------------------------------------
@@ -326,37 +388,57 @@ def race_table(recs, problem) -> tuple[list[str], dict]:
                 targets[(ref, s)] = by[(ref, s)]["curve"][-1]["heldout_cost"]
     rows, med = [], {}
     head = (
-        "| method | runs | compile s | wall s | final held-out | to CMA-ES (evosax) final, s "
+        "| method | runs | compile s | wall s | best held-out | to CMA-ES (evosax) final, s "
         "| to pycma final, s | rollouts |"
     )
-    rows += [head, "|---|---|---|---|---|---|---|---|"]
+    rows += [head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m in methods:
         rs = [by[(m, s)] for s in seeds if (m, s) in by]
         comp = _median([sum(r["compile_s"].values()) for r in rs])
         wall = _median([r["wall_s"] for r in rs])
         final = _median([min(p["heldout_cost"] for p in r["curve"]) for r in rs])
-        t_c = _median(
-            [
-                reach_time(r["curve"], targets[("cmaes", r["seed"])])
-                for r in rs
-                if ("cmaes", r["seed"]) in targets
-            ]
-        )
-        t_p = _median(
-            [
-                reach_time(r["curve"], targets[("pycma", r["seed"])])
-                for r in rs
-                if ("pycma", r["seed"]) in targets
-            ]
-        )
+
+        def to(ref, net=False, rs=rs):
+            return _median(
+                [
+                    reach_time(r["curve"], targets[(ref, r["seed"])], net)
+                    for r in rs
+                    if (ref, r["seed"]) in targets
+                ]
+            )
+
+        t_c, t_p = to("cmaes"), to("pycma")
+        n_c, n_p = to("cmaes", True), to("pycma", True)
         roll = _median([r["curve"][-1]["rollouts"] for r in rs])
         med[m] = dict(compile=comp, wall=wall, final=final, to_cmaes=t_c, to_pycma=t_p)
         name = {"cmaes-long": f"cmaes, {LONG_FACTOR:g}x the LM run's time"}.get(m, m)
+        both = lambda a, b: _fmt(a) if a is None else f"{_fmt(a)} ({_fmt(b)})"  # noqa: E731
         rows.append(
             f"| {name} | {len(rs)} | {_fmt(comp)} | {_fmt(wall)} | {_fmt(final, '{:.4f}')} | "
-            f"{_fmt(t_c)} | {_fmt(t_p)} | {_fmt(roll, '{:.0f}')} |"
+            f"{both(t_c, n_c)} | {both(t_p, n_p)} | {_fmt(roll, '{:.0f}')} |"
         )
     return rows, med
+
+
+def long_table(recs, problem, ref: str = "lm") -> list[str]:
+    """Markdown rows, per seed, of ``ref``'s best held-out cost and the time it took against
+    the best that the CMA-ES run given ``LONG_FACTOR`` times that time reached."""
+    by = {(r["method"], r["seed"]): r for r in recs if r["problem"] == problem}
+    rows = [
+        f"| seed | {ref} best held-out | {ref} time to it, s | CMA-ES time limit, s "
+        "| CMA-ES best within it | CMA-ES rollouts |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for s in sorted({k[1] for k in by}):
+        if (ref, s) not in by or ("cmaes-long", s) not in by:
+            continue
+        g, c = by[(ref, s)], by[("cmaes-long", s)]
+        best = min(p["heldout_cost"] for p in g["curve"])
+        rows.append(
+            f"| {s} | {best:.4f} | {reach_time(g['curve'], best):.1f} | {c['time_limit_s']:.1f} "
+            f"| {min(p['heldout_cost'] for p in c['curve']):.4f} | {c['curve'][-1]['rollouts']} |"
+        )
+    return rows
 
 
 def race_figure(recs, path: Path) -> None:
@@ -394,7 +476,32 @@ def race_figure(recs, path: Path) -> None:
     save_figure(fig, path)
 
 
-def write_page(race: list[dict], it: dict | None) -> None:
+def compile_table(recs: list[dict]) -> list[str]:
+    """Markdown rows of the compile profiles: medians over the cold runs of each method."""
+    rows = [
+        "| method | runs | programs compiled | compile s, all | largest program, s "
+        "| first held-out point, s | first step, s | load average |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for m in dict.fromkeys(r["method"] for r in recs):
+        rs = [r for r in recs if r["method"] == m]
+        big = {}
+        for r in rs:
+            big.setdefault(r["largest"][0]["name"], []).append(r["largest"][0]["compile_s"])
+        name, vals = max(big.items(), key=lambda kv: len(kv[1]))
+        loads = [r["load_before"][0] for r in rs if r.get("load_before")]
+        rows.append(
+            f"| {m} | {len(rs)} | {_fmt(_median([r['programs'] for r in rs]), '{:.0f}')} | "
+            f"{_fmt(_median([r['compile_total_s'] for r in rs]))} | "
+            f"{_fmt(_median(vals))} (`{name}`) | "
+            f"{_fmt(_median([r['first_point_s'] for r in rs]))} | "
+            f"{_fmt(_median([r['first_step_s'] for r in rs]))} | "
+            f"{min(loads):.1f}-{max(loads):.1f} |"
+        )
+    return rows
+
+
+def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None) -> None:
     FIGURES.mkdir(parents=True, exist_ok=True)
     fig_path = FIGURES / "tuning_race.png"
     race_figure(race, fig_path)
@@ -405,7 +512,7 @@ def write_page(race: list[dict], it: dict | None) -> None:
         "compilation included), for each gradient method of `auvjax tune` against CMA-ES and "
         "random search at the same held-out cadence (every iteration, every generation). "
         "Generated by `python benchmarks/tuning_race.py` from the stored JSON in "
-        "`benchmarks/results/`; no number on this page is typed in.",
+        "`benchmarks/results/tuning/`; no number on this page is typed in.",
         "",
         f"![held-out cost against wall time](figures/{fig_path.name})",
         "",
@@ -417,7 +524,31 @@ def write_page(race: list[dict], it: dict | None) -> None:
             continue
         rows, _ = race_table(race, problem)
         n = next(r["unknowns"] for r in race if r["problem"] == problem)
-        lines += [f"## {problem} ({n} unknowns)", "", "Medians over the seeds.", "", *rows, ""]
+        lines += [
+            f"## {problem} ({n} unknowns)",
+            "",
+            "Medians over the seeds. *Compile s*: the programs each run compiles ahead of time "
+            "(the gradient's linearisation and, where it has one, its held-out program; a "
+            "baseline's member evaluation; evosax's ask and tell compile at their first call, "
+            "see [Compile time](#compile-time)). *Best held-out*: the lowest held-out cost of "
+            "the run. "
+            "*To ... final*: the wall time at which a method first reached that baseline's final "
+            "held-out cost (its recommendation's after its last generation, 3200 rollouts) on the "
+            "same seed (in brackets: less the time it spent evaluating its held-out set until "
+            "then).",
+            "",
+            *rows,
+            "",
+        ]
+        if any(r["problem"] == problem and r["method"] == "cmaes-long" for r in race):
+            lines += [
+                f"CMA-ES given {LONG_FACTOR:g} times the time LM took to its best held-out cost "
+                "(a cold run like every other, stopped after the generation that passes the "
+                "limit):",
+                "",
+                *long_table(race, problem),
+                "",
+            ]
     if it is not None:
         im = it["metadata"]
         lines += [
@@ -435,6 +566,24 @@ def write_page(race: list[dict], it: dict | None) -> None:
             "gradient. Median split of an iteration (from `history.json`): "
             + ", ".join(f"{k} {v:.3f} s" for k, v in it["split_median_s"].items())
             + ".",
+            "",
+        ]
+    if comp:
+        lines += [
+            "## Compile time",
+            "",
+            f"{_meta_line(comp)}.",
+            "",
+            "What a cold run compiles before it can take its first step, from "
+            "`python benchmarks/tuning_race.py compile` (each run a fresh process; "
+            "`jax.log_compiles` counts every program, the small ones an eager operation compiles "
+            "included). The "
+            "gradient's one large program is the linearisation (a `jax.jvp` with the tangents in "
+            "the member axis, which also evaluates the held-out set); CMA-ES compiles its member "
+            "evaluation and evosax's ask and tell. Training and held-out poses are drawn with "
+            "NumPy on the host, so no run compiles a draw. Medians over the runs.",
+            "",
+            *compile_table(comp),
             "",
         ]
     PAGE.parent.mkdir(parents=True, exist_ok=True)
@@ -456,12 +605,25 @@ def main(argv=None) -> int:
     o.add_argument("--time-limit", type=float, default=None)
     i = sub.add_parser("iteration", help="one iteration against one batch gradient")
     i.add_argument("--out", type=Path, default=ITER_JSON)
+    c = sub.add_parser("compile", help="the programs a cold run compiles, per method")
+    c.add_argument("--methods", nargs="+", default=["lm", "cmaes"])
+    c.add_argument("--repeats", type=int, default=3)
+    c.add_argument("--out", type=Path, default=COMPILE_JSON)
+    co = sub.add_parser("compile-one", help="one compile profile in this process (prints JSON)")
+    co.add_argument("--method", required=True)
     pg = sub.add_parser("page", help="write docs/tuning-race.md from the stored JSON")
     pg.add_argument("--race", type=Path, default=RACE_JSON)
     pg.add_argument("--iteration", type=Path, default=ITER_JSON)
     args = p.parse_args(argv)
     from tqdm.auto import tqdm
 
+    if args.cmd == "compile-one":
+        print(json.dumps(compile_profile(args.method)))
+        return 0
+    if args.cmd == "compile":
+        for r in compile_profiles(args.methods, args.out, args.repeats):
+            print(r["method"], r["programs"], f"{r['compile_total_s']:.1f}", r["load_before"])
+        return 0
     if args.cmd == "one":
         print(json.dumps(one(args.method, args.problem, args.seed, args.time_limit)))
         return 0
@@ -476,7 +638,8 @@ def main(argv=None) -> int:
         race = json.loads(Path(getattr(args, "race", RACE_JSON)).read_text())
         it_path = Path(getattr(args, "iteration", ITER_JSON))
         it = json.loads(it_path.read_text()) if it_path.is_file() else None
-        write_page(race, it)
+        comp = json.loads(COMPILE_JSON.read_text()) if COMPILE_JSON.is_file() else None
+        write_page(race, it, comp)
         print(f"wrote {PAGE.relative_to(ROOT)}")
     return 0
 

@@ -138,7 +138,7 @@ def test_perturbed_vehicles_draw_every_spread_uniformly_and_independently():
     nom = system.plant
     n = 4000
     p = sampling.Perturbation(**SPREADS)
-    v = sampling.perturbed_vehicles(jax.random.PRNGKey(1), n, nom, p)
+    v = sampling.perturbed_vehicles(sampling.stream(1, "train_models"), n, nom, p)
     factors = {
         "mass": np.asarray(v.mass) / float(nom.mass),
         "added_mass": np.asarray(v.m_a)[:, 0, 0] / float(nom.m_a[0, 0]),

@@ -10,7 +10,6 @@ pass dominates the run time, and it grows with the size of the step, not with th
 pose-by-pose checks integrate with Euler steps; the default integrator, RK4, is checked in forward
 mode (the default gradient mode) against finite differences at the generic pose."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -241,7 +240,7 @@ def test_realistic_problem_gradient():
     theta = {k: v + jnp.asarray(rng.uniform(-0.3, 0.3, np.shape(v))) for k, v in theta.items()}
     eta0 = jnp.asarray([POSES["generic"], TARGET + np.array([-2.0, 2.5, -1.0, -0.2, 0.1, 0.3])])
     plants = sampling.perturbed_vehicles(
-        jax.random.PRNGKey(2), 2, problem.system.plant, sampling.Perturbation()
+        sampling.stream(2, "train_models"), 2, problem.system.plant, sampling.Perturbation()
     )
     assert float(plants.mass[0]) != float(plants.mass[1])
     # the thrust commanded at t = 0 (at rest, eps = 0): the ideal loop's force, allocated

@@ -200,11 +200,23 @@ def to_unit(space: SearchSpace, z: jax.Array) -> jax.Array:
     return (z - jnp.asarray(c, z.dtype)) / jnp.asarray(h, z.dtype)
 
 
+def _poses(key: jax.Array, n: int, eta_d, distance, angle: float, dtype) -> jax.Array:
+    """n poses (n, 6) distributed as ``tuning.sampling.poses`` draws them on the host, drawn
+    here with a JAX key so that the searches can draw inside their jitted programs."""
+    u = jax.random.uniform(key, (n, 7), dtype)
+    v = jnp.maximum(2.0 * u[:, :3] - 1.0, jnp.nextafter(jnp.asarray(-1.0, dtype), 0.0))
+    d = jnp.sqrt(jnp.asarray(2.0, dtype)) * jax.scipy.special.erfinv(v)
+    d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
+    r = distance[0] + (distance[1] - distance[0]) * u[:, 3:4]
+    a = angle * (2.0 * u[:, 4:] - 1.0)
+    return jnp.asarray(eta_d, dtype)[None, :] + jnp.concatenate([r * d, a], axis=1)
+
+
 def draw(space: SearchSpace, key: jax.Array, n: int, dtype) -> jax.Array:
     """n cases (n, d) from the set: poses as ``tuning.sampling.poses`` draws them (a random
     direction, a distance uniform in [lo, hi], angles uniform), the rest uniform in its box."""
     k1, k2 = jax.random.split(key)
-    eta0 = sampling.poses(k1, n, space.eta_d, space.distance, space.angle, dtype)
+    eta0 = _poses(k1, n, space.eta_d, space.distance, space.angle, dtype)
     lo, hi = space.box()
     if space.dim == 6:
         return eta0
