@@ -2,6 +2,8 @@
 on the independent NumPy right-hand side, forward-mode gradients against central differences,
 one vehicle against a batch inside jit and vmap, and the verified Monte-Carlo members."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -200,6 +202,32 @@ def test_flag_criteria():
     assert q.flagged.tolist() == [False, True, True, False, True, False]
     assert not q.singular.any()
     assert len(res["diverged"]) == n
+    # outside Theorem 1's closed loop (saturated thrusters, noise, mismatch) V may rise in the
+    # exact solution: the rise flags nothing there, the other criteria still do
+    r = verification.flag(res, 0.01, "euler", 0.05, 0.25, theorem_applies=False)
+    assert r.flagged.tolist() == [False, True, False, True, True, False]
+
+
+def test_rising_v_of_a_saturated_loop_is_not_verified(tmp_path):
+    """With thrusters at a hard clip the paper's law is not what acts, V rises in members that
+    are integrated well, and those members are not re-run (only the ideal loop's V vouches for
+    the step)."""
+    from auvjax import cli
+
+    out = tmp_path / "mc"
+    args = ["montecarlo", "--n", "32", "--seed", "0", "--chunk", "32", "--quiet", "--no-figures"]
+    args += ["--set", "sim.t_final=20.0", "--set", 'actuators.thrusters="odin"']
+    args += ["--set", 'actuators.saturation="clip"', "--set", "actuators.thrust_max=40.0"]
+    assert cli.main([*args, "--out", str(out)]) == 0
+    st = json.loads((out / "summary.json").read_text())["statistics"]
+    assert st["v_check"]["members_with_increase_beyond_tolerance"] > 0
+    with np.load(out / "montecarlo.npz") as z:
+        rate_ok = z["rate_max"] * 0.01 <= 0.25
+        pitch_ok = z["pitch_max"] < np.pi / 2 - 0.05
+        calm = rate_ok & pitch_ok & ~z["diverged"]
+        v_rose = z["v_increase_count"] > 0
+    assert np.any(calm & v_rose)
+    assert st["verification"]["flagged"] == int(np.sum(~calm))
 
 
 def test_verification_off_is_the_plain_batch(tmp_path):

@@ -4,7 +4,10 @@ re-run confirms one.
 A member is *flagged* when any of these holds (``flag``):
 
 - it diverged (non-finite state, or in Euler attitude |theta| reached the pitch limit);
-- its V rose beyond the V-check tolerance at some step (Theorem 1 says V never rises);
+- its V rose beyond the V-check tolerance at some step (Theorem 1 says V never rises), where
+  the theorem applies: the paper's closed loop (no actuator, sensor or current, and the model
+  that compensates g is the plant). Elsewhere V may rise in the exact solution (a saturated
+  thruster does not exert the law's force), so a rise says nothing about the step;
 - in Euler attitude, its largest |theta| came within ``pitch_margin`` of pi/2, where the Euler
   rates T(eta) and the law's J^T grow as 1/cos(theta) (the cause is then *the singularity*);
 - it turned too fast for the step: its largest body angular speed times ``dt`` exceeds
@@ -45,14 +48,16 @@ def flag(
     attitude: str,
     pitch_margin: float,
     max_rotation: float,
+    theorem_applies: bool = True,
 ) -> Flags:
     """The members of the batch ``res`` to verify (criteria: module doc).
 
     res: per-member arrays ``diverged``, ``v_increase_count``, ``pitch_max`` (rad) and
-    ``rate_max`` (rad/s) of a Monte-Carlo batch; dt: the step, s; attitude: the run's attitude.
+    ``rate_max`` (rad/s) of a Monte-Carlo batch; dt: the step, s; attitude: the run's attitude;
+    theorem_applies: whether a rise of V flags a member (Theorem 1's closed loop).
     """
     diverged = np.asarray(res["diverged"], bool)
-    v_rise = np.asarray(res["v_increase_count"]) > 0
+    v_rise = (np.asarray(res["v_increase_count"]) > 0) & theorem_applies
     pitch = np.asarray(res["pitch_max"], float)
     fast = np.asarray(res["rate_max"], float) * dt > max_rotation
     euler = attitude == "euler"

@@ -34,7 +34,7 @@ from auvjax.analysis.monitors import (
     v_tolerance,
 )
 from auvjax.analysis.statistics import PERCENTILES as PERCENTILES, statistics
-from auvjax.closed_loop import with_attitude
+from auvjax.closed_loop import is_ideal, with_attitude
 from auvjax.config import (
     monitor_spec,
     settling_monitors as settling_monitors,
@@ -182,8 +182,9 @@ def verify_members(system, eta0: np.ndarray, res: dict[str, np.ndarray], cfg: di
     """
     mc, sim = cfg["montecarlo"], cfg["sim"]
     dt = sim["dt"]
+    theorem = is_ideal(system) and system.model is system.plant
     flags = verification.flag(
-        res, dt, sim["attitude"], mc["verify_pitch_margin"], mc["verify_max_rotation"]
+        res, dt, sim["attitude"], mc["verify_pitch_margin"], mc["verify_max_rotation"], theorem
     )
     res = dict(res)
     status = np.where(flags.flagged, verification.UNRESOLVED, verification.NOT_FLAGGED)
