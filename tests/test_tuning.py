@@ -203,6 +203,10 @@ def _gains(res):
 
 def test_same_seed_same_gains_and_other_seed_differs(small_problem, tmp_path):
     pr, sec = small_problem
+    # Adam: on these four steps over two training poses LM's trial steps are all rejected, so
+    # LM would leave the held-out cost where it started (its resume is tested in
+    # test_tuning_solvers.py)
+    sec = {**sec, "optimizer": "adam"}
     rs = optimize.run_settings_from_config(sec)
     a = optimize.tune(pr, rs, tmp_path / "a", progress=False)
     b = optimize.tune(pr, rs, tmp_path / "b", progress=False)

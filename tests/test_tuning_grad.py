@@ -3,7 +3,8 @@ forward mode to 1e-10 of the gradient's norm, and both equal central finite diff
 component by component, at a generic pose, on the region boundary (f = 0 at t = 0) and at
 eb = 0; every gradient is finite, also for a diverged member. The same holds for the problems
 the realistic tuning runs: 25 per-axis unknowns over perturbed plants (one per member) with
-noisy sampled sensing and a Gauss-Markov current, and thrusters in saturation.
+noisy sampled sensing and a Gauss-Markov current, and thrusters in saturation (forward mode,
+the tuning's default, against the differences).
 
 The horizon is short (2 s) and all eight tunable parameters are scalars: compiling the reverse
 pass dominates the run time, and it grows with the size of the step, not with the horizon. The
@@ -175,18 +176,19 @@ def _realistic_problem(overrides, params_per_axis=""):
     return optimize.make_problem(system, space, cost.settings_from_config(sec)), sec
 
 
-def _check_modes_and_differences(problem, theta, eta0, plants):
+def _check_forward_against_differences(problem, theta, eta0, plants):
+    """Forward mode (the tuning's default) against central differences, component by component.
+    Reverse against forward mode is checked on the ideal problem above and through the thruster
+    path in test_thruster_path.py: compiling the reverse pass of this large program would cost
+    more than the rest of the test."""
     names = problem.space.names
-    c_rev, g_rev, res = optimize.batch_gradient(problem, "reverse")(theta, eta0, plants)
-    c_fwd, g_fwd, _ = optimize.batch_gradient(problem, "forward")(theta, eta0, plants)
-    rev, fwd = _flat(g_rev, names), _flat(g_fwd, names)
-    assert rev.shape == (problem.space.size,)
-    assert np.all(np.isfinite(rev)) and np.all(np.isfinite(fwd))
+    _, g_fwd, res = optimize.batch_gradient(problem, "forward")(theta, eta0, plants)
+    fwd = _flat(g_fwd, names)
+    assert fwd.shape == (problem.space.size,)
+    assert np.all(np.isfinite(fwd))
     assert not np.any(np.asarray(res.diverged))
-    assert float(c_rev) == pytest.approx(float(c_fwd), rel=1e-12)
     scale = np.linalg.norm(fwd)
     assert scale > 1e-6  # a real gradient is compared
-    np.testing.assert_allclose(rev, fwd, rtol=0, atol=MODE_RTOL * scale)
     ev = optimize.batch_evaluator(problem)
     fd = []
     for n in names:
@@ -197,9 +199,7 @@ def _check_modes_and_differences(problem, theta, eta0, plants):
             cp = float(ev({**theta, n: jnp.asarray(base + e)}, eta0, plants).cost.mean())
             cm = float(ev({**theta, n: jnp.asarray(base - e)}, eta0, plants).cost.mean())
             fd.append((cp - cm) / (2 * FD_STEP))
-    fd = np.asarray(fd)
-    np.testing.assert_allclose(fwd, fd, rtol=FD_RTOL, atol=FD_ATOL * scale)
-    np.testing.assert_allclose(rev, fd, rtol=FD_RTOL, atol=FD_ATOL * scale)
+    np.testing.assert_allclose(fwd, np.asarray(fd), rtol=FD_RTOL, atol=FD_ATOL * scale)
     return res
 
 
@@ -250,7 +250,7 @@ def test_realistic_problem_gradient():
         tau0 = rollout_first_sample(ideal, closed_loop.initial_state(ideal, e))
         f0 = np.asarray(actuators.commanded_thrust(sys.actuator, jnp.asarray(tau0)[:, None]))
         assert np.isclose(np.abs(f0[:, 0]), 60.0, rtol=1e-12).sum() >= 4, f0
-    _check_modes_and_differences(problem, theta, eta0, plants)
+    _check_forward_against_differences(problem, theta, eta0, plants)
 
 
 def rollout_first_sample(system, x0):
