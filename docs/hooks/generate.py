@@ -16,7 +16,7 @@
   renders on a code host too); the site gets a copy of each under ``figures/`` and the links are
   rewritten to it.
 - Notebooks: every ``notebooks/*.ipynb`` is run top to bottom in a fresh kernel at its small
-  default size (its parameter cell) while the site builds, a few at a time sharing one XLA
+  default size (its parameter cell) while the site builds, one after the other sharing one XLA
   compilation cache, and the executed copy
   becomes the page ``notebooks/<name>/`` (rendered by mkdocs-jupyter, which also offers the
   executed ``.ipynb`` for download there). A failing cell fails the build. The stored notebooks
@@ -309,8 +309,10 @@ _FIGURE_LINK = re.compile(r"\]\(((?:\.\./)+)notebooks/figures/")
 #: Kernel of the notebooks, and how long one cell may run while the site builds.
 KERNEL = "python3"
 CELL_TIMEOUT_S = 600
-#: Notebooks run at once (each in its own kernel).
-PARALLEL = max(1, min(4, os.cpu_count() or 1))
+#: Notebooks run at once (each in its own kernel). One: run from two threads of one process,
+#: two clients stalled each other (a notebook whose cells took 20 s waited 600 s, the cell
+#: timeout, between two cells), and one after the other the five finish far sooner.
+PARALLEL = 1
 
 _executed: dict[str, object] = {}
 
