@@ -36,11 +36,13 @@ PAGE = ROOT / "docs" / "tuning-race.md"
 FIGURES = ROOT / "docs" / "figures"
 
 #: The problems: tuned parameters and whether the plants are perturbed.
+#: Per-axis tuning (25 unknowns) trains on 32 poses, the default 16 on 5 unknowns
+#: (docs/tuning.md#why-the-defaults).
 PROBLEMS = {
     "scalar-nominal": dict(per_axis="", robust=False),
     "scalar-robust": dict(per_axis="", robust=True),
-    "per_axis-nominal": dict(per_axis="k_d k_v lam delta", robust=False),
-    "per_axis-robust": dict(per_axis="k_d k_v lam delta", robust=True),
+    "per_axis-nominal": dict(per_axis="k_d k_v lam delta", robust=False, batch=32),
+    "per_axis-robust": dict(per_axis="k_d k_v lam delta", robust=True, batch=32),
 }
 #: Gradient methods: ``[tuning]`` overrides (the default optimizer first).
 GRADIENT = {
@@ -528,9 +530,10 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             f"## {problem} ({n} unknowns)",
             "",
             "Medians over the seeds. *Compile s*: the programs each run compiles ahead of time "
-            "(the gradient's linearisation and, where it has one, its held-out program; a "
-            "baseline's member evaluation; evosax's ask and tell compile at their first call, "
-            "see [Compile time](#compile-time)). *Best held-out*: the lowest held-out cost of "
+            "(the gradient's linearisation, its solver's update and, where it has one, its "
+            "held-out program, compiled side by side on the two cores; a baseline's member "
+            "evaluation; evosax's ask and tell compile at their first call, see "
+            "[Compile time](#compile-time)). *Best held-out*: the lowest held-out cost of "
             "the run. "
             "*To ... final*: the wall time at which a method first reached that baseline's final "
             "held-out cost (its recommendation's after its last generation, 3200 rollouts) on the "
@@ -579,7 +582,9 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             "`jax.log_compiles` counts every program, the small ones an eager operation compiles "
             "included). The "
             "gradient's one large program is the linearisation (a `jax.jvp` with the tangents in "
-            "the member axis, which also evaluates the held-out set); CMA-ES compiles its member "
+            "the member axis, which also evaluates the held-out set), with the solver's small "
+            "update compiled beside it in a second thread (XLA compiles on one core and releases "
+            "the interpreter lock); CMA-ES compiles its member "
             "evaluation and evosax's ask and tell. Training and held-out poses are drawn with "
             "NumPy on the host, so no run compiles a draw. Medians over the runs.",
             "",

@@ -146,48 +146,99 @@ def test_lm_direction_solves_the_damped_normal_equations():
     np.testing.assert_allclose(lhs, -grad, rtol=1e-5, atol=1e-6)
 
 
-def test_lm_solves_a_linear_least_squares_problem_and_rejects_bad_steps():
-    """Residuals r(x) = A x - b: one Gauss-Newton step is exact, so with little damping the
-    LM iterate reaches the solution within a few iterations; a step that raises the cost is
-    rejected and the damping grows."""
-    rng = np.random.default_rng(1)
-    a = jnp.asarray(rng.standard_normal((9, 3)))
-    b = jnp.asarray(rng.standard_normal(9))
-    x_star = np.linalg.lstsq(np.asarray(a), np.asarray(b), rcond=None)[0]
+def _box_linear_problem(z_star, seed=1):
+    """Residuals r = A z - b, linear in the box coordinates z = sigmoid(x) that LM steps in,
+    with their least-squares solution at ``z_star`` (P,): one Gauss-Newton step in z is exact.
+    Returns ``lin_at(x)`` (cost, gradient and Gauss-Newton matrix with respect to x)."""
+    rng = np.random.default_rng(seed)
+    p = len(z_star)
+    a = jnp.asarray(rng.standard_normal((3 * p, p)))
+    # b: A z* plus a residual orthogonal to A's columns, so that z* is the least-squares point
+    q, _ = np.linalg.qr(np.asarray(a), mode="complete")
+    b = a @ jnp.asarray(z_star) + 0.1 * jnp.asarray(q[:, p])
 
     def lin_at(x):
-        r = a @ x - b
-        z = jnp.zeros(1, bool)
-        return members.Linearisation(r @ r, 2 * a.T @ r, 2 * a.T @ a, r @ r, z, ~z)
+        z = jax.nn.sigmoid(x)
+        d = z * (1.0 - z)
+        r = a @ z - b
+        ok = jnp.zeros(1, bool)
+        g, h = 2 * a.T @ r, 2 * a.T @ a
+        return members.Linearisation(r @ r, d * g, h * jnp.outer(d, d), r @ r, ok, ~ok)
 
+    return lin_at
+
+
+def _run_lm(lin_at, p, iterations):
     sv = solvers.lm(1e-6)
-    state, pt = sv.init(jnp.zeros(3)), jnp.zeros(3)
+    state, pt = sv.init(jnp.zeros(p)), jnp.zeros(p)
     fresh = jnp.asarray(True)
-    for _ in range(4):
+    costs = []
+    for _ in range(iterations):
         state, info, pt = sv.update(state, lin_at(pt), fresh, jnp.asarray(False))
         fresh = jnp.asarray(False)
-    np.testing.assert_allclose(state.x, x_star, rtol=1e-4, atol=1e-5)
+        costs.append(float(state.cost))
+    return sv, state, pt, costs
+
+
+def test_lm_solves_a_least_squares_problem_in_its_box_and_rejects_bad_steps():
+    """Residuals linear in the box coordinates: with little damping one step is exact, so LM
+    reaches the solution within a few iterations; a step that raises the cost is rejected and
+    the damping grows."""
+    z_star = np.array([0.3, 0.55, 0.8])
+    lin_at = _box_linear_problem(z_star)
+    sv, state, pt, costs = _run_lm(lin_at, 3, 6)
+    np.testing.assert_allclose(jax.nn.sigmoid(state.x), z_star, rtol=0, atol=1e-6)
+    assert all(b <= a for a, b in zip(costs, costs[1:], strict=False))
     # a linearisation that claims a higher cost is rejected: x and cost stay, mu grows
     worse = lin_at(pt)._replace(cost=state.cost + 1.0)
-    new, info, _ = sv.update(state, worse, fresh, fresh)
+    new, info, _ = sv.update(state, worse, jnp.asarray(False), jnp.asarray(False))
     assert not bool(info["accepted"]) and float(new.mu) > float(state.mu)
     np.testing.assert_array_equal(new.x, state.x)
+
+
+def test_lm_holds_an_unknown_on_its_bound():
+    """A least-squares point outside the box: the unknown whose optimum lies beyond its bound
+    ends on the bound and the others at the minimum with it held there (the active set of
+    ``solvers.box_step``), in a few iterations."""
+    z_star = np.array([0.4, 1.3, 0.6])
+    lin_at = _box_linear_problem(z_star, seed=2)
+    _, state, _, costs = _run_lm(lin_at, 3, 8)
+    z = np.asarray(jax.nn.sigmoid(state.x))
+    assert 1.0 - z[1] < 3 * solvers.LM_BOX_EPS, z
+    # the constrained minimum: z[1] on its bound, the others by least squares given it
+    rng = np.random.default_rng(2)
+    a = rng.standard_normal((9, 3))
+    q, _ = np.linalg.qr(a, mode="complete")
+    b = a @ z_star + 0.1 * q[:, 3]
+    free = [0, 2]
+    zf = np.linalg.lstsq(a[:, free], b - a[:, 1] * (1.0 - solvers.LM_BOX_EPS), rcond=None)[0]
+    np.testing.assert_allclose(z[free], zf, rtol=0, atol=1e-5)
+    assert all(b_ <= a_ for a_, b_ in zip(costs, costs[1:], strict=False))
 
 
 def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles(caplog):
     pr, sec = _problem(jnp.float32)  # a problem of its own: no program compiled before
     rs = optimize.run_settings_from_config({**sec, "heldout_program": "shared"})
-    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
-        res = optimize.tune(pr, rs, progress=False)
+    # the global flag, not the context manager: the programs compile in threads of their own
+    # (optimize._Compiler), which a thread-local setting would not reach
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            res = optimize.tune(pr, rs, progress=False)
+    finally:
+        jax.config.update("jax_log_compiles", False)
     programs = [
         r.getMessage().split(" of ")[1].split(" in ")[0]
         for r in caplog.records
         if r.getMessage().startswith("Finished XLA compilation of ")
     ]
     assert programs.count("jit(lin)") == 1, programs
+    # the update compiled ahead of time, beside the linearisation, is the one the loop calls
+    assert programs.count("jit(update)") == 1, programs
+    assert set(res.compile_s) == {"linearisation", "update"}
     # the poses are drawn on the host: no program of the run draws them
     assert not any("draw" in p for p in programs), programs
-    assert "heldout" not in res.compile_s and res.compile_s["linearisation"] > 0
+    assert res.compile_s["linearisation"] > 0
     assert all(h["heldout_cost"] is not None for h in res.history if h["iteration"] % 2 == 0)
 
 

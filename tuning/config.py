@@ -67,7 +67,7 @@ DEFAULTS: dict[str, Any] = {
     "seed": 0,
     "optimizer": "lm",
     "iterations": 100,
-    "batch": 32,
+    "batch": 16,
     "refresh_every": 10,
     "heldout": 64,
     "learning_rate": 0.2,

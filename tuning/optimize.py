@@ -8,9 +8,10 @@ iterations, when it evaluates the held-out cost on the device, records the histo
 checkpoint to a writer thread, so that files are written while the next iterations run.
 The linearisation program is the run's one large program: the held-out evaluation goes through it
 too (its poses as members with zero tangents) when that costs no more than a few of its calls
-(``heldout_program = "auto"``), so a run compiles it once. Compile times are measured ahead of
-time and recorded in the history, with the split of every iteration's wall time (device
-compute, held-out evaluation, host work).
+(``heldout_program = "auto"``), so a run compiles it once. The programs are compiled ahead of
+time, side by side on the machine's cores (:class:`_Compiler`), and their compile times are
+recorded in the history, with the split of every iteration's wall time (device compute,
+held-out evaluation, host work).
 
 Training poses come from a seeded stream: batch ``j`` is drawn with ``j`` folded into the key,
 and iteration ``i`` uses batch ``i // refresh_every`` (``refresh_every = 1``: fresh poses every
@@ -202,7 +203,7 @@ class RunSettings:
 
     seed: int = 0
     iterations: int = 100
-    batch: int = 32
+    batch: int = 16
     heldout: int = 64
     optimizer: str = "adam"
     refresh_every: int = 1
@@ -502,6 +503,41 @@ def _timed_compile(fn, *args) -> float:
     return time.perf_counter() - t
 
 
+class _Compiler:
+    """Ahead-of-time compilation of several programs side by side: each is traced and lowered
+    here (Python, one at a time), then compiled by a pool of threads while the next is traced.
+    XLA compiles a program on one core and releases the interpreter lock meanwhile, so on a
+    machine of two cores the small programs (the solver's update) compile beside the large one
+    instead of after it (docs/tuning-race.md#compile-time). Seconds per program (tracing and
+    compiling) are in ``seconds`` once :meth:`wait` returns."""
+
+    def __init__(self, workers: int = 2):
+        self._pool = ThreadPoolExecutor(max_workers=workers)
+        self._jobs = []
+        self.seconds = {}
+
+    def submit(self, name: str, fn, *args):
+        """Lower ``fn`` at ``args`` now and compile it in the pool; returns the lowering (its
+        ``out_info`` gives the output shapes a later program takes)."""
+        t = time.perf_counter()
+        low = fn.lower(*args)
+        traced = time.perf_counter() - t
+
+        def compile_():
+            t1 = time.perf_counter()
+            low.compile()
+            return traced + time.perf_counter() - t1
+
+        self._jobs.append((name, self._pool.submit(compile_)))
+        return low
+
+    def wait(self) -> dict:
+        for name, job in self._jobs:
+            self.seconds[name] = job.result()
+        self._pool.shutdown()
+        return self.seconds
+
+
 def tune(
     problem: Problem,
     rs: RunSettings,
@@ -671,27 +707,26 @@ def tune(
         def heldout_cost(xx) -> float:
             return float(np.mean(jax.device_get(ev(unravel(xx), ho_eta, ho_plants).cost)))
 
-    # the large programs compiled ahead of time, one after the other, each compile measured
-    # (the solvers' updates compile at their first call)
+    # the programs compiled ahead of time, side by side (_Compiler), each compile measured
     i0 = state["iteration"]
     if i0 < rs.iterations and not state["stopped_early"]:
+        comp = _Compiler()
         for st in stages:
             if st.start >= rs.iterations or (st is not full and i0 >= first_full):
                 continue
             tag = "" if st.problem is problem else "coarse_"
             stack, idx = entry_of(st, max(i0, st.start))
             if "step" in st.calls:
-                compile_s[f"{tag}step"] = _timed_compile(
-                    st.calls["step"], carry[0], stack, idx, fresh_at(i0)
-                )
+                comp.submit(f"{tag}step", st.calls["step"], carry[0], stack, idx, fresh_at(i0))
             else:
-                compile_s[f"{tag}linearisation"] = _timed_compile(st.calls["lin"], x, stack, idx)
+                low = comp.submit(f"{tag}linearisation", st.calls["lin"], x, stack, idx)
+                f0 = fresh_at(i0)
+                comp.submit(f"{tag}update", st.calls["update"], carry[0], low.out_info, f0, f0)
         if not shared:
-            compile_s["heldout"] = _timed_compile(
-                batch_evaluator(problem), unravel(x), ho_eta, ho_plants
-            )
+            comp.submit("heldout", batch_evaluator(problem), unravel(x), ho_eta, ho_plants)
         if shared and full.start > 0:
             stack_of(full, 0)
+        compile_s.update(comp.wait())
 
     writer = _Writer(out)
     if resume:

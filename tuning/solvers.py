@@ -16,11 +16,13 @@ resumes bit for bit from a saved state.
   wrapped as a ``jax.custom_vjp`` so that the line search's ``jax.value_and_grad`` needs no
   reverse pass through the rollout.
 * ``lm``: Levenberg-Marquardt on the residual form of the cost (``cost.residuals``): the step
-  solves ``(2 J^T J + mu diag(2 J^T J)) dx = -grad`` with the Gauss-Newton matrix and gradient
-  of one linearisation; the trial point's linearisation is the iteration's one evaluation (its
-  cost decides acceptance, its Jacobian the next step), so an iteration costs one program call
-  whether or not the step is accepted. optimistix's ``LevenbergMarquardt`` would linearise the
-  rollout itself (``jax.linearize`` and a ``vmap`` of tangents, a second, larger program);
+  solves ``(H + mu diag(H)) dz = -g`` with the Gauss-Newton matrix ``H = 2 J^T J`` and the
+  gradient ``g`` of one linearisation, taken in the box coordinates ``z = sigmoid(x)`` of the
+  unknowns (each gain's place in its log-scaled range, ``tuning.params``) with an active set
+  for the bounds (:func:`box_step`); the trial point's linearisation is the iteration's one
+  evaluation (its cost decides acceptance, its Jacobian the next step), so an iteration costs
+  one program call whether or not the step is accepted. optimistix's ``LevenbergMarquardt``
+  would linearise the rollout itself (``jax.linearize`` and a ``vmap`` of tangents, a second, larger program);
   here the Jacobian comes from the member program that the other methods use.
 """
 
@@ -163,7 +165,9 @@ def lbfgs(problem, unravel, memory: int) -> Solver:
 class LMState(NamedTuple):
     """x: (P,) the accepted iterate.  cost: () its batch cost.  grad: (P,).  gn: (P, P) the
     Gauss-Newton matrix at x.  mu: () damping.  nu: () Nielsen's growth factor of mu.
-    scale: () the factor the next step is stretched by (1: the plain LM step)."""
+    scale: () the factor the next step is stretched by (1: the plain LM step).  step: (P,) the
+    proposed step in the box coordinates (:func:`box_step`), unscaled; the trial point is x
+    moved by ``scale * step``.  predicted: () the model's decrease for ``step``."""
 
     x: jax.Array
     cost: jax.Array
@@ -172,6 +176,8 @@ class LMState(NamedTuple):
     mu: jax.Array
     nu: jax.Array
     scale: jax.Array
+    step: jax.Array
+    predicted: jax.Array
 
 
 def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
@@ -187,14 +193,90 @@ def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
     return -jax.scipy.linalg.solve(a, grad, assume_a="pos")
 
 
+#: The box coordinates of the LM step keep this far inside (0, 1): the unknown x = logit(z)
+#: stays finite (|x| < 14), and the gains within 1e-6 of their log-range of their bounds.
+LM_BOX_EPS = 1e-6
+#: The most passes of the active set of :func:`box_step` (each fixes the unknowns whose step
+#: left the box, and solves again for the rest).
+LM_BOX_PASSES = 4
+
+
+def to_box(x: jax.Array, grad: jax.Array, gn: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Gradient and Gauss-Newton matrix with respect to z = sigmoid(x) (the position of each
+    gain in its log-scaled box, ``tuning.params``) from those with respect to x:
+    dz/dx = sigmoid(x) sigmoid(-x)."""
+    d = jax.nn.sigmoid(x) * jax.nn.sigmoid(-x)
+    return grad / d, gn / jnp.outer(d, d)
+
+
+def box_step(x: jax.Array, gz: jax.Array, hz: jax.Array, mu: jax.Array) -> jax.Array:
+    """The Levenberg-Marquardt step in z = sigmoid(x), kept inside
+    ``[LM_BOX_EPS, 1 - LM_BOX_EPS]`` by an active set.
+
+    In x a gain near its bound sits where the sigmoid is flat: its gradient and curvature vanish
+    and a Gauss-Newton step there is long and unreliable, so a minimum on a bound (the paper's
+    problem has three) is approached over many small steps. In z the bound is at a finite
+    distance. Unknowns on a bound whose descent direction points out of the box are held; the
+    damped Gauss-Newton model is minimised over the others; an unknown whose step would leave
+    the box is then fixed on its bound and the model minimised again over the rest (at most
+    ``P`` passes), so the step minimises the model on the face it ends on rather than being a
+    clipped step, which can raise the model where unknowns are correlated."""
+    z, w = jax.nn.sigmoid(x), jax.nn.sigmoid(-x)
+    lo, hi = LM_BOX_EPS - z, w - LM_BOX_EPS
+    tol = 2.0 * LM_BOX_EPS
+    hd = hz + jnp.diag(mu * jnp.diag(hz))
+
+    def model(c):
+        m = c @ gz + 0.5 * c @ (hd @ c)
+        return jnp.where(jnp.isfinite(m), m, jnp.inf)
+
+    def keep_best(best, c):
+        m = model(c)
+        return jax.tree.map(lambda a, b: jnp.where(m < best[1], a, b), (c, m), best)
+
+    def one_pass(_, carry):
+        fixed, fixed_dz, best = carry
+        free = ~fixed
+        rhs = gz + hz @ fixed_dz
+        h = jnp.where(free[:, None] & free[None, :], hz, 0.0) + jnp.diag(jnp.where(fixed, 1.0, 0.0))
+        dz = jnp.where(fixed, fixed_dz, lm_direction(jnp.where(free, rhs, 0.0), h, mu))
+        # the step clipped to the box, and its free part cut short where it first meets the
+        # box (along a descent direction of the model the model decreases up to there)
+        best = keep_best(best, jnp.clip(dz, lo, hi))
+        move = jnp.where(fixed, 0.0, dz)
+        up = jnp.where(move > 0, hi / jnp.where(move > 0, move, 1.0), jnp.inf)
+        down = jnp.where(move < 0, lo / jnp.where(move < 0, move, 1.0), jnp.inf)
+        t = jnp.clip(jnp.min(jnp.minimum(up, down)), 0.0, 1.0)
+        best = keep_best(best, jnp.clip(jnp.where(fixed, fixed_dz, t * dz), lo, hi))
+        out_lo, out_hi = free & (dz < lo), free & (dz > hi)
+        fixed_dz = jnp.where(out_lo, lo, jnp.where(out_hi, hi, fixed_dz))
+        return fixed | out_lo | out_hi, fixed_dz, best
+
+    fixed = ((z <= tol) & (gz > 0)) | ((w <= tol) & (gz < 0))
+    zero = jnp.zeros_like(gz)
+    carry = (fixed, zero, (zero, jnp.zeros((), gz.dtype)))
+    return jax.lax.fori_loop(0, min(gz.shape[0], LM_BOX_PASSES), one_pass, carry)[2][0]
+
+
+def from_box(x: jax.Array, dz: jax.Array) -> jax.Array:
+    """x moved by dz in z = sigmoid(x): logit(z + dz), with 1 - z - dz computed from
+    sigmoid(-x) (accurate near the upper bound)."""
+    z0, w0 = jax.nn.sigmoid(x), jax.nn.sigmoid(-x)
+    dz = jnp.clip(dz, LM_BOX_EPS - z0, w0 - LM_BOX_EPS)
+    z, w = z0 + dz, w0 - dz
+    return jnp.log(jnp.maximum(z, LM_BOX_EPS)) - jnp.log(jnp.maximum(w, LM_BOX_EPS))
+
+
 def lm(mu0: float) -> Solver:
-    """Levenberg-Marquardt on the residual form (see the module docstring), with Nielsen's
-    update of the damping (H. B. Nielsen, IMM-REP-1999-05): after a step with gain ratio
-    ``rho`` (actual over predicted decrease) ``mu *= max(1/3, 1 - (2 rho - 1)^3)``; after a
-    rejected step ``mu *= nu``, ``nu *= 2``."""
+    """Levenberg-Marquardt on the residual form (see the module docstring), stepping in the box
+    coordinates of the unknowns (:func:`box_step`), with Nielsen's update of the damping
+    (H. B. Nielsen, IMM-REP-1999-05): after a step with gain ratio ``rho`` (actual over
+    predicted decrease) ``mu *= max(1/3, 1 - (2 rho - 1)^3)``; after a rejected step
+    ``mu *= nu``, ``nu *= 2``."""
 
     def init(x0):
         p = x0.shape[0]
+        zero = jnp.zeros((), x0.dtype)
         return LMState(
             x0,
             jnp.full((), jnp.inf, x0.dtype),
@@ -203,22 +285,28 @@ def lm(mu0: float) -> Solver:
             jnp.full((), mu0, x0.dtype),
             jnp.full((), 2.0, x0.dtype),
             jnp.ones((), x0.dtype),
+            jnp.zeros(p, x0.dtype),
+            zero,
         )
 
-    def direction(state, fresh):
-        # a fresh batch (or the first iteration) relinearises at x without moving
-        dx = lm_direction(state.grad, state.gn, state.mu)
-        keep = fresh | ~jnp.isfinite(state.cost) | ~jnp.all(jnp.isfinite(dx))
-        return jnp.where(keep, jnp.zeros_like(dx), dx)
+    def propose(state, fresh):
+        """The state with its next step; and the trial point. A fresh batch (or the first
+        iteration) relinearises at x without moving."""
+        gz, hz = to_box(state.x, state.grad, state.gn)
+        dz = box_step(state.x, gz, hz, state.mu)
+        keep = fresh | ~jnp.isfinite(state.cost) | ~jnp.all(jnp.isfinite(dz))
+        dz = jnp.where(keep, jnp.zeros_like(dz), dz)
+        # the quadratic model's decrease at its minimum dz: -(g dz + dz H dz / 2)
+        predicted = -(gz @ dz + 0.5 * dz @ (hz @ dz))
+        state = state._replace(step=dz, predicted=predicted)
+        return state, from_box(state.x, state.scale * dz)
 
     def update(state, lin, fresh, fresh_next):
         fresh = fresh | ~jnp.isfinite(state.cost)
-        dx = direction(state, fresh)
-        trial = state.x + state.scale * dx
-        # the quadratic model's decrease at its minimum dx: -(g dx + dx gn dx / 2)
-        predicted = -(state.grad @ dx + 0.5 * dx @ (state.gn @ dx))
+        trial = from_box(state.x, state.scale * state.step)
         ok = jnp.isfinite(lin.cost) & jnp.all(jnp.isfinite(lin.grad))
-        gain = (state.cost - lin.cost) / jnp.maximum(predicted, jnp.finfo(dx.dtype).tiny)
+        tiny = jnp.finfo(state.x.dtype).tiny
+        gain = (state.cost - lin.cost) / jnp.maximum(state.predicted, tiny)
         accept = fresh | (ok & (lin.cost < state.cost))
         shrink = jnp.maximum(1.0 / LM_DOWN, 1.0 - (2.0 * jnp.clip(gain, 0.0, 1.0) - 1.0) ** 3)
         mu = jnp.where(fresh, state.mu, jnp.where(accept, state.mu * shrink, state.mu * state.nu))
@@ -233,18 +321,19 @@ def lm(mu0: float) -> Solver:
         )
         scale = jnp.where(fresh, state.scale, jnp.where(accept, scale, 1.0))
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        new = LMState(
-            pick(trial, state.x),
-            pick(lin.cost, state.cost),
-            pick(lin.grad, state.grad),
-            pick(lin.gn, state.gn),
-            mu,
-            jnp.minimum(nu, LM_MU_MAX).astype(state.nu.dtype),
-            scale.astype(state.scale.dtype),
+        new = state._replace(
+            x=pick(trial, state.x),
+            cost=pick(lin.cost, state.cost),
+            grad=pick(lin.grad, state.grad),
+            gn=pick(lin.gn, state.gn),
+            mu=mu,
+            nu=jnp.minimum(nu, LM_MU_MAX).astype(state.nu.dtype),
+            scale=scale.astype(state.scale.dtype),
         )
         info = _info(lin, lin.grad, cost=new.cost)
         info.update(mu=new.mu, accepted=accept, scale=new.scale, trial_cost=lin.cost, gain=gain)
-        return new, info, new.x + new.scale * direction(new, fresh_next)
+        new, point = propose(new, fresh_next)
+        return new, info, point
 
     return Solver("lm", init, update, lambda s: s.x, residual_form=True)
 
