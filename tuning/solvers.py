@@ -22,8 +22,8 @@ resumes bit for bit from a saved state.
   for the bounds (:func:`box_step`); the trial point's linearisation is the iteration's one
   evaluation (its cost decides acceptance, its Jacobian the next step), so an iteration costs
   one program call whether or not the step is accepted. optimistix's ``LevenbergMarquardt``
-  would linearise the rollout itself (``jax.linearize`` and a ``vmap`` of tangents, a second, larger program);
-  here the Jacobian comes from the member program that the other methods use.
+  would linearise the rollout itself (``jax.linearize`` and a ``vmap`` of tangents, a second,
+  larger program); here the Jacobian comes from the member program that the other methods use.
 """
 
 from __future__ import annotations
