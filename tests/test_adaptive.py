@@ -8,10 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from reference_solutions import dop853
 
 import auvjax as A
-from auvjax import config, integrators, reference
+from auvjax import config, integrators
 from auvjax.analysis import verification
 from auvjax.cli import main
 from auvjax.experiments import montecarlo
@@ -30,31 +30,15 @@ SETTLE_TOL_S = 0.05
 FINAL_TOL_M = 1e-3
 
 
-def _dop853(eta0, t_eval, t_final):
-    p, c = reference.odin_params(), reference.paper_controller()
-    x0 = np.concatenate([eta0, np.zeros(6), -c["k_filt"] * (eta0 - c["eta_d"])])
-    sol = solve_ivp(
-        lambda t, x: reference.closed_loop_rhs(p, c, x),
-        (0.0, t_final),
-        x0,
-        method="DOP853",
-        rtol=1e-10,
-        atol=1e-12,
-        t_eval=t_eval,
-    )
-    assert sol.success
-    return sol.y[:6].T
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("method", ["tsit5", "dopri5"])
-def test_paper_scenario_matches_dop853(tmp_path, method):
+def test_paper_scenario_matchesdop853(tmp_path, method):
     out = tmp_path / method
     argv = ["paper", "--x64", "--no-figures", "--out", str(out), "--set"]
     assert main([*argv, f'sim.method="{method}"']) == 0
     traj = dict(np.load(out / "trajectory.npz"))
     assert traj["eta"].shape == (6001, 6)
-    ref = _dop853(PAPER_ETA0, traj["t"], 60.0)
+    ref = dop853(PAPER_ETA0, traj["t"], 60.0)
     err = np.abs(traj["eta"] - ref).max(axis=0)
     assert np.all(err < SOLVE_IVP_TOL), err
 

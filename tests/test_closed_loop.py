@@ -6,7 +6,7 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from reference_solutions import dop853
 
 import auvjax as A
 from auvjax import reference
@@ -26,28 +26,12 @@ def _rk4_eta(system, eta0, dt, t_final, save_every):
     return np.asarray(fn(system, x0))
 
 
-def _dop853(c, eta0, t_eval, t_final, law="passive", inner="printed", p=None):
-    p = reference.odin_params() if p is None else p
-    x0 = np.concatenate([eta0, np.zeros(6), -c["k_filt"] * (eta0 - c["eta_d"])])
-    sol = solve_ivp(
-        lambda t, x: reference.closed_loop_rhs(p, c, x, law, inner),
-        (0.0, t_final),
-        x0,
-        method="DOP853",
-        rtol=1e-10,
-        atol=1e-12,
-        t_eval=t_eval,
-    )
-    assert sol.success
-    return sol.y[:6].T
-
-
 @pytest.mark.slow
 def test_paper_scenario_matches_dop853():
     system = A.make_system(A.odin(), A.paper_controller("passive", "printed"))
     eta = _rk4_eta(system, PAPER_ETA0, 0.01, 60.0, save_every=10)
     t = np.linspace(0.0, 60.0, eta.shape[0])
-    ref = _dop853(reference.paper_controller(), PAPER_ETA0, t, 60.0)
+    ref = dop853(PAPER_ETA0, t, 60.0)
     err = np.abs(eta - ref).max(axis=0)
     assert np.all(err < SOLVE_IVP_TOL), err
 
@@ -81,7 +65,7 @@ def test_rk4_order_on_smooth_closed_loop():
     system = A.make_system(A.odin(), ctrl)
     c = dict(reference.paper_controller(), k1=0.0, k2=0.0)
     t_final = 10.0
-    ref = _dop853(c, PAPER_ETA0, [t_final], t_final)[-1]
+    ref = dop853(PAPER_ETA0, [t_final], t_final, c)[-1]
     orders, errs = _order(system, PAPER_ETA0, ref, [0.08, 0.04, 0.02], t_final)
     assert np.all(np.abs(orders - 4.0) < ORDER_TOL), (errs, orders)
 
@@ -90,7 +74,7 @@ def test_rk4_order_on_smooth_closed_loop():
 def test_rk4_order_on_paper_scenario():
     system = A.make_system(A.odin(), A.paper_controller())
     t_final = 10.0
-    ref = _dop853(reference.paper_controller(), PAPER_ETA0, [t_final], t_final)[-1]
+    ref = dop853(PAPER_ETA0, [t_final], t_final)[-1]
     orders, errs = _order(system, PAPER_ETA0, ref, [0.04, 0.02, 0.01], t_final)
     assert np.all(orders >= PAPER_ORDER_MIN), (errs, orders)
 
@@ -108,7 +92,7 @@ def test_remus_under_the_paper_controller_matches_dop853(remus_params):
     eta0 = reference.paper_controller()["eta_d"] + np.array([0.5, -0.3, 0.4, 0.2, -0.15, 0.25])
     eta = _rk4_eta(system, eta0, 0.002, t_final, save_every=50)
     t = np.linspace(0.0, t_final, eta.shape[0])
-    ref = _dop853(reference.paper_controller(), eta0, t, t_final, p=remus_params)
+    ref = dop853(eta0, t, t_final, p=remus_params)
     err = np.abs(eta - ref).max(axis=0)
     assert np.all(err < SOLVE_IVP_TOL), err
     final = np.linalg.norm(eta[-1, :3] - reference.paper_controller()["eta_d"][:3])
