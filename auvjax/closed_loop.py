@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import actuators, controller, currents, dynamics, kinematics
+from auvjax import actuators, compensation, controller, currents, dynamics, kinematics
 from auvjax.actuators import Actuator
 from auvjax.controller import Controller
 from auvjax.currents import Current
@@ -52,8 +52,10 @@ class State(NamedTuple):
     thrust: (n,) thrusts of a lagged thruster set, N, or None.  held: :class:`Held` or None (only
     with a sensor or a current). quat: (4,) unit quaternion [w, x, y, z] body to NED in
     quaternion attitude, else None; the angles of ``eta`` are then derived from it after every
-    step (:func:`project`). ``State(eta, nu, zf)`` is the ideal closed loop. A batch has
-    the batch axes last on every leaf (eta (6, N), thrust (n, N)).
+    step (:func:`project`). comp: the compensation state of ``System.ctrl.comp``
+    (``auvjax.compensation``: chi (4,) "adaptive", iota (6,) "integral"), else None.
+    ``State(eta, nu, zf)`` is the ideal closed loop. A batch has the batch axes last on every
+    leaf (eta (6, N), thrust (n, N)).
     """
 
     eta: jax.Array
@@ -62,6 +64,7 @@ class State(NamedTuple):
     thrust: jax.Array | None = None
     held: Held | None = None
     quat: jax.Array | None = None
+    comp: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -160,15 +163,16 @@ def initial_state(
     eta0 = jnp.asarray(eta0, system.ctrl.eta_d.dtype)
     nu0 = jnp.zeros_like(eta0) if nu0 is None else jnp.asarray(nu0, eta0.dtype)
     zf0 = controller.init(system.ctrl, eta0)
+    comp0 = compensation.init(system.ctrl.comp, system.model, system.ctrl.eta_d, eta0)
     thrust0 = actuators.initial_thrust(system.actuator, eta0.dtype)
     quat0 = None
     if system.attitude == "quaternion":
         quat0 = kinematics.quat_from_euler(block(eta0, 3, 6))
     if not needs_held(system):
-        return State(eta0, nu0, zf0, thrust0, quat=quat0)
+        return State(eta0, nu0, zf0, thrust0, quat=quat0, comp=comp0)
     key = _pose_key(eta0) if key is None else jnp.asarray(key, jnp.uint32)
     cur = None if system.current is None else system.current.mean
-    return State(eta0, nu0, zf0, thrust0, Held(eta0, nu0, cur, key), quat0)
+    return State(eta0, nu0, zf0, thrust0, Held(eta0, nu0, cur, key), quat0, comp0)
 
 
 def _pose_key(eta0: jax.Array) -> jax.Array:
@@ -219,7 +223,7 @@ def rhs(
         eta_m, nu_m = x.held.eta, x.held.nu
         tr_m = kinematics.trig(eta_m, token)
     tau_cmd, _ = controller.update(
-        system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token
+        system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token, xc=x.comp
     )
     tau, thrust_dot = actuators.apply(system.actuator, tau_cmd, x.thrust)
     if system.current is None:
@@ -248,6 +252,7 @@ def rhs(
             controller.filter_rate(system.ctrl, eta_m, x.zf),
             thrust_dot,
             quat=quat_rate,
+            comp=controller.compensation_rate(system.ctrl, system.model, eta_m, x.comp, tr_m),
         )
 
     return fence(derivative, token), tau

@@ -6,6 +6,10 @@ rollout's scan carry.
 
 Filter (paper eq. (14)) ``eps' = -alpha K eps + K eb'`` is realised without differentiating the
 measured pose: ``eps = zf + K eb``, ``zf' = -alpha K eps``, with ``eps(0) = 0``.
+
+``Controller.comp`` (None by default: the paper's controller, unchanged) adds the compensation of
+unknown weight, buoyancy and centre of gravity of :mod:`auvjax.compensation`; its state ``xc``
+rides in the scan carry beside the filter's.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import kinematics, regions
+from auvjax import compensation, kinematics, regions
 from auvjax.dynamics import restoring
 from auvjax.layout import block, columns, fence, rows
 from auvjax.vehicle import Vehicle
@@ -88,21 +92,26 @@ class Controller:
     eta_d: (6,) target pose (NED, rad), at rest.  regions: tuple of regions (see ``regions``).
     law: "passive" (tau = g - J^T u, the law Theorem 1 is about), "printed" (paper eq. (13) as
     printed) or "measured" (paper eq. (12) plus velocity damping, needs nu).
+    comp: a :class:`auvjax.compensation.Compensation` ("integral" or "adaptive"), or None (no
+    compensation: the nominal g(eta), the paper's controller).
     """
 
     gains: Gains
     regions: tuple
     eta_d: jax.Array
     law: str = dataclasses.field(default="passive", metadata=dict(static=True))
+    comp: compensation.Compensation | None = None
 
 
 def make_controller(
-    gains: Gains, region_set, eta_d, law: Law = "passive", dtype=None
+    gains: Gains, region_set, eta_d, law: Law = "passive", dtype=None, comp=None
 ) -> Controller:
     """Validated :class:`Controller`.
 
     gains: :class:`Gains`.  region_set: iterable of regions (``auvjax.regions``).  eta_d: (6,)
     target NED pose, m and rad, |theta| < pi/2.  law: "passive", "printed" or "measured".
+    comp: None or a :class:`auvjax.compensation.Compensation`
+    (``compensation.make_compensation``).
     """
     if law not in LAWS:
         raise ValueError(f"law: unknown control law {law!r} (expected one of {LAWS})")
@@ -110,7 +119,9 @@ def make_controller(
     if eta_d.shape != (6,):
         raise ValueError(f"target: expected 6 values, got shape {eta_d.shape}")
     dt = jnp.result_type(float) if dtype is None else dtype
-    return Controller(gains, tuple(region_set), jnp.asarray(eta_d, dt), law)
+    if comp is not None and not isinstance(comp, compensation.Compensation):
+        raise ValueError(f"compensation: expected a Compensation or None, got {comp!r}")
+    return Controller(gains, tuple(region_set), jnp.asarray(eta_d, dt), law, comp)
 
 
 PAPER_TARGET = (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
@@ -169,33 +180,47 @@ def update(
     nu: jax.Array | None = None,
     tr: kinematics.Trig | None = None,
     token=None,
+    xc: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Control force and filter derivative from the measured pose.
 
-    model: the vehicle the controller believes in (its g(eta) is compensated).
+    model: the vehicle the controller believes in (its g(eta) is compensated; with adaptive
+    compensation it gives the nominal theta and the projection box).
     eta: (6, *batch) measured pose.  zf: (6, *batch) filter state.  nu: (6, *batch) measured
     velocity, used only by the "measured" law.  tr: ``kinematics.trig(eta)`` if already
     computed.  token: see :func:`auvjax.layout.fence` (the feedback and control forces are
-    computed once).
+    computed once).  xc: the compensation state (``State.comp``) when ``ctrl.comp`` is set:
+    "adaptive" applies Y(eta) theta_app instead of the model's g(eta), "integral" adds iota to
+    the tanh terms.
     Returns (tau (6, *batch) body frame, N and N m; zf' (6, *batch)).
     """
     g = ctrl.gains
     tr = kinematics.trig(eta) if tr is None else tr
+    comp = ctrl.comp
+    if comp is not None and xc is None:
+        raise ValueError("compensation: the compensated controller needs its state xc")
+    integral = comp is not None and comp.mode == "integral"
 
     def grav():
+        if comp is not None and comp.mode == "adaptive":
+            return compensation.restoring_estimate(comp, model, eta, xc, tr)
         return restoring(model, eta, tr)
+
+    def feedback_terms():
+        u_r, tanh_terms = feedback(ctrl, eta, zf)
+        return u_r, (tanh_terms + xc if integral else tanh_terms)
 
     # The region force acts on the three position rows only. Assembled row by row and fenced
     # (computed once, before J^T): a concatenate with zero rows is a pad in XLA, and fused into
     # the forward-mode tangents' consumers it made three of the slowest kernels of the bench
     # gradient; unfenced, the rows (with their tanh) were copied into each row of J^T u.
     if ctrl.law == "passive":
-        u = fence(lambda: jnp.stack(_add_to_position_rows(*feedback(ctrl, eta, zf))), token)
+        u = fence(lambda: jnp.stack(_add_to_position_rows(*feedback_terms())), token)
         tau = fence(lambda: grav() - kinematics.jacobian_transpose_apply(eta, u, tr), token)
     elif ctrl.law == "printed":
 
         def printed():
-            u_r, tanh_terms = feedback(ctrl, eta, zf)
+            u_r, tanh_terms = feedback_terms()
             ub, gr, tt = (
                 rows(kinematics.rotation_transpose_apply(eta, u_r, tr)),
                 rows(grav()),
@@ -214,6 +239,8 @@ def update(
             eb = pose_error(ctrl, eta)
             u_r = regions.force(ctrl.regions, block(eta, 0, 3))
             tanh_terms = columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb)
+            if integral:
+                tanh_terms = tanh_terms + xc
             return jnp.stack(_add_to_position_rows(u_r, tanh_terms))
 
         u = fence(u_fn, token)
@@ -232,6 +259,22 @@ def filter_rate(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> jax.Array:
     g = ctrl.gains
     eps = filtered_error(ctrl, eta, zf)
     return -g.alpha * columns(g.k_filt, eps) * eps
+
+
+def compensation_rate(
+    ctrl: Controller,
+    model: Vehicle,
+    eta: jax.Array,
+    xc: jax.Array | None,
+    tr: kinematics.Trig | None = None,
+) -> jax.Array | None:
+    """The compensation state's derivative (``compensation.rate``) from the measured pose eta
+    (6, *batch); None without compensation."""
+    if ctrl.comp is None:
+        return None
+    eb = pose_error(ctrl, eta)
+    s = jnp.tanh(columns(ctrl.gains.lam, eb) * eb)
+    return compensation.rate(ctrl.comp, model, eta, s, xc, tr)
 
 
 def _add_to_position_rows(f3: jax.Array, u6: jax.Array) -> tuple:

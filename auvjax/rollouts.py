@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from auvjax import controller, currents, dynamics, integrators, kinematics, sensing
 from auvjax.closed_loop import State, System, project, rhs
 from auvjax.layout import Token, batch_shape
-from auvjax.lyapunov import lyapunov
+from auvjax.lyapunov import lyapunov, lyapunov_adaptive
 
 #: The two ways a rollout is differentiated: reverse mode (``jax.grad`` through the checkpointed
 #: scan) and forward mode (``jax.jacfwd``, one tangent per unknown).
@@ -51,7 +51,8 @@ _rhs = jax.jit(rhs)
 
 class Sample(NamedTuple):
     """What a rollout reports at one instant: t (), eta (6,), nu (6,), tau (6,) body control force,
-    eps (6,) filtered error, v () Lyapunov function; current (3,) the NED ocean current acting
+    eps (6,) filtered error, v () Lyapunov function (V of Theorem 1; with adaptive compensation
+    the adaptive loop's W, ``lyapunov.lyapunov_adaptive``); current (3,) the NED ocean current acting
     during the step that starts here, m/s (None without a current); quat (4,) the attitude's
     unit quaternion [w, x, y, z] in quaternion attitude (None in Euler attitude)."""
 
@@ -82,7 +83,8 @@ class Summary(NamedTuple):
     diverged: () bool, non-finite state or (Euler attitude only) |theta| >= PITCH_LIMIT at some
     step (the state is then frozen at the last good value).  diverged_step: () int, first bad
     step, -1 if none.
-    v_max_increase: () largest V(k+1) - V(k) between consecutive steps.  peak_tau: (6,) max |tau|.
+    v_max_increase: () largest V(k+1) - V(k) between consecutive steps (W's with adaptive
+    compensation).  peak_tau: (6,) max |tau|.
     final: the final Sample.  monitors: tuple of the extra monitors' final states.
     """
 
@@ -213,7 +215,13 @@ def rollout(
 
     def sample_of(k, x, tau):
         eps = controller.filtered_error(system.ctrl, x.eta, x.zf)
-        v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
+        if system.ctrl.comp is not None and system.ctrl.comp.mode == "adaptive":
+            # the adaptive loop's function W (V plus the estimation and cross terms)
+            v = lyapunov_adaptive(
+                system.plant, system.model, system.ctrl, x.eta, x.nu, x.zf, x.comp, m=m
+            )
+        else:
+            v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
         current = None if x.held is None else x.held.current
         return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current, x.quat)
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import controller, integrators, regions, vehicle
+from auvjax import compensation, controller, integrators, regions, vehicle
 from auvjax.analysis import monitors
 from auvjax.closed_loop import make_system
 from auvjax.config.schema import _check_pose, sections
@@ -78,10 +78,19 @@ def build_controller(cfg: Mapping[str, Any], dtype=None):
         sep=".",
     )
     region_set = build_regions(cfg, dtype)
+    comp = _prefixed(
+        "controller",
+        lambda: compensation.make_compensation(
+            c["compensation"],
+            **{k: c[k] for k in ("gamma", "beta", "theta_bound", "k_i", "iota_max")},
+            dtype=dtype,
+        ),
+        sep=".",
+    )
     return _prefixed(
         "controller",
         lambda: controller.make_controller(
-            gains, region_set, cfg["target"]["eta_d"], c["law"], dtype
+            gains, region_set, cfg["target"]["eta_d"], c["law"], dtype, comp
         ),
     )
 

@@ -13,7 +13,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from auvjax import controller, integrators, kinematics, regions, vehicle
+from auvjax import compensation, controller, integrators, kinematics, regions, vehicle
 from auvjax._toml import read_toml
 from auvjax.config import realism
 from auvjax.config.schema import (
@@ -36,6 +36,7 @@ PAPER_ETA0 = [1.5, 0.0, 1.0, 0.0, 0.0, 0.0]
 GAIN_NAMES = ("k_d", "k_v", "lam", "delta", "k_filt", "k_nu")
 #: The mode names, defined once where each mode is implemented.
 LAW_NAMES = controller.LAWS
+COMPENSATION_NAMES = compensation.MODES
 INNER_NAMES = regions.INNER_FORMS
 METHOD_NAMES = integrators.METHODS
 ATTITUDE_NAMES = kinematics.ATTITUDES
@@ -61,10 +62,16 @@ register_section(
         "k_filt": 1.0,
         "alpha": 0.5,
         "k_nu": 100.0,
+        "compensation": "none",
+        "gamma": [2000.0, 200.0, 200.0, 200.0],
+        "beta": 0.025,
+        "theta_bound": [800.0, 50.0, 50.0, 50.0],
+        "k_i": 20.0,
+        "iota_max": [800.0, 800.0, 800.0, 50.0, 50.0, 50.0],
     },
     "Velocity-free region-reaching controller (paper eqs. (13)-(14)); gains are a number or 6 "
     "values [x, y, z, phi, theta, psi].",
-    kinds={k: "gain" for k in GAIN_NAMES},
+    kinds={**{k: "gain" for k in GAIN_NAMES}, "k_i": "gain", "iota_max": "gain"},
     key_docs={
         "law": "passive (tau = g - J^T u, Theorem 1's law) | printed (eq. (13) as printed) | "
         "measured (eq. (12) with measured velocity)",
@@ -75,6 +82,15 @@ register_section(
         "k_filt": "K, the filter gain (the seed does not give it: 1)",
         "alpha": "filter pole factor alpha (eps' = -alpha K eps + K eb')",
         "k_nu": "velocity gain of the 'measured' law only",
+        "compensation": "none (the nominal g(eta)) | integral (bounded integral of the "
+        "position-error feedback) | adaptive (velocity-free estimate of theta = [W - B, "
+        "r_G W - r_B B]; docs/compensation.md)",
+        "gamma": "adaptive: adaptation gains Gamma, 4 values [N/m, N m, N m, N m]",
+        "beta": "adaptive: weight of the pose-error term of the update, 1/s (>= 0)",
+        "theta_bound": "adaptive: half-widths of the projection box about the nominal theta, "
+        "4 values [N, N m, N m, N m]",
+        "k_i": "integral: gain K_i of iota' = K_i tanh(Lambda eb), N/s and N m/s",
+        "iota_max": "integral: anti-windup bound of |iota| per axis, N and N m",
     },
 )
 register_section(
@@ -300,8 +316,13 @@ def validate(cfg: Mapping[str, Mapping[str, Any]]) -> None:
         _check_choice("vehicle.preset", v["preset"], tuple(vehicle.preset_names()))
     c = cfg["controller"]
     _check_choice("controller.law", c["law"], LAW_NAMES)
-    for k in (*GAIN_NAMES, "alpha"):
+    for k in (*GAIN_NAMES, "alpha", "k_i", "iota_max"):
         _check_positive(f"controller.{k}", c[k])
+    _check_choice("controller.compensation", c["compensation"], COMPENSATION_NAMES)
+    for k in ("gamma", "theta_bound"):
+        _check_len(f"controller.{k}", c[k], compensation.N_THETA)
+        _check_positive(f"controller.{k}", c[k])
+    _check_positive("controller.beta", c["beta"], strict=False)
     r = cfg["regions"]
     _check_choice("regions.inner", r["inner"], INNER_NAMES)
     for k in ("r1", "r2"):
