@@ -74,7 +74,9 @@ def register(subparsers) -> None:
     q = subparsers.add_parser(
         "mismatch",
         help="Monte Carlo over perturbed plant parameters (controller keeps the nominal model)",
-        description="Success rate and final error versus the spread of the plant's parameters.",
+        description="Success rate and final error versus the spread of the plant's parameters. "
+        "With --set controller.compensation=integral or adaptive every compensation mode (none, "
+        "integral, adaptive) runs on the same plants and poses, and the figure overlays them.",
     )
     q.add_argument("--out", required=True, help="output folder")
     q.add_argument("--n", type=int, default=32, help="plants (and poses) per level (32)")

@@ -16,7 +16,9 @@ writes ``sensing.json``, ``sensing.npz`` and ``sensing.png``.
 ``auvjax mismatch`` draws perturbed plants (``auvjax.mismatch``) at several spread levels while the
 controller keeps the nominal model, runs them with ``vmap`` over parameters
 (``rollout_batch(..., batched_system=True)``) and reports how the success rate and final error
-degrade; writes ``mismatch.json`` and ``mismatch.png``.
+degrade; writes ``mismatch.json`` and ``mismatch.png``. With ``controller.compensation`` set to
+``integral`` or ``adaptive`` it runs every compensation mode (none, integral, adaptive) on the
+same plants and poses, reports each, and the figure overlays them.
 
 Definitions of settling and success are those of :mod:`auvjax.analysis.statistics` ([settle]
 tolerances).
@@ -34,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import batch, closed_loop, config, mismatch, sensing
+from auvjax import batch, closed_loop, compensation, config, mismatch, sensing
 from auvjax.analysis.monitors import chatter_monitor
 from auvjax.analysis.statistics import percentiles
 from auvjax.experiments.montecarlo import draw_poses
@@ -181,70 +183,115 @@ def sensing_table(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def mismatch_modes(cfg: dict) -> tuple[str, ...]:
+    """The compensation modes the mismatch study runs: the config's alone when it is "none",
+    else every mode (``compensation.MODES``), so that they share plants and poses."""
+    mode = cfg["controller"]["compensation"]
+    return (mode,) if mode == "none" else tuple(compensation.MODES)
+
+
 def mismatch_study(
     cfg: dict, dtype, n: int, levels=MISMATCH_LEVELS, save_every: int | None = None
 ) -> dict[str, Any]:
-    """Success rate and final error of ``n`` perturbed plants per spread level (same poses)."""
-    nominal = config.build_system(cfg, dtype)
+    """Success rate and final error of ``n`` perturbed plants per spread level (same poses, same
+    plants for every compensation mode of :func:`mismatch_modes`). ``results`` holds the config's
+    own mode, ``modes`` every mode run (mode -> list of per-level stats). With adaptive
+    compensation each level's stats also give ``w_max_increase``, the largest step increase of
+    the adaptive loop's function W (``lyapunov.lyapunov_adaptive``), over the members whose true
+    parameters lie inside the projection box."""
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
     mc = cfg["montecarlo"]
     eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
-    keys = sensing.member_keys(cfg["sensing"]["seed"], n) if nominal.sensor is not None else None
-    if nominal.current is not None and keys is None:
-        keys = sensing.member_keys(cfg["sensing"]["seed"], n)
     monitors = (config.settling_monitors(cfg, dtype)[0],)
     steps = config.n_steps(cfg)
-    r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
     fixed = config.mismatch_of(cfg["mismatch"])
-    out: dict[str, Any] = {"levels": list(levels), "results": []}
-    for level in levels:
-        mm = dataclasses.replace(
-            fixed,
-            mass_std=level,
-            volume_std=level,
-            added_mass_std=level,
-            damping_std=level,
-            r_g_std=level * r_g,
-        )
-        key = jax.random.PRNGKey(cfg["mismatch"]["seed"])
-        plants = mismatch.sample_plants(nominal.model, mm, key, n)
-        systems = mismatch.batched_systems(nominal, plants)
-        x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
-        if keys is not None:
-            x0 = closed_loop.with_keys(x0, keys)
-        _, summ = batch.rollout_batch(
-            systems,
-            x0,
-            cfg["sim"]["dt"],
-            steps,
-            method=cfg["sim"]["method"],
-            save_every=save_every or steps,
-            store=False,
-            monitors=monitors,
-            batched_system=True,
-        )
-        stats = _stats(summ, eta_d, cfg["sim"]["t_final"])
-        stats["level"] = level
-        stats["net_buoyancy_N"] = percentiles(
-            np.abs(np.asarray(plants.buoyancy - plants.weight, float))
-        )
-        out["results"].append(stats)
+    own = cfg["controller"]["compensation"]
+    out: dict[str, Any] = {"levels": list(levels), "modes": {}, "compensation": own}
+    for mode in mismatch_modes(cfg):
+        mode_cfg = config.merge(cfg, {"controller": {"compensation": mode}}, "mismatch study")
+        nominal = config.build_system(mode_cfg, dtype)
+        keys = None
+        if nominal.sensor is not None or nominal.current is not None:
+            keys = sensing.member_keys(cfg["sensing"]["seed"], n)
+        r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
+        per_level = []
+        for level in levels:
+            mm = dataclasses.replace(
+                fixed,
+                mass_std=level,
+                volume_std=level,
+                added_mass_std=level,
+                damping_std=level,
+                r_g_std=level * r_g,
+            )
+            key = jax.random.PRNGKey(cfg["mismatch"]["seed"])
+            plants = mismatch.sample_plants(nominal.model, mm, key, n)
+            systems = mismatch.batched_systems(nominal, plants)
+            x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
+            if keys is not None:
+                x0 = closed_loop.with_keys(x0, keys)
+            _, summ = batch.rollout_batch(
+                systems,
+                x0,
+                cfg["sim"]["dt"],
+                steps,
+                method=cfg["sim"]["method"],
+                save_every=save_every or steps,
+                store=False,
+                monitors=monitors,
+                batched_system=True,
+            )
+            stats = _stats(summ, eta_d, cfg["sim"]["t_final"])
+            stats["level"] = level
+            stats["net_buoyancy_N"] = percentiles(
+                np.abs(np.asarray(plants.buoyancy - plants.weight, float))
+            )
+            if mode == "adaptive":
+                comp = nominal.ctrl.comp
+                _, lo, hi = compensation.box(comp, nominal.model)
+                theta = np.asarray(jax.vmap(compensation.theta_of)(plants))
+                inside = np.all((theta > np.asarray(lo)) & (theta < np.asarray(hi)), axis=1)
+                inc = np.asarray(summ.v_max_increase, float)[inside]
+                stats["inside_box"] = int(inside.sum())
+                stats["w_max_increase"] = float(inc.max()) if inc.size else None
+            per_level.append(stats)
+        out["modes"][mode] = per_level
+    out["results"] = out["modes"][own]
     return out
 
 
 def mismatch_table(res: dict[str, Any]) -> str:
-    """Markdown table of the mismatch study: success, settled, final error per spread level."""
-    lines = [
-        "| spread | success | settled | final position error p50 / p90, m | diverged |",
-        "|---|---|---|---|---|",
-    ]
-    for s in res["results"]:
-        e = s["final_position_error_m"]
-        lines.append(
-            f"| {100 * s['level']:.0f} % | {100 * s['success_rate']:.0f} % | "
-            f"{100 * s['settled_rate']:.0f} % | {e['p50']:.3f} / {e['p90']:.3f} | "
-            f"{s['diverged']} |"
-        )
+    """Markdown table of the mismatch study: success, settled, final error per spread level,
+    one block of columns per compensation mode run."""
+    modes = list(res.get("modes", {"none": res["results"]}))
+    if len(modes) == 1:
+        lines = [
+            "| spread | success | settled | final position error p50 / p90, m | diverged |",
+            "|---|---|---|---|---|",
+        ]
+        for s in res["results"]:
+            e = s["final_position_error_m"]
+            lines.append(
+                f"| {100 * s['level']:.0f} % | {100 * s['success_rate']:.0f} % | "
+                f"{100 * s['settled_rate']:.0f} % | {e['p50']:.3f} / {e['p90']:.3f} | "
+                f"{s['diverged']} |"
+            )
+        return "\n".join(lines)
+    head = "| spread | " + " | ".join(
+        f"{m}: success | {m}: settled | {m}: final error p50 / p90, m" for m in modes
+    )
+    lines = [head + " |", "|---" * (1 + 3 * len(modes)) + "|"]
+    for i, level in enumerate(res["levels"]):
+        cells = [f"{100 * level:.0f} %"]
+        for m in modes:
+            s = res["modes"][m][i]
+            e = s["final_position_error_m"]
+            cells += [
+                f"{100 * s['success_rate']:.0f} %",
+                f"{100 * s['settled_rate']:.0f} %",
+                f"{e['p50']:.3f} / {e['p90']:.3f}",
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -288,7 +335,9 @@ def write_mismatch(
         "settings": config.summary_settings(cfg, dtype, n=n),
         "spread_definition": "log-normal std = level for mass, volume, added mass and damping; "
         "CG offset std = level * |r_G| per axis; the controller keeps the nominal model",
+        "compensation": res.get("compensation", "none"),
         "results": res["results"],
+        "modes": res.get("modes", {}),
         "table_markdown": table,
         "metadata": results.run_metadata(cfg, cfg["mismatch"]["seed"], dtype),
     }

@@ -476,19 +476,29 @@ def sensing_figure(res: dict[str, Any]):
 
 
 def mismatch_figure(res: dict[str, Any]):
-    """Figure of the mismatch study: success rate and final position error vs spread (%)."""
+    """Figure of the mismatch study: success rate and final position error vs spread (%), one
+    line per compensation mode run (none / integral / adaptive overlaid when there are several)."""
     lv = 100 * np.asarray(res["levels"])
     fig = Figure(figsize=(10, 3.8))
     ax = fig.subplots(1, 2)
-    ax[0].plot(lv, [100 * s["success_rate"] for s in res["results"]], "o-", label="success")
-    ax[0].plot(lv, [100 * s["settled_rate"] for s in res["results"]], "s--", label="settled")
+    modes = res.get("modes") or {"none": res["results"]}
+    several = len(modes) > 1
+    for i, (mode, stats) in enumerate(modes.items()):
+        color = f"C{i}"
+        tag = f"{mode}: " if several else ""
+        ax[0].plot(lv, [100 * s["success_rate"] for s in stats], "o-", color=color,
+                   label=f"{tag}success")
+        ax[0].plot(lv, [100 * s["settled_rate"] for s in stats], "s--", color=color,
+                   label=f"{tag}settled")
+        for q, style in (("p50", "o-"), ("p90", "s--")):
+            ys = [s["final_position_error_m"][q] for s in stats]
+            ax[1].plot(lv, ys, style, color=color, label=f"{tag}{q}")
     ax[0].set(xlabel="parameter spread, %", ylabel="rate, %", title="success and settling")
-    ax[0].legend()
-    for q, style in (("p50", "o-"), ("p90", "s--")):
-        ys = [s["final_position_error_m"][q] for s in res["results"]]
-        ax[1].plot(lv, ys, style, label=q)
+    ax[0].legend(fontsize="small")
     ax[1].set(xlabel="parameter spread, %", ylabel="m", title="final position error")
-    ax[1].legend()
+    if several:
+        ax[1].set_yscale("log")
+    ax[1].legend(fontsize="small")
     fig.tight_layout()
     return fig
 
