@@ -173,8 +173,8 @@ def regressor_transpose_apply(
 
 def soft_clip(x: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
     """x inside [a, b] = [lo + m, hi - m] (m = SOFT_BAND (hi - lo) / 2), bent smoothly (C^2)
-    beyond: b + m tanh((x - b) / m) above, a + m tanh((x - a) / m) below; strictly inside
-    (lo, hi) and increasing. x, lo, hi broadcast. Its antiderivative is
+    beyond: b + m tanh((x - b) / m) above, a + m tanh((x - a) / m) below; inside (lo, hi) and
+    increasing (tanh rounds to 1, so to lo or hi, only some 20 m beyond the bend). x, lo, hi broadcast. Its antiderivative is
     ``lyapunov.soft_clip_integral``."""
     m = SOFT_BAND * 0.5 * (hi - lo)
     a, b = lo + m, hi - m

@@ -54,7 +54,8 @@ class Sample(NamedTuple):
     eps (6,) filtered error, v () Lyapunov function (V of Theorem 1; with adaptive compensation
     the adaptive loop's W, ``lyapunov.lyapunov_adaptive``); current (3,) the NED ocean current acting
     during the step that starts here, m/s (None without a current); quat (4,) the attitude's
-    unit quaternion [w, x, y, z] in quaternion attitude (None in Euler attitude)."""
+    unit quaternion [w, x, y, z] in quaternion attitude (None in Euler attitude); comp: the
+    compensation state (``closed_loop.State.comp``; None without compensation)."""
 
     t: jax.Array
     eta: jax.Array
@@ -64,6 +65,7 @@ class Sample(NamedTuple):
     v: jax.Array
     current: jax.Array | None = None
     quat: jax.Array | None = None
+    comp: jax.Array | None = None
 
 
 class Monitor(NamedTuple):
@@ -223,7 +225,9 @@ def rollout(
         else:
             v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
         current = None if x.held is None else x.held.current
-        return Sample(jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current, x.quat)
+        return Sample(
+            jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current, x.quat, x.comp
+        )
 
     def step(carry, _):
         x, k, div, div_k, ms = carry

@@ -1,0 +1,304 @@
+"""Compensation of unknown weight, buoyancy and CG (``auvjax.compensation``): the regressor and the
+potential, "none" bit for bit, the estimates inside their box, W of the adaptive loop never
+rising, both batch layouts and quaternion attitude, gradients in Gamma, and the config errors."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from auvjax import (
+    batch,
+    cli,
+    closed_loop,
+    compensation,
+    config,
+    controller,
+    dynamics,
+    kinematics,
+    lyapunov,
+    mismatch,
+    rollouts,
+    vehicle,
+)
+from auvjax.experiments.montecarlo import draw_poses
+
+jax.config.update("jax_enable_x64", True)
+
+F64 = jnp.float64
+CORE_RUN = Path(__file__).parent / "data" / "core_paper_2s.npz"
+TARGET = np.asarray(controller.PAPER_TARGET)
+
+
+def _cfg(**controller_keys):
+    sets = ["sim.dtype=float64"] + [f"controller.{k}={v}" for k, v in controller_keys.items()]
+    return config.load_config(None, sets)
+
+
+def _system(mode="adaptive", plant=None, **keys):
+    cfg = _cfg(compensation=mode, **keys)
+    system = config.build_system(cfg, F64)
+    if plant is not None:
+        system = dataclasses.replace(system, plant=plant)
+    return system
+
+
+def _poses(n, seed=0, radius=10.0, angle=0.5):
+    return jnp.asarray(draw_poses(n, seed, TARGET, radius, angle), F64)
+
+
+# ---- the parametrisation: g = Y theta = J^T Z theta, Z = d phi / d eta --------------------------
+
+
+def test_regressor_and_potential_match_the_restoring_force():
+    v = vehicle.odin(F64)
+    plant = mismatch.perturb(v, 1.07, 0.96, jnp.asarray([0.01, -0.02, 0.03]))
+    theta = compensation.theta_of(plant)
+    rng = np.random.default_rng(1)
+    for _ in range(8):
+        eta = jnp.asarray(rng.normal(size=6) * [3, 3, 3, 0.6, 0.6, 2])
+        g = dynamics.restoring(plant, eta)
+        np.testing.assert_allclose(compensation.restoring(theta, eta), g, rtol=0, atol=1e-12)
+        z = jax.jacfwd(compensation.potential_basis)(eta)  # (4, 6) = Z^T
+        s = jnp.asarray(rng.normal(size=6))
+        np.testing.assert_allclose(
+            compensation.regressor_transpose_apply(eta, s), z @ s, rtol=0, atol=1e-13
+        )
+        # g(eta) = J^T grad P with grad P = Z theta: the potential force the update relies on
+        np.testing.assert_allclose(kinematics.jacobian(eta).T @ (z.T @ theta), g, atol=1e-11)
+
+
+def test_soft_clip_its_integral_and_inverse():
+    lo, hi = jnp.asarray(-3.0), jnp.asarray(5.0)
+    x = jnp.linspace(-40.0, 40.0, 4001)
+    y = compensation.soft_clip(x, lo, hi)
+    assert bool(jnp.all((y >= lo) & (y <= hi)))
+    assert bool(jnp.all(jnp.diff(y) >= -1e-15))
+    near = (x > -10) & (x < 12)  # strictly inside and increasing until tanh rounds to 1
+    assert bool(jnp.all((y[near] > lo) & (y[near] < hi) & (jnp.diff(y)[near[1:]] > 0)))
+    inner = (x >= -1.0) & (x <= 3.0)
+    np.testing.assert_array_equal(y[inner], x[inner])
+    dh = jax.vmap(jax.grad(lambda t: lyapunov.soft_clip_integral(t, lo, hi)))(x)
+    np.testing.assert_allclose(dh, y, atol=1e-12)
+    mid = x[(x > -8) & (x < 10)]  # beyond, tanh is too flat to invert to 1e-6
+    back = lyapunov.soft_clip_inverse(compensation.soft_clip(mid, lo, hi), lo, hi)
+    np.testing.assert_allclose(back, mid, rtol=1e-6, atol=1e-6)
+
+
+def test_anti_windup_stops_outward_integration_only():
+    lo, hi = jnp.asarray(-1.0), jnp.asarray(1.0)
+    aw = compensation.anti_windup
+    assert float(aw(jnp.asarray(2.0), jnp.asarray(1.0), lo, hi)) == 0.0
+    assert float(aw(jnp.asarray(-2.0), jnp.asarray(1.0), lo, hi)) == -2.0
+    assert float(aw(jnp.asarray(-2.0), jnp.asarray(-1.0), lo, hi)) == 0.0
+    assert float(aw(jnp.asarray(2.0), jnp.asarray(0.0), lo, hi)) == 2.0
+
+
+# ---- "none": the paper's run bit for bit --------------------------------------------------------
+
+
+def test_none_is_the_paper_run_bit_for_bit():
+    """compensation = "none" through the config equals the core path and the stored run of the
+    code before compensation existed, bit for bit (the stored run only where this JAX wrote it)."""
+    stored = np.load(CORE_RUN)
+    for dtype, name in ((jnp.float64, "f64"), (jnp.float32, "f32")):
+        cfg = config.load_config(None, ["controller.compensation=none", "sim.t_final=2"])
+        system = config.build_system(cfg, dtype)
+        assert system.ctrl.comp is None
+        core = closed_loop.make_system(
+            vehicle.odin(dtype), controller.paper_controller("passive", "printed", dtype)
+        )
+        runs = []
+        for s in (system, core):
+            x0 = closed_loop.initial_state(s, jnp.asarray((1.5, 0.0, 1.0, 0.0, 0.0, 0.0), dtype))
+            assert x0.comp is None
+            runs.append(rollouts.rollout(s, x0, 0.01, 200)[0])
+        for f in ("eta", "nu", "tau", "eps", "v"):
+            a, b = (np.asarray(getattr(r, f)) for r in runs)
+            np.testing.assert_array_equal(a, b, err_msg=f)
+            if str(stored["jax_version"]) == jax.__version__:
+                np.testing.assert_array_equal(a, stored[f"passive_{name}_{f}"], err_msg=f)
+
+
+# ---- the estimates stay in their box; the integral inside its bound -----------------------------
+
+
+def test_estimates_stay_inside_their_bounds():
+    """A plant far outside the box (50 % heavier: W - B off by 600 N against a 200 N box) drives
+    the estimate into the box's edge; the applied estimate stays inside [lo, hi] and the
+    integral state stops winding up."""
+    nominal = vehicle.odin(F64)
+    plant = mismatch.perturb(nominal, 1.5, 1.0, jnp.asarray([0.02, -0.02, 0.0]))
+    system = _system("adaptive", plant, theta_bound="[200,5,5,5]")
+    x0 = batch.initial_states(system, _poses(8, seed=3))
+    traj, summ = batch.rollout_batch(system, x0, 0.01, 3000, save_every=10)
+    assert not bool(np.any(summ.diverged))
+    comp = system.ctrl.comp
+    _, lo, hi = compensation.box(comp, system.model)
+    eta = jnp.moveaxis(traj.eta, -1, 0)  # (6, N, T)
+    chi = jnp.moveaxis(traj.comp, -1, 0)
+    th_hat = compensation.estimate(comp, eta, chi)
+    th_app = np.asarray(compensation.applied(comp, system.model, th_hat))
+    lo_, hi_ = np.asarray(lo)[:, None, None], np.asarray(hi)[:, None, None]
+    assert np.all((th_app >= lo_) & (th_app <= hi_))
+    # the force parameter is pushed to the upper edge (the plant is heavier than any in the box)
+    assert np.max(th_app[0]) > float(hi[0]) - 0.05 * 400.0
+    # chi stops once theta_hat is past the box edge: it does not grow without bound
+    drift = np.asarray(chi[0, :, -1] - chi[0, :, len(traj.t[0]) // 2])
+    assert np.all(np.abs(drift) < 1.0)
+
+    integ = _system("integral", plant, iota_max="[100,100,100,5,5,5]")
+    x0 = batch.initial_states(integ, _poses(8, seed=3))
+    traj, _ = batch.rollout_batch(integ, x0, 0.01, 3000, save_every=10)
+    lim = np.asarray(integ.ctrl.comp.iota_max)[None, None, :]
+    assert np.all(np.abs(np.asarray(traj.comp)) <= lim * (1 + 1e-12))
+    assert np.max(np.abs(np.asarray(traj.comp))[..., 2]) > 0.99 * 100.0
+
+
+# ---- W of the adaptive loop: never rises beyond integration error ------------------------------
+
+
+def _w_check(system, n, seed=0):
+    cfg = _cfg(compensation="adaptive")
+    x0 = batch.initial_states(system, _poses(n, seed))
+    mons = config.settling_monitors(cfg, F64)
+    traj, summ = batch.rollout_batch(
+        system, x0, 0.01, config.n_steps(cfg), save_every=100, store=True, monitors=mons
+    )
+    w0 = np.asarray(traj.v[:, 0])
+    return np.asarray(summ.v_max_increase), w0, np.asarray(summ.monitors[1].count), summ
+
+
+def test_w_never_increases_with_true_parameters_256_poses():
+    """W = V + Q + beta (J^-1 s)^T M nu along 256 random poses (float64, RK4, dt = 0.01 s,
+    60 s) never rises by more than the V check's tolerance (settle.v_rtol64 * max(W(0), 1) +
+    v_ulps eps S); in fact every step lowers it."""
+    system = _system("adaptive")
+    inc, w0, count, summ = _w_check(system, 256)
+    assert not bool(np.any(summ.diverged))
+    assert int(count.sum()) == 0
+    assert np.all(inc <= 1e-9 * np.maximum(w0, 1.0))
+    # the pose error decays: W is not merely bounded
+    eb = np.asarray(summ.final.eta) - TARGET
+    assert np.median(np.linalg.norm(eb[:, :3], axis=1)) < 0.05
+
+
+def test_w_never_increases_under_mismatch_inside_the_box():
+    """W with the plant's true theta also falls when the plant differs from the model (10 %
+    spread, vmap over plants), and it rises once beta breaks the stated condition."""
+    nominal = vehicle.odin(F64)
+    mm = mismatch.Mismatch(mass_std=0.1, volume_std=0.1, r_g_std=0.005, added_mass_std=0.1)
+    plants = mismatch.sample_plants(nominal, mm, jax.random.PRNGKey(4), 16)
+    for beta, rises in ((0.025, False), (0.1, True)):
+        system = _system("adaptive", beta=beta)
+        systems = mismatch.batched_systems(system, plants)
+        x0 = batch.initial_states(system, _poses(16, seed=5))
+        _, summ = batch.rollout_batch(
+            systems, x0, 0.01, 6000, store=False, batched_system=True
+        )
+        inc = np.asarray(summ.v_max_increase)
+        assert np.all(np.isfinite(inc))
+        assert bool(np.any(inc > 1e-6)) == rises, (beta, inc.max())
+
+
+# ---- layouts and attitude -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["adaptive", "integral"])
+def test_batch_last_vmapped_and_single_agree(mode):
+    plant = mismatch.perturb(vehicle.odin(F64), 1.1, 0.97, jnp.asarray([0.0, 0.01, 0.0]))
+    system = _system(mode, plant)
+    eta0 = _poses(3, seed=6)
+    x0 = batch.initial_states(system, eta0)
+    last, s_last = batch.rollout_batch(system, x0, 0.01, 400, save_every=40)
+    vm, s_vm = batch.rollout_batch(
+        batch.stack_systems([system] * 3), x0, 0.01, 400, save_every=40, batched_system=True
+    )
+    for i in range(3):
+        one, _ = rollouts.rollout(system, closed_loop.initial_state(system, eta0[i]), 0.01, 400,
+                                  save_every=40)
+        for f in ("eta", "nu", "tau", "v", "comp"):
+            ref = np.asarray(getattr(one, f))
+            np.testing.assert_allclose(np.asarray(getattr(last, f))[i], ref, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(np.asarray(getattr(vm, f))[i], ref, rtol=1e-9, atol=1e-9)
+    quat = closed_loop.with_attitude(system, "quaternion")
+    qt, _ = batch.rollout_batch(quat, batch.initial_states(quat, eta0), 0.01, 400, save_every=40)
+    # the two attitudes integrate different coordinates: equal to the step's truncation error
+    np.testing.assert_allclose(np.asarray(qt.eta), np.asarray(last.eta), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(qt.comp), np.asarray(last.comp), rtol=1e-5, atol=1e-4)
+
+
+def test_adaptive_learns_the_restoring_force_at_the_target():
+    """A 10 % heavier plant with its CG moved: the pose error goes to zero and the applied
+    estimate reproduces g(eta_d) of the plant, though theta itself need not converge (Z(eta_d)
+    has rank 3 for 4 unknowns)."""
+    nominal = vehicle.odin(F64)
+    plant = mismatch.perturb(nominal, 1.1, 1.0, jnp.asarray([0.01, 0.0, 0.01]))
+    system = _system("adaptive", plant)
+    x0 = closed_loop.initial_state(system, jnp.asarray(TARGET + [1.0, -1.0, 0.5, 0, 0, 0]))
+    _, summ = rollouts.rollout(system, x0, 0.02, 15000, store=False)
+    f = summ.final
+    assert np.linalg.norm(np.asarray(f.eta) - TARGET) < 2e-3
+    comp = system.ctrl.comp
+    th_app = compensation.applied(comp, system.model, compensation.estimate(comp, f.eta, f.comp))
+    eta_d = jnp.asarray(TARGET)
+    learned = np.abs(compensation.restoring(th_app, eta_d) - dynamics.restoring(plant, eta_d))
+    nom_err = np.abs(dynamics.restoring(nominal, eta_d) - dynamics.restoring(plant, eta_d))
+    assert nom_err.max() > 100.0  # the nominal model was far off
+    assert learned.max() < 0.01 * nom_err.max()  # after 300 s, 1 % of it is left
+
+
+# ---- gradients with respect to Gamma ------------------------------------------------------------
+
+
+def test_gradient_in_gamma_forward_reverse_differences():
+    plant = mismatch.perturb(vehicle.odin(F64), 1.1, 0.98, jnp.asarray([0.0, 0.01, 0.01]))
+    system = _system("adaptive", plant)
+    x0 = closed_loop.initial_state(system, jnp.asarray(TARGET + [2.0, -1.0, 1.0, 0.1, 0, 0]))
+
+    def cost(gamma):
+        comp = dataclasses.replace(system.ctrl.comp, gamma=gamma)
+        s = dataclasses.replace(system, ctrl=dataclasses.replace(system.ctrl, comp=comp))
+        x = closed_loop.initial_state(s, x0.eta)
+        traj, summ = rollouts.rollout(s, x, 0.02, 150, save_every=10, checkpoint=True)
+        eb = traj.eta - jnp.asarray(TARGET)
+        return jnp.sum(eb * eb) + 1e-6 * jnp.sum(traj.comp**2)
+
+    g0 = system.ctrl.comp.gamma
+    rev = np.asarray(jax.grad(cost)(g0))
+    fwd = np.asarray(jax.jacfwd(cost)(g0))
+    cd = np.zeros(4)
+    for i in range(4):
+        h = 1e-4 * float(g0[i])
+        e = jnp.zeros(4).at[i].set(h)
+        cd[i] = (float(cost(g0 + e)) - float(cost(g0 - e))) / (2 * h)
+    assert np.all(np.abs(cd) > 0)
+    np.testing.assert_allclose(fwd, rev, rtol=1e-8)
+    np.testing.assert_allclose(rev, cd, rtol=1e-5, atol=1e-9 * np.max(np.abs(cd)))
+
+
+# ---- config: bad values name the key, exit 2 ----------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("controller.compensation=adaptiv", "controller.compensation"),
+        ("controller.gamma=[1,2,3]", "controller.gamma"),
+        ("controller.gamma=[1,2,0,4]", "controller.gamma"),
+        ("controller.beta=-0.1", "controller.beta"),
+        ("controller.theta_bound=[1,2,3,nan]", "controller.theta_bound"),
+        ("controller.k_i=0", "controller.k_i"),
+        ("controller.iota_max=[1,2,3]", "controller.iota_max"),
+    ],
+)
+def test_bad_values_exit_2_naming_the_key(override, key, tmp_path, capsys):
+    status = cli.main(["paper", "--out", str(tmp_path), "--set", override, "--no-figures"])
+    err = capsys.readouterr().err.strip()
+    assert status == 2
+    assert len(err.splitlines()) == 1 and key in err, err
