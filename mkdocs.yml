@@ -49,6 +49,7 @@ nav:
   - Violent transients: attitude.md
   - Realistic conditions: realistic.md
   - Realistic performance: realistic-performance.md
+  - Unknown weight and buoyancy: compensation.md
   - Tuning gains: tuning.md
   - The tuning race: tuning-race.md
   - Worst case: worst-case.md
@@ -79,6 +80,7 @@ nav:
           - auvjax.sensing: api/sensing.md
           - auvjax.currents: api/currents.md
           - auvjax.mismatch: api/mismatch.md
+          - auvjax.compensation: api/compensation.md
           - auvjax.closed_loop: api/closed_loop.md
           - auvjax.integrators: api/integrators.md
           - auvjax.rollouts: api/rollouts.md

@@ -212,9 +212,10 @@ def init(
         return None
     if comp.mode == "integral":
         return jnp.zeros_like(eta0)
-    nom = theta_of(model).astype(eta0.dtype)
-    chi = nom + comp.gamma * potential_basis(eta_d.astype(eta0.dtype))
-    return jnp.broadcast_to(columns(chi, eta0), (N_THETA, *jnp.shape(eta0)[1:]))
+    nom = columns(theta_of(model).astype(eta0.dtype), eta0)
+    phi_d = columns(potential_basis(eta_d.astype(eta0.dtype)), eta0)
+    chi = nom + columns(comp.gamma, eta0) * phi_d  # gamma (4,) or (4, *batch) (tuning members)
+    return jnp.broadcast_to(chi, (N_THETA, *jnp.shape(eta0)[1:]))
 
 
 def estimate(

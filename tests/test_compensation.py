@@ -74,18 +74,18 @@ def test_regressor_and_potential_match_the_restoring_force():
 
 
 def test_soft_clip_its_integral_and_inverse():
-    lo, hi = jnp.asarray(-3.0), jnp.asarray(5.0)
+    lo, hi = jnp.asarray(-3.0), jnp.asarray(13.0)  # bend width m = 2, inner band [-1, 11]
     x = jnp.linspace(-40.0, 40.0, 4001)
     y = compensation.soft_clip(x, lo, hi)
     assert bool(jnp.all((y >= lo) & (y <= hi)))
     assert bool(jnp.all(jnp.diff(y) >= -1e-15))
     near = (x > -10) & (x < 12)  # strictly inside and increasing until tanh rounds to 1
     assert bool(jnp.all((y[near] > lo) & (y[near] < hi) & (jnp.diff(y)[near[1:]] > 0)))
-    inner = (x >= -1.0) & (x <= 3.0)
+    inner = (x >= -1.0) & (x <= 11.0)
     np.testing.assert_array_equal(y[inner], x[inner])
     dh = jax.vmap(jax.grad(lambda t: lyapunov.soft_clip_integral(t, lo, hi)))(x)
     np.testing.assert_allclose(dh, y, atol=1e-12)
-    mid = x[(x > -8) & (x < 10)]  # beyond, tanh is too flat to invert to 1e-6
+    mid = x[(x > -10) & (x < 22)]  # beyond, tanh is too flat to invert to 1e-6
     back = lyapunov.soft_clip_inverse(compensation.soft_clip(mid, lo, hi), lo, hi)
     np.testing.assert_allclose(back, mid, rtol=1e-6, atol=1e-6)
 

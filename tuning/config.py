@@ -19,9 +19,11 @@ from auvjax.integrators import METHODS
 from auvjax.rollouts import GRAD_MODES
 
 #: Parameters that can be tuned, in the order they are reported.
-TUNABLE = ("k_d", "k_v", "lam", "delta", "alpha", "k_filt", "k1", "k2")
-#: Parameters that may be tuned per axis (the others are scalars by definition, docs/model.md).
-PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt")
+TUNABLE = ("k_d", "k_v", "lam", "delta", "alpha", "k_filt", "k1", "k2", "gamma")
+#: Parameters that may be tuned per axis (the others are scalars by definition, docs/model.md);
+#: per axis, ``gamma`` (the adaptation gains of ``controller.compensation = "adaptive"``) has
+#: one value per restoring parameter (4), the others one per axis (6).
+PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt", "gamma")
 
 
 BASELINES = ("cmaes", "pycma", "random", "none")
@@ -45,6 +47,7 @@ DEFAULTS: dict[str, Any] = {
     "bounds_k_filt": [0.05, 5.0],
     "bounds_k1": [0.5, 200.0],
     "bounds_k2": [0.5, 200.0],
+    "bounds_gamma": [10.0, 20000.0],
     # simulation used inside the cost
     "horizon": 25.0,
     "dt": 0.05,

@@ -9,7 +9,9 @@ optimiser works on a log scale (gains that span orders of magnitude move by rati
 step changes ``K_d = 300`` and ``lambda = 1`` by similar factors), and the map is smooth with a
 smooth inverse inside the box. ``theta`` is a dict ``{name: () or (6,) array}``: a scalar entry is
 shared by all six axes, a (6,) entry is one value per axis ``[x, y, z, phi, theta, psi]``.
-``alpha``, ``k1`` and ``k2`` are scalars by definition (docs/model.md).
+``alpha``, ``k1`` and ``k2`` are scalars by definition (docs/model.md). ``gamma``, the adaptation
+gains Gamma of adaptive compensation (docs/compensation.md), has four entries, one per restoring
+parameter; per axis it is a (4,) entry, else one value shared by the four.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax.closed_loop import System
+from auvjax.compensation import N_THETA
 from tuning.config import PER_AXIS_OK, TUNABLE
 
 #: Gains that live in :class:`auvjax.controller.Gains` (the rest are region gains).
@@ -49,8 +52,11 @@ class Space:
         return self.bounds[self.names.index(name)]
 
     def shape(self, name: str) -> tuple[int, ...]:
-        """(6,) for a per-axis parameter, () for a scalar shared by all axes."""
-        return (6,) if name in self.per_axis else ()
+        """(6,) for a per-axis parameter ((4,) for ``gamma``), () for a scalar shared by all
+        axes."""
+        if name not in self.per_axis:
+            return ()
+        return (N_THETA,) if name == "gamma" else (6,)
 
     @property
     def size(self) -> int:
@@ -122,6 +128,8 @@ def current_values(space: Space, system: System) -> dict[str, np.ndarray]:
             if len(system.ctrl.regions) <= i:
                 raise ValueError(f"tuning.params: {n} needs region {i} but the controller has none")
             v = np.asarray(system.ctrl.regions[i].k, np.float64)
+        elif n == "gamma":
+            v = np.asarray(_adaptive(system).gamma, np.float64)
         else:
             v = np.asarray(getattr(g, n), np.float64)
         if space.shape(n) == () and v.ndim == 1:
@@ -133,6 +141,15 @@ def current_values(space: Space, system: System) -> dict[str, np.ndarray]:
             v = v[0]
         out[n] = np.broadcast_to(v, space.shape(n)).astype(np.float64)
     return out
+
+
+def _adaptive(system: System):
+    comp = system.ctrl.comp
+    if comp is None or comp.mode != "adaptive":
+        raise ValueError(
+            "tuning.params: gamma is tuned only with controller.compensation = \"adaptive\""
+        )
+    return comp
 
 
 def encode(space: Space, values: Mapping[str, np.ndarray], dtype=None) -> dict[str, jax.Array]:
@@ -173,6 +190,10 @@ def apply(space: Space, theta: Mapping[str, jax.Array], system: System) -> Syste
     ctrl = dataclasses.replace(
         ctrl, gains=dataclasses.replace(g, **new_gains), regions=tuple(regions)
     )
+    if "gamma" in vals:
+        comp = _adaptive(system)
+        gamma = jnp.broadcast_to(vals["gamma"], comp.gamma.shape).astype(comp.gamma.dtype)
+        ctrl = dataclasses.replace(ctrl, comp=dataclasses.replace(comp, gamma=gamma))
     return dataclasses.replace(system, ctrl=ctrl)
 
 
@@ -209,15 +230,24 @@ def apply_members(space: Space, theta_m: Mapping[str, jax.Array], system: System
     ctrl = dataclasses.replace(
         ctrl, gains=dataclasses.replace(g, **new_gains), regions=tuple(regions)
     )
+    if "gamma" in vals:
+        # (M,) or (M, 4) -> (4, M): one Gamma per member, batch last
+        comp = _adaptive(system)
+        v = vals["gamma"].astype(comp.gamma.dtype)
+        gamma = v.T if v.ndim == 2 else jnp.broadcast_to(v, (N_THETA, n))
+        ctrl = dataclasses.replace(ctrl, comp=dataclasses.replace(comp, gamma=gamma))
     return dataclasses.replace(system, ctrl=ctrl)
 
 
 def as_config(space: Space, theta: Mapping[str, jax.Array], system: System) -> dict[str, dict]:
     """Tuned values in the scenario config's keys: ``{"controller": {k_d, k_v, lam, delta,
-    alpha, k_filt}, "regions": {k1, k2}}`` (only the tuned ones). Scalars stay scalars."""
+    alpha, k_filt, gamma}, "regions": {k1, k2}}`` (only the tuned ones). Scalars stay scalars,
+    except ``gamma``, which the config holds as 4 values."""
     vals = {n: np.asarray(v, np.float64) for n, v in decode(space, theta).items()}
     ctrl, reg = {}, {}
     for n, v in vals.items():
+        if n == "gamma":
+            v = np.broadcast_to(v, (N_THETA,))
         x = float(v) if v.ndim == 0 else [float(e) for e in v]
         (reg if n in REGION_INDEX else ctrl)[n] = x
     out = {"controller": ctrl}
