@@ -302,3 +302,50 @@ def test_bad_values_exit_2_naming_the_key(override, key, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert status == 2
     assert len(err.splitlines()) == 1 and key in err, err
+
+
+# ---- Gamma in the tuning package ----------------------------------------------------------------
+
+
+def test_gamma_is_a_tuning_parameter():
+    from tuning import params
+
+    system = _system("adaptive")
+    space = params.make_space(["k_d", "gamma"], ["gamma"], {"k_d": (10, 3000), "gamma": (10, 2e4)})
+    assert space.shape("gamma") == (4,) and space.size == 5
+    vals = params.current_values(space, system)
+    np.testing.assert_array_equal(vals["gamma"], [2000.0, 200.0, 200.0, 200.0])
+    theta = params.encode(space, vals, F64)
+    tuned = params.apply(space, theta, system)
+    np.testing.assert_allclose(tuned.ctrl.comp.gamma, system.ctrl.comp.gamma, rtol=1e-12)
+    assert params.as_config(space, theta, system)["controller"]["gamma"] == pytest.approx(
+        [2000.0, 200.0, 200.0, 200.0]
+    )
+    # one Gamma per member, batch last, equals one-vehicle rollouts with that Gamma
+    gammas = np.array([[500.0, 50, 60, 70], [3000.0, 300, 200, 100]])
+    theta_m = {
+        "k_d": jnp.full((2,), theta["k_d"]),
+        "gamma": jnp.stack([params.encode(space, {"k_d": 300.0, "gamma": g}, F64)["gamma"]
+                            for g in gammas]),
+    }
+    members = params.apply_members(space, theta_m, system)
+    assert members.ctrl.comp.gamma.shape == (4, 2)
+    eta0 = _poses(2, seed=8)
+    x_last = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), batch.initial_states(system, eta0))
+    x_last = x_last._replace(
+        comp=compensation.init(members.ctrl.comp, system.model, system.ctrl.eta_d, x_last.eta)
+    )
+    traj, _ = rollouts.rollout(members, x_last, 0.01, 200, save_every=50)
+    for i, g in enumerate(gammas):
+        one = dataclasses.replace(
+            system,
+            ctrl=dataclasses.replace(
+                system.ctrl, comp=dataclasses.replace(system.ctrl.comp, gamma=jnp.asarray(g))
+            ),
+        )
+        ref, _ = rollouts.rollout(one, closed_loop.initial_state(one, eta0[i]), 0.01, 200,
+                                  save_every=50)
+        np.testing.assert_allclose(np.asarray(traj.eta)[..., i], ref.eta, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(traj.comp)[..., i], ref.comp, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="tuning.params: gamma"):
+        params.current_values(space, _system("none"))
