@@ -99,6 +99,9 @@ WRONG_TYPE = {
 #: key -> "pos" (must be > 0) or "nonneg" (must be >= 0); negative values are never valid.
 SIGNED = {
     **{f"controller.{k}": "pos" for k in (*config.GAIN_NAMES, "alpha")},
+    "controller.k_i": "pos",
+    "controller.iota_max": "pos",
+    "controller.beta": "nonneg",
     "regions.k1": "nonneg",
     "regions.k2": "nonneg",
     "regions.r1": "pos",
@@ -120,6 +123,7 @@ SIGNED = {
 #: key -> the values it accepts.
 CHOICES = {
     "controller.law": config.LAW_NAMES,
+    "controller.compensation": config.COMPENSATION_NAMES,
     "regions.inner": config.INNER_NAMES,
     "sim.method": config.METHOD_NAMES,
     "sim.dtype": config.DTYPE_NAMES,

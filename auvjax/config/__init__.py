@@ -42,6 +42,7 @@ from auvjax.config.schema import (
 )
 from auvjax.config.sections import (
     BUILTIN as BUILTIN,
+    COMPENSATION_NAMES as COMPENSATION_NAMES,
     DTYPE_NAMES as DTYPE_NAMES,
     GAIN_NAMES as GAIN_NAMES,
     INNER_NAMES as INNER_NAMES,
