@@ -5,6 +5,7 @@ rising, both batch layouts and quaternion attitude, gradients in Gamma, and the 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from pathlib import Path
 
 import jax
@@ -106,12 +107,14 @@ def test_none_is_the_paper_run_bit_for_bit():
     """compensation = "none" through the config equals the core path and the stored run of the
     code before compensation existed, bit for bit (the stored run only where this JAX wrote it)."""
     stored = np.load(CORE_RUN)
-    for dtype, name in ((jnp.float64, "f64"), (jnp.float32, "f32")):
-        cfg = config.load_config(None, ["controller.compensation=none", "sim.t_final=2"])
-        system = config.build_system(cfg, dtype)
+    for (dtype, name), law in itertools.product(
+        ((jnp.float64, "f64"), (jnp.float32, "f32")), controller.LAWS
+    ):
+        sets = ["controller.compensation=none", "sim.t_final=2", f"controller.law={law}"]
+        system = config.build_system(config.load_config(None, sets), dtype)
         assert system.ctrl.comp is None
         core = closed_loop.make_system(
-            vehicle.odin(dtype), controller.paper_controller("passive", "printed", dtype)
+            vehicle.odin(dtype), controller.paper_controller(law, "printed", dtype)
         )
         runs = []
         for s in (system, core):
@@ -122,7 +125,7 @@ def test_none_is_the_paper_run_bit_for_bit():
             a, b = (np.asarray(getattr(r, f)) for r in runs)
             np.testing.assert_array_equal(a, b, err_msg=f)
             if str(stored["jax_version"]) == jax.__version__:
-                np.testing.assert_array_equal(a, stored[f"passive_{name}_{f}"], err_msg=f)
+                np.testing.assert_array_equal(a, stored[f"{law}_{name}_{f}"], err_msg=f)
 
 
 # ---- the estimates stay in their box; the integral inside its bound -----------------------------
