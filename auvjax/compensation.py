@@ -12,10 +12,11 @@ so ``nu^T Y(eta) = d/dt phi(eta)^T``. Two modes (``MODES``) add to the velocity-
 ``integral``
     the model-free baseline: ``u += iota`` with ``iota' = K_i tanh(Lambda eb)`` (6 rows, earth
     and Euler coordinates), held inside ``|iota_i| <= iota_max_i`` by conditional integration
-    (:func:`anti_windup`: the outward rate fades to zero over the last ``SOFT_BAND`` of the bound).
+    (:func:`anti_windup`: the outward rate fades to zero over the last ``SOFT_BAND`` fraction of
+    the bound).
 ``adaptive``
     the controller applies ``Y(eta) theta_app`` instead of the nominal ``g(eta)``, with
-    ``theta_app = clip_smooth(theta_hat)`` (:func:`soft_clip`, inside the box
+    ``theta_app = soft_clip(theta_hat)`` (:func:`soft_clip`, inside the box
     ``theta_nom +- theta_bound`` by construction) and::
 
         theta_hat = chi - Gamma phi(eta)
@@ -78,8 +79,9 @@ def _positive(key: str, val: Any, n: int, strict: bool = True) -> np.ndarray:
         raise ValueError(f"{key}: expected a number or {n} values, got shape {arr.shape}")
     bad = arr <= 0 if strict else arr < 0
     if not np.all(np.isfinite(arr)) or np.any(bad):
-        raise ValueError(f"{key}: must be {'positive' if strict else '>= 0'} and finite, "
-                         f"got {arr.tolist()}")
+        raise ValueError(
+            f"{key}: must be {'positive' if strict else '>= 0'} and finite, got {arr.tolist()}"
+        )
     return arr
 
 
@@ -173,9 +175,9 @@ def regressor_transpose_apply(
 
 def soft_clip(x: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
     """x inside [a, b] = [lo + m, hi - m] (m = SOFT_BAND (hi - lo) / 2), bent smoothly (C^2)
-    beyond: b + m tanh((x - b) / m) above, a + m tanh((x - a) / m) below; inside (lo, hi) and
-    increasing (tanh rounds to 1, so to lo or hi, only some 20 m beyond the bend). x, lo, hi broadcast. Its antiderivative is
-    ``lyapunov.soft_clip_integral``."""
+    beyond: b + m tanh((x - b) / m) above, a + m tanh((x - a) / m) below; inside [lo, hi] and
+    increasing (strictly until tanh rounds to 1, about 19 m past b in float64). x, lo, hi
+    broadcast. Its antiderivative is ``lyapunov.soft_clip_integral``."""
     m = SOFT_BAND * 0.5 * (hi - lo)
     a, b = lo + m, hi - m
     up = b + m * jnp.tanh((jnp.maximum(x, b) - b) / m)

@@ -52,8 +52,8 @@ _rhs = jax.jit(rhs)
 class Sample(NamedTuple):
     """What a rollout reports at one instant: t (), eta (6,), nu (6,), tau (6,) body control force,
     eps (6,) filtered error, v () Lyapunov function (V of Theorem 1; with adaptive compensation
-    the adaptive loop's W, ``lyapunov.lyapunov_adaptive``); current (3,) the NED ocean current acting
-    during the step that starts here, m/s (None without a current); quat (4,) the attitude's
+    the adaptive loop's W, ``lyapunov.lyapunov_adaptive``); current (3,) the NED ocean current
+    acting during the step that starts here, m/s (None without a current); quat (4,) the attitude's
     unit quaternion [w, x, y, z] in quaternion attitude (None in Euler attitude); comp: the
     compensation state (``closed_loop.State.comp``; None without compensation)."""
 

@@ -201,9 +201,7 @@ def test_w_never_increases_under_mismatch_inside_the_box():
         system = _system("adaptive", beta=beta)
         systems = mismatch.batched_systems(system, plants)
         x0 = batch.initial_states(system, _poses(16, seed=5))
-        _, summ = batch.rollout_batch(
-            systems, x0, 0.01, 6000, store=False, batched_system=True
-        )
+        _, summ = batch.rollout_batch(systems, x0, 0.01, 6000, store=False, batched_system=True)
         inc = np.asarray(summ.v_max_increase)
         assert np.all(np.isfinite(inc))
         assert bool(np.any(inc > 1e-6)) == rises, (beta, inc.max())
@@ -223,8 +221,9 @@ def test_batch_last_vmapped_and_single_agree(mode):
         batch.stack_systems([system] * 3), x0, 0.01, 400, save_every=40, batched_system=True
     )
     for i in range(3):
-        one, _ = rollouts.rollout(system, closed_loop.initial_state(system, eta0[i]), 0.01, 400,
-                                  save_every=40)
+        one, _ = rollouts.rollout(
+            system, closed_loop.initial_state(system, eta0[i]), 0.01, 400, save_every=40
+        )
         for f in ("eta", "nu", "tau", "v", "comp"):
             ref = np.asarray(getattr(one, f))
             np.testing.assert_allclose(np.asarray(getattr(last, f))[i], ref, rtol=1e-9, atol=1e-9)
@@ -328,8 +327,9 @@ def test_gamma_is_a_tuning_parameter():
     gammas = np.array([[500.0, 50, 60, 70], [3000.0, 300, 200, 100]])
     theta_m = {
         "k_d": jnp.full((2,), theta["k_d"]),
-        "gamma": jnp.stack([params.encode(space, {"k_d": 300.0, "gamma": g}, F64)["gamma"]
-                            for g in gammas]),
+        "gamma": jnp.stack(
+            [params.encode(space, {"k_d": 300.0, "gamma": g}, F64)["gamma"] for g in gammas]
+        ),
     }
     members = params.apply_members(space, theta_m, system)
     assert members.ctrl.comp.gamma.shape == (4, 2)
@@ -346,8 +346,9 @@ def test_gamma_is_a_tuning_parameter():
                 system.ctrl, comp=dataclasses.replace(system.ctrl.comp, gamma=jnp.asarray(g))
             ),
         )
-        ref, _ = rollouts.rollout(one, closed_loop.initial_state(one, eta0[i]), 0.01, 200,
-                                  save_every=50)
+        ref, _ = rollouts.rollout(
+            one, closed_loop.initial_state(one, eta0[i]), 0.01, 200, save_every=50
+        )
         np.testing.assert_allclose(np.asarray(traj.eta)[..., i], ref.eta, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(np.asarray(traj.comp)[..., i], ref.comp, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="tuning.params: gamma"):

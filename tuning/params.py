@@ -147,7 +147,7 @@ def _adaptive(system: System):
     comp = system.ctrl.comp
     if comp is None or comp.mode != "adaptive":
         raise ValueError(
-            "tuning.params: gamma is tuned only with controller.compensation = \"adaptive\""
+            'tuning.params: gamma is tuned only with controller.compensation = "adaptive"'
         )
     return comp
 

@@ -486,10 +486,12 @@ def mismatch_figure(res: dict[str, Any]):
     for i, (mode, stats) in enumerate(modes.items()):
         color = f"C{i}"
         tag = f"{mode}: " if several else ""
-        ax[0].plot(lv, [100 * s["success_rate"] for s in stats], "o-", color=color,
-                   label=f"{tag}success")
-        ax[0].plot(lv, [100 * s["settled_rate"] for s in stats], "s--", color=color,
-                   label=f"{tag}settled")
+        ax[0].plot(
+            lv, [100 * s["success_rate"] for s in stats], "o-", color=color, label=f"{tag}success"
+        )
+        ax[0].plot(
+            lv, [100 * s["settled_rate"] for s in stats], "s--", color=color, label=f"{tag}settled"
+        )
         for q, style in (("p50", "o-"), ("p90", "s--")):
             ys = [s["final_position_error_m"][q] for s in stats]
             ax[1].plot(lv, ys, style, color=color, label=f"{tag}{q}")
