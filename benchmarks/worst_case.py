@@ -2,7 +2,7 @@
 
     python benchmarks/worst_case.py acceptance   # 3 seeds x 3 methods at 256 rollouts
     python benchmarks/worst_case.py minmax       # nominal, robust and min-max gains
-    python benchmarks/worst_case.py vehicle      # the vehicle preset: paper against tuned
+    python benchmarks/worst_case.py vehicle      # the vehicle preset: paper, start, tuned
     python benchmarks/worst_case.py page         # the page's tables and figures from the JSON
 
 Each measurement writes one JSON file under ``benchmarks/results/`` (``worst-case*.json``, with
@@ -210,10 +210,18 @@ def main(argv=None) -> int:
 
 
 def _rows_of(wp, z, systems: dict) -> dict:
-    """Success, settling and peak thrust of each closed loop over the cases z (the table)."""
+    """Success, settling and peak thrust of each closed loop over the cases z (the table).
+
+    As the tuning report defines them (``tuning.report.evaluate``): success is settled in the
+    ``[settle]`` tolerance ball from some sample to the end of the horizon and not diverged; the
+    settling percentiles are ``auvjax.analysis.statistics.percentile`` over the members that
+    did not diverge, a member not settled counting as never (``inf``, reported as None)."""
+    import math
+
     import jax
     import numpy as np
 
+    from auvjax.analysis import statistics
     from tuning import worst
 
     ev = jax.jit(lambda zz, s: worst.values(wp, zz, system=s))
@@ -224,11 +232,11 @@ def _rows_of(wp, z, systems: dict) -> dict:
         v = jax.device_get(ev(z, closed))
         settled = (~v.diverged) & (v.settle_time < t_final - 0.5 * dt)
         entered = np.where(v.settle_time < 0, 0.0, v.settle_time + dt)
-        settle = np.where(settled, entered, np.inf)
+        settle = np.where(settled, entered, np.inf)[~np.asarray(v.diverged, bool)]
 
         def pct(q, settle=settle):
-            s = float(np.percentile(settle, q, method="higher"))
-            return s if np.isfinite(s) else None
+            s = statistics.percentile(settle, q)
+            return s if math.isfinite(s) else None
 
         out[name] = dict(
             n=int(z.shape[0]),
@@ -243,9 +251,9 @@ def _rows_of(wp, z, systems: dict) -> dict:
 
 
 def vehicle(heldout=32, budget=48, starts=8, seed=0, overrides=(), out=VEHICLE_JSON) -> None:
-    """``tune --preset vehicle``, then paper against tuned gains on a held-out set of poses and
-    perturbed plants under the same conditions, and at the worst case a gradient search finds
-    against each."""
+    """``tune --preset vehicle``, then the paper's, the starting and the tuned gains on a
+    held-out set of poses and perturbed plants under the same conditions, and at the worst case
+    a gradient search finds against each."""
     import dataclasses
 
     import jax
@@ -253,23 +261,30 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0, overrides=(), out=VEHICLE_J
 
     from auvjax import config as scenario
     from auvjax.io.results import run_metadata, write_json
-    from tuning import cli as tune_cli, cost, optimize, params, sampling, worst
+    from tuning import cli as tune_cli, optimize, params, run as run_mod, sampling, worst
 
     args = argparse.Namespace(config=None, overrides=list(overrides), x64=False, preset="vehicle")
     cfg, tsec = tune_cli.load_settings(args)
     dtype = scenario.dtype_of(cfg)
-    system = scenario.build_system(cfg, dtype)
-    space = params.space_from_config(tsec)
-    cs = cost.settings_from_config(tsec, cfg["settle"])
-    problem = optimize.make_problem(system, space, cs)
-    rs = optimize.run_settings_from_config(tsec)
+    setup = run_mod.problem_from_config(cfg, tsec, dtype)
+    system, space, problem, rs = setup
+    cs = problem.cs
     load0 = _load()
     # taken before the run: the commit that ran, whatever the tree holds when it ends
     meta = run_metadata(cfg, rs.seed, dtype)
-    res = optimize.tune(problem, rs, progress=False)
+    res = run_mod.tune_setup(setup, tsec, progress=False)
     print(f"tuned: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
     print(params.as_config(space, res.best_theta, system), flush=True)
-    thetas = {"paper": optimize.initial_theta(problem), "tuned": res.best_theta}
+    # the paper's gains under the same conditions, the preset's starting gains, the tuned ones
+    paper = scenario.load_config()
+    paper_vals = {
+        n: paper["regions" if n in params.REGION_INDEX else "controller"][n] for n in space.names
+    }
+    thetas = {
+        "paper": params.encode(space, paper_vals, dtype),
+        "start": optimize.initial_theta(problem),
+        "tuned": res.best_theta,
+    }
     systems = {k: params.apply(space, th, system) for k, th in thetas.items()}
     wsp = worst.make_space(
         cfg["target"]["eta_d"],
@@ -383,7 +398,7 @@ def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
 
     from auvjax import config as scenario
     from auvjax.io.results import run_metadata, write_json
-    from tuning import cli as tune_cli, cost, minmax as mm, optimize, params, report, worst
+    from tuning import cli as tune_cli, optimize, params, report, run as run_mod, worst
 
     runs = {"nominal": None, "robust": "robust", "minmax": "minmax"}
     load0 = _load()
@@ -397,25 +412,8 @@ def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
         )
         cfg, tsec = tune_cli.load_settings(args)
         dtype = scenario.dtype_of(cfg)
-        system = scenario.build_system(cfg, dtype)
-        space = params.space_from_config(tsec)
-        problem = optimize.make_problem(
-            system, space, cost.settings_from_config(tsec, cfg["settle"])
-        )
-        rs = optimize.run_settings_from_config(tsec)
-        meta = meta or run_metadata(cfg, rs.seed, dtype)
-        if tsec["minmax_every"]:
-            res = mm.tune(
-                problem,
-                rs,
-                tsec["minmax_every"],
-                tsec["minmax_pool"],
-                tsec["minmax_steps"],
-                tsec["minmax_lr"],
-                progress=False,
-            )
-        else:
-            res = optimize.tune(problem, rs, progress=False)
+        meta = meta or run_metadata(cfg, tsec["seed"], dtype)
+        (system, space, problem, rs), res = run_mod.tune_config(cfg, tsec, dtype, progress=False)
         out[name] = dict(
             gains=params.as_config(space, res.best_theta, system),
             iterations=res.iterations,

@@ -24,7 +24,7 @@ import jax
 from auvjax import config as scenario
 from auvjax.cli import add_common_arguments
 from auvjax.io.results import run_metadata, save_figure, write_json
-from tuning import baseline, config as tconfig, cost, minmax, optimize, params, report
+from tuning import baseline, config as tconfig, optimize, params, report, run as run_mod
 
 tconfig.register()
 
@@ -64,9 +64,11 @@ def register(subparsers) -> None:
 def load_settings(args: argparse.Namespace) -> tuple[dict, dict]:
     """(scenario config, validated [tuning] section) from --config, --preset and --set.
 
-    Order: defaults, the config file, the preset, then every --set (a --set always wins).
+    Order: defaults, the preset's starting gains (``tuning.config.START_PRESETS``), the config
+    file, the preset, then every --set (a --set always wins; a config file's gains win over the
+    preset's starting gains).
     """
-    cfg = scenario.config_from_args(args)
+    cfg = scenario.config_from_args(args, base=tconfig.START_PRESETS.get(args.preset or "default"))
     extra = tconfig.SCENARIO_PRESETS.get(args.preset or "default")
     if extra:
         cfg = scenario.merge(cfg, extra, "--preset")
@@ -108,35 +110,19 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cfg, tsec = load_settings(args)
     dtype = scenario.dtype_of(cfg, bool(getattr(args, "x64", False)))
-    system = scenario.build_system(cfg, dtype)
-    space = params.space_from_config(tsec)
-    problem = optimize.make_problem(
-        system, space, cost.settings_from_config(tsec, cfg.get("settle"))
-    )
-    rs = optimize.run_settings_from_config(tsec)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
-
-    if tsec["minmax_every"]:
-        res = minmax.tune(
-            problem,
-            rs,
-            tsec["minmax_every"],
-            tsec["minmax_pool"],
-            tsec["minmax_steps"],
-            tsec["minmax_lr"],
-            progress,
-        )
-    else:
-        res = optimize.tune(
-            problem,
-            rs,
-            out,
-            resume=args.resume,
-            progress=progress,
-            metadata=run_metadata(cfg, rs.seed, dtype),
-        )
+    setup, res = run_mod.tune_config(
+        cfg,
+        tsec,
+        dtype,
+        out,
+        resume=args.resume,
+        progress=progress,
+        metadata=run_metadata(cfg, tsec["seed"], dtype),
+    )
+    system, space, problem, rs = setup
     gains = params.as_config(space, res.best_theta, system)
     write_json(out / "gains.json", gains)
     (out / "gains.toml").write_text(scenario.config_to_toml(gains, comments=False))

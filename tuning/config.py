@@ -56,6 +56,8 @@ DEFAULTS: dict[str, Any] = {
     "error_scale": [1.0, 1.0, 1.0, 0.1, 0.1, 0.1],
     "torque_scale": [1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0],
     "divergence_cost": 100.0,
+    # smooth penalty on the pitch's approach to the divergence limit (0: off; tuning.cost)
+    "w_divergence": 0.0,
     # what the effort term charges: the force beyond gravity compensation, or the thrusters
     "effort": "torque",
     "w_saturation": 0.0,
@@ -123,19 +125,26 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
     "robust": {"robust": True},
-    # min-max: the pool refreshed by 3 ascent steps every 5 Adam steps (docs/worst-case.md)
+    # min-max: the pool refreshed by 3 ascent steps every 5 Adam steps (docs/worst-case.md);
+    # the pitch's approach to the divergence limit charged, so that the gains learn from a
+    # member before it diverges; Adam's step 0.5 (0.1 and 1.0 measured worse on the held-out
+    # worst case, docs/worst-case.md)
     "minmax": {
         "minmax_every": 5,
         "optimizer": "adam",
         "grad_mode": "forward",
         "iterations": 40,
         "batch": 16,
-        "learning_rate": 0.1,
+        "learning_rate": 0.5,
+        "w_divergence": 1000.0,
     },
     # the vehicle as it is (with SCENARIO_PRESETS["vehicle"]): thrusters charged, 50 Hz sensing
     # (one sample per step of dt), perturbed plants; a short run (docs/worst-case.md)
     # K_d and K_v per axis: the rotational axes (a few kg m^2 of inertia behind 50 Hz samples
-    # and lagged thrusters) need far lower gains than the translational ones (125 kg)
+    # and lagged thrusters) need far lower gains than the translational ones (190 kg with the
+    # added mass); the run starts from SCENARIO_PRESETS["vehicle"]'s gains. Adam's step 0.2
+    # over 8 poses: at 0.5 over 4 the steps overshoot into limit cycles of the attitude, where
+    # the cost's gradient no longer points anywhere useful
     "vehicle": {
         "robust": True,
         "dt": 0.02,
@@ -145,9 +154,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "w_saturation": 1.0,
         "per_axis": "k_d k_v",
         "optimizer": "adam",
-        "learning_rate": 0.5,
-        "iterations": 30,
-        "batch": 4,
+        "learning_rate": 0.2,
+        "iterations": 40,
+        "batch": 8,
         "heldout": 16,
         "eval_every": 3,
         "patience": 8,
@@ -168,6 +177,22 @@ SCENARIO_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         },
         "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 1},
         "settle": {"pos_tol": 0.2, "ang_tol": 0.1},
+    },
+}
+
+
+#: Scenario sections a preset starts from: applied over the defaults and under the config file
+#: (so ``--config DIR/gains.toml`` and ``--set`` keep their gains). ``vehicle``: the tuning
+#: starts from the paper's K_d and K_v on the translational axes and a tenth of them on the
+#: rotational ones (whose inertia, about 5 kg m^2, is some 1/36 of the translational 190 kg with
+#: the added mass): with the paper's gains on every axis the attitude starts in a limit cycle
+#: under these conditions, where the cost's gradient leads nowhere useful (docs/worst-case.md).
+START_PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "vehicle": {
+        "controller": {
+            "k_d": [300.0, 300.0, 300.0, 30.0, 30.0, 30.0],
+            "k_v": [400.0, 400.0, 400.0, 40.0, 40.0, 40.0],
+        },
     },
 }
 
@@ -273,6 +298,7 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["error_scale"] = _vector("error_scale", s["error_scale"], 6)
     out["torque_scale"] = _vector("torque_scale", s["torque_scale"], 6)
     out["divergence_cost"] = _number("divergence_cost", s["divergence_cost"])
+    out["w_divergence"] = _number("w_divergence", s["w_divergence"], allow_zero=True)
     out["effort"] = _choice("effort", s["effort"], EFFORTS)
     out["w_saturation"] = _number("w_saturation", s["w_saturation"], allow_zero=True)
     d = s["pose_distance"]
@@ -357,6 +383,8 @@ KEY_DOCS = {
     "error_scale": "pose-error scales [m, m, m, rad, rad, rad]",
     "torque_scale": "effort scales [N, N, N, N m, N m, N m]",
     "divergence_cost": "cost of a rollout that diverged (its gradient counts as zero)",
+    "w_divergence": "weight of the smooth penalty (1/T) int (theta/theta_lim)^8 dt on the pitch's "
+    "approach to the divergence limit, which the gradient sees before a rollout diverges (0: off)",
     "effort": "torque (tau - g over torque_scale) | thrust (the thrusters' B^+ tau over their "
     "limits, plus the saturation term; needs actuators.thrusters)",
     "w_saturation": "weight of the saturation term (1/T) int sum (f/f_lim)^8 dt (effort thrust)",

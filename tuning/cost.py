@@ -26,9 +26,22 @@ larger of thruster i's two limits. The high power is a smooth count of thruster-
 a limit (a thruster at its limit adds one per second, one at half its limit adds 0.4 %), so the
 term reads as the fraction of the horizon the thrusters spend saturated, summed over thrusters.
 
+With ``w_divergence > 0`` a smooth penalty on the approach to divergence is added::
+
+    + w_divergence * (1 / T) * int (theta(t) / theta_lim)^(2 DIVERGENCE_POWER) dt
+
+``theta`` the pitch and ``theta_lim`` the rollout's divergence limit
+(``auvjax.kinematics.PITCH_LIMIT``, just below pi/2, where the Euler kinematics is singular). It
+is negligible while the pitch stays in the pose set's range (|theta| = 0.45 rad gives 5e-5 per
+second) and steep near the limit (a pitch of 1.3 rad gives 0.25 per second), so the gradient sees
+a member approaching divergence before it diverges. With the default ``w_divergence = 0`` the term
+is not computed at all and the cost is as above.
+
 Integrals use the rollout's trapezoid weights. A diverged member (non-finite state or pitch at the
 singularity) costs ``divergence_cost`` instead, a finite constant: the batch mean stays finite, and
-the optimiser computes that member's gradient as zero rather than NaN (see ``optimize``).
+the optimiser computes that member's gradient as zero rather than NaN (see ``optimize``). That
+zero gradient is why the penalty exists: a member that has diverged tells the gains nothing, one
+that approaches the limit does.
 ``g_model`` is the controller's model vehicle, captured when the monitor is built (it is the
 nominal vehicle in every study here, including robust tuning, where only the plant varies).
 """
@@ -42,6 +55,7 @@ import jax.numpy as jnp
 
 from auvjax.closed_loop import System, initial_state
 from auvjax.dynamics import restoring
+from auvjax.kinematics import PITCH_LIMIT
 from auvjax.layout import sum_rows
 from auvjax.rollouts import Monitor, Sample, rollout
 
@@ -55,6 +69,8 @@ class CostSettings(NamedTuple):
     settle_angle (rad): tolerances of the settling metrics.  effort: "torque" (the force beyond
     gravity compensation) or "thrust" (the thrusts and their saturation, see the module
     docstring).  w_saturation: weight of the saturation term (effort "thrust" only).
+    w_divergence: weight of the smooth penalty on the pitch's approach to the divergence limit
+    (0: off, the term is not computed).
     """
 
     horizon: float = 25.0
@@ -70,6 +86,7 @@ class CostSettings(NamedTuple):
     settle_angle: float = 0.05
     effort: str = "torque"
     w_saturation: float = 0.0
+    w_divergence: float = 0.0
 
     @property
     def n_steps(self) -> int:
@@ -95,21 +112,53 @@ def settings_from_config(section, settle=None) -> CostSettings:
         settle_angle=float(settle.get("ang_tol", 0.05)),
         effort=section.get("effort", "torque"),
         w_saturation=float(section.get("w_saturation", 0.0)),
+        w_divergence=float(section.get("w_divergence", 0.0)),
     )
 
 
 #: Power of the saturation term: ``(f / f_lim)^(2 SATURATION_POWER)``.
 SATURATION_POWER = 4
+#: Power of the divergence penalty: ``(theta / PITCH_LIMIT)^(2 DIVERGENCE_POWER)``.
+DIVERGENCE_POWER = 4
+
+
+def divergence_ratio(eta: jax.Array) -> jax.Array:
+    """``theta / PITCH_LIMIT`` (*batch): the pitch of the poses ``eta`` (6, *batch) over the
+    rollout's divergence limit (``auvjax.kinematics.PITCH_LIMIT``)."""
+    return eta[4] / PITCH_LIMIT
+
+
+def divergence_integrand(eta: jax.Array) -> jax.Array:
+    """``(theta / PITCH_LIMIT)^(2 DIVERGENCE_POWER)`` (*batch), the penalty's integrand."""
+    r = divergence_ratio(eta)
+    return (r * r) ** DIVERGENCE_POWER
 
 
 class Terms(NamedTuple):
     """Running integrals: error () = int t |eb/s_e|^2 dt, torque () = int |(tau-g)/s_tau|^2 dt
     (effort "thrust": int |f/f_lim|^2 dt), saturation () = int sum (f/f_lim)^8 dt (0 for effort
-    "torque")."""
+    "torque"), divergence () = int (theta/theta_lim)^8 dt (0 when w_divergence = 0)."""
 
     error: jax.Array
     torque: jax.Array
     saturation: jax.Array = 0.0
+    divergence: jax.Array = 0.0
+
+
+def combine(cs: CostSettings, terms: Terms) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(error, effort, divergence) terms of the cost from the monitor's integrals, weighted and
+    normalised (the module docstring); their sum is the cost of a member that did not diverge.
+    The effort term includes the saturation term (effort "thrust"); the divergence term is
+    zero when ``w_divergence = 0``."""
+    t_final = cs.n_steps * cs.dt
+    err = cs.w_error * 2.0 / t_final**2 * terms.error
+    tq = cs.w_torque / t_final * terms.torque
+    if cs.effort == "thrust":
+        tq = tq + cs.w_saturation / t_final * terms.saturation
+    pen = jnp.zeros_like(err)
+    if cs.w_divergence:
+        pen = cs.w_divergence / t_final * terms.divergence
+    return err, tq, pen
 
 
 def thrust_ratio(thrusters, tau: jax.Array) -> jax.Array:
@@ -134,7 +183,7 @@ def cost_monitor(eta_d: jax.Array, model, cs: CostSettings, thrusters=None) -> M
 
     def init(s: Sample) -> Terms:
         z = jnp.zeros((), s.t.dtype)
-        return Terms(z, z, z)
+        return Terms(z, z, z, z)
 
     def update(state: Terms, s: Sample, w: jax.Array) -> Terms:
         e = (s.eta - eta_d) * inv_e
@@ -145,10 +194,14 @@ def cost_monitor(eta_d: jax.Array, model, cs: CostSettings, thrusters=None) -> M
         else:
             u = (s.tau - restoring(model, s.eta)) * inv_t
             u2, sat = u * u, jnp.zeros_like(s.t)
+        div = state.divergence
+        if cs.w_divergence:  # static: the default cost computes nothing more
+            div = div + w * divergence_integrand(s.eta)
         return Terms(
             state.error + w * s.t * sum_rows(e * e),
             state.torque + w * sum_rows(u2),
             state.saturation + w * sat,
+            div,
         )
 
     return Monitor(init, update)
@@ -177,9 +230,10 @@ class MemberResult(NamedTuple):
     """One rollout's cost and report figures.
 
     cost: () penalised cost.  error, torque: () the two weighted, normalised terms (finite, also
-    for a diverged member, whose state was frozen).  diverged: () bool.  settle_time: () s, last
-    time outside tolerance (-1 if never; = T-ish if not settled).  settled: () bool, inside the
-    tolerance at T and not diverged.  peak_tau: (6,) max |tau|.
+    for a diverged member, whose state was frozen); with ``w_divergence > 0`` the cost of a
+    member that did not diverge is their sum plus the divergence penalty.  diverged: () bool.
+    settle_time: () s, last time outside tolerance (-1 if never; = T-ish if not settled).
+    settled: () bool, inside the tolerance at T and not diverged.  peak_tau: (6,) max |tau|.
     """
 
     cost: jax.Array
@@ -229,11 +283,8 @@ def member(
     )
     terms, last_out = summ.monitors
     t_final = cs.n_steps * cs.dt
-    err = cs.w_error * 2.0 / t_final**2 * terms.error
-    tq = cs.w_torque / t_final * terms.torque
-    if cs.effort == "thrust":
-        tq = tq + cs.w_saturation / t_final * terms.saturation
-    raw = err + tq
+    err, tq, pen = combine(cs, terms)
+    raw = err + tq + pen if cs.w_divergence else err + tq
     bad = summ.diverged | ~jnp.isfinite(raw)
     # double where: the unselected branch must not carry a non-finite value into the gradient
     safe = jnp.where(bad, jnp.zeros_like(raw), raw)
@@ -251,6 +302,8 @@ class Residuals(NamedTuple):
     k), zero for a diverged member. Effort "thrust": (n_steps + 1, 6 + 2 n, *batch), the
     effort rows ``sqrt(w_torque w_k / T) u_i`` and the saturation rows
     ``sqrt(w_saturation w_k / T) u_i^SATURATION_POWER`` of the n thrusters, ``u = f / f_lim``.
+    With ``w_divergence > 0`` one more row, ``sqrt(w_divergence w_k / T) r^DIVERGENCE_POWER``,
+    ``r = theta / PITCH_LIMIT`` (:func:`divergence_ratio`).
     diverged: (*batch) bool (its cost is ``divergence_cost``).
     """
 
@@ -284,6 +337,10 @@ def residuals(system: System, eta0: jax.Array, cs: CostSettings) -> Residuals:
     else:
         g = jax.vmap(lambda e: restoring(system.model, e))(traj.eta)
         effort = [sw_t * (traj.tau - g) * inv_t]
+    if cs.w_divergence:
+        sw_d = jnp.sqrt(cs.w_divergence / t_final * w).reshape((n + 1, 1) + extra)
+        ratio = jax.vmap(divergence_ratio)(traj.eta)[:, None]
+        effort.append(sw_d * ratio**DIVERGENCE_POWER)
     r = jnp.concatenate([sw_e * (traj.eta - eta_d) * inv_e, *effort], axis=1)
     bad = summ.diverged | ~jnp.all(jnp.isfinite(r), axis=(0, 1))
     # double where: a diverged member's frozen residuals must carry no tangent

@@ -3,12 +3,17 @@ search refreshes while they are tuned.
 
 The two alternate. Every ``minmax_every`` iterations the pool (``minmax_pool`` starts of the
 pose set) takes ``minmax_steps`` steps of projected gradient ascent on the cost of the current
-gains (``tuning.worst``: optax Adam in the set's unit coordinates, step ``minmax_lr``); in
-between, Adam steps on the gains (``tuning.optimize.make_optimizer``, forward-mode gradients)
-lower the mean cost over the pool together with a fresh batch of ``batch`` random starts of the
-training stream, so that the gains keep the average case in view while the pool pushes the
-worst. The gains returned are the last ones (the held-out cost, an average, is recorded but does
-not pick them). Measured against nominal and robust tuning: docs/worst-case.md.
+gains (``tuning.worst``: optax Adam in the set's unit coordinates, step ``minmax_lr``); a member
+whose step would end at a start from which the current gains diverge does not take it (a
+diverged member costs ``divergence_cost`` with a zero gradient, so the gains could not learn
+from it; each step's check is one more rollout per member, counted). In between, Adam steps on
+the gains (``tuning.optimize.make_optimizer``, forward-mode gradients) lower the mean cost over
+the pool together with a fresh batch of ``batch`` random starts of the training stream, so that
+the gains keep the average case in view while the pool pushes the worst. The cost is the
+problem's: the ``minmax`` preset adds the smooth divergence penalty (``tuning.w_divergence``,
+``tuning.cost``), which the gradient sees before a member diverges. The gains returned are the
+last ones (the held-out cost, an average, is recorded but does not pick them). Measured against
+nominal and robust tuning: docs/worst-case.md.
 """
 
 from __future__ import annotations
@@ -64,7 +69,12 @@ def tune(
         (_, obj), g = jax.value_and_grad(total, has_aux=True)(u)
         upd, state = ascent.update(-jnp.where(jnp.isfinite(g), g, 0.0), state, u)
         u_new = worst.to_unit(sp, worst.project(sp, worst.from_unit(sp, u + upd)))
-        return u_new, state, obj
+        # a member the step would take past divergence stays where it is: there its cost is a
+        # constant with a zero gradient, and the gains could learn nothing from it
+        z_new = worst.project(sp, worst.from_unit(sp, u_new))
+        bad = worst.values(wp, z_new, False, system=sys).diverged
+        u_new = jnp.where(bad[:, None], u, u_new)
+        return u_new, state, obj, bad
 
     @jax.jit
     def update(th, state, g):
@@ -75,7 +85,7 @@ def tune(
     u = worst.to_unit(sp, worst.draw(sp, key, pool, dtype))
     ev = optimize.batch_evaluator(problem)
     ho_eta, _ = optimize.heldout_draw(problem, rs, perturbed=False)
-    history, rollouts = [], 0
+    history, rollouts, held = [], 0, 0
     h0 = float(np.mean(jax.device_get(ev(theta, ho_eta, None).cost)))
     history.append(
         dict(
@@ -93,8 +103,9 @@ def tune(
         if i % every == 0:
             state = ascent.init(u)
             for _ in range(steps):
-                u, state, obj = ascend(u, state, theta)
-                rollouts += pool
+                u, state, obj, bad = ascend(u, state, theta)
+                rollouts += 2 * pool
+                held += int(np.sum(jax.device_get(bad)))
             pool_worst = float(np.max(jax.device_get(obj)))
         z_pool = worst.project(sp, worst.from_unit(sp, u))
         fresh, _ = optimize.train_draw(problem, rs, i)
@@ -105,6 +116,7 @@ def tune(
             iteration=i + 1,
             train_cost=float(c),
             pool_worst=pool_worst,
+            pool_held=held,
             rollouts=rollouts,
             heldout_cost=None,
             values=params.values_of_flat(

@@ -397,9 +397,8 @@ def _values_of(problem: Problem, summ) -> Values:
     cs = problem.cs
     t_final = cs.n_steps * cs.dt
     terms, last_out, surrogate = summ.monitors[:3]
-    raw = cs.w_error * 2.0 / t_final**2 * terms.error + cs.w_torque / t_final * terms.torque
-    if cs.effort == "thrust":
-        raw = raw + cs.w_saturation / t_final * terms.saturation
+    err, tq, pen = cost_mod.combine(cs, terms)
+    raw = err + tq + pen if cs.w_divergence else err + tq
     settle = 2.0 / t_final**2 * surrogate
     if len(summ.monitors) > 3:
         peak_f = summ.monitors[3]
@@ -623,6 +622,9 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     else:
         u_s = (tau - g) / np.asarray(cs.torque_scale)
         cost += cs.w_torque / t_final * np.sum(w * np.sum(u_s**2, axis=1))
+    if cs.w_divergence:
+        r = eta[:, 4] / cost_mod.PITCH_LIMIT
+        cost += cs.w_divergence / t_final * np.sum(w * r ** (2 * cost_mod.DIVERGENCE_POWER))
     dp, da = eb[:, :3] / cs.settle_position, eb[:, 3:] / cs.settle_angle
     e = np.sqrt(np.sum(dp**2, axis=1) + np.sum(da**2, axis=1) + SQRT_FLOOR)
     h = np.logaddexp(0.0, SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
