@@ -272,3 +272,137 @@ def test_minmax_preset_refuses_a_robust_or_non_adam_run(tmp_path, capsys):
     )
     err = capsys.readouterr().err.strip()
     assert status == 2 and err.startswith("auvjax: error: tuning.minmax_every"), err
+
+
+#: Gains and a start from which they approach the Euler singularity within the first quarter
+#: second (the pitch peaks near 1.4 rad) without reaching it: a stiff attitude loop pitched
+#: up by the heave force of a start 6 m above the target. At pitch 0.45 (the set's edge) the
+#: same gains diverge at dt = 0.05.
+STIFF = dict(k_d=66.64, k_v=317.3, lam=0.9053, delta=0.6243, alpha=2.078)
+NEAR = [11.729, 3.0909, -1.3672, 0.316, 0.40, 0.4664]
+EDGE = [11.729, 3.0909, -1.3672, 0.316, 0.45, 0.4664]
+
+
+def _penalty_problem(w_divergence, dtype=jnp.float64):
+    from tuning import optimize, params
+
+    cfg = scenario.merge(scenario.load_config(), {"controller": STIFF})
+    tsec = tconfig.validate({**cfg["tuning"], **SHORT, "w_divergence": w_divergence})
+    system = scenario.build_system(cfg, dtype)
+    space = params.space_from_config(tsec)
+    return optimize.make_problem(system, space, cost.settings_from_config(tsec, cfg["settle"]))
+
+
+def test_divergence_penalty_gradient_near_the_singularity():
+    """The smooth divergence penalty (``tuning.w_divergence``) near the Euler singularity: its
+    gradient in the gains is finite and nonzero, and the cost's forward-mode gradient equals
+    central differences (float64); with the weight at 0 the cost is the plain one."""
+    from jax.flatten_util import ravel_pytree
+
+    from auvjax.closed_loop import initial_state
+    from auvjax.rollouts import rollout
+    from tuning import optimize, params
+
+    on, off = _penalty_problem(1000.0), _penalty_problem(0.0)
+    eta0 = jnp.asarray(NEAR, jnp.float64)
+    traj, summ = rollout(on.system, initial_state(on.system, eta0), 0.05, 40, store=True)
+    assert not bool(summ.diverged) and float(jnp.max(jnp.abs(traj.eta[:, 4]))) > 1.3
+    x0, unravel = ravel_pytree(optimize.initial_theta(on))
+
+    def cost_of(pr):
+        def f(x):
+            sys_ = params.apply(pr.space, unravel(x), pr.system)
+            r = cost.member(sys_, eta0, pr.cs, pr.cost_mon, pr.settle_mon, checkpoint=False)
+            return r.cost, r.diverged
+
+        return f
+
+    f_on, f_off = cost_of(on), cost_of(off)
+    c_on, d_on = f_on(x0)
+    c_off, _ = f_off(x0)
+    assert not bool(d_on)
+    pen = float(c_on - c_off)
+    assert pen > 0.1, pen  # near the singularity the penalty is felt
+    g_on = np.asarray(jax.jacfwd(lambda x: f_on(x)[0])(x0))
+    g_pen = g_on - np.asarray(jax.jacfwd(lambda x: f_off(x)[0])(x0))
+    assert np.all(np.isfinite(g_on)) and np.linalg.norm(g_pen) > 1e-3 * abs(pen)
+    eye = np.eye(x0.shape[0])
+    cd = np.array(
+        [
+            (float(f_on(x0 + FD_STEP * e)[0]) - float(f_on(x0 - FD_STEP * e)[0])) / (2 * FD_STEP)
+            for e in eye
+        ]
+    )
+    np.testing.assert_allclose(g_on, cd, rtol=0, atol=1e-5 * np.linalg.norm(g_on))
+
+
+def test_divergence_penalty_monitor_equals_residuals_and_stored_sum():
+    """The penalty's monitor integral equals its residual row (the cost is the residuals' sum
+    of squares) and the trapezoid sum over the stored trajectory (float64); the worst-case
+    search's cost is the tuning's."""
+    from tuning import members, optimize
+
+    pr = _penalty_problem(1000.0)
+    theta = optimize.initial_theta(pr)
+    eta0 = jnp.asarray([NEAR, [6.0, -2.0, 4.0, 0.0, 0.3, 0.1]], jnp.float64)
+    res = jax.jit(lambda th, e: members.results(pr, members.broadcast(th, 2), e))(theta, eta0)
+    r = jax.jit(lambda th, e: members.residuals(pr, members.broadcast(th, 2), e))(theta, eta0)
+    assert r.r.shape[-1] == 13
+    np.testing.assert_allclose(res.cost, np.sum(np.asarray(r.r) ** 2, axis=(1, 2)), rtol=1e-10)
+    sp = worst.make_space(np.asarray(pr.system.ctrl.eta_d), [1.0, 8.0], 0.3)
+    wp = worst.make_problem(pr.system, pr.cs, "cost", sp)
+    v = worst.values(wp, eta0)
+    np.testing.assert_allclose(v.cost, res.cost, rtol=1e-10)
+    again = worst.resimulate(wp, np.asarray(eta0[0]))
+    np.testing.assert_allclose(float(v.cost[0]), again["cost"], rtol=1e-10)
+
+
+def test_pool_ascent_does_not_step_into_divergence():
+    """A min-max pool member whose ascent step would end where the gains diverge keeps its
+    start (and is reported held); a member elsewhere takes its step."""
+    from tuning import minmax, optimize
+
+    pr = _penalty_problem(1000.0, jnp.float32)
+    sp = worst.make_space(np.asarray(pr.system.ctrl.eta_d), [1.0, 8.0], 0.3)
+    wp = worst.make_problem(pr.system, pr.cs, "cost", sp)
+    theta = optimize.initial_theta(pr)
+    z = jnp.asarray([NEAR, [6.0, -2.0, 4.0, 0.0, 0.1, 0.1]], jnp.float32)
+    assert bool(worst.values(wp, jnp.asarray([EDGE], jnp.float32)).diverged[0])
+    assert not np.any(np.asarray(worst.values(wp, z).diverged))
+    ascent, ascend = minmax.pool_ascent(pr, wp, 0.1)
+    u = worst.to_unit(sp, z)
+    u_new, _, obj, held = ascend(u, ascent.init(u), theta)
+    held = np.asarray(held)
+    assert held.tolist() == [True, False], held
+    np.testing.assert_array_equal(np.asarray(u_new[0]), np.asarray(u[0]))
+    assert np.max(np.abs(np.asarray(u_new[1] - u[1]))) > 0.05
+    assert np.all(np.isfinite(np.asarray(obj)))
+
+
+def test_minmax_run_cannot_resume(tmp_path, capsys):
+    """The one tuning entry point (``tuning.run``) refuses --resume for a min-max run, which
+    writes no checkpoint."""
+    status = cli.main(["tune", "--preset", "minmax", "--resume", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert status == 2 and err.startswith("auvjax: error: --resume"), err
+
+
+def test_vehicle_preset_starting_gains_yield_to_a_config_and_set(tmp_path):
+    """``--preset vehicle`` starts from its per-axis gains unless the config file or a --set
+    gives gains of its own (a tuned gains.toml passed back keeps its values)."""
+    import argparse
+
+    from tuning import cli as tune_cli
+
+    def controller(config=None, overrides=()):
+        args = argparse.Namespace(config=config, overrides=list(overrides), preset="vehicle")
+        return tune_cli.load_settings(args)[0]["controller"]
+
+    start = tconfig.START_PRESETS["vehicle"]["controller"]
+    c = controller()
+    assert c["k_d"] == start["k_d"] and c["k_v"] == start["k_v"]
+    path = tmp_path / "gains.toml"
+    path.write_text("[controller]\nk_d = 200.0\n")
+    c = controller(str(path))
+    assert c["k_d"] == 200.0 and c["k_v"] == start["k_v"]
+    assert controller(str(path), ["controller.k_d=150.0"])["k_d"] == 150.0

@@ -36,6 +36,36 @@ def pool_problem(problem: optimize.Problem, rs: optimize.RunSettings) -> worst.P
     return worst.make_problem(problem.system, problem.cs, "cost", space)
 
 
+def pool_ascent(problem: optimize.Problem, wp: worst.Problem, lr: float):
+    """(the optax Adam of the pool's ascent, step ``lr``; the jitted step
+    ``(u (M, d), adam state, theta) -> (u', state', cost (M,) at u, held (M,) bool)``).
+
+    One step of projected gradient ascent of the pool's members ``u`` (unit coordinates of
+    ``wp``'s set) on the cost of the gains ``theta``. A member the step would take to a start
+    from which those gains diverge stays where it is (``held``): there its cost would be a
+    constant with a zero gradient, and the gains could learn nothing from it."""
+    sp = wp.space
+    ascent = optax.adam(lr)
+
+    @jax.jit
+    def ascend(u, state, th):
+        sys = params.apply(problem.space, th, problem.system)
+
+        def total(uu):
+            z = worst.project(sp, worst.from_unit(sp, uu))
+            obj = worst.objective_of(wp, worst.values(wp, z, True, system=sys))
+            return jnp.sum(obj), obj
+
+        (_, obj), g = jax.value_and_grad(total, has_aux=True)(u)
+        upd, state = ascent.update(-jnp.where(jnp.isfinite(g), g, 0.0), state, u)
+        u_new = worst.to_unit(sp, worst.project(sp, worst.from_unit(sp, u + upd)))
+        z_new = worst.project(sp, worst.from_unit(sp, u_new))
+        bad = worst.values(wp, z_new, False, system=sys).diverged
+        return jnp.where(bad[:, None], u, u_new), state, obj, bad
+
+    return ascent, ascend
+
+
 def tune(
     problem: optimize.Problem,
     rs: optimize.RunSettings,
@@ -55,26 +85,7 @@ def tune(
     grad = optimize.batch_gradient(problem, "forward")
     opt = optimize.make_optimizer(rs.learning_rate, rs.clip_norm)
     opt_state = opt.init(theta)
-    ascent = optax.adam(lr)
-
-    @jax.jit
-    def ascend(u, state, th):
-        sys = params.apply(problem.space, th, problem.system)
-
-        def total(uu):
-            z = worst.project(sp, worst.from_unit(sp, uu))
-            obj = worst.objective_of(wp, worst.values(wp, z, True, system=sys))
-            return jnp.sum(obj), obj
-
-        (_, obj), g = jax.value_and_grad(total, has_aux=True)(u)
-        upd, state = ascent.update(-jnp.where(jnp.isfinite(g), g, 0.0), state, u)
-        u_new = worst.to_unit(sp, worst.project(sp, worst.from_unit(sp, u + upd)))
-        # a member the step would take past divergence stays where it is: there its cost is a
-        # constant with a zero gradient, and the gains could learn nothing from it
-        z_new = worst.project(sp, worst.from_unit(sp, u_new))
-        bad = worst.values(wp, z_new, False, system=sys).diverged
-        u_new = jnp.where(bad[:, None], u, u_new)
-        return u_new, state, obj, bad
+    ascent, ascend = pool_ascent(problem, wp, lr)
 
     @jax.jit
     def update(th, state, g):
