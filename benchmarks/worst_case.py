@@ -27,9 +27,6 @@ RESULTS = ROOT / "benchmarks" / "results"
 ACCEPT_JSON = RESULTS / "worst-case.json"
 MINMAX_JSON = RESULTS / "worst-case-minmax.json"
 VEHICLE_JSON = RESULTS / "worst-case-vehicle.json"
-#: The same with the effort weighted less (``--set tuning.w_torque=0.01 --set
-#: tuning.w_saturation=0.1``).
-VEHICLE_EFFORT_JSON = RESULTS / "worst-case-vehicle-effort.json"
 PAGE = ROOT / "docs" / "worst-case.md"
 FIGURES = ROOT / "docs" / "figures"
 METHODS = ("gradient", "random", "cmaes")
@@ -181,9 +178,6 @@ def page() -> None:
         text = _fill(text, "minmax", _minmax_block(json.loads(MINMAX_JSON.read_text())))
     if VEHICLE_JSON.is_file():
         text = _fill(text, "vehicle", _vehicle_block(json.loads(VEHICLE_JSON.read_text())))
-    if VEHICLE_EFFORT_JSON.is_file():
-        data = json.loads(VEHICLE_EFFORT_JSON.read_text())
-        text = _fill(text, "vehicle-effort", _vehicle_block(data))
     PAGE.write_text(text)
 
 
@@ -363,12 +357,15 @@ def _vehicle_block(data: dict) -> str:
             f"| {'yes' if r['success_rate'] == 1.0 else 'no'} | {_fmt(r['settle_p50_s'])} "
             f"| {r['peak_thrust_N']:.1f} |"
         )
-    t = g["tuned"]["controller"]
-
     def num(v):
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]" if isinstance(v, list) else f"{v:.3g}"
 
-    tuned = ", ".join(f"`{k}` {num(v)}" for k, v in t.items())
+    def gains_of(name):
+        return ", ".join(f"`{k}` {num(v)}" for k, v in g[name]["controller"].items())
+
+    tuned = gains_of("tuned")
+    if "start" in g:
+        tuned += f" (from {gains_of('start')})"
     sets = "".join(f" --set {o}" for o in data.get("overrides", []))
     return "\n".join(
         [
@@ -378,7 +375,10 @@ def _vehicle_block(data: dict) -> str:
             f"Tuned gains: {tuned}.",
             "",
             f"Held-out set under the same conditions ({data['heldout_n']} poses, each with its "
-            "own perturbed plant, a draw of its own):",
+            "own perturbed plant, a draw of its own; success: settled in the `[settle]` "
+            "tolerance ball from some sample to the end of the horizon, not diverged; settle "
+            "pXX over the members that did not diverge, n/a where a member that never settled "
+            "falls in it):",
             "",
             *rows,
             "",

@@ -142,9 +142,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # (one sample per step of dt), perturbed plants; a short run (docs/worst-case.md)
     # K_d and K_v per axis: the rotational axes (a few kg m^2 of inertia behind 50 Hz samples
     # and lagged thrusters) need far lower gains than the translational ones (190 kg with the
-    # added mass); the run starts from SCENARIO_PRESETS["vehicle"]'s gains. Adam's step 0.2
-    # over 8 poses: at 0.5 over 4 the steps overshoot into limit cycles of the attitude, where
-    # the cost's gradient no longer points anywhere useful
+    # added mass); the run starts from START_PRESETS["vehicle"]'s gains, Adam's step 0.2 over
+    # 8 poses (from the paper's gains, neither 0.5 over 4 poses nor 0.2 over 8 found gains that
+    # settle: the attitude starts there in a limit cycle; docs/worst-case.md)
     "vehicle": {
         "robust": True,
         "dt": 0.02,
