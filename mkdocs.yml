@@ -113,6 +113,8 @@ nav:
           - tuning.optimize: api/tuning/optimize.md
           - tuning.baseline: api/tuning/baseline.md
           - tuning.report: api/tuning/report.md
+          - tuning.minmax: api/tuning/minmax.md
+          - tuning.run: api/tuning/run.md
           - tuning.cli: api/tuning/cli.md
           - tuning.worst: api/tuning/worst.md
           - tuning.worst_cli: api/tuning/worst_cli.md
