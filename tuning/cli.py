@@ -45,8 +45,9 @@ def register(subparsers) -> None:
         default=None,
         help="named [tuning] settings (smoke: a tiny run for a first try; compare: with the "
         "CMA-ES baseline; robust: over perturbed vehicles; minmax: against an adversarial "
-        "pool of starts; vehicle: thrusters, noisy 50 Hz sensing and perturbed vehicles; "
-        "docs/worst-case.md); --set still wins",
+        "pool of starts; vehicle: thrusters, noisy 50 Hz sensing and perturbed vehicles, from "
+        "per-axis starting gains that a --config file's gains replace; docs/worst-case.md); "
+        "--set still wins",
     )
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     p.add_argument(
