@@ -503,13 +503,27 @@ def _timed_compile(fn, *args) -> float:
     return time.perf_counter() - t
 
 
+def _linearisation_shapes(x, m: int, p: int, where) -> members.Linearisation:
+    """The shapes of a forward-mode :class:`members.Linearisation` of ``m`` members and ``p``
+    unknowns (what the solver's update takes), placed at ``where``, without tracing it."""
+    b = m // p
+
+    def sds(shape, dtype):
+        return jax.ShapeDtypeStruct(shape, dtype, sharding=where)
+
+    f, yes = x.dtype, jnp.bool_
+    return members.Linearisation(
+        sds((), f), sds((p,), f), sds((p, p), f), sds((m,), f), sds((b,), yes), sds((b,), yes)
+    )
+
+
 class _Compiler:
     """Ahead-of-time compilation of several programs side by side: each is traced and lowered
     here (Python, one at a time), then compiled by a pool of threads while the next is traced.
-    XLA compiles a program on one core and releases the interpreter lock meanwhile, so on a
-    machine of two cores the small programs (the solver's update) compile beside the large one
-    instead of after it (docs/tuning-race.md#compile-time). Seconds per program (tracing and
-    compiling) are in ``seconds`` once :meth:`wait` returns."""
+    XLA releases the interpreter lock while it compiles, so a small program (the solver's
+    update) submitted first compiles while the large one is traced, instead of at the first
+    step (docs/tuning-race.md#compile-time). Seconds per program (tracing and compiling) are in
+    ``seconds`` once :meth:`wait` returns."""
 
     def __init__(self, workers: int = 2):
         self._pool = ThreadPoolExecutor(max_workers=workers)
@@ -719,9 +733,13 @@ def tune(
             if "step" in st.calls:
                 comp.submit(f"{tag}step", st.calls["step"], carry[0], stack, idx, fresh_at(i0))
             else:
-                low = comp.submit(f"{tag}linearisation", st.calls["lin"], x, stack, idx)
                 f0 = fresh_at(i0)
-                comp.submit(f"{tag}update", st.calls["update"], carry[0], low.out_info, f0, f0)
+                if rs.grad_mode == "forward":
+                    # first: it compiles while the linearisation is traced (the compiler itself
+                    # runs on more than one core, so the two compiles would slow each other)
+                    lin_shapes = _linearisation_shapes(x, m_lin, n_unknowns, where)
+                    comp.submit(f"{tag}update", st.calls["update"], carry[0], lin_shapes, f0, f0)
+                comp.submit(f"{tag}linearisation", st.calls["lin"], x, stack, idx)
         if not shared:
             comp.submit("heldout", batch_evaluator(problem), unravel(x), ho_eta, ho_plants)
         if shared and full.start > 0:
