@@ -357,6 +357,7 @@ def _vehicle_block(data: dict) -> str:
             f"| {'yes' if r['success_rate'] == 1.0 else 'no'} | {_fmt(r['settle_p50_s'])} "
             f"| {r['peak_thrust_N']:.1f} |"
         )
+
     def num(v):
         return "[" + ", ".join(f"{x:.3g}" for x in v) + "]" if isinstance(v, list) else f"{v:.3g}"
 

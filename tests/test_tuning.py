@@ -386,3 +386,40 @@ def test_baseline_spends_the_budget_on_the_same_stream(small_problem, monkeypatc
     assert all(np.isfinite(h["heldout_cost"]) for h in res.history)
     with pytest.raises(ValueError, match="tuning.baseline_batch"):
         baseline.run(pr, rs, budget=lam - 1, method="random", batch=1, progress=False)
+
+
+def test_an_adaptive_tuning_method_integrates_at_the_scenarios_tolerances():
+    """``tuning.method = "tsit5"`` takes ``sim.rtol`` and ``sim.atol``: the member cost and its
+    residual form change with them (and agree with each other at both)."""
+    sec = _section(horizon=2.0, dt=0.05, segment=5, method="tsit5")
+    system = _system()
+    eta0 = jnp.asarray([3.0, -1.0, 2.0, 0.1, -0.2, 0.3])
+
+    def costs(sim):
+        cs = cost.settings_from_config(sec, None, sim)
+        pr = optimize.make_problem(system, params.space_from_config(sec), cs)
+        res = cost.member(system, eta0, cs, pr.cost_mon, pr.settle_mon, checkpoint=False)
+        r = cost.residuals(system, eta0, cs)
+        return float(res.cost), float(jnp.sum(r.r**2))
+
+    loose = costs({"rtol": 1e-2, "atol": 1e-2})
+    tight = costs({"rtol": 1e-10, "atol": 1e-12})
+    assert cost.settings_from_config(sec, None, {"rtol": 1e-2, "atol": 1e-3}).atol == 1e-3
+    assert abs(loose[0] - tight[0]) > 1e-6 * tight[0], (loose, tight)
+    np.testing.assert_allclose(tight[1], tight[0], rtol=1e-10)
+    np.testing.assert_allclose(loose[1], loose[0], rtol=1e-10)
+
+
+def test_a_start_on_a_bound_begins_just_inside_and_one_outside_is_refused():
+    """Tuned gains that ended on a bound (rounded to float32, possibly a hair beyond it) are a
+    valid start: they begin just inside; a value clearly outside names its key."""
+    sec = _section(params=["lam", "k_d"])
+    space = params.space_from_config(sec)
+    lo, hi = space.bound("lam")
+    for edge in (hi, float(np.float32(hi) * np.float32(1.0000001)), lo):
+        theta = params.encode(space, {"lam": edge, "k_d": 300.0}, jnp.float64)
+        v = float(params.decode(space, theta)["lam"])
+        assert np.isfinite(float(theta["lam"])) and lo < v < hi
+        np.testing.assert_allclose(v, edge, rtol=1e-4)
+    with pytest.raises(ValueError, match="tuning.bounds_lam"):
+        params.encode(space, {"lam": hi * 1.01, "k_d": 300.0}, jnp.float64)

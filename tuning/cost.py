@@ -53,6 +53,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from auvjax import integrators
 from auvjax.closed_loop import System, initial_state
 from auvjax.dynamics import restoring
 from auvjax.kinematics import PITCH_LIMIT
@@ -70,7 +71,8 @@ class CostSettings(NamedTuple):
     gravity compensation) or "thrust" (the thrusts and their saturation, see the module
     docstring).  w_saturation: weight of the saturation term (effort "thrust" only).
     w_divergence: weight of the smooth penalty on the pitch's approach to the divergence limit
-    (0: off, the term is not computed).
+    (0: off, the term is not computed).  rtol, atol: tolerances of an adaptive ``method``
+    (the scenario's ``sim.rtol`` and ``sim.atol``; no effect on the fixed-step methods).
     """
 
     horizon: float = 25.0
@@ -87,6 +89,8 @@ class CostSettings(NamedTuple):
     effort: str = "torque"
     w_saturation: float = 0.0
     w_divergence: float = 0.0
+    rtol: float = integrators.DEFAULT_RTOL
+    atol: float = integrators.DEFAULT_ATOL
 
     @property
     def n_steps(self) -> int:
@@ -94,10 +98,11 @@ class CostSettings(NamedTuple):
         return round(self.horizon / self.dt)
 
 
-def settings_from_config(section, settle=None) -> CostSettings:
-    """CostSettings of a validated ``[tuning]`` section and the scenario's ``[settle]`` section
-    (``pos_tol`` m, ``ang_tol`` rad; defaults 0.1 and 0.05)."""
-    settle = settle or {}
+def settings_from_config(section, settle=None, sim=None) -> CostSettings:
+    """CostSettings of a validated ``[tuning]`` section, the scenario's ``[settle]`` section
+    (``pos_tol`` m, ``ang_tol`` rad; defaults 0.1 and 0.05) and its ``[sim]`` section (``rtol``,
+    ``atol`` of an adaptive ``tuning.method``; defaults those of ``auvjax.integrators``)."""
+    settle, sim = settle or {}, sim or {}
     return CostSettings(
         horizon=float(section["horizon"]),
         dt=float(section["dt"]),
@@ -113,6 +118,8 @@ def settings_from_config(section, settle=None) -> CostSettings:
         effort=section.get("effort", "torque"),
         w_saturation=float(section.get("w_saturation", 0.0)),
         w_divergence=float(section.get("w_divergence", 0.0)),
+        rtol=float(sim.get("rtol", integrators.DEFAULT_RTOL)),
+        atol=float(sim.get("atol", integrators.DEFAULT_ATOL)),
     )
 
 
@@ -280,6 +287,8 @@ def member(
         monitors=(cost_mon, settle_mon),
         checkpoint=checkpoint,
         for_gradient=for_gradient,
+        rtol=cs.rtol,
+        atol=cs.atol,
     )
     terms, last_out = summ.monitors
     t_final = cs.n_steps * cs.dt
@@ -318,7 +327,15 @@ def residuals(system: System, eta0: jax.Array, cs: CostSettings) -> Residuals:
     their tangents. The trajectory is stored (``store=True``), nothing else differs."""
     x0 = initial_state(system, eta0)
     traj, summ = rollout(
-        system, x0, cs.dt, cs.n_steps, method=cs.method, store=True, for_gradient=False
+        system,
+        x0,
+        cs.dt,
+        cs.n_steps,
+        method=cs.method,
+        store=True,
+        for_gradient=False,
+        rtol=cs.rtol,
+        atol=cs.atol,
     )
     dtype = eta0.dtype
     n, t_final = cs.n_steps, cs.n_steps * cs.dt

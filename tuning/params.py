@@ -106,6 +106,12 @@ def space_from_config(section: Mapping) -> Space:
     )
 
 
+#: A starting value within this fraction of its log-range outside a bound counts as on the
+#: bound (float32 rounding of a tuned gain that ended there); one on a bound starts EDGE inside.
+EDGE_SLACK = 1e-5
+EDGE = 1e-6
+
+
 def to_value(theta: jax.Array, lo: float, hi: float) -> jax.Array:
     """v = lo (hi/lo)^sigmoid(theta): positive and inside (lo, hi) for every theta."""
     return lo * jnp.exp(math.log(hi / lo) * jax.nn.sigmoid(theta))
@@ -159,12 +165,15 @@ def encode(space: Space, values: Mapping[str, np.ndarray], dtype=None) -> dict[s
     for n in space.names:
         lo, hi = space.bound(n)
         v = np.broadcast_to(np.asarray(values[n], np.float64), space.shape(n))
-        if np.any(v <= lo) or np.any(v >= hi):
+        s = np.log(v / lo) / math.log(hi / lo)
+        if not np.all(np.isfinite(s)) or np.any(s < -EDGE_SLACK) or np.any(s > 1 + EDGE_SLACK):
             raise ValueError(
-                f"tuning.bounds_{n}: the starting value {v.tolist()} is not strictly inside "
-                f"[{lo}, {hi}]"
+                f"tuning.bounds_{n}: the starting value {v.tolist()} is outside [{lo}, {hi}]"
             )
-        theta[n] = jnp.asarray(from_value(v, lo, hi), dt)
+        # a value on a bound (a tuned gain that ended there, rounded to float32) starts just
+        # inside it, where theta is finite
+        s = np.clip(s, EDGE, 1.0 - EDGE)
+        theta[n] = jnp.asarray(np.log(s) - np.log1p(-s), dt)
     return theta
 
 

@@ -32,7 +32,7 @@ def problem_from_config(cfg: Mapping, tsec: Mapping, dtype) -> Setup:
     system = scenario.build_system(cfg, dtype)
     space = params.space_from_config(tsec)
     problem = optimize.make_problem(
-        system, space, cost.settings_from_config(tsec, cfg.get("settle"))
+        system, space, cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
     )
     return Setup(system, space, problem, optimize.run_settings_from_config(tsec))
 

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from tuning import members
+from tuning import members, params
 from tuning.config import OPTIMIZERS
 
 #: Global L2 norm of a pytree (``optax.tree.norm`` in recent optax, ``global_norm`` before).
@@ -194,8 +194,9 @@ def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
 
 
 #: The box coordinates of the LM step keep this far inside (0, 1): the unknown x = logit(z)
-#: stays finite (|x| < 14), and the gains within 1e-6 of their log-range of their bounds.
-LM_BOX_EPS = 1e-6
+#: stays finite (|x| < 14), the gains within 1e-6 of their log-range of their bounds, where a
+#: start from them also begins (``tuning.params.EDGE``).
+LM_BOX_EPS = params.EDGE
 #: The most passes of the active set of :func:`box_step` (each fixes the unknowns whose step
 #: left the box, and solves again for the rest).
 LM_BOX_PASSES = 4

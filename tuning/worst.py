@@ -371,6 +371,8 @@ def values(
     base = problem.system if system is None else system
     kw = dict(
         method=cs.method,
+        rtol=cs.rtol,
+        atol=cs.atol,
         save_every=cs.segment if for_gradient else 1,
         store=False,
         monitors=problem.monitors,
@@ -599,7 +601,9 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     sys = system_of(problem, zz)
     x0 = initial_state(sys, zz[:6], key=noise_key(problem))
     run = jax.jit(
-        lambda s, x: rollouts.rollout(s, x, cs.dt, cs.n_steps, method=cs.method, store=True)
+        lambda s, x: rollouts.rollout(
+            s, x, cs.dt, cs.n_steps, method=cs.method, store=True, rtol=cs.rtol, atol=cs.atol
+        )
     )
     traj, summ = run(sys, x0)
     g = np.asarray(jax.vmap(lambda e: restoring(sys.model, e))(traj.eta), np.float64)

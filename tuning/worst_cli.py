@@ -98,7 +98,7 @@ def problem_from_args(args: argparse.Namespace):
         args.current_hi,
         sampling.perturbation_from_config(tsec) if args.search_plant else None,
     )
-    cs = cost.settings_from_config(tsec, cfg.get("settle"))
+    cs = cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
     return cfg, dtype, worst.make_problem(system, cs, args.objective, space, args.noise_seed)
 
 
