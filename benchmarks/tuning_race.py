@@ -91,7 +91,8 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
     cfg = scenario.load_config()
     system = scenario.build_system(cfg, jnp.float32)
     space = params.space_from_config(tsec)
-    pr = optimize.make_problem(system, space, cost.settings_from_config(tsec, cfg.get("settle")))
+    cs = cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
+    pr = optimize.make_problem(system, space, cs)
     rs = optimize.run_settings_from_config(tsec)
     load_before = load_average()
     t0 = time.perf_counter()
@@ -240,7 +241,8 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     cfg = scenario.load_config()
     system = scenario.build_system(cfg, jnp.float32)
     space = params.space_from_config(tsec)
-    pr = optimize.make_problem(system, space, cost.settings_from_config(tsec, cfg.get("settle")))
+    cs = cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
+    pr = optimize.make_problem(system, space, cs)
     rs = optimize.run_settings_from_config(tsec)
     load_before = load_average()
     res = optimize.tune(pr, rs, progress=False)
@@ -531,7 +533,8 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             "",
             "Medians over the seeds. *Compile s*: the programs each run compiles ahead of time "
             "(the gradient's linearisation, its solver's update and, where it has one, its "
-            "held-out program, compiled side by side on the two cores; a baseline's member "
+            "held-out program, summed, though the update compiles while the linearisation is "
+            "traced; a baseline's member "
             "evaluation; evosax's ask and tell compile at their first call, see "
             "[Compile time](#compile-time)). *Best held-out*: the lowest held-out cost of "
             "the run. "
@@ -583,8 +586,8 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             "included). The "
             "gradient's one large program is the linearisation (a `jax.jvp` with the tangents in "
             "the member axis, which also evaluates the held-out set), with the solver's small "
-            "update compiled beside it in a second thread (XLA compiles on one core and releases "
-            "the interpreter lock); CMA-ES compiles its member "
+            "update compiled in a second thread while the linearisation is traced (XLA releases "
+            "the interpreter lock while it compiles); CMA-ES compiles its member "
             "evaluation and evosax's ask and tell. Training and held-out poses are drawn with "
             "NumPy on the host, so no run compiles a draw. Medians over the runs.",
             "",
