@@ -220,10 +220,14 @@ def test_batch_last_vmapped_and_single_agree(mode):
     vm, s_vm = batch.rollout_batch(
         batch.stack_systems([system] * 3), x0, 0.01, 400, save_every=40, batched_system=True
     )
+    # one compiled program for the three single rollouts (eager calls would each compile)
+    single = jax.jit(
+        lambda e: rollouts.rollout(
+            system, closed_loop.initial_state(system, e), 0.01, 400, save_every=40
+        )[0]
+    )
     for i in range(3):
-        one, _ = rollouts.rollout(
-            system, closed_loop.initial_state(system, eta0[i]), 0.01, 400, save_every=40
-        )
+        one = single(eta0[i])
         for f in ("eta", "nu", "tau", "v", "comp"):
             ref = np.asarray(getattr(one, f))
             np.testing.assert_allclose(np.asarray(getattr(last, f))[i], ref, rtol=1e-9, atol=1e-9)
@@ -272,13 +276,13 @@ def test_gradient_in_gamma_forward_reverse_differences():
         return jnp.sum(eb * eb) + 1e-6 * jnp.sum(traj.comp**2)
 
     g0 = system.ctrl.comp.gamma
-    rev = np.asarray(jax.grad(cost)(g0))
-    fwd = np.asarray(jax.jacfwd(cost)(g0))
-    cd = np.zeros(4)
-    for i in range(4):
-        h = 1e-4 * float(g0[i])
-        e = jnp.zeros(4).at[i].set(h)
-        cd[i] = (float(cost(g0 + e)) - float(cost(g0 - e))) / (2 * h)
+    rev = np.asarray(jax.jit(jax.grad(cost))(g0))
+    fwd = np.asarray(jax.jit(jax.jacfwd(cost))(g0))
+    # the eight differences through one compiled program (eager calls would each compile)
+    h = 1e-4 * np.asarray(g0)
+    steps = np.diag(h)
+    vals = np.asarray(jax.jit(jax.vmap(cost))(jnp.concatenate([g0 + steps, g0 - steps])))
+    cd = (vals[:4] - vals[4:]) / (2 * h)
     assert np.all(np.abs(cd) > 0)
     np.testing.assert_allclose(fwd, rev, rtol=1e-8)
     np.testing.assert_allclose(rev, cd, rtol=1e-5, atol=1e-9 * np.max(np.abs(cd)))

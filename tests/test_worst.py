@@ -317,22 +317,21 @@ def test_divergence_penalty_gradient_near_the_singularity():
 
         return f
 
-    f_on, f_off = cost_of(on), cost_of(off)
+    # compiled once each (eager calls would each compile the rollout)
+    f_on, f_off = jax.jit(cost_of(on)), jax.jit(cost_of(off))
     c_on, d_on = f_on(x0)
     c_off, _ = f_off(x0)
     assert not bool(d_on)
     pen = float(c_on - c_off)
     assert pen > 0.1, pen  # near the singularity the penalty is felt
-    g_on = np.asarray(jax.jacfwd(lambda x: f_on(x)[0])(x0))
-    g_pen = g_on - np.asarray(jax.jacfwd(lambda x: f_off(x)[0])(x0))
+    g_on = np.asarray(jax.jit(jax.jacfwd(lambda x: f_on(x)[0]))(x0))
+    g_pen = g_on - np.asarray(jax.jit(jax.jacfwd(lambda x: f_off(x)[0]))(x0))
     assert np.all(np.isfinite(g_on)) and np.linalg.norm(g_pen) > 1e-3 * abs(pen)
     eye = np.eye(x0.shape[0])
-    cd = np.array(
-        [
-            (float(f_on(x0 + FD_STEP * e)[0]) - float(f_on(x0 - FD_STEP * e)[0])) / (2 * FD_STEP)
-            for e in eye
-        ]
-    )
+    pts = jnp.concatenate([x0 + FD_STEP * eye, x0 - FD_STEP * eye])
+    vals = np.asarray(jax.jit(jax.vmap(lambda x: cost_of(on)(x)[0]))(pts))
+    d = x0.shape[0]
+    cd = (vals[:d] - vals[d:]) / (2 * FD_STEP)
     np.testing.assert_allclose(g_on, cd, rtol=0, atol=1e-5 * np.linalg.norm(g_on))
 
 
@@ -367,8 +366,9 @@ def test_pool_ascent_does_not_step_into_divergence():
     wp = worst.make_problem(pr.system, pr.cs, "cost", sp)
     theta = optimize.initial_theta(pr)
     z = jnp.asarray([NEAR, [6.0, -2.0, 4.0, 0.0, 0.1, 0.1]], jnp.float32)
-    assert bool(worst.values(wp, jnp.asarray([EDGE], jnp.float32)).diverged[0])
-    assert not np.any(np.asarray(worst.values(wp, z).diverged))
+    # one evaluation (one compile): the edge diverges, the pool's two starts do not
+    div = np.asarray(worst.values(wp, jnp.concatenate([jnp.asarray([EDGE], z.dtype), z])).diverged)
+    assert div.tolist() == [True, False, False], div
     ascent, ascend = minmax.pool_ascent(pr, wp, 0.1)
     u = worst.to_unit(sp, z)
     u_new, _, obj, held = ascend(u, ascent.init(u), theta)
