@@ -79,7 +79,8 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
 
     from auvjax import config as scenario
     from auvjax.io.results import run_metadata
-    from tuning import baseline, config as tconfig, cost, optimize, params
+    from tuning import baseline, config as tconfig, optimize
+    from tuning.run import problem_from_config
 
     tconfig.register()
     kind = problem.split("-")[0]
@@ -88,12 +89,8 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
     if method in GRADIENT:
         section.update(GRADIENT[method])
     tsec = tconfig.validate(section)
-    cfg = scenario.load_config()
-    system = scenario.build_system(cfg, jnp.float32)
-    space = params.space_from_config(tsec)
-    cs = cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
-    pr = optimize.make_problem(system, space, cs)
-    rs = optimize.run_settings_from_config(tsec)
+    setup = problem_from_config(scenario.load_config(), tsec, jnp.float32)
+    space, pr, rs = setup.space, setup.problem, setup.rs
     load_before = load_average()
     t0 = time.perf_counter()
     if method in GRADIENT:
@@ -234,16 +231,13 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
 
     from auvjax import config as scenario
     from auvjax.io.results import run_metadata
-    from tuning import config as tconfig, cost, optimize, params
+    from tuning import config as tconfig, optimize
+    from tuning.run import problem_from_config
 
     tconfig.register()
     tsec = tconfig.validate({**tconfig.DEFAULTS, "iterations": 60, "patience": 10_000})
-    cfg = scenario.load_config()
-    system = scenario.build_system(cfg, jnp.float32)
-    space = params.space_from_config(tsec)
-    cs = cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
-    pr = optimize.make_problem(system, space, cs)
-    rs = optimize.run_settings_from_config(tsec)
+    setup = problem_from_config(scenario.load_config(), tsec, jnp.float32)
+    space, pr, rs = setup.space, setup.problem, setup.rs
     load_before = load_average()
     res = optimize.tune(pr, rs, progress=False)
     # the run's own linearisation program, now compiled, timed alone on a training batch
