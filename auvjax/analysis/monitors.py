@@ -167,6 +167,7 @@ class AttitudeState(NamedTuple):
     rate: jax.Array
 
 
+@functools.lru_cache(maxsize=1)
 def attitude_monitor() -> Monitor:
     """Monitor of the largest |pitch| and the largest angular speed over every sample: what
     Monte-Carlo verification reads to flag a member that came near the Euler singularity or
@@ -193,6 +194,7 @@ class ChatterState(NamedTuple):
     t: jax.Array
 
 
+@functools.lru_cache(maxsize=16)
 def chatter_monitor(dt: float, t_start: float = 0.0) -> Monitor:
     """Running integral of |d tau/dt|^2 per axis over consecutive steps (finite differences at
     the integration step) from ``t_start`` on; ``t`` counts the window's length.
@@ -201,6 +203,11 @@ def chatter_monitor(dt: float, t_start: float = 0.0) -> Monitor:
     after the transient (the study uses the second half of the horizon) measures the chatter that
     the sensor noise causes rather than the approach manoeuvre.
     """
+    return chatter_monitor_traced(dt, t_start)
+
+
+def chatter_monitor_traced(dt: Any, t_start: float = 0.0) -> Monitor:
+    """:func:`chatter_monitor` with ``dt`` any scalar, a tracer included (not cached)."""
 
     def init(s):
         return ChatterState(s.tau, jnp.zeros_like(s.tau), jnp.zeros_like(s.t))

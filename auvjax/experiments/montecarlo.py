@@ -28,13 +28,14 @@ from auvjax.analysis import verification
 from auvjax.analysis.monitors import (
     SettleState as SettleState,
     attitude_monitor,
+    chatter_monitor_traced,
     settle_monitor as settle_monitor,
     settling_monitors_of,
     v_check_monitor as v_check_monitor,
     v_tolerance,
 )
 from auvjax.analysis.statistics import PERCENTILES as PERCENTILES, statistics
-from auvjax.closed_loop import is_ideal, with_attitude
+from auvjax.closed_loop import initial_state, is_ideal, with_attitude, with_keys
 from auvjax.config import (
     monitor_spec,
     settling_monitors as settling_monitors,
@@ -125,14 +126,20 @@ def _run_chunk(system, eta0_chunk, cfg: dict, dtype, steps: int, save_every: int
 VERIFY_METHOD = "tsit5"
 
 
-@functools.partial(jax.jit, static_argnames=("n_steps", "save_every", "spec"))
-def _verify_jit(system, x0, dt, rtol, atol, n_steps, save_every, spec):
+@functools.partial(
+    jax.jit, static_argnames=("n_steps", "save_every", "spec", "batched_system", "chatter")
+)
+def _verify_jit(
+    system, x0, dt, rtol, atol, n_steps, save_every, spec, batched_system=False, chatter=None
+):
     # the tolerances are traced: every level of the re-runs shares one compilation
-    monitors = (*settling_monitors_of(spec, system), attitude_monitor())
-
-    def one(x):
+    def one(sys, x):
+        # monitors from the member's own (traced) gains, as in the batch they verify
+        monitors = (*settling_monitors_of(spec, sys), attitude_monitor())
+        if chatter is not None:
+            monitors = (*monitors, chatter_monitor_traced(dt, chatter))
         return rollouts.rollout(
-            system,
+            sys,
             x,
             dt,
             n_steps,
@@ -143,17 +150,44 @@ def _verify_jit(system, x0, dt, rtol, atol, n_steps, save_every, spec):
             atol=atol,
         )
 
-    return jax.vmap(one)(x0)
+    return jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
 
 
-def _rerun(system, eta0: np.ndarray, cfg: dict, dtype, level: int) -> dict[str, np.ndarray]:
-    """The members ``eta0`` (K, 6) rolled out by :data:`VERIFY_METHOD` at verification level
-    ``level`` (rtol = verify_rtol / 10^level, atol = rtol / 100); arrays of
-    :func:`result_arrays`. Padded to a power of two (at least 8), so few sizes compile."""
-    k = eta0.shape[0]
+def _rerun(
+    system,
+    eta0: np.ndarray,
+    members: np.ndarray,
+    cfg: dict,
+    dtype,
+    level: int,
+    *,
+    keys=None,
+    batched_system: bool = False,
+    save_every: int | None = None,
+    chatter: float | None = None,
+) -> dict[str, np.ndarray]:
+    """The members ``members`` (K,) of the batch with starts ``eta0`` (N, 6) rolled out by
+    :data:`VERIFY_METHOD` at verification level ``level`` (rtol = verify_rtol / 10^level,
+    atol = rtol / 100); arrays of :func:`result_arrays` (leading axis K). Padded to a power of
+    two (at least 8), so few sizes compile.
+
+    keys: the batch's PRNG keys (N, 2) (``closed_loop.with_keys``), each member re-run with its
+    own; None: those of :func:`batch.initial_states`. batched_system: ``system`` holds one closed
+    loop per member (every leaf with leading axis N), each member re-run with its own.
+    save_every: the stored grid (default ``montecarlo.save_every``). chatter: the window start of
+    a :func:`~auvjax.analysis.monitors.chatter_monitor` (step dt) to recompute, or None.
+    """
+    k = members.size
     size = max(8, 1 << (k - 1).bit_length())
-    idx = np.minimum(np.arange(size), k - 1)
-    x0 = batch.initial_states(system, jnp.asarray(eta0[idx], dtype))
+    sel = np.asarray(members)[np.minimum(np.arange(size), k - 1)]
+    starts = jnp.asarray(eta0[sel], dtype)
+    if batched_system:
+        system = jax.tree.map(lambda a: a[sel], system)
+        x0 = jax.vmap(initial_state)(system, starts)
+    else:
+        x0 = batch.initial_states(system, starts)
+    if keys is not None:
+        x0 = with_keys(x0, np.asarray(keys)[sel])
     mc = cfg["montecarlo"]
     rtol = mc["verify_rtol"] * 10.0**-level
     traj, summ = _verify_jit(
@@ -163,14 +197,33 @@ def _rerun(system, eta0: np.ndarray, cfg: dict, dtype, level: int) -> dict[str, 
         jnp.asarray(rtol, dtype),
         jnp.asarray(rtol * 1e-2, dtype),
         config.n_steps(cfg),
-        mc["save_every"],
+        int(save_every or mc["save_every"]),
         monitor_spec(cfg, dtype),
+        batched_system,
+        chatter,
     )
     out = result_arrays(traj, summ)
     return {key: (v if key == "t" else v[:k]) for key, v in out.items()}
 
 
-def verify_members(system, eta0: np.ndarray, res: dict[str, np.ndarray], cfg: dict, dtype):
+#: Per-member arrays that :func:`verify_members` replaces besides :data:`RESULT_KEYS`, where the
+#: batch holds them.
+EXTRA_KEYS = ("quat", "chatter_sq", "chatter_t")
+
+
+def verify_members(
+    system,
+    eta0: np.ndarray,
+    res: dict[str, np.ndarray],
+    cfg: dict,
+    dtype,
+    *,
+    keys=None,
+    batched_system: bool = False,
+    theorem_applies: bool | None = None,
+    save_every: int | None = None,
+    chatter: float | None = None,
+):
     """Re-run the flagged members of the batch ``res`` until confirmed and replace their results
     (criteria and confirmation: :mod:`auvjax.analysis.verification`).
 
@@ -179,36 +232,51 @@ def verify_members(system, eta0: np.ndarray, res: dict[str, np.ndarray], cfg: di
     10^j; a member is confirmed when levels j - 1 and j agree, and takes level j's results.
     Returns the batch with the replaced members and ``verification`` (N,) int8: 0 not flagged,
     1 resolved, 2 unresolved (its results then are those of the last level tried).
+
+    The batch may be a study's: ``keys`` (N, 2) the members' PRNG keys, ``batched_system`` one
+    closed loop per member (leading axis N on every leaf of ``system``), ``save_every`` its
+    stored grid, ``chatter`` the window start of its chatter monitor (``chatter_sq`` and
+    ``chatter_t`` are then recomputed); see :func:`_rerun`. Only arrays that ``res`` holds are
+    replaced (a batch run with ``store=False`` holds no trajectory). ``theorem_applies``: whether
+    a rise of V flags a member; default: the paper's ideal loop whose model is the plant (never
+    for a batch of plants).
     """
     mc, sim = cfg["montecarlo"], cfg["sim"]
     dt = sim["dt"]
-    theorem = is_ideal(system) and system.model is system.plant
+    if theorem_applies is None:
+        theorem_applies = not batched_system and is_ideal(system) and system.model is system.plant
     flags = verification.flag(
-        res, dt, sim["attitude"], mc["verify_pitch_margin"], mc["verify_max_rotation"], theorem
+        res,
+        dt,
+        sim["attitude"],
+        mc["verify_pitch_margin"],
+        mc["verify_max_rotation"],
+        theorem_applies,
     )
     res = dict(res)
     status = np.where(flags.flagged, verification.UNRESOLVED, verification.NOT_FLAGGED)
     status = status.astype(np.int8)
-    keys = [k for k in (*RESULT_KEYS, "quat") if k in res]
+    keys_ = [k for k in (*RESULT_KEYS, *EXTRA_KEYS) if k in res]
+    kw = dict(keys=keys, batched_system=batched_system, save_every=save_every, chatter=chatter)
     for singular in (False, True):
         idx = np.flatnonzero(flags.flagged & (flags.singular == singular))
         if not idx.size:
             continue
         sys_v = with_attitude(system, "quaternion") if singular else system
-        prev = _rerun(sys_v, eta0[idx], cfg, dtype, 0)
-        final = {k: np.array(prev[k]) for k in keys}
+        prev = _rerun(sys_v, eta0, idx, cfg, dtype, 0, **kw)
+        final = {k: np.array(prev[k]) for k in keys_}
         open_ = np.arange(idx.size)
         for level in range(1, mc["verify_levels"]):
-            cur = _rerun(sys_v, eta0[idx[open_]], cfg, dtype, level)
+            cur = _rerun(sys_v, eta0, idx[open_], cfg, dtype, level, **kw)
             ok = verification.agree(prev, cur, dt, mc["verify_agree"])
-            for k in keys:
+            for k in keys_:
                 final[k][open_] = cur[k]
             status[idx[open_[ok]]] = verification.RESOLVED
             open_ = open_[~ok]
             prev = {k: v if k == "t" else v[~ok] for k, v in cur.items()}
             if not open_.size:
                 break
-        for k in keys:
+        for k in keys_:
             res[k] = np.array(res[k])
             res[k][idx] = final[k].astype(res[k].dtype)
     res["verification"] = status
@@ -217,16 +285,15 @@ def verify_members(system, eta0: np.ndarray, res: dict[str, np.ndarray], cfg: di
 
 def result_arrays(traj, summ) -> dict[str, np.ndarray]:
     """A batch rollout's trajectory and summary (monitors of :func:`settling_monitors_of`, then
-    :func:`~auvjax.analysis.monitors.attitude_monitor`) as the NumPy arrays of
+    :func:`~auvjax.analysis.monitors.attitude_monitor`, then optionally a
+    :func:`~auvjax.analysis.monitors.chatter_monitor`) as the NumPy arrays of
     :data:`RESULT_KEYS` (leading axis: members; ``pitch_max`` and ``rate_max`` only with the
-    attitude monitor) plus ``t`` (T',) and, in quaternion attitude, ``quat`` (N, T', 4)."""
+    attitude monitor) plus ``t`` (T',) and, in quaternion attitude, ``quat`` (N, T', 4); with the
+    chatter monitor also ``chatter_sq`` (N, 6) and ``chatter_t`` (N,). ``traj`` None (a rollout
+    with ``store=False``): no trajectory arrays (``eta``, ``nu``, ``tau``, ``eps``, ``V``, ``t``,
+    ``quat``)."""
     settle, vcheck = summ.monitors[:2]
     out = {
-        "eta": traj.eta,
-        "nu": traj.nu,
-        "tau": traj.tau,
-        "eps": traj.eps,
-        "V": traj.v,
         "diverged": summ.diverged,
         "diverged_step": summ.diverged_step,
         "v_max_increase": summ.v_max_increase,
@@ -236,13 +303,17 @@ def result_arrays(traj, summ) -> dict[str, np.ndarray]:
         "settle_time_axis": settle.axes,
         "target_set_time": settle.region,
         "v_increase_count": vcheck.count,
-        "t": traj.t[0],
     }
+    if traj is not None:
+        out.update(eta=traj.eta, nu=traj.nu, tau=traj.tau, eps=traj.eps, V=traj.v, t=traj.t[0])
+        if traj.quat is not None:
+            out["quat"] = traj.quat
     if len(summ.monitors) > 2:
         att = summ.monitors[2]
         out.update(pitch_max=att.pitch, rate_max=att.rate)
-    if traj.quat is not None:
-        out["quat"] = traj.quat
+    if len(summ.monitors) > 3:
+        chatter = summ.monitors[3]
+        out.update(chatter_sq=chatter.sq, chatter_t=chatter.t)
     return {k: np.asarray(v) for k, v in out.items()}
 
 
