@@ -16,6 +16,8 @@ def _config(args) -> tuple[dict, Any]:
     cfg = config.config_from_args(args)
     if args.t_final is not None:
         cfg = config.merge(cfg, {"sim": {"t_final": args.t_final}}, "--t-final")
+    if getattr(args, "no_verify", False):
+        cfg = config.merge(cfg, {"montecarlo": {"verify": False}}, "--no-verify")
     config.validate(cfg)
     return cfg, config.dtype_of(cfg, args.x64)
 
@@ -68,6 +70,12 @@ def register(subparsers) -> None:
     p.add_argument("--n", type=int, default=16, help="number of initial poses (16)")
     p.add_argument("--t-final", type=float, default=None, help="horizon, s (sim.t_final)")
     p.add_argument("--no-figures", action="store_true", help="skip the figure")
+    p.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="do not re-run suspect members of each variant with the adaptive integrator "
+        "(montecarlo.verify)",
+    )
     add_common_arguments(p)
     p.set_defaults(func=run_sensing)
 
@@ -87,5 +95,11 @@ def register(subparsers) -> None:
     )
     q.add_argument("--t-final", type=float, default=None, help="horizon, s (sim.t_final)")
     q.add_argument("--no-figures", action="store_true", help="skip the figure")
+    q.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="do not re-run suspect members of each spread level and compensation mode with "
+        "the adaptive integrator (montecarlo.verify)",
+    )
     add_common_arguments(q)
     q.set_defaults(func=run_mismatch)

@@ -181,7 +181,8 @@ register_section(
         "seed": "random seed of the pose draw",
         "chunk": "poses per jitted vmapped call (memory vs speed)",
         "save_every": "stored grid: every n-th step (the final time is always stored)",
-        "verify": "verify suspect members and replace their results (false: off, for timing)",
+        "verify": "verify suspect members and replace their results, here and in the sensing and "
+        "mismatch studies (false: off, for timing)",
         "verify_pitch_margin": "flag a member whose |pitch| comes within this of pi/2, rad",
         "verify_max_rotation": "flag a member whose largest angular speed times dt exceeds this, "
         "rad",

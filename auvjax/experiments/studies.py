@@ -20,6 +20,16 @@ degrade; writes ``mismatch.json`` and ``mismatch.png``. With ``controller.compen
 ``integral`` or ``adaptive`` it runs every compensation mode (none, integral, adaptive) on the
 same plants and poses, reports each, and the figure overlays them.
 
+Both studies verify their members as ``auvjax montecarlo`` does (``montecarlo.verify*`` keys,
+``--no-verify``; :mod:`auvjax.analysis.verification`): in each sensing variant, and in each spread
+level of each compensation mode, the flagged members are re-run by the adaptive integrator, each
+with its own PRNG key and its own plant, and their confirmed results replace the fixed step's.
+The sensing study's chatter of a replaced member is recomputed in the re-run. An unresolved member
+is not a success; each variant's or level's stats hold ``verification`` (flagged, resolved,
+unresolved, unresolved_indices). A rise of V flags a member only where Theorem 1 applies: the
+sensing study's exact-pose reference (noise and a mismatched plant make V rise in the exact
+solution too).
+
 Definitions of settling and success are those of :mod:`auvjax.analysis.statistics` ([settle]
 tolerances).
 """
@@ -37,8 +47,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import batch, closed_loop, compensation, config, mismatch, sensing
-from auvjax.analysis.monitors import chatter_monitor
+from auvjax.analysis import verification
+from auvjax.analysis.monitors import attitude_monitor, chatter_monitor
 from auvjax.analysis.statistics import percentiles
+from auvjax.experiments import montecarlo
 from auvjax.experiments.montecarlo import draw_poses
 from auvjax.io import plots, results
 
@@ -93,15 +105,38 @@ def _batch(system, eta0, keys, cfg, dtype, monitors, save_every):
     )
 
 
-def _stats(summ, eta_d, t_final) -> dict[str, Any]:
-    settle = summ.monitors[0]
-    diverged = np.asarray(summ.diverged)
+def _monitors(cfg: dict, dtype, chatter: float | None = None) -> tuple:
+    """The studies' monitors: settling and V check (``[settle]``), the attitude monitor that
+    verification reads, and with ``chatter`` (the window start, s) the chatter monitor; in the
+    order :func:`~auvjax.experiments.montecarlo.result_arrays` reads them."""
+    out = (*config.settling_monitors(cfg, dtype), attitude_monitor())
+    if chatter is not None:
+        out = (*out, chatter_monitor(cfg["sim"]["dt"], chatter))
+    return out
+
+
+def _verified(system, eta0, res, cfg, dtype, **kw) -> dict[str, np.ndarray]:
+    """``res`` after :func:`~auvjax.experiments.montecarlo.verify_members` (keywords: its
+    own), or ``res`` itself when ``montecarlo.verify`` is off."""
+    if not cfg["montecarlo"]["verify"]:
+        return res
+    return montecarlo.verify_members(system, eta0, res, cfg, dtype, **kw)
+
+
+def _stats(res: dict[str, np.ndarray], eta_d) -> dict[str, Any]:
+    """A variant's or level's statistics from its per-member arrays (those of
+    :func:`~auvjax.experiments.montecarlo.result_arrays`, after verification when on): an
+    unresolved member is not a success, and ``verification`` counts the flagged ones."""
+    diverged = np.asarray(res["diverged"])
     ok = ~diverged
-    eb = np.asarray(summ.final.eta, float) - np.asarray(eta_d, float)
+    eb = np.asarray(res["eta_final"], float) - np.asarray(eta_d, float)
     pos = np.linalg.norm(eb[:, :3], axis=1)
-    ball = np.asarray(settle.ball, float)
-    region = np.asarray(settle.region, float)
+    ball = np.asarray(res["settle_time"], float)
+    region = np.asarray(res["target_set_time"], float)
     success = (np.isfinite(ball) | np.isfinite(region)) & ok
+    status = res.get("verification")
+    if status is not None:
+        success &= status != verification.UNRESOLVED
     out = {
         "n": int(diverged.size),
         "diverged": int(diverged.sum()),
@@ -111,17 +146,29 @@ def _stats(summ, eta_d, t_final) -> dict[str, Any]:
         "final_position_error_m": percentiles(pos[ok]),
         "final_angle_error_max_rad": percentiles(np.max(np.abs(eb[ok, 3:]), axis=1)),
     }
-    if len(summ.monitors) > 1:
-        ch = summ.monitors[1]
-        rms = np.sqrt(np.asarray(ch.sq, float) / np.asarray(ch.t, float)[:, None])
+    if "chatter_sq" in res:
+        rms = np.sqrt(
+            np.asarray(res["chatter_sq"], float) / np.asarray(res["chatter_t"], float)[:, None]
+        )
         out["chatter_force_rms_N_per_s"] = percentiles(np.linalg.norm(rms[ok, :3], axis=1))
         out["chatter_moment_rms_Nm_per_s"] = percentiles(np.linalg.norm(rms[ok, 3:], axis=1))
+    if status is not None:
+        out["verification"] = verification.summary(status)
     return out
 
 
-def sensing_study(cfg: dict, dtype, n: int, save_every: int = 10) -> dict[str, Any]:
-    """Run the three sensing variants (and the exact-pose reference) on ``n`` poses; returns a
-    dict of results (NumPy)."""
+def sensing_study(
+    cfg: dict, dtype, n: int, save_every: int = 10, methods=METHODS
+) -> dict[str, Any]:
+    """Run the three sensing variants and the exact-pose reference (``methods``: a subset of
+    :data:`METHODS`; the table and the files need all four) on ``n`` poses; returns a dict of
+    results (NumPy), per method its ``stats``, the stored grid ``t``, the position errors, member
+    0's force and ``members`` (the per-member arrays of ``result_arrays``).
+
+    With ``montecarlo.verify`` each variant's members are verified
+    (:func:`~auvjax.experiments.montecarlo.verify_members`, each re-run with its own noise key;
+    the V-rise criterion only for the exact-pose reference, the paper's loop) and the chatter of
+    a replaced member is recomputed in its re-run."""
     sec = _study_sensing(cfg)
     config.build_system(cfg, dtype)  # validates every section, [sensing] included
     base = config.build_system(config.merge(cfg, {"sensing": config.defaults()["sensing"]}), dtype)
@@ -129,15 +176,12 @@ def sensing_study(cfg: dict, dtype, n: int, save_every: int = 10) -> dict[str, A
     mc = cfg["montecarlo"]
     eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
     keys = sensing.member_keys(sec["seed"], n)
-    t_final = cfg["sim"]["t_final"]
-    monitors = (
-        config.settling_monitors(cfg, dtype)[0],
-        chatter_monitor(cfg["sim"]["dt"], 0.5 * t_final),
-    )
+    window = 0.5 * cfg["sim"]["t_final"]
+    monitors = _monitors(cfg, dtype, window)
     steps = config.n_steps(cfg)
     save_every = math.gcd(save_every, steps)
     out: dict[str, Any] = {"eta0": eta0, "sensing": sec, "methods": {}, "method_text": METHOD_TEXT}
-    for method in METHODS:
+    for method in methods:
         law = "passive" if method in ("exact", "filter") else "measured"
         source = "difference" if method == "finite-difference" else "sensor"
         sensor = None if method == "exact" else config.sensor_of({**sec, "velocity": source}, dtype)
@@ -146,15 +190,19 @@ def sensing_study(cfg: dict, dtype, n: int, save_every: int = 10) -> dict[str, A
         t0 = time.perf_counter()
         member_keys = None if system.sensor is None and system.current is None else keys
         traj, summ = _batch(system, eta0, member_keys, cfg, dtype, monitors, save_every)
-        jax.block_until_ready(summ)
+        res = montecarlo.result_arrays(traj, summ)
+        res = _verified(
+            system, eta0, res, cfg, dtype, keys=member_keys, save_every=save_every, chatter=window
+        )
         wall = time.perf_counter() - t0
-        err = np.linalg.norm(np.asarray(traj.eta)[..., :3] - eta_d[:3], axis=-1)
+        err = np.linalg.norm(res["eta"][..., :3] - eta_d[:3], axis=-1)
         out["methods"][method] = {
-            "stats": _stats(summ, eta_d, cfg["sim"]["t_final"]),
-            "t": np.asarray(traj.t[0]),
+            "stats": _stats(res, eta_d),
+            "t": res["t"],
             "pos_error": err,
-            "tau": np.asarray(traj.tau[0]),
+            "tau": res["tau"][0],
             "wall_s": wall,
+            "members": res,
         }
     return out
 
@@ -195,18 +243,25 @@ def mismatch_study(
 ) -> dict[str, Any]:
     """Success rate and final error of ``n`` perturbed plants per spread level (same poses, same
     plants for every compensation mode of :func:`mismatch_modes`). ``results`` holds the config's
-    own mode, ``modes`` every mode run (mode -> list of per-level stats). With adaptive
-    compensation each level's stats also give ``w_max_increase``, the largest step increase of
-    the adaptive loop's function W (``lyapunov.lyapunov_adaptive``), over the members whose true
-    parameters lie inside the projection box."""
+    own mode, ``modes`` every mode run (mode -> list of per-level stats), ``members`` the
+    per-member arrays (mode -> list per level, those of ``result_arrays`` without a trajectory).
+    With adaptive compensation each level's stats also give ``w_max_increase``, the largest step
+    increase of the adaptive loop's function W (``lyapunov.lyapunov_adaptive``), over the members
+    whose true parameters lie inside the projection box.
+
+    With ``montecarlo.verify`` each (mode, level)'s members are verified
+    (:func:`~auvjax.experiments.montecarlo.verify_members`), each re-run with its own plant (and
+    noise key); a rise of V flags nothing here (Theorem 1 is for the model that is the plant)."""
     eta_d = np.asarray(cfg["target"]["eta_d"], float)
     mc = cfg["montecarlo"]
     eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
-    monitors = (config.settling_monitors(cfg, dtype)[0],)
+    monitors = _monitors(cfg, dtype)
     steps = config.n_steps(cfg)
+    save_every = save_every or steps
     fixed = config.mismatch_of(cfg["mismatch"])
     own = cfg["controller"]["compensation"]
     out: dict[str, Any] = {"levels": list(levels), "modes": {}, "compensation": own}
+    out["members"] = {}
     for mode in mismatch_modes(cfg):
         mode_cfg = config.merge(cfg, {"controller": {"compensation": mode}}, "mismatch study")
         nominal = config.build_system(mode_cfg, dtype)
@@ -214,7 +269,7 @@ def mismatch_study(
         if nominal.sensor is not None or nominal.current is not None:
             keys = sensing.member_keys(cfg["sensing"]["seed"], n)
         r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
-        per_level = []
+        per_level, members = [], []
         for level in levels:
             mm = dataclasses.replace(
                 fixed,
@@ -230,18 +285,29 @@ def mismatch_study(
             x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
             if keys is not None:
                 x0 = closed_loop.with_keys(x0, keys)
-            _, summ = batch.rollout_batch(
+            traj, summ = batch.rollout_batch(
                 systems,
                 x0,
                 cfg["sim"]["dt"],
                 steps,
                 method=cfg["sim"]["method"],
-                save_every=save_every or steps,
+                save_every=save_every,
                 store=False,
                 monitors=monitors,
                 batched_system=True,
             )
-            stats = _stats(summ, eta_d, cfg["sim"]["t_final"])
+            res = montecarlo.result_arrays(traj, summ)
+            res = _verified(
+                systems,
+                eta0,
+                res,
+                mode_cfg,
+                dtype,
+                keys=keys,
+                batched_system=True,
+                save_every=save_every,
+            )
+            stats = _stats(res, eta_d)
             stats["level"] = level
             stats["net_buoyancy_N"] = percentiles(
                 np.abs(np.asarray(plants.buoyancy - plants.weight, float))
@@ -251,11 +317,13 @@ def mismatch_study(
                 _, lo, hi = compensation.box(comp, nominal.model)
                 theta = np.asarray(jax.vmap(compensation.theta_of)(plants))
                 inside = np.all((theta > np.asarray(lo)) & (theta < np.asarray(hi)), axis=1)
-                inc = np.asarray(summ.v_max_increase, float)[inside]
+                inc = np.asarray(res["v_max_increase"], float)[inside]
                 stats["inside_box"] = int(inside.sum())
                 stats["w_max_increase"] = float(inc.max()) if inc.size else None
             per_level.append(stats)
+            members.append(res)
         out["modes"][mode] = per_level
+        out["members"][mode] = members
     out["results"] = out["modes"][own]
     return out
 
@@ -304,7 +372,7 @@ def write_sensing(
     out.mkdir(parents=True, exist_ok=True)
     table = sensing_table(res)
     summary = {
-        "settings": config.summary_settings(cfg, dtype, n=n),
+        "settings": config.summary_settings(cfg, dtype, n=n, verify=cfg["montecarlo"]["verify"]),
         "sensing": res["sensing"],
         "methods": {m: res["methods"][m]["stats"] for m in METHODS},
         "wall_time_s": {m: res["methods"][m]["wall_s"] for m in METHODS},
@@ -332,7 +400,7 @@ def write_mismatch(
     out.mkdir(parents=True, exist_ok=True)
     table = mismatch_table(res)
     summary = {
-        "settings": config.summary_settings(cfg, dtype, n=n),
+        "settings": config.summary_settings(cfg, dtype, n=n, verify=cfg["montecarlo"]["verify"]),
         "spread_definition": "log-normal std = level for mass, volume, added mass and damping; "
         "CG offset std = level * |r_G| per axis; the controller keeps the nominal model",
         "compensation": res.get("compensation", "none"),
