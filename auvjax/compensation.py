@@ -20,12 +20,22 @@ so ``nu^T Y(eta) = d/dt phi(eta)^T``. Two modes (``MODES``) add to the velocity-
     ``theta_nom +- theta_bound`` by construction) and::
 
         theta_hat = chi - Gamma phi(eta)
-        chi'      = anti_windup(-beta Gamma Z(eta)^T tanh(Lambda eb))
+        chi'      = anti_windup(-beta Gamma Z(eta)^T tanh(Lambda eb)
+                                - sigma P (theta_hat - theta_nom))
 
     The update ``theta_hat' = -Gamma Z^T (eta' + beta tanh(Lambda eb))`` would need the velocity;
     its velocity term is a total derivative and is carried by ``-Gamma phi(eta)``, so only the
     pose is read. ``chi(0) = theta_nom + Gamma phi(eta_d)``: the estimate equals the nominal
     parameters at the target pose.
+
+    The last term is leakage (sigma-modification), ``sigma`` >= 0 in 1/s (``sigma = 0``, the
+    default, is the law without it, bit for bit). ``leakage`` picks P: "unexcited" (default)
+    ``P = n n^T Gamma^-1 / (n^T Gamma^-1 n)``, the projection onto the one combination
+    ``n = (0, R_31, R_32, R_33)(eta_d)`` of theta that the target pose does not excite
+    (:func:`unexcited_direction`, ``Z(eta_d) n = 0``), so that at rest at the target the leakage
+    leaves no bias; "full" ``P = I``, the classical sigma-modification, which biases every
+    direction. Noisy sensing drives theta_hat along n, where nothing pulls it back without
+    leakage (docs/compensation.md has the measurement and the bound).
 
 Pure functions; the state (``chi`` (4, *batch) or ``iota`` (6, *batch)) rides in the rollout's
 scan carry (``closed_loop.State.comp``), component axis first like every other state.
@@ -46,6 +56,8 @@ from auvjax.vehicle import Vehicle
 
 Mode = Literal["none", "integral", "adaptive"]
 MODES = get_args(Mode)
+Leakage = Literal["unexcited", "full"]
+LEAKAGES = get_args(Leakage)
 #: Number of restoring parameters theta.
 N_THETA = 4
 #: Fraction of each bound over which :func:`soft_clip` bends and :func:`anti_windup` fades.
@@ -60,7 +72,9 @@ class Compensation:
     gamma: (4,) adaptation gains Gamma (N/m for W - B, N m for the moments).  beta: () weight
     of the pose-error term of the update, 1/s.  theta_bound: (4,) half-widths of the
     projection box about the nominal theta, N and N m.  k_i: (6,) integral gains, N/s and
-    N m/s.  iota_max: (6,) bound of the integral force, N and N m.
+    N m/s.  iota_max: (6,) bound of the integral force, N and N m.  sigma: () leakage rate of
+    the estimate towards theta_nom, 1/s (0: no leakage).  leakage (static): "unexcited" (only
+    along the direction the target pose does not excite) or "full" (every direction).
     """
 
     gamma: jax.Array
@@ -68,7 +82,9 @@ class Compensation:
     theta_bound: jax.Array
     k_i: jax.Array
     iota_max: jax.Array
+    sigma: jax.Array
     mode: str = dataclasses.field(default="adaptive", metadata=dict(static=True))
+    leakage: str = dataclasses.field(default="unexcited", metadata=dict(static=True))
 
 
 def _positive(key: str, val: Any, n: int, strict: bool = True) -> np.ndarray:
@@ -92,6 +108,8 @@ def make_compensation(
     theta_bound: Any = (800.0, 50.0, 50.0, 50.0),
     k_i: Any = 20.0,
     iota_max: Any = (800.0, 800.0, 800.0, 50.0, 50.0, 50.0),
+    sigma: Any = 0.0,
+    leakage: Leakage = "unexcited",
     dtype: Any = None,
 ) -> Compensation | None:
     """Validated :class:`Compensation`, or None for ``mode = "none"`` (the controller is then
@@ -104,6 +122,11 @@ def make_compensation(
     b = np.asarray(beta, dtype=np.float64)
     if b.shape != () or not np.isfinite(b) or b < 0:
         raise ValueError(f"beta: must be a finite scalar >= 0, got {beta!r}")
+    sg = np.asarray(sigma, dtype=np.float64)
+    if sg.shape != () or not np.isfinite(sg) or sg < 0:
+        raise ValueError(f"sigma: must be a finite scalar >= 0, got {sigma!r}")
+    if leakage not in LEAKAGES:
+        raise ValueError(f"leakage: unknown {leakage!r} (expected one of {LEAKAGES})")
     arrays = dict(
         gamma=_positive("gamma", gamma, N_THETA),
         theta_bound=_positive("theta_bound", theta_bound, N_THETA),
@@ -111,7 +134,11 @@ def make_compensation(
         iota_max=_positive("iota_max", iota_max, 6),
     )
     return Compensation(
-        beta=jnp.asarray(b, dt), mode=mode, **{k: jnp.asarray(v, dt) for k, v in arrays.items()}
+        beta=jnp.asarray(b, dt),
+        sigma=jnp.asarray(sg, dt),
+        mode=mode,
+        leakage=leakage,
+        **{k: jnp.asarray(v, dt) for k, v in arrays.items()},
     )
 
 
@@ -135,6 +162,28 @@ def potential_basis(eta: jax.Array, tr: kinematics.Trig | None = None) -> jax.Ar
     tr = kinematics.trig(eta) if tr is None else tr
     r31, r32, r33 = _third_row(tr)
     return jnp.stack([-rows(eta)[2], -r31, -r32, -r33])
+
+
+def unexcited_direction(eta_d: jax.Array) -> jax.Array:
+    """n = (0, R_31, R_32, R_33)(eta_d), (4, *batch), unit: the combination of theta that the
+    pose ``eta_d`` does not excite, ``Z(eta_d) n = 0`` (a CG offset along the body-frame
+    vertical makes no moment at that attitude; ``restoring(n, eta_d) = 0``)."""
+    phi = potential_basis(eta_d)
+    return jnp.concatenate([jnp.zeros_like(phi[:1]), -phi[1:]])
+
+
+def leak(comp: Compensation, model: Vehicle, theta_hat: jax.Array, eta_d: jax.Array) -> jax.Array:
+    """P (theta_hat - theta_nom), (4, *batch): what the leakage pulls back at rate sigma.
+    "full": P = I; "unexcited": P = n n^T Gamma^-1 / (n^T Gamma^-1 n) with n =
+    :func:`unexcited_direction` (eta_d), the projection onto n along the directions Gamma Z^T s
+    can take at the target (``Gamma^-1 P`` is symmetric, so the leakage's part of W' is
+    ``-sigma theta~^T Gamma^-1 P (theta_hat - theta_nom)``)."""
+    e = theta_hat - columns(theta_of(model).astype(theta_hat.dtype), theta_hat)
+    if comp.leakage == "full":
+        return e
+    n = columns(unexcited_direction(eta_d.astype(theta_hat.dtype)), theta_hat)
+    w = n / columns(comp.gamma, theta_hat)  # Gamma^-1 n
+    return n * (jnp.sum(w * e, axis=0) / jnp.sum(w * n, axis=0))
 
 
 def restoring(theta: jax.Array, eta: jax.Array, tr: kinematics.Trig | None = None) -> jax.Array:
@@ -252,11 +301,14 @@ def rate(
     s: jax.Array,
     xc: jax.Array | None,
     tr: kinematics.Trig | None = None,
+    eta_d: jax.Array | None = None,
 ) -> jax.Array | None:
     """The compensation state's derivative from the measured pose only. s: (6, *batch) the
-    position-error feedback tanh(Lambda eb). "adaptive": chi' = anti_windup(-beta Gamma Z^T s)
-    (4, *batch), faded where theta_hat leaves the box outward; "integral": iota' =
-    anti_windup(K_i s) (6, *batch) inside +-iota_max. None without compensation."""
+    position-error feedback tanh(Lambda eb). "adaptive": chi' = anti_windup(-beta Gamma Z^T s
+    - sigma P (theta_hat - theta_nom)) (4, *batch), faded where theta_hat leaves the box
+    outward (P: :func:`leak`; eta_d (6,), the target pose, is needed for "unexcited" leakage);
+    "integral": iota' = anti_windup(K_i s) (6, *batch) inside +-iota_max. None without
+    compensation."""
     if comp is None:
         return None
     if comp.mode == "integral":
@@ -267,4 +319,8 @@ def rate(
     g = columns(comp.gamma, xc)
     raw = -comp.beta * g * regressor_transpose_apply(eta, s, tr)
     theta_hat = estimate(comp, eta, xc, tr)
+    if comp.leakage == "unexcited" and eta_d is None:
+        raise ValueError('compensation.rate: "unexcited" leakage needs the target pose eta_d')
+    # sigma = 0: raw - 0 * (finite) is raw, so the law without leakage is unchanged bit for bit
+    raw = raw - comp.sigma * leak(comp, model, theta_hat, eta_d)
     return anti_windup(raw, theta_hat, columns(lo, xc), columns(hi, xc))

@@ -274,7 +274,7 @@ def compensation_rate(
         return None
     eb = pose_error(ctrl, eta)
     s = jnp.tanh(columns(ctrl.gains.lam, eb) * eb)
-    return compensation.rate(ctrl.comp, model, eta, s, xc, tr)
+    return compensation.rate(ctrl.comp, model, eta, s, xc, tr, ctrl.eta_d)
 
 
 def _add_to_position_rows(f3: jax.Array, u6: jax.Array) -> tuple:

@@ -10,9 +10,16 @@ steps beyond the V check's tolerance::
 0.005 rad noise over 300 s; whether the applied estimate stayed inside its box, and how the
 estimate at the target pose moved over the second half against the same run without noise::
 
-    python benchmarks/compensation_checks.py noise [--set controller.gamma=[2000,50,50,50]]
+    python benchmarks/compensation_checks.py noise [--sigma 0 0.02] [--leakage full] \
+        [--json benchmarks/results/compensation-noise.json] [--set controller.gamma=[2000,50,50,50]]
 
-Both print Markdown tables (the pages quote them) after the date and the load average.
+``--sigma`` runs the check at each leakage rate (``controller.sigma``, 1/s) with
+``controller.leakage`` from ``--leakage``; besides the four parameters it reports the estimate at
+the target along the unexcited direction n (``compensation.unexcited_direction``), success and the
+final position error of the noisy and the noise-free run (the latter is the price of leakage).
+
+Both print Markdown tables (the pages quote them) after the date and the load average; ``noise``
+also writes them with the run's metadata to ``--json``.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import argparse
 import dataclasses
 import datetime
 import os
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -55,15 +63,8 @@ def beta_sweep(betas, sets, n=256):
         print(f"| {beta} | {inc:+.2g} | {int(count.sum())} | {int(np.sum(count > 0))} |")
 
 
-def noise_run(sets, n=16):
-    base = [
-        "controller.compensation=adaptive",
-        "sim.t_final=300",
-        "sensing.position_std=0.02",
-        "sensing.attitude_std=0.005",
-        "sensing.period=2",
-    ]
-    cfg = config.load_config(None, base + sets)
+def _noise_stats(cfg, sets, n):
+    """One configuration of the noise check: the noisy and the noise-free run, summarised."""
     dtype = config.dtype_of(cfg)
     system = config.build_system(cfg, dtype)
     eta_d = np.asarray(cfg["target"]["eta_d"])
@@ -76,6 +77,8 @@ def noise_run(sets, n=16):
     comp = system.ctrl.comp
     _, lo, hi = compensation.box(comp, nominal)
     phi_d = np.asarray(compensation.potential_basis(jnp.asarray(eta_d, dtype)))
+    n_dir = np.asarray(compensation.unexcited_direction(jnp.asarray(eta_d, dtype)), np.float64)
+    mons = config.settling_monitors(cfg, dtype)
 
     def run(sys):
         x0 = batch.initial_states(sys, eta0)
@@ -88,46 +91,134 @@ def noise_run(sets, n=16):
             config.n_steps(cfg),
             save_every=100,
             batched_system=True,
+            monitors=mons,
         )
         eta = jnp.moveaxis(traj.eta, -1, 0)
         chi = jnp.moveaxis(traj.comp, -1, 0)
         th = np.asarray(compensation.applied(comp, nominal, compensation.estimate(comp, eta, chi)))
         target = chi - jnp.asarray(np.asarray(comp.gamma) * phi_d)[:, None, None]
-        at_target = np.asarray(compensation.applied(comp, nominal, target))
-        return traj, summ, th, at_target
+        at_target = np.asarray(compensation.applied(comp, nominal, target), np.float64)
+        pos = np.linalg.norm(np.asarray(summ.final.eta, np.float64)[:, :3] - eta_d[:3], axis=1)
+        settle = summ.monitors[0]
+        ok = ~np.asarray(summ.diverged)
+        success = np.isfinite(np.asarray(settle.ball)) | np.isfinite(np.asarray(settle.region))
+        return dict(
+            t=np.asarray(traj.t[0]),
+            th=th,
+            at_target=at_target,
+            pos=pos,
+            diverged=int((~ok).sum()),
+            success=float((success & ok).mean()),
+        )
 
-    traj, summ, th, noisy = run(system)
-    _, _, _, clean = run(dataclasses.replace(system, sensor=None))
-    t = np.asarray(traj.t[0])
+    noisy = run(system)
+    clean = run(dataclasses.replace(system, sensor=None))
+    t = noisy["t"]
     i150 = int(np.searchsorted(t, 150.0))
     inside = bool(
-        np.all((th >= np.asarray(lo)[:, None, None]) & (th <= np.asarray(hi)[:, None, None]))
+        np.all(
+            (noisy["th"] >= np.asarray(lo)[:, None, None])
+            & (noisy["th"] <= np.asarray(hi)[:, None, None])
+        )
     )
-    pos = np.linalg.norm(np.asarray(summ.final.eta)[:, :3] - eta_d[:3], axis=1)
+    true = np.asarray(jax.vmap(compensation.theta_of)(plants), np.float64).T
+    nz, cl = noisy["at_target"], clean["at_target"]
+    # the estimate at the target along the unexcited direction n, and the rest (excited part)
+    rows_ = [*zip(NAMES, nz, cl, true, strict=True)]
+    proj = lambda a: np.einsum("i,i...->...", n_dir, a)  # noqa: E731
+    rows_.append(("along n (unexcited), N m", proj(nz), proj(cl), proj(true)))
+    params = []
+    for name, a, c, tr in rows_:
+        slope = np.polyfit(t[i150:], a[:, i150:].T, 1)[0] * 100.0
+        e = np.abs(a - tr[:, None])
+        ec = np.abs(c - tr[:, None])
+        params.append(
+            dict(
+                parameter=name,
+                change_150_300_max=float(np.abs(a[:, -1] - a[:, i150]).max()),
+                trend_per_100s_max=float(np.abs(slope).max()),
+                noisy_minus_clean_300_max=float(np.abs(a[:, -1] - c[:, -1]).max()),
+                clean_change_150_300_max=float(np.abs(c[:, -1] - c[:, i150]).max()),
+                clean_trend_per_100s_max=float(
+                    np.abs(np.polyfit(t[i150:], c[:, i150:].T, 1)[0] * 100.0).max()
+                ),
+                error_150_300_median=[float(np.median(e[:, i150])), float(np.median(e[:, -1]))],
+                clean_error_150_300_median=[
+                    float(np.median(ec[:, i150])),
+                    float(np.median(ec[:, -1])),
+                ],
+            )
+        )
+    c = cfg["controller"]
+    return dict(
+        sets=sets,
+        sigma=float(c["sigma"]),
+        leakage=c["leakage"],
+        gamma=list(c["gamma"]),
+        inside_box=inside,
+        diverged=noisy["diverged"],
+        success=noisy["success"],
+        final_position_error_m=dict(
+            p50=float(np.median(noisy["pos"])), max=float(noisy["pos"].max())
+        ),
+        clean_diverged=clean["diverged"],
+        clean_success=clean["success"],
+        clean_final_position_error_m=dict(
+            p50=float(np.median(clean["pos"])), max=float(clean["pos"].max())
+        ),
+        params=params,
+    )
+
+
+def _print_noise(r):
+    fp, cp = r["final_position_error_m"], r["clean_final_position_error_m"]
     print(
-        f"applied estimate inside [lo, hi] at every stored sample: {inside}; diverged "
-        f"{int(np.asarray(summ.diverged).sum())}; final position error p50 {np.median(pos):.4f} m,"
-        f" max {pos.max():.4f} m"
+        f"\nsigma = {r['sigma']:g} ({r['leakage']}), {' '.join(r['sets'])}: applied estimate "
+        f"inside [lo, hi] at every stored sample: {r['inside_box']}; diverged {r['diverged']}; "
+        f"success {100 * r['success']:.0f} %; final position error p50 {fp['p50']:.4f} m, max "
+        f"{fp['max']:.4f} m; noise-free: success {100 * r['clean_success']:.0f} %, final position"
+        f" error p50 {cp['p50']:.4f} m, max {cp['max']:.4f} m"
     )
-    true = np.asarray(jax.vmap(compensation.theta_of)(plants)).T
     print(
         "| parameter | change 150 -> 300 s, max | trend 150..300 s, max per 100 s | noisy - "
         "noise-free at 300 s, max | noise-free change 150 -> 300 s, max | abs error at 150 s / "
         "300 s, median (noise-free) |"
     )
     print("|---|---|---|---|---|---|")
-    for k, name in enumerate(NAMES):
-        late = noisy[k, :, i150:]
-        slope = np.polyfit(t[i150:], late.T, 1)[0] * 100.0
-        e = np.abs(noisy[k] - true[k][:, None])
-        c = np.abs(clean[k] - true[k][:, None])
+    for p in r["params"]:
+        e, ec = p["error_150_300_median"], p["clean_error_150_300_median"]
         print(
-            f"| {name} | {np.abs(noisy[k, :, -1] - noisy[k, :, i150]).max():.2f} | "
-            f"{np.abs(slope).max():.2f} | {np.abs(noisy[k, :, -1] - clean[k, :, -1]).max():.2f} | "
-            f"{np.abs(clean[k, :, -1] - clean[k, :, i150]).max():.2f} | "
-            f"{np.median(e[:, i150]):.2f} / {np.median(e[:, -1]):.2f} "
-            f"({np.median(c[:, i150]):.2f} / {np.median(c[:, -1]):.2f}) |"
+            f"| {p['parameter']} | {p['change_150_300_max']:.2f} | {p['trend_per_100s_max']:.2f} "
+            f"| {p['noisy_minus_clean_300_max']:.2f} | {p['clean_change_150_300_max']:.2f} | "
+            f"{e[0]:.2f} / {e[1]:.2f} ({ec[0]:.2f} / {ec[1]:.2f}) |"
         )
+
+
+def noise_run(sets, sigmas=(0.0,), leakage="unexcited", out=None, n=16):
+    """The noise check at each leakage rate in ``sigmas``; prints the tables and writes them
+    with the run's metadata to ``out`` (JSON) when given."""
+    from auvjax.io.results import run_metadata, write_json
+
+    base = [
+        "controller.compensation=adaptive",
+        "sim.t_final=300",
+        "sensing.position_std=0.02",
+        "sensing.attitude_std=0.005",
+        "sensing.period=2",
+        f"controller.leakage={leakage}",
+    ]
+    runs = []
+    cfg = None
+    for sigma in sigmas:
+        extra = [f"controller.sigma={sigma}", *sets]
+        cfg = config.load_config(None, base + extra)
+        runs.append(_noise_stats(cfg, extra, n))
+        _print_noise(runs[-1])
+    if out is not None:
+        meta = run_metadata(cfg, 0, config.dtype_of(cfg))
+        meta["load_average"] = list(os.getloadavg())
+        write_json(out, dict(metadata=meta, check="noise", n=n, runs=runs))
+        print(f"\nwrote {out}")
 
 
 def main() -> None:
@@ -135,13 +226,18 @@ def main() -> None:
     p.add_argument("check", choices=("beta", "noise"))
     p.add_argument("betas", nargs="*", type=float, help="beta values of the sweep")
     p.add_argument("--set", dest="sets", action="append", default=[], help="config overrides")
+    p.add_argument(
+        "--sigma", type=float, nargs="+", default=[0.0], help="noise: leakage rates, 1/s"
+    )
+    p.add_argument("--leakage", default="unexcited", help="noise: controller.leakage")
+    p.add_argument("--json", type=Path, default=None, help="noise: the JSON file to write")
     args = p.parse_args()
     now = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     print(f"{now}, load average {os.getloadavg()}")
     if args.check == "beta":
         beta_sweep(args.betas or (0.02, 0.025, 0.03, 0.04, 0.05, 0.07), args.sets)
     else:
-        noise_run(args.sets)
+        noise_run(args.sets, args.sigma, args.leakage, args.json)
 
 
 if __name__ == "__main__":

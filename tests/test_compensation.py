@@ -25,6 +25,7 @@ from auvjax import (
     lyapunov,
     mismatch,
     rollouts,
+    sensing,
     vehicle,
 )
 from auvjax.experiments.montecarlo import draw_poses
@@ -33,16 +34,17 @@ jax.config.update("jax_enable_x64", True)
 
 F64 = jnp.float64
 CORE_RUN = Path(__file__).parent / "data" / "core_paper_2s.npz"
+ADAPTIVE_RUN = Path(__file__).parent / "data" / "adaptive_2s.npz"
 TARGET = np.asarray(controller.PAPER_TARGET)
 
 
-def _cfg(**controller_keys):
-    sets = ["sim.dtype=float64"] + [f"controller.{k}={v}" for k, v in controller_keys.items()]
-    return config.load_config(None, sets)
+def _cfg(sets=(), **controller_keys):
+    keys = [f"controller.{k}={v}" for k, v in controller_keys.items()]
+    return config.load_config(None, ["sim.dtype=float64", *keys, *sets])
 
 
-def _system(mode="adaptive", plant=None, **keys):
-    cfg = _cfg(compensation=mode, **keys)
+def _system(mode="adaptive", plant=None, sets=(), **keys):
+    cfg = _cfg(sets, compensation=mode, **keys)
     system = config.build_system(cfg, F64)
     if plant is not None:
         system = dataclasses.replace(system, plant=plant)
@@ -288,6 +290,143 @@ def test_gradient_in_gamma_forward_reverse_differences():
     np.testing.assert_allclose(rev, cd, rtol=1e-5, atol=1e-9 * np.max(np.abs(cd)))
 
 
+# ---- leakage (controller.sigma) ----------------------------------------------------------------
+
+
+def test_sigma_zero_is_the_law_without_leakage_bit_for_bit():
+    """sigma = 0 (the default) reproduces the stored run of the adaptive law written before
+    leakage existed (tests/data/make_adaptive_run.py), bit for bit where the same JAX runs, and
+    both leakage forms at sigma = 0 give the same rate bit for bit."""
+    stored = np.load(ADAPTIVE_RUN)
+    sets = [
+        "controller.compensation=adaptive",
+        "mismatch.mass_scale=1.1",
+        "mismatch.r_g_offset=[0.01,-0.01,0.02]",
+        "sim.t_final=2",
+    ]
+    eta0 = (9.5, -1.0, 6.0, 0.1, 0.0, 0.3)  # make_adaptive_run.ETA0
+    for dtype, name in ((jnp.float64, "f64"), (jnp.float32, "f32")):
+        system = config.build_system(config.load_config(None, sets), dtype)
+        assert system.ctrl.comp.leakage == "unexcited" and float(system.ctrl.comp.sigma) == 0.0
+        x0 = closed_loop.initial_state(system, jnp.asarray(eta0, dtype))
+        traj = rollouts.rollout(system, x0, 0.01, 200)[0]
+        for f in ("eta", "nu", "tau", "v", "comp"):
+            a = np.asarray(getattr(traj, f))
+            if str(stored["jax_version"]) == jax.__version__:
+                np.testing.assert_array_equal(a, stored[f"{name}_{f}"], err_msg=f)
+            else:  # another JAX may round differently: the stored run as a loose guard
+                np.testing.assert_allclose(a, stored[f"{name}_{f}"], rtol=1e-4, atol=1e-6)
+    # the other leakage form at sigma = 0: the same rate bit for bit
+    full = dataclasses.replace(system.ctrl.comp, leakage="full")
+    eta = _poses(64, seed=9).T
+    chi = compensation.init(system.ctrl.comp, system.model, system.ctrl.eta_d, eta) + 3.0
+    rates = [
+        np.asarray(
+            controller.compensation_rate(
+                dataclasses.replace(system.ctrl, comp=c), system.model, eta, chi
+            )
+        )
+        for c in (system.ctrl.comp, full)
+    ]
+    np.testing.assert_array_equal(rates[0], rates[1])
+
+
+def _numpy_rate(eta, chi, eta_d, gamma, beta, sigma, bound, leakage, w, b, r_g, r_b):
+    """chi' = anti_windup(-beta Gamma Z(eta)^T tanh(eta - eta_d) - sigma P (theta_hat -
+    theta_nom)) written from docs/compensation.md with NumPy (Lambda = I): Z = d phi / d eta,
+    phi = -[z, R_31, R_32, R_33] with R = R_z(psi) R_y(theta) R_x(phi)."""
+    _, _, z, ph, th, _ = eta
+    s = np.tanh(eta - eta_d)
+    # d phi / d eta: columns z, phi, theta (x, y and psi do not enter phi)
+    d_z = np.array([-1.0, 0.0, 0.0, 0.0])
+    d_ph = -np.array([0.0, 0.0, np.cos(th) * np.cos(ph), -np.cos(th) * np.sin(ph)])
+    d_th = -np.array([0.0, -np.cos(th), -np.sin(th) * np.sin(ph), -np.sin(th) * np.cos(ph)])
+    zts = d_z * s[2] + d_ph * s[3] + d_th * s[4]
+    phi = -np.array([z, -np.sin(th), np.cos(th) * np.sin(ph), np.cos(th) * np.cos(ph)])
+    theta_hat = chi - gamma * phi
+    nom = np.array([w - b, *(r_g * w - r_b * b)])
+    if leakage == "full":
+        p = np.eye(4)
+    else:
+        pd, td = eta_d[3], eta_d[4]
+        n = np.array([0.0, -np.sin(td), np.cos(td) * np.sin(pd), np.cos(td) * np.cos(pd)])
+        p = np.outer(n, n / gamma) / (n @ (n / gamma))
+    raw = -beta * gamma * zts - sigma * p @ (theta_hat - nom)
+    lo, hi = nom - bound, nom + bound
+    m = 0.25 * (hi - lo) / 2
+    up = np.clip((theta_hat - (hi - m)) / m, 0, 1)
+    down = np.clip(((lo + m) - theta_hat) / m, 0, 1)
+    return raw * np.where(raw > 0, 1 - up, 1 - down)
+
+
+@pytest.mark.parametrize("leakage", ["unexcited", "full"])
+def test_leakage_rate_matches_an_independent_numpy_law(leakage):
+    """controller.compensation_rate with sigma > 0 equals the update law written out in NumPy,
+    at random poses and estimates (one of them past the inner band, where the fade acts)."""
+    gamma = np.array([1500.0, 120.0, 250.0, 80.0])
+    system = _system("adaptive", sigma=0.07, leakage=leakage, gamma="[1500,120,250,80]", beta=0.03)
+    ctrl, model = system.ctrl, system.model
+    eta_d = np.asarray(ctrl.eta_d)
+    w, b = float(model.weight), float(model.buoyancy)
+    r_g, r_b = np.asarray(model.r_g), np.asarray(model.r_b)
+    nom = np.array([w - b, *(r_g * w - r_b * b)])
+    rng = np.random.default_rng(11)
+    for k in range(6):
+        eta = eta_d + rng.normal(size=6) * [2, 2, 2, 0.4, 0.4, 0.6]
+        phi = -np.array(
+            [
+                eta[2],
+                -np.sin(eta[4]),
+                np.cos(eta[4]) * np.sin(eta[3]),
+                np.cos(eta[4]) * np.cos(eta[3]),
+            ]
+        )
+        off = rng.normal(size=4) * [150, 10, 10, 10]
+        if k == 0:
+            off[3] = 45.0  # past the inner band (37.5 N m): the outward fade acts
+        chi = nom + off + gamma * phi
+        got = controller.compensation_rate(ctrl, model, jnp.asarray(eta), jnp.asarray(chi))
+        ref = _numpy_rate(
+            eta, chi, eta_d, gamma, 0.03, 0.07, [800, 50, 50, 50], leakage, w, b, r_g, r_b
+        )
+        leak_part = ref - _numpy_rate(
+            eta, chi, eta_d, gamma, 0.03, 0.0, [800, 50, 50, 50], leakage, w, b, r_g, r_b
+        )
+        assert np.max(np.abs(leak_part)) > 1e-3  # the leakage matters: 1e6 times the tolerance
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-12, atol=1e-9)
+    # the unexcited direction: no restoring force or moment at the target pose
+    n = compensation.unexcited_direction(jnp.asarray(eta_d))
+    np.testing.assert_allclose(np.linalg.norm(n), 1.0, rtol=1e-14)
+    np.testing.assert_allclose(compensation.restoring(n, jnp.asarray(eta_d)), 0.0, atol=1e-14)
+
+
+def test_leakage_stops_the_noise_driven_drift_along_the_unexcited_direction():
+    """Noisy 50 Hz pose sensing (2 cm, 0.02 rad), nominal plant, at rest at the target: without
+    leakage the estimate at the target along n (compensation.unexcited_direction) drifts
+    steadily (about -0.1 N m/s here) and leaves the 3 N m band by 35 s; with sigma = 0.2 1/s it
+    stays inside the band (|n^T (theta_hat_d - theta_nom)| <= Gamma_4 q + r_0 / sigma, about
+    2.4 + 0.6 N m with q the mean 1 - r(eta_m) . r(eta_d) and r_0 the drift rate without
+    leakage; docs/compensation.md) and has stopped moving."""
+    sets = ["sensing.position_std=0.02", "sensing.attitude_std=0.02", "sensing.period=2"]
+    members = [_system("adaptive", sigma=sg, sets=sets) for sg in (0.0, 0.0, 0.2, 0.2)]
+    eta0 = jnp.asarray(np.tile(TARGET, (4, 1)))
+    x0 = closed_loop.with_keys(batch.initial_states(members[0], eta0), sensing.member_keys(0, 4))
+    traj, summ = batch.rollout_batch(
+        batch.stack_systems(members), x0, 0.01, 3500, save_every=250, batched_system=True
+    )
+    assert not bool(np.any(summ.diverged))
+    comp = members[0].ctrl.comp
+    eta_d = jnp.asarray(TARGET)
+    n = np.asarray(compensation.unexcited_direction(eta_d))
+    at_target = np.asarray(traj.comp) - np.asarray(comp.gamma * compensation.potential_basis(eta_d))
+    y = (at_target - np.asarray(compensation.theta_of(members[0].model))) @ n  # (4, T)
+    late = y[:, -1] - y[:, -5]  # the last 10 s
+    # without leakage: a steady drift out of the band
+    assert np.all(y[:2, -1] < -3.0) and np.all(late[:2] < -1.0), y[:2]
+    # with leakage: inside the band all along, no longer moving
+    assert np.all(np.abs(y[2:]) <= 3.0) and np.all(np.abs(late[2:]) < 0.4), y[2:]
+
+
 # ---- config: bad values name the key, exit 2 ----------------------------------------------------
 
 
@@ -298,6 +437,9 @@ def test_gradient_in_gamma_forward_reverse_differences():
         ("controller.gamma=[1,2,3]", "controller.gamma"),
         ("controller.gamma=[1,2,0,4]", "controller.gamma"),
         ("controller.beta=-0.1", "controller.beta"),
+        ("controller.sigma=-0.01", "controller.sigma"),
+        ("controller.sigma=nan", "controller.sigma"),
+        ("controller.leakage=partial", "controller.leakage"),
         ("controller.theta_bound=[1,2,3,nan]", "controller.theta_bound"),
         ("controller.k_i=0", "controller.k_i"),
         ("controller.iota_max=[1,2,3]", "controller.iota_max"),

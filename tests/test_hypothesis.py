@@ -102,6 +102,7 @@ SIGNED = {
     "controller.k_i": "pos",
     "controller.iota_max": "pos",
     "controller.beta": "nonneg",
+    "controller.sigma": "nonneg",
     "regions.k1": "nonneg",
     "regions.k2": "nonneg",
     "regions.r1": "pos",
@@ -124,6 +125,7 @@ SIGNED = {
 CHOICES = {
     "controller.law": config.LAW_NAMES,
     "controller.compensation": config.COMPENSATION_NAMES,
+    "controller.leakage": config.LEAKAGE_NAMES,
     "regions.inner": config.INNER_NAMES,
     "sim.method": config.METHOD_NAMES,
     "sim.dtype": config.DTYPE_NAMES,

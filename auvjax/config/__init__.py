@@ -47,6 +47,7 @@ from auvjax.config.sections import (
     GAIN_NAMES as GAIN_NAMES,
     INNER_NAMES as INNER_NAMES,
     LAW_NAMES as LAW_NAMES,
+    LEAKAGE_NAMES as LEAKAGE_NAMES,
     MAX_STEPS as MAX_STEPS,
     METHOD_NAMES as METHOD_NAMES,
     PAPER_ETA0 as PAPER_ETA0,

@@ -82,7 +82,10 @@ def build_controller(cfg: Mapping[str, Any], dtype=None):
         "controller",
         lambda: compensation.make_compensation(
             c["compensation"],
-            **{k: c[k] for k in ("gamma", "beta", "theta_bound", "k_i", "iota_max")},
+            **{
+                k: c[k]
+                for k in ("gamma", "beta", "theta_bound", "k_i", "iota_max", "sigma", "leakage")
+            },
             dtype=dtype,
         ),
         sep=".",

@@ -37,6 +37,7 @@ GAIN_NAMES = ("k_d", "k_v", "lam", "delta", "k_filt", "k_nu")
 #: The mode names, defined once where each mode is implemented.
 LAW_NAMES = controller.LAWS
 COMPENSATION_NAMES = compensation.MODES
+LEAKAGE_NAMES = compensation.LEAKAGES
 INNER_NAMES = regions.INNER_FORMS
 METHOD_NAMES = integrators.METHODS
 ATTITUDE_NAMES = kinematics.ATTITUDES
@@ -66,6 +67,8 @@ register_section(
         "gamma": [2000.0, 200.0, 200.0, 200.0],
         "beta": 0.025,
         "theta_bound": [800.0, 50.0, 50.0, 50.0],
+        "sigma": 0.0,
+        "leakage": "unexcited",
         "k_i": 20.0,
         "iota_max": [800.0, 800.0, 800.0, 50.0, 50.0, 50.0],
     },
@@ -89,6 +92,11 @@ register_section(
         "beta": "adaptive: weight of the pose-error term of the update, 1/s (>= 0)",
         "theta_bound": "adaptive: half-widths of the projection box about the nominal theta, "
         "4 values [N, N m, N m, N m]",
+        "sigma": "adaptive: leakage rate of the estimate towards the nominal theta, 1/s (>= 0; "
+        "0: no leakage, the law without it bit for bit; docs/compensation.md recommends a value)",
+        "leakage": "adaptive, sigma > 0: unexcited (leak only the combination of theta the "
+        "target pose does not excite; no bias at the target) | full (every direction: "
+        "sigma-modification, biased)",
         "k_i": "integral: gain K_i of iota' = K_i tanh(Lambda eb), N/s and N m/s",
         "iota_max": "integral: anti-windup bound of |iota| per axis, N and N m",
     },
@@ -323,6 +331,8 @@ def validate(cfg: Mapping[str, Mapping[str, Any]]) -> None:
         _check_len(f"controller.{k}", c[k], compensation.N_THETA)
         _check_positive(f"controller.{k}", c[k])
     _check_positive("controller.beta", c["beta"], strict=False)
+    _check_positive("controller.sigma", c["sigma"], strict=False)
+    _check_choice("controller.leakage", c["leakage"], LEAKAGE_NAMES)
     r = cfg["regions"]
     _check_choice("regions.inner", r["inner"], INNER_NAMES)
     for k in ("r1", "r2"):
