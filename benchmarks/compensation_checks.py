@@ -139,6 +139,9 @@ def _noise_stats(cfg, sets, n):
                 trend_per_100s_max=float(np.abs(slope).max()),
                 noisy_minus_clean_300_max=float(np.abs(a[:, -1] - c[:, -1]).max()),
                 clean_change_150_300_max=float(np.abs(c[:, -1] - c[:, i150]).max()),
+                noise_trend_per_100s_max=float(
+                    np.abs(np.polyfit(t[i150:], (a - c)[:, i150:].T, 1)[0] * 100.0).max()
+                ),
                 clean_trend_per_100s_max=float(
                     np.abs(np.polyfit(t[i150:], c[:, i150:].T, 1)[0] * 100.0).max()
                 ),
@@ -181,15 +184,16 @@ def _print_noise(r):
     )
     print(
         "| parameter | change 150 -> 300 s, max | trend 150..300 s, max per 100 s | noisy - "
-        "noise-free at 300 s, max | noise-free change 150 -> 300 s, max | abs error at 150 s / "
-        "300 s, median (noise-free) |"
+        "noise-free at 300 s, max | trend of noisy - noise-free, max per 100 s | noise-free "
+        "change 150 -> 300 s, max | abs error at 150 s / 300 s, median (noise-free) |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for p in r["params"]:
         e, ec = p["error_150_300_median"], p["clean_error_150_300_median"]
         print(
             f"| {p['parameter']} | {p['change_150_300_max']:.2f} | {p['trend_per_100s_max']:.2f} "
-            f"| {p['noisy_minus_clean_300_max']:.2f} | {p['clean_change_150_300_max']:.2f} | "
+            f"| {p['noisy_minus_clean_300_max']:.2f} | {p['noise_trend_per_100s_max']:.2f} | "
+            f"{p['clean_change_150_300_max']:.2f} | "
             f"{e[0]:.2f} / {e[1]:.2f} ({ec[0]:.2f} / {ec[1]:.2f}) |"
         )
 
