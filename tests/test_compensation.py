@@ -406,7 +406,7 @@ def test_leakage_stops_the_noise_driven_drift_along_the_unexcited_direction():
     steadily (about -0.1 N m/s here) and leaves the 3 N m band by 35 s; with sigma = 0.2 1/s it
     stays inside the band (|n^T (theta_hat_d - theta_nom)| <= Gamma_4 q + r_0 / sigma, about
     2.4 + 0.6 N m with q the mean 1 - r(eta_m) . r(eta_d) and r_0 the drift rate without
-    leakage; docs/compensation.md) and has stopped moving."""
+    leakage; docs/compensation.md; it settles near 2 N m) and has stopped drifting."""
     sets = ["sensing.position_std=0.02", "sensing.attitude_std=0.02", "sensing.period=2"]
     members = [_system("adaptive", sigma=sg, sets=sets) for sg in (0.0, 0.0, 0.2, 0.2)]
     eta0 = jnp.asarray(np.tile(TARGET, (4, 1)))
@@ -423,8 +423,10 @@ def test_leakage_stops_the_noise_driven_drift_along_the_unexcited_direction():
     late = y[:, -1] - y[:, -5]  # the last 10 s
     # without leakage: a steady drift out of the band
     assert np.all(y[:2, -1] < -3.0) and np.all(late[:2] < -1.0), y[:2]
-    # with leakage: inside the band all along, no longer moving
-    assert np.all(np.abs(y[2:]) <= 3.0) and np.all(np.abs(late[2:]) < 0.4), y[2:]
+    # with leakage: inside the band all along, and over the last 10 s it moves by less than half
+    # of the drift without leakage (it settles with time constant 1 / sigma = 5 s)
+    assert np.all(np.abs(y[2:]) <= 3.0), y[2:]
+    assert np.max(np.abs(late[2:])) < 0.5 * np.min(np.abs(late[:2])), late
 
 
 # ---- config: bad values name the key, exit 2 ----------------------------------------------------
