@@ -237,3 +237,16 @@ def test_draws_only_on_sample_steps_hold_the_same_values(velocity):
         want = one(sensing.sample, keys[i], etas[:, i], nus[:, i])
         for a, b in zip(got_b, want, strict=True):
             np.testing.assert_allclose(a[:, :, i], b, rtol=HOLD_RTOL, atol=HOLD_RTOL)
+
+
+def test_sensing_help_describes_the_three_variants():
+    """``auvjax sensing --help`` carries the module doc's paragraphs on the study (a split of
+    the doc at the wrong place left only its title line)."""
+    from auvjax import cli
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    text = " ".join(sub.choices["sensing"].format_help().split())
+    for variant in ("``filter``", "``velocity-sensor``", "``finite-difference``", "sensing.json"):
+        assert variant in text, variant
+    assert "``auvjax mismatch``" not in text

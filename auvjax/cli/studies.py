@@ -63,7 +63,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sensing",
         help="compare the velocity-free law with measured-velocity laws under noisy sensing",
-        description=studies.__doc__.split("``auvjax mismatch``")[0],
+        # the module doc's paragraphs on the sensing study (between the title line and the
+        # mismatch study's)
+        description=studies.__doc__.split("\n\n``auvjax mismatch``")[0].split("\n\n", 1)[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", required=True, help="output folder")
