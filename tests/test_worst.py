@@ -94,16 +94,18 @@ def _vector_fn(pr, objectives):
 
 
 def _jacobians(pr, objectives, u):
-    """(reverse, forward, central differences) Jacobians (k, d) of the objectives at u."""
+    """(reverse, forward, central differences) Jacobians (k, d) of the objectives at u, and the
+    objectives (k,) at u."""
     one, batch = _vector_fn(pr, objectives)
     rev = jax.jit(jax.jacrev(one))(u)
     fwd = jax.jit(jax.jacfwd(one))(u)
     eye = np.eye(u.shape[0])
-    pts = jnp.concatenate([u + FD_STEP * eye, u - FD_STEP * eye])
+    # the differences' points and u itself, in one call: the objectives at u come for free
+    pts = jnp.concatenate([u + FD_STEP * eye, u - FD_STEP * eye, u[None]])
     vals = np.asarray(jax.jit(batch)(pts))
     d = u.shape[0]
-    cd = ((vals[:d] - vals[d:]) / (2 * FD_STEP)).T
-    return np.asarray(rev), np.asarray(fwd), cd
+    cd = ((vals[:d] - vals[d : 2 * d]) / (2 * FD_STEP)).T
+    return np.asarray(rev), np.asarray(fwd), cd, vals[-1]
 
 
 def _check(rev, fwd, cd):
@@ -146,7 +148,7 @@ def test_projected_search_gradient_equals_forward_and_differences():
     pr = _problem("cost")
     u = jnp.asarray([1.1, -0.45, 0.6, 0.37, -0.52, 0.21])
     assert np.linalg.norm(worst.from_unit(pr.space, u)[:3] - np.asarray(pr.space.eta_d[:3])) > 8
-    rev, fwd, cd = _jacobians(pr, objectives, u)
+    rev, fwd, cd, _ = _jacobians(pr, objectives, u)
     _check(rev, fwd, cd)
     # the radial component is projected away: no gradient along the offset outside the shell
     radial = np.asarray(u[:3]) / np.linalg.norm(u[:3])
@@ -162,11 +164,10 @@ def test_objective_gradients_through_the_thruster_path():
     z = jnp.asarray([8.9, 0.7, 5.4, 0.31, 0.05, 0.27, 0.11, -0.07, 0.04, 1.01, 0.93, 1.12, 0.995])
     u = worst.to_unit(pr.space, z)
     np.testing.assert_allclose(worst.project(pr.space, z), z)  # an interior point
-    rev, fwd, cd = _jacobians(pr, objectives, u)
+    rev, fwd, cd, at_u = _jacobians(pr, objectives, u)
     _check(rev, fwd, cd)
-    v = worst.values(pr, z[None])
     # the thrusters stay inside their limits here, so the check is of the smooth path
-    assert float(v.peak_thrust[0]) < 1.0
+    assert 0.0 < at_u[objectives.index("peak_thrust")] < 1.0
 
 
 def test_worst_case_resimulates_to_the_reported_value():
@@ -181,13 +182,10 @@ def test_worst_case_resimulates_to_the_reported_value():
         assert pr.space.distance[0] - 1e-5 <= r <= pr.space.distance[1] + 1e-5
         ys = [c[1] for c in e["curve"]]
         assert ys == sorted(ys) and ys[-1] == e["worst_cost"]
-
-
-def test_gradient_ascent_climbs():
-    """A few projected steps from one start raise the objective above the start's."""
-    pr = _problem("cost", dtype=jnp.float32)
-    res = worst.search(pr, "gradient", budget=6, learning_rate=0.1, progress=False, starts=1)
-    assert res.curve[-1][1] > res.curve[0][1]
+        if method == "gradient":
+            # the ascent climbs: one projected step from the starts finds a case worse than
+            # every start
+            assert ys[-1] > ys[0]
 
 
 def test_worst_json(tmp_path, entry_points):
@@ -309,29 +307,30 @@ def test_divergence_penalty_gradient_near_the_singularity():
     assert not bool(summ.diverged) and float(jnp.max(jnp.abs(traj.eta[:, 4]))) > 1.3
     x0, unravel = ravel_pytree(optimize.initial_theta(on))
 
-    def cost_of(pr):
-        def f(x):
+    def costs(x):
+        """(cost with the penalty, cost without it, diverged) at gains x."""
+        out = []
+        for pr in (on, off):
             sys_ = params.apply(pr.space, unravel(x), pr.system)
             r = cost.member(sys_, eta0, pr.cs, pr.cost_mon, pr.settle_mon, checkpoint=False)
-            return r.cost, r.diverged
+            out.append(r)
+        return jnp.stack([out[0].cost, out[1].cost]), out[0].diverged
 
-        return f
-
-    # compiled once each (eager calls would each compile the rollout)
-    f_on, f_off = jax.jit(cost_of(on)), jax.jit(cost_of(off))
-    c_on, d_on = f_on(x0)
-    c_off, _ = f_off(x0)
-    assert not bool(d_on)
+    # two programs: the values at x0 and at the differences' points in one call, and forward
+    # mode of both costs at once (eager calls would each compile the rollout)
+    eye = np.eye(x0.shape[0])
+    d = x0.shape[0]
+    pts = jnp.concatenate([x0 + FD_STEP * eye, x0 - FD_STEP * eye, x0[None]])
+    vals, div = jax.jit(jax.vmap(costs))(pts)
+    vals = np.asarray(vals)
+    (c_on, c_off), d_on = vals[-1], bool(div[-1])
+    assert not d_on
     pen = float(c_on - c_off)
     assert pen > 0.1, pen  # near the singularity the penalty is felt
-    g_on = np.asarray(jax.jit(jax.jacfwd(lambda x: f_on(x)[0]))(x0))
-    g_pen = g_on - np.asarray(jax.jit(jax.jacfwd(lambda x: f_off(x)[0]))(x0))
+    g = np.asarray(jax.jit(jax.jacfwd(lambda x: costs(x)[0]))(x0))
+    g_on, g_pen = g[0], g[0] - g[1]
     assert np.all(np.isfinite(g_on)) and np.linalg.norm(g_pen) > 1e-3 * abs(pen)
-    eye = np.eye(x0.shape[0])
-    pts = jnp.concatenate([x0 + FD_STEP * eye, x0 - FD_STEP * eye])
-    vals = np.asarray(jax.jit(jax.vmap(lambda x: cost_of(on)(x)[0]))(pts))
-    d = x0.shape[0]
-    cd = (vals[:d] - vals[d:]) / (2 * FD_STEP)
+    cd = (vals[:d, 0] - vals[d : 2 * d, 0]) / (2 * FD_STEP)
     np.testing.assert_allclose(g_on, cd, rtol=0, atol=1e-5 * np.linalg.norm(g_on))
 
 
