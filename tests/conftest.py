@@ -4,7 +4,9 @@
   behaviour pass ``dtype=jnp.float32`` explicitly.
 - The docs site (``site``) is built once per session, by the one worker that runs the tests of
   the ``site`` group (``--dist loadgroup``): the build runs every notebook, which the notebook
-  tests then read back from it.
+  tests then read back from it. Tests that share another expensive module fixture (a
+  Monte-Carlo or paper run they all read) form a group of their own likewise, so that one worker
+  builds it instead of each.
 - One persistent XLA compilation cache per test session, in a fresh temporary directory removed
   at the end (none left from an earlier session; a ``JAX_COMPILATION_CACHE_DIR`` already set by
   the user is used as it is). The same programs are compiled by many tests, by the parallel test

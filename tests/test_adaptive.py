@@ -134,6 +134,7 @@ def violent_batch():
     return cfg, dtype, eta0, system, raw, res
 
 
+@pytest.mark.xdist_group("adaptive-violent")  # one worker builds violent_batch
 @pytest.mark.slow
 def test_violent_members_are_verified_and_confirmed(violent_batch):
     cfg, dtype, _, _, raw, res = violent_batch
@@ -158,6 +159,7 @@ def test_violent_members_are_verified_and_confirmed(violent_batch):
         np.testing.assert_array_equal(res[k][2:], raw[k][2:])
 
 
+@pytest.mark.xdist_group("adaptive-violent")  # one worker builds violent_batch
 @pytest.mark.slow
 def test_unconfirmed_members_are_unresolved_and_not_successes(violent_batch, monkeypatch):
     cfg, dtype, eta0, system, raw, _ = violent_batch

@@ -53,6 +53,7 @@ def compare_run(tmp_path_factory):
     return out, figs
 
 
+@pytest.mark.xdist_group("paper-run")  # one worker builds default_run
 def test_trajectory_file(default_run):
     out, _ = default_run
     data = np.load(out / "trajectory.npz")
@@ -72,6 +73,7 @@ def test_trajectory_file(default_run):
     np.testing.assert_allclose(data["nu"][0], 0.0)
 
 
+@pytest.mark.xdist_group("paper-run")  # one worker builds default_run
 def test_summary_file(default_run):
     out, _ = default_run
     s = json.loads((out / "summary.json").read_text())
@@ -97,6 +99,7 @@ def test_summary_file(default_run):
     assert meta["config"]["sim"]["t_final"] == 2.0
 
 
+@pytest.mark.xdist_group("paper-run")  # one worker builds default_run
 @pytest.mark.parametrize("name", list(plots.PAPER_FIGURES))
 def test_figure_files_are_sensible_pngs(default_run, name):
     out, _ = default_run
@@ -144,6 +147,7 @@ def _check_lines(figs, trajectories):
     return seen
 
 
+@pytest.mark.xdist_group("paper-run")  # one worker builds default_run
 def test_plotted_data_equal_the_trajectory(default_run):
     out, figs = default_run
     assert set(figs) == set(plots.PAPER_FIGURES)
@@ -160,6 +164,7 @@ def test_plotted_data_equal_the_trajectory(default_run):
     assert figs["lyapunov"].axes[0].get_yscale() == "log"
 
 
+@pytest.mark.xdist_group("paper-run")  # one worker builds default_run
 def test_compare_overlays_both_laws(compare_run, default_run):
     out, figs = compare_run
     runs = {
@@ -176,6 +181,7 @@ def test_compare_overlays_both_laws(compare_run, default_run):
     assert not np.allclose(runs["printed"]["tau"], base["tau"])
 
 
+@pytest.mark.xdist_group("paper-run")  # one worker builds default_run
 def test_decimate_keeps_every_step_in_the_statistics(tmp_path, default_run):
     assert main(["paper", "--t-final", T_FINAL, "--decimate", "10", "--no-figures",
                  "--out", str(tmp_path)]) == 0  # fmt: skip

@@ -63,6 +63,7 @@ def uninterrupted(tmp_path_factory):
     return arrays, json.loads((out / "summary.json").read_text())
 
 
+@pytest.mark.xdist_group("resume-uninterrupted")  # one worker builds uninterrupted
 @pytest.mark.parametrize("cut_at", [1, 2, 3])
 def test_interrupt_then_resume_equals_uninterrupted(
     uninterrupted, tmp_path, monkeypatch, capsys, cut_at
@@ -280,6 +281,7 @@ def _kill_when(proc, path, deadline_s=300):
     assert proc.returncode == -signal.SIGKILL
 
 
+@pytest.mark.xdist_group("resume-console")  # one worker builds uninterrupted_console
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_sigkill_at_a_random_chunk_then_resume(tmp_path, uninterrupted_console, seed):
@@ -301,6 +303,7 @@ def test_sigkill_at_a_random_chunk_then_resume(tmp_path, uninterrupted_console, 
     _same_results(cut, uninterrupted_console)
 
 
+@pytest.mark.xdist_group("resume-console")  # one worker builds uninterrupted_console
 @pytest.mark.slow
 def test_sigkill_during_a_chunk_write_then_resume(tmp_path, uninterrupted_console):
     """SIGKILL while chunk 2's file is half made (its temporary file written, not yet renamed):
