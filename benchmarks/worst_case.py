@@ -391,8 +391,9 @@ def _vehicle_block(data: dict) -> str:
     )
 
 
-def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
-    """Nominal, robust and min-max gains (each ``iterations`` steps from the paper's gains): the
+def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
+    """Nominal, robust and min-max gains (each at most ``iterations`` steps from the paper's
+    gains; nominal and robust tuning stop early at their patience): the
     worst case a fresh gradient search (other seeds, a larger budget) finds against each, and
     the held-out average cost."""
     import numpy as np
@@ -403,7 +404,7 @@ def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
 
     runs = {"nominal": None, "robust": "robust", "minmax": "minmax"}
     load0 = _load()
-    meta, out = None, {}
+    meta, out, settings = None, {}, {}
     for name, preset in runs.items():
         args = argparse.Namespace(
             config=None,
@@ -414,6 +415,12 @@ def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
         cfg, tsec = tune_cli.load_settings(args)
         dtype = scenario.dtype_of(cfg)
         meta = meta or run_metadata(cfg, tsec["seed"], dtype)
+        if name == "minmax":
+            settings = {
+                k: tsec[k]
+                for k in sorted(tsec)
+                if k.startswith("minmax_") or k in ("learning_rate", "w_divergence", "batch")
+            }
         (system, space, problem, rs), res = run_mod.tune_config(cfg, tsec, dtype, progress=False)
         out[name] = dict(
             gains=params.as_config(space, res.best_theta, system),
@@ -470,6 +477,7 @@ def minmax(iterations=20, budget=384, starts=24, seeds=(10,)) -> None:
             starts=starts,
             seeds=list(seeds),
             heldout_n=int(eta_ho.shape[0]),
+            minmax_settings=settings,
             rows=rows,
             load_start=load0,
             load_end=_load(),
@@ -492,7 +500,8 @@ def _minmax_block(data: dict) -> str:
     d_avg = (mm["average_cost"] - nom["average_cost"]) / nom["average_cost"]
     return "\n".join(
         [
-            f"Each set of gains tuned for {data['iterations']} iterations from the paper's; the "
+            f"Each set of gains tuned for at most {data['iterations']} iterations from the "
+            "paper's (nominal and robust tuning stop early at their patience); the "
             f"held-out worst case is the highest cost a fresh gradient search finds against "
             f"each (seeds {', '.join(map(str, data['seeds']))}, {data['budget']} rollouts, "
             f"{data['starts']} starts; the tuning used other seeds), the average cost that of "
@@ -502,7 +511,14 @@ def _minmax_block(data: dict) -> str:
             *rows,
             "",
             f"Min-max against nominal gains: held-out worst case {100 * d_worst:+.1f} %, "
-            f"average case {100 * d_avg:+.1f} %.",
+            f"average case {100 * d_avg:+.1f} %."
+            + (
+                " The min-max run's settings (`tuning.*`, the `minmax` preset): "
+                + ", ".join(f"`{k}` {v}" for k, v in data["minmax_settings"].items())
+                + "."
+                if data.get("minmax_settings")
+                else ""
+            ),
         ]
     )
 

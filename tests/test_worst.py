@@ -274,6 +274,24 @@ def test_minmax_preset_refuses_a_robust_or_non_adam_run(tmp_path, capsys):
     assert status == 2 and err.startswith("auvjax: error: tuning.minmax_every"), err
 
 
+@pytest.mark.parametrize(
+    "setting, key",
+    [
+        ('tuning.minmax_objective="max"', "minmax_objective"),
+        ("tuning.minmax_q=1.5", "minmax_q"),
+        ("tuning.minmax_temperature=0", "minmax_temperature"),
+        ("tuning.minmax_w_average=1.0", "minmax_w_average"),
+        ("tuning.minmax_keep=17", "minmax_keep"),
+        ("tuning.minmax_warmup=40", "minmax_warmup"),
+    ],
+)
+def test_minmax_bad_objective_settings_one_line_exit_2(tmp_path, capsys, setting, key):
+    status = cli.main(["tune", "--preset", "minmax", "--set", setting, "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert status == 2 and err.startswith(f"auvjax: error: tuning.{key}:"), err
+    assert "\n" not in err
+
+
 #: Gains and a start from which they approach the Euler singularity within the first quarter
 #: second (the pitch peaks near 1.4 rad) without reaching it: a stiff attitude loop pitched
 #: up by the heave force of a start 6 m above the target. At pitch 0.45 (the set's edge) the
@@ -377,6 +395,53 @@ def test_pool_ascent_does_not_step_into_divergence():
     np.testing.assert_array_equal(np.asarray(u_new[0]), np.asarray(u[0]))
     assert np.max(np.abs(np.asarray(u_new[1] - u[1]))) > 0.05
     assert np.all(np.isfinite(np.asarray(obj)))
+
+
+def test_minmax_objective_weights_the_pools_worst_members():
+    """The min-max gains' step: cvar puts the pool's weight on its ceil(q n) costliest usable
+    members, softmax in proportion to exp(cost / (T mean)), the fresh batch shares w_average,
+    and the step's per-pose gradients (float32, a short horizon) weighted so give the mean
+    gradient of the tuning (``batch_gradient``) for the mean objective and the worst member's
+    own gradient (``batch_gradient`` of that pose alone) for cvar at q = 1/n, which is not the
+    mean's direction."""
+    from jax.flatten_util import ravel_pytree
+
+    from tuning import minmax, optimize
+
+    costs = jnp.asarray([1.0, 3.0, 2.0, 5.0, 0.5, 0.7])
+    usable = jnp.asarray([True, True, True, False, True, True])  # member 3 diverged
+    w = np.asarray(minmax.objective_weights(costs, usable, 4, "cvar", 0.5, w_average=0.2))
+    np.testing.assert_allclose(w, [0.0, 0.4, 0.4, 0.0, 0.1, 0.1], atol=1e-7)
+    w = np.asarray(minmax.objective_weights(costs, usable, 4, "softmax", 0.5, 0.1, 0.2))
+    e = np.exp(np.asarray([1.0, 3.0, 2.0]) / (0.1 * 2.0))
+    np.testing.assert_allclose(w, [*(0.8 * e / e.sum()), 0.0, 0.1, 0.1], rtol=1e-5, atol=1e-7)
+    w = np.asarray(minmax.objective_weights(costs, usable, 4, "mean"))
+    np.testing.assert_allclose(w, np.full(6, 1 / 6), rtol=1e-7)
+
+    pr = _penalty_problem(0.0, jnp.float32)
+    theta = optimize.initial_theta(pr)
+    eta0 = jnp.asarray(
+        [[6.0, -2.0, 4.0, 0.0, 0.1, 0.1], [3.0, 1.0, 2.5, 0.2, -0.1, 0.0], [2.0, 0.5, 1.0, 0, 0, 0]],
+        jnp.float32,
+    )
+    c, g, ok = minmax.member_gradients(pr)(theta, eta0)
+    assert np.all(np.asarray(ok))
+    c_mean, g_mean, _ = optimize.batch_gradient(pr, "forward")(theta, eta0, None)
+    flat = np.asarray(ravel_pytree(g_mean)[0])
+    w = minmax.objective_weights(c, ok, 3, "mean")
+    np.testing.assert_allclose(np.asarray(w @ g), flat, rtol=1e-4, atol=1e-6 * np.abs(flat).max())
+    np.testing.assert_allclose(float(w @ c), float(c_mean), rtol=1e-5)
+    # cvar at q = 1/3 over a pool of 3: the step is the worst member's own gradient
+    worst_b = int(np.argmax(np.asarray(c)))
+    w = minmax.objective_weights(c, ok, 3, "cvar", 1 / 3)
+    assert np.asarray(w).tolist() == [1.0 if b == worst_b else 0.0 for b in range(3)]
+    # (that pose three times: the same program as above, no second compile)
+    again = jnp.repeat(eta0[worst_b : worst_b + 1], 3, axis=0)
+    _, g_one, _ = optimize.batch_gradient(pr, "forward")(theta, again, None)
+    one = np.asarray(ravel_pytree(g_one)[0])
+    np.testing.assert_allclose(np.asarray(w @ g), one, rtol=1e-4, atol=1e-6 * np.abs(one).max())
+    # and it is not the mean's direction
+    assert np.linalg.norm(one - flat) > 0.1 * np.linalg.norm(flat)
 
 
 def test_minmax_run_cannot_resume(tmp_path, capsys):

@@ -98,6 +98,12 @@ DEFAULTS: dict[str, Any] = {
     "minmax_pool": 16,
     "minmax_steps": 3,
     "minmax_lr": 0.2,
+    "minmax_objective": "mean",
+    "minmax_q": 0.25,
+    "minmax_temperature": 0.05,
+    "minmax_w_average": 0.0,
+    "minmax_keep": 0,
+    "minmax_warmup": 0,
     # robust tuning over perturbed vehicles (plant perturbed, controller model nominal)
     "robust": False,
     "perturb_mass": 0.02,
@@ -105,6 +111,9 @@ DEFAULTS: dict[str, Any] = {
     "perturb_drag": 0.3,
     "perturb_buoyancy": 0.02,
 }
+
+#: The min-max gains' objectives (``tuning.minmax.objective_weights``).
+MINMAX_OBJECTIVES = ("mean", "cvar", "softmax")
 
 DOC = (
     "Gradient-based gain tuning (docs/tuning.md): cost, parameters, optimiser, baseline, robust "
@@ -128,12 +137,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {"baseline": "cmaes", "eval_every": 1, "patience": 20, "baseline_rollouts": 3200},
     "robust": {"robust": True},
-    # min-max: the pool refreshed by 3 ascent steps every 5 Adam steps (docs/worst-case.md);
-    # the pitch's approach to the divergence limit charged, so that the gains learn from a
-    # member before it diverges; Adam's step 0.5 (0.1 and 1.0 measured worse on the held-out
-    # worst case, docs/worst-case.md)
+    # min-max: the pool refreshed by 8 ascent steps every 5 Adam steps; the gains descend the
+    # CVaR of the pool (the mean of its worst quarter) at weight 0.65 and the fresh batch's mean
+    # at 0.35 (measured against 0.2 and 0.5, softmax, a mean over pool and batch, 3 and 5 ascent
+    # steps, kept starts, nominal warm-up steps: docs/worst-case.md); the pitch's approach to
+    # the divergence limit charged, so that the gains learn from a member before it diverges;
+    # Adam's step 0.5 (0.2 measured worse on the held-out worst case)
     "minmax": {
         "minmax_every": 5,
+        "minmax_steps": 8,
+        "minmax_objective": "cvar",
+        "minmax_q": 0.25,
+        "minmax_w_average": 0.35,
         "optimizer": "adam",
         "grad_mode": "forward",
         "iterations": 40,
@@ -353,6 +368,23 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
     out["minmax_pool"] = _integer("minmax_pool", s["minmax_pool"], 1)
     out["minmax_steps"] = _integer("minmax_steps", s["minmax_steps"], 1)
     out["minmax_lr"] = _number("minmax_lr", s["minmax_lr"])
+    out["minmax_objective"] = _choice("minmax_objective", s["minmax_objective"], MINMAX_OBJECTIVES)
+    out["minmax_q"] = _number("minmax_q", s["minmax_q"])
+    if out["minmax_q"] > 1:
+        _fail("minmax_q", f"a fraction of the pool must be in (0, 1], got {s['minmax_q']!r}")
+    out["minmax_temperature"] = _number("minmax_temperature", s["minmax_temperature"])
+    out["minmax_w_average"] = _number("minmax_w_average", s["minmax_w_average"], allow_zero=True)
+    if out["minmax_w_average"] >= 1:
+        _fail("minmax_w_average", f"must be in [0, 1), got {s['minmax_w_average']!r}")
+    out["minmax_keep"] = _integer("minmax_keep", s["minmax_keep"], 0)
+    out["minmax_warmup"] = _integer("minmax_warmup", s["minmax_warmup"], 0)
+    if out["minmax_every"] and out["minmax_warmup"] >= out["iterations"]:
+        _fail(
+            "minmax_warmup",
+            f"must be below tuning.iterations = {out['iterations']}, got {s['minmax_warmup']!r}",
+        )
+    if out["minmax_keep"] > out["minmax_pool"]:
+        _fail("minmax_keep", f"at most minmax_pool = {out['minmax_pool']}, got {s['minmax_keep']!r}")
     if out["minmax_every"] and (s["robust"] is True or out["optimizer"] != "adam"):
         _fail("minmax_every", "min-max tuning runs with optimizer = adam on nominal plants")
     if not isinstance(s["robust"], bool):
@@ -424,6 +456,19 @@ KEY_DOCS = {
     "minmax_pool": "starts in the adversarial pool",
     "minmax_steps": "projected ascent steps of the pool per refresh",
     "minmax_lr": "Adam step of the pool's ascent, in unit coordinates of the pose set",
+    "minmax_objective": "the gains' objective: mean (mean cost over pool and fresh batch) | cvar "
+    "(mean of the pool's worst minmax_q fraction) | softmax (smooth maximum over the pool at "
+    "minmax_temperature); cvar and softmax add the fresh batch's mean at weight minmax_w_average",
+    "minmax_q": "cvar: the fraction of the pool (kept starts included) whose costliest members "
+    "are averaged, in (0, 1]",
+    "minmax_temperature": "softmax: temperature relative to the pool's mean cost (a member this "
+    "fraction of it above another weighs e times as much)",
+    "minmax_w_average": "cvar, softmax: weight of the fresh batch's mean cost, in [0, 1) (the "
+    "pool's term weighs 1 minus it)",
+    "minmax_keep": "starts kept from the pool's past positions (the costliest under the current "
+    "gains at each refresh) that join the pool in each gains step, at most minmax_pool",
+    "minmax_warmup": "first steps of a min-max run on the fresh batch alone (nominal tuning), "
+    "before the pool's first refresh; below iterations",
     "perturb_mass": "relative spread of mass and inertia (uniform +-)",
     "perturb_added_mass": "relative spread of the added mass",
     "perturb_drag": "relative spread of linear and quadratic drag",
@@ -441,5 +486,6 @@ def register() -> bool:
     kinds.update({"baseline_eval_every": "int", "refresh_every": "int", "lbfgs_memory": "int"})
     kinds["coarse_iterations"] = "int"
     kinds.update({"minmax_every": "int", "minmax_pool": "int", "minmax_steps": "int"})
+    kinds.update({"minmax_keep": "int", "minmax_warmup": "int"})
     scenario.register_section("tuning", DEFAULTS, DOC, kinds=kinds, key_docs=KEY_DOCS)
     return True

@@ -45,7 +45,7 @@ def tune_setup(
     progress: bool = True,
     metadata: dict | None = None,
 ) -> optimize.TuneResult:
-    """Tune ``setup``: min-max tuning (``tuning.minmax.tune``, with the four ``minmax_*`` keys
+    """Tune ``setup``: min-max tuning (``tuning.minmax.tune``, with the ``minmax_*`` keys
     of ``tsec``) when ``tsec["minmax_every"]`` is set, else ``tuning.optimize.tune`` (``out``,
     ``resume`` and ``metadata`` are its: checkpoints and history; a min-max run writes none and
     cannot be resumed, so ``resume`` is refused there)."""
@@ -60,6 +60,12 @@ def tune_setup(
             tsec["minmax_steps"],
             tsec["minmax_lr"],
             progress,
+            objective=tsec["minmax_objective"],
+            q=tsec["minmax_q"],
+            temperature=tsec["minmax_temperature"],
+            w_average=tsec["minmax_w_average"],
+            keep=tsec["minmax_keep"],
+            warmup=tsec["minmax_warmup"],
         )
     return optimize.tune(
         setup.problem,
