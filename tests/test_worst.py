@@ -421,7 +421,11 @@ def test_minmax_objective_weights_the_pools_worst_members():
     pr = _penalty_problem(0.0, jnp.float32)
     theta = optimize.initial_theta(pr)
     eta0 = jnp.asarray(
-        [[6.0, -2.0, 4.0, 0.0, 0.1, 0.1], [3.0, 1.0, 2.5, 0.2, -0.1, 0.0], [2.0, 0.5, 1.0, 0, 0, 0]],
+        [
+            [6.0, -2.0, 4.0, 0.0, 0.1, 0.1],
+            [3.0, 1.0, 2.5, 0.2, -0.1, 0.0],
+            [2.0, 0.5, 1.0, 0, 0, 0],
+        ],
         jnp.float32,
     )
     c, g, ok = minmax.member_gradients(pr)(theta, eta0)

@@ -384,7 +384,9 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
             f"must be below tuning.iterations = {out['iterations']}, got {s['minmax_warmup']!r}",
         )
     if out["minmax_keep"] > out["minmax_pool"]:
-        _fail("minmax_keep", f"at most minmax_pool = {out['minmax_pool']}, got {s['minmax_keep']!r}")
+        _fail(
+            "minmax_keep", f"at most minmax_pool = {out['minmax_pool']}, got {s['minmax_keep']!r}"
+        )
     if out["minmax_every"] and (s["robust"] is True or out["optimizer"] != "adam"):
         _fail("minmax_every", "min-max tuning runs with optimizer = adam on nominal plants")
     if not isinstance(s["robust"], bool):

@@ -70,8 +70,10 @@ def objective_weights(
     if objective == "cvar":
         k = max(1, int(np.ceil(q * n_pool - 1e-9)))
         masked = jnp.where(ok, c, -jnp.inf)
-        rank = jnp.zeros((n_pool,), jnp.int32).at[jnp.argsort(-masked)].set(
-            jnp.arange(n_pool, dtype=jnp.int32)
+        rank = (
+            jnp.zeros((n_pool,), jnp.int32)
+            .at[jnp.argsort(-masked)]
+            .set(jnp.arange(n_pool, dtype=jnp.int32))
         )
         k_eff = jnp.maximum(jnp.minimum(k, n_ok), 1)
         w = jnp.where(ok & (rank < k_eff), 1.0 / k_eff, 0.0).astype(costs.dtype)
@@ -80,7 +82,9 @@ def objective_weights(
         z = jnp.where(ok, c / (temperature * scale), -jnp.inf)
         w = jax.nn.softmax(z)
     else:
-        raise ValueError(f"tuning.minmax_objective: expected one of {OBJECTIVES}, got {objective!r}")
+        raise ValueError(
+            f"tuning.minmax_objective: expected one of {OBJECTIVES}, got {objective!r}"
+        )
     w = jnp.where(n_ok > 0, w, 1.0 / n_pool)
     if n_fresh == 0:
         return w
@@ -182,7 +186,9 @@ def tune(
     refresh.
     Returns a :class:`tuning.optimize.TuneResult` (``best_theta`` is the last gains)."""
     if objective not in OBJECTIVES:
-        raise ValueError(f"tuning.minmax_objective: expected one of {OBJECTIVES}, got {objective!r}")
+        raise ValueError(
+            f"tuning.minmax_objective: expected one of {OBJECTIVES}, got {objective!r}"
+        )
     if keep > pool:
         raise ValueError(f"tuning.minmax_keep: at most minmax_pool = {pool}, got {keep}")
     t0 = time.perf_counter()
@@ -270,9 +276,7 @@ def tune(
             pool_held=held,
             rollouts=rollouts,
             heldout_cost=None,
-            values=params.values_of_flat(
-                problem.space, theta, ravel_pytree(theta)[0]
-            ),
+            values=params.values_of_flat(problem.space, theta, ravel_pytree(theta)[0]),
         )
         if (i + 1) % rs.eval_every == 0 or i + 1 == rs.iterations:
             entry["heldout_cost"] = float(np.mean(jax.device_get(ev(theta, ho_eta, None).cost)))
