@@ -265,6 +265,11 @@ def test_adaptive_learns_the_restoring_force_at_the_target():
 
 
 def test_gradient_in_gamma_forward_reverse_differences():
+    """d cost / d Gamma of an adaptive rollout on a mismatched plant: reverse mode (through the
+    checkpointed scan) = forward mode = central differences (float64). The rollout is the stage
+    loop (``for_gradient=False``), the form in which tuning takes its forward-mode gradients
+    (``tuning.members``); the written-out form is differentiated in the tuning and worst-case
+    gradient tests."""
     plant = mismatch.perturb(vehicle.odin(F64), 1.1, 0.98, jnp.asarray([0.0, 0.01, 0.01]))
     system = _system("adaptive", plant)
     x0 = closed_loop.initial_state(system, jnp.asarray(TARGET + [2.0, -1.0, 1.0, 0.1, 0, 0]))
@@ -273,7 +278,9 @@ def test_gradient_in_gamma_forward_reverse_differences():
         comp = dataclasses.replace(system.ctrl.comp, gamma=gamma)
         s = dataclasses.replace(system, ctrl=dataclasses.replace(system.ctrl, comp=comp))
         x = closed_loop.initial_state(s, x0.eta)
-        traj, summ = rollouts.rollout(s, x, 0.02, 150, save_every=10, checkpoint=True)
+        traj, summ = rollouts.rollout(
+            s, x, 0.02, 150, save_every=10, checkpoint=True, for_gradient=False
+        )
         eb = traj.eta - jnp.asarray(TARGET)
         return jnp.sum(eb * eb) + 1e-6 * jnp.sum(traj.comp**2)
 
