@@ -22,7 +22,7 @@ Definitions (the Monte Carlo, the studies and ``summary.json`` use exactly these
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -50,6 +50,35 @@ def percentiles(x: Any, qs=PERCENTILES) -> dict[str, float]:
     return {f"p{q}": percentile(x, q) for q in qs}
 
 
+class Outcomes(NamedTuple):
+    """Per-member outcome masks (N,) bool: ``ok`` did not diverge, ``settled`` entered the
+    settling ball, ``in_set`` reached the target set, ``success`` either of the two and not
+    unresolved."""
+
+    ok: np.ndarray
+    settled: np.ndarray
+    in_set: np.ndarray
+    success: np.ndarray
+
+
+def outcomes(
+    diverged: np.ndarray,
+    ball: np.ndarray,
+    region: np.ndarray,
+    unresolved: np.ndarray | None = None,
+) -> Outcomes:
+    """The definition of success: a member that did not diverge and settled (``ball``, its
+    settling time, finite) or reached the target set (``region`` finite), unless verification
+    left it ``unresolved``."""
+    ok = ~np.asarray(diverged, bool)
+    settled = np.isfinite(np.asarray(ball, float)) & ok
+    in_set = np.isfinite(np.asarray(region, float)) & ok
+    success = settled | in_set
+    if unresolved is not None:
+        success = success & ~np.asarray(unresolved, bool)
+    return Outcomes(ok, settled, in_set, success)
+
+
 def statistics(
     *,
     eta_final: np.ndarray,
@@ -69,17 +98,12 @@ def statistics(
     """
     diverged = np.asarray(diverged, bool)
     n = diverged.size
-    ok = ~diverged
     eb = np.asarray(eta_final, float) - np.asarray(eta_d, float)
     pos_err = np.linalg.norm(eb[:, :3], axis=1)
     ang_err = np.max(np.abs(eb[:, 3:]), axis=1)
     ball = np.asarray(settle.ball, float)
     region = np.asarray(settle.region, float)
-    settled = np.isfinite(ball) & ok
-    in_set = np.isfinite(region) & ok
-    success = settled | in_set
-    if unresolved is not None:
-        success = success & ~np.asarray(unresolved, bool)
+    ok, settled, in_set, success = outcomes(diverged, ball, region, unresolved)
     v_bad = (np.asarray(v_count) > 0) & ok
     return {
         "n": n,

@@ -49,7 +49,7 @@ import numpy as np
 from auvjax import batch, closed_loop, compensation, config, mismatch, sensing
 from auvjax.analysis import verification
 from auvjax.analysis.monitors import attitude_monitor, chatter_monitor
-from auvjax.analysis.statistics import percentiles
+from auvjax.analysis.statistics import outcomes, percentiles
 from auvjax.experiments import montecarlo
 from auvjax.experiments.montecarlo import draw_poses
 from auvjax.io import plots, results
@@ -128,20 +128,17 @@ def _stats(res: dict[str, np.ndarray], eta_d) -> dict[str, Any]:
     :func:`~auvjax.experiments.montecarlo.result_arrays`, after verification when on): an
     unresolved member is not a success, and ``verification`` counts the flagged ones."""
     diverged = np.asarray(res["diverged"])
-    ok = ~diverged
     eb = np.asarray(res["eta_final"], float) - np.asarray(eta_d, float)
     pos = np.linalg.norm(eb[:, :3], axis=1)
     ball = np.asarray(res["settle_time"], float)
-    region = np.asarray(res["target_set_time"], float)
-    success = (np.isfinite(ball) | np.isfinite(region)) & ok
     status = res.get("verification")
-    if status is not None:
-        success &= status != verification.UNRESOLVED
+    unresolved = None if status is None else status == verification.UNRESOLVED
+    ok, settled, _, success = outcomes(diverged, ball, res["target_set_time"], unresolved)
     out = {
         "n": int(diverged.size),
         "diverged": int(diverged.sum()),
         "success_rate": float(success.mean()),
-        "settled_rate": float((np.isfinite(ball) & ok).mean()),
+        "settled_rate": float(settled.mean()),
         "settling_time_s": percentiles(ball[ok]),
         "final_position_error_m": percentiles(pos[ok]),
         "final_angle_error_max_rad": percentiles(np.max(np.abs(eb[ok, 3:]), axis=1)),
