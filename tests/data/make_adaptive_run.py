@@ -16,6 +16,8 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+from make_core_run import save  # noqa: E402  (this folder: run as a script)
+
 from auvjax import closed_loop, config, rollouts  # noqa: E402
 
 OUT = Path(__file__).with_name("adaptive_2s.npz")
@@ -37,15 +39,7 @@ def run(dtype, name):
 
 
 def main() -> None:
-    data = {**run(jnp.float64, "f64"), **run(jnp.float32, "f32")}
-    if OUT.exists():
-        old = np.load(OUT)
-        print(f"stored with JAX {old['jax_version']}")
-        for key, new in data.items():
-            scale = max(float(np.max(np.abs(old[key]))), 1e-300)
-            rel = np.max(np.abs(new - old[key])) / scale
-            print(f"{key:10s} max |new - old| / max |old| = {rel:.2e}")
-    np.savez(OUT, jax_version=np.asarray(jax.__version__), **data)
+    save(OUT, {**run(jnp.float64, "f64"), **run(jnp.float32, "f32")})
 
 
 if __name__ == "__main__":

@@ -37,14 +37,20 @@ def main() -> None:
             traj, _ = rollout.rollout(system, x0, 0.01, 200)
             for field in ("eta", "nu", "tau", "eps", "v"):
                 data[f"{law}_{name}_{field}"] = np.asarray(getattr(traj, field))
-    if OUT.exists():
-        old = np.load(OUT)
+    save(OUT, data)
+
+
+def save(out: Path, data: dict[str, np.ndarray]) -> None:
+    """Print how far ``data`` moved from the run stored at ``out`` (if any), then store it there
+    with the JAX version that wrote it (also used by ``make_adaptive_run.py``)."""
+    if out.exists():
+        old = np.load(out)
         print(f"stored with JAX {old['jax_version'] if 'jax_version' in old else 'unknown'}")
         for key, new in data.items():
             scale = max(float(np.max(np.abs(old[key]))), 1e-300)
             rel = np.max(np.abs(new - old[key])) / scale
             print(f"{key:22s} max |new - old| / max |old| = {rel:.2e}")
-    np.savez(OUT, jax_version=np.asarray(jax.__version__), **data)
+    np.savez(out, jax_version=np.asarray(jax.__version__), **data)
 
 
 if __name__ == "__main__":
