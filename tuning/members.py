@@ -150,17 +150,12 @@ def primal_members(eta0: jax.Array, plants, n_members: int, p: int, dtype):
     return pad(eta0), xp.zeros((n_members, p), dtype), jax.tree.map(pad, plants)
 
 
-def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False):
-    """:class:`Linearisation` at the flat unknowns ``x`` (P,) from one ``jax.jvp`` over the
-    members (``tangent_members`` or ``primal_members``), split over the devices
-    (``sharding.map_members``). Traceable.
-
-    residual_form False: the cost from the rollout's monitors and its directional derivative
-    per member. True: the stored residuals (``cost.residuals``) and their tangents, which also
-    give the Gauss-Newton matrix ``2 J^T J``; cost and gradient are the same quantities.
-    """
+def jvp_members(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False):
+    """One ``jax.jvp`` over the members (``tangent_members`` or ``primal_members``) at the flat
+    unknowns ``x`` (P,), split over the devices (``sharding.map_members``): ``(out, bad,
+    d_out)`` per member, the cost (or, ``residual_form``, the stored residuals), whether it
+    diverged, and the tangent of ``out``. Traceable."""
     m, p = tangents.shape
-    b = m // p
 
     def local(xx, mem):
         e, t, pl = mem
@@ -180,9 +175,22 @@ def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form
         (out, bad), (d_out, _) = jax.jvp(f, (x_m,), (t,))
         return out, bad, d_out
 
-    out, bad, d_out = sharding.map_members(
+    return sharding.map_members(
         local, x, (eta_m, tangents, plants_m), shard=sharding.use_mesh("auto", m)
     )
+
+
+def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False):
+    """:class:`Linearisation` at the flat unknowns ``x`` (P,) from one ``jax.jvp`` over the
+    members (:func:`jvp_members`). Traceable.
+
+    residual_form False: the cost from the rollout's monitors and its directional derivative
+    per member. True: the stored residuals (``cost.residuals``) and their tangents, which also
+    give the Gauss-Newton matrix ``2 J^T J``; cost and gradient are the same quantities.
+    """
+    m, p = tangents.shape
+    b = m // p
+    out, bad, d_out = jvp_members(problem, x, unravel, eta_m, tangents, plants_m, residual_form)
     div_cost = jnp.asarray(problem.cs.divergence_cost, x.dtype)
     if residual_form:
         r = out.reshape(m, -1)

@@ -34,7 +34,6 @@ import optax
 from jax.flatten_util import ravel_pytree
 from tqdm.auto import tqdm
 
-from auvjax import sharding
 from tuning import members, optimize, params, worst
 from tuning.config import MINMAX_OBJECTIVES as OBJECTIVES
 
@@ -95,29 +94,15 @@ def objective_weights(
 def member_gradients(problem: optimize.Problem):
     """jitted ``(theta, eta0 (B, 6)) -> (costs (B,), gradients (B, P) in the flat unknowns,
     usable (B,) bool)`` on nominal plants: one ``jax.jvp`` over B * P tangent members, as
-    ``tuning.members.linearise`` (forward mode), but each pose's gradient kept; a member that
+    ``tuning.members.linearise`` (``members.jvp_members``, forward mode), but each pose's
+    gradient kept; a member that
     diverged or whose gradient is not finite has a zero gradient and is not usable."""
 
     def run(theta, eta0):
         x, unravel = ravel_pytree(theta)
         p = x.shape[0]
-        eta_m, tangents, _ = members.tangent_members(eta0, None, p, x.dtype)
-
-        def local(xx, mem):
-            e, t = mem
-            x_m = jnp.broadcast_to(xx, (e.shape[0], p))
-
-            def f(z):
-                res = members.results(problem, jax.vmap(unravel)(z), e, None)
-                return res.cost, res.diverged
-
-            (c, bad), (dc, _) = jax.jvp(f, (x_m,), (t,))
-            return c, bad, dc
-
-        m = eta_m.shape[0]
-        c, bad, dc = sharding.map_members(
-            local, x, (eta_m, tangents), shard=sharding.use_mesh("auto", m)
-        )
+        mem = members.tangent_members(eta0, None, p, x.dtype)
+        c, bad, dc = members.jvp_members(problem, x, unravel, *mem)
         b = eta0.shape[0]
         grads = dc.reshape(b, p)
         usable = ~bad.reshape(b, p)[:, 0] & jnp.all(jnp.isfinite(grads), axis=1)
