@@ -38,11 +38,13 @@ FIGURES = ROOT / "docs" / "figures"
 #: The problems: tuned parameters and whether the plants are perturbed.
 #: Per-axis tuning (25 unknowns) trains on 32 poses, the default 16 on 5 unknowns
 #: (docs/tuning.md#why-the-defaults).
+#: The per-axis problems: their longer runs take XLA's full optimisation (docs/tuning.md).
+AXES = "k_d k_v lam delta"
 PROBLEMS = {
     "scalar-nominal": dict(per_axis="", robust=False),
     "scalar-robust": dict(per_axis="", robust=True),
-    "per_axis-nominal": dict(per_axis="k_d k_v lam delta", robust=False, batch=32),
-    "per_axis-robust": dict(per_axis="k_d k_v lam delta", robust=True, batch=32),
+    "per_axis-nominal": dict(per_axis=AXES, robust=False, batch=32, compile_effort="full"),
+    "per_axis-robust": dict(per_axis=AXES, robust=True, batch=32, compile_effort="full"),
 }
 #: Gradient methods: ``[tuning]`` overrides (the default optimizer first).
 GRADIENT = {
@@ -243,15 +245,16 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     # the run's own linearisation program, now compiled, timed alone on a training batch
     (_, _, calls, n_front) = next(v for k, v in pr.cache.items() if k[0] == "programs")[-1]
     x = ravel_pytree(optimize.initial_theta(pr))[0]
-    where = optimize.placement(rs.batch * space.size)
+    parts = optimize.lin_parts(rs, space.size)
+    where = optimize.placement(rs.batch * space.size) if parts == 1 else None
     stack = calls["draws"](0)
     idx = optimize.place(np.int32(n_front), where)
     x = optimize.place(x, where)
-    jax.block_until_ready(calls["lin"](x, stack, idx))
+    jax.block_until_ready(calls["lin_all"](x, stack, idx))
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        jax.block_until_ready(calls["lin"](x, stack, idx))
+        jax.block_until_ready(calls["lin_all"](x, stack, idx))
         times.append(time.perf_counter() - t)
     grad_s = float(np.median(times))
     hist = res.history[1:]
@@ -527,8 +530,8 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             "",
             "Medians over the seeds. *Compile s*: the programs each run compiles ahead of time "
             "(the gradient's linearisation, its solver's update and, where it has one, its "
-            "held-out program, summed, though the update compiles while the linearisation is "
-            "traced; a baseline's member "
+            "held-out program, summed, though the update is traced and compiled while the "
+            "linearisation compiles; a baseline's member "
             "evaluation; evosax's ask and tell compile at their first call, see "
             "[Compile time](#compile-time)). *Best held-out*: the lowest held-out cost of "
             "the run. "
@@ -579,11 +582,17 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             "`jax.log_compiles` counts every program, the small ones an eager operation compiles "
             "included). The "
             "gradient's one large program is the linearisation (a `jax.jvp` with the tangents in "
-            "the member axis, which also evaluates the held-out set), with the solver's small "
-            "update compiled in a second thread while the linearisation is traced (XLA releases "
-            "the interpreter lock while it compiles); CMA-ES compiles its member "
-            "evaluation and evosax's ask and tell. Training and held-out poses are drawn with "
-            "NumPy on the host, so no run compiles a draw. Medians over the runs.",
+            "the member axis, which also evaluates the held-out set), compiled in a second "
+            "thread while the solver's small update is traced and compiled beside it (XLA "
+            "releases the interpreter lock while it compiles); CMA-ES compiles its member "
+            "evaluation and evosax's ask and tell. On a CPU host with several devices both the "
+            "linearisation and the member evaluation are single-device programs, each call run "
+            "once per device on its share of the members, side by side from threads "
+            "(`optimize.host_parts`: XLA:CPU runs concurrent calls of one executable in "
+            "parallel, and the program compiles sooner than its `shard_map` form), compiled at "
+            "`tuning.compile_effort` (default `fast`: XLA's backend optimisation level 1). "
+            "Training and held-out poses are drawn with NumPy on the host, so no run compiles a "
+            "draw. Medians over the runs.",
             "",
             *compile_table(comp),
             "",

@@ -388,6 +388,32 @@ def test_baseline_spends_the_budget_on_the_same_stream(small_problem, monkeypatc
         baseline.run(pr, rs, budget=lam - 1, method="random", batch=1, progress=False)
 
 
+@pytest.mark.parametrize("method", ["cmaes", "random"])
+def test_baseline_in_parts_equals_one_program(small_problem, monkeypatch, method):
+    """On a CPU host with several devices the baseline evaluates its members in parts, calls of
+    one single-device program from threads (optimize.host_parts), as the gradient does: the same
+    held-out costs, training costs and best gains as one program over all the members."""
+    from tuning import baseline
+
+    pr, sec = small_problem
+    rs = optimize.run_settings_from_config(sec)
+    if method == "random":
+        monkeypatch.setattr(baseline, "evosax_available", lambda: False)
+        monkeypatch.setattr(baseline, "cma_available", lambda: False)
+    lam = baseline.popsize(pr.space.size)
+    runs = {}
+    for parts in (1, 2):
+        monkeypatch.setattr(optimize, "host_parts", lambda m, p=parts: p)
+        runs[parts] = baseline.run(pr, rs, budget=6 * lam, method="cmaes", batch=2, progress=False)
+    one, two = runs[1], runs[2]
+    assert len(one.history) == len(two.history) == 4
+    for key in ("heldout_cost", "train_cost"):
+        got = [h[key] for h in two.history[1:]]
+        np.testing.assert_allclose(got, [h[key] for h in one.history[1:]], rtol=1e-9, err_msg=key)
+    for a, b in zip(jax.tree.leaves(one.best_theta), jax.tree.leaves(two.best_theta), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-9)
+
+
 def test_an_adaptive_tuning_method_integrates_at_the_scenarios_tolerances():
     """``tuning.method = "tsit5"`` takes ``sim.rtol`` and ``sim.atol``: the member cost and its
     residual form change with them (and agree with each other at both)."""

@@ -112,10 +112,29 @@ def run(
             f"tuning.baseline_batch: one generation ({lam} candidates x {batch} poses) exceeds "
             f"the budget of {budget} rollouts"
         )
-    ev = optimize.members_evaluator(problem)
+    # on a CPU host with several devices, the members in equal parts, each a call of one
+    # single-device program, run side by side, as the gradient's linearisation does
+    # (optimize.host_parts); else one program with the members split over the devices inside it
+    parts = optimize.host_parts(lam * batch)
+    parts = parts if rs.heldout % parts == 0 else 1
+    ev = optimize.members_evaluator(problem, parts, rs.compile_effort)
     # every array kept where the evaluation program first saw it (optimize.placement)
-    where = optimize.placement(lam * batch)
+    where = optimize.placement(lam * batch) if parts == 1 else None
     jit = lambda fn: optimize.jit_placed(fn, where)  # noqa: E731
+
+    def split(tree, n: int):
+        """``parts`` equal slices of the member axis of ``tree`` (n members), in order."""
+        k = n // parts
+        return tuple(
+            jax.tree.map(lambda a, i=i: a[i * k : (i + 1) * k], tree) for i in range(parts)
+        )
+
+    def evaluate(mem) -> np.ndarray:
+        """Every member's cost (host array) of ``mem``, a tuple of parts (``split``)."""
+        return np.concatenate(
+            [np.asarray(r.cost) for r in jax.device_get(optimize.run_parts(ev, mem))]
+        )
+
     x0 = optimize.place(x0, where)
     block = optimize.DRAW_BLOCK
 
@@ -127,14 +146,17 @@ def run(
             for g in range(blk * block, (blk + 1) * block)
         ]
         train = jax.tree.map(lambda *a: np.stack(a), *train)
-        return optimize.place((optimize.heldout_draw(problem, rs), train), where)
+        ho_eta, ho_plants = optimize.heldout_draw(problem, rs)
+        ho = split((ho_eta, ho_plants), ho_eta.shape[0])
+        return optimize.place((ho, train), where)
 
     def candidates_of(xs, train, idx):
         """The members of one generation: candidate c at pose b is member c * batch + b."""
         eta0, plants = jax.tree.map(lambda a: a[idx], train)
         rep = lambda a: jnp.repeat(a, batch, axis=0)  # noqa: E731
         tile = lambda a: jnp.tile(a, (lam,) + (1,) * (a.ndim - 1))  # noqa: E731
-        return jax.vmap(unravel)(rep(xs.astype(dtype))), tile(eta0), jax.tree.map(tile, plants)
+        mem = jax.vmap(unravel)(rep(xs.astype(dtype))), tile(eta0), jax.tree.map(tile, plants)
+        return split(mem, lam * batch)
 
     def fitness_of(costs):
         return jnp.mean(costs.reshape(lam, batch), axis=1)
@@ -147,11 +169,11 @@ def run(
         if blk not in stack:
             stack.clear()
             stack[blk] = draws(blk)
-        (ho_eta, ho_plants), train = stack[blk]
-        return ho_eta, ho_plants, train, optimize.place(np.int32(g % block), where)
+        ho, train = stack[blk]
+        return ho, train, optimize.place(np.int32(g % block), where)
 
-    ho_eta, ho_plants, _, _ = train_of(0)
-    n_ho = ho_eta.shape[0]
+    ho, _, _ = train_of(0)
+    n_ho = ho[0][0].shape[0]  # poses of one part
     compile_s = {}
 
     @jit
@@ -163,12 +185,13 @@ def run(
     def heldout(x) -> float:
         t = time.perf_counter()
         # the mean on the host: an eager mean would compile a program of its own
-        h = float(np.mean(jax.device_get(ev(heldout_members(x), ho_eta, ho_plants).cost)))
+        th = heldout_members(x)
+        h = float(np.mean(evaluate([(th, *part) for part in ho])))
         heldout_time[0] += time.perf_counter() - t
         return h
 
     t = time.perf_counter()
-    ev.lower(heldout_members(x0), ho_eta, ho_plants).compile()
+    ev.lower(heldout_members(x0), *ho[0]).compile()
     compile_s["evaluation"] = time.perf_counter() - t
     history = [dict(generation=0, rollouts=0, train_cost=None, heldout_cost=heldout(x0))]
     history[0].update(wall_s=time.perf_counter() - t0, heldout_s=heldout_time[0])
@@ -224,10 +247,10 @@ def run(
         state = init()
         rec = x0
         for g in range(n_gen):
-            _, _, train, idx = train_of(g)
+            _, train, idx = train_of(g)
             gi = optimize.place(np.int32(g), where)
             xs, state, mem = ask(state, gi, train, idx)
-            state, fs = tell(state, xs, ev(*mem).cost, gi)
+            state, fs = tell(state, xs, optimize.place(evaluate(mem), where), gi)
             rec = state.mean
             if record(g, jax.device_get(fs), rec):
                 break
@@ -240,9 +263,9 @@ def run(
         )
         rec = x0
         for g in range(n_gen):
-            _, _, train, idx = train_of(g)
+            _, train, idx = train_of(g)
             xs = np.asarray(es.ask())
-            costs = jax.device_get(ev(*candidates(optimize.place(xs, where), train, idx)).cost)
+            costs = evaluate(candidates(optimize.place(xs, where), train, idx))
             fs = np.mean(np.asarray(costs, np.float64).reshape(lam, batch), axis=1)
             es.tell(list(xs), fs.tolist())
             rec = np.asarray(es.result.xfavorite)
@@ -254,11 +277,11 @@ def run(
         best = np.asarray(x0, np.float64)
         x0_host = best.copy()
         for g in range(n_gen):
-            _, _, train, idx = train_of(g)
+            _, train, idx = train_of(g)
             xs = np.stack(
                 [best] + [x0_host + sigma * rng.standard_normal(x0.size) for _ in range(lam - 1)]
             )
-            costs = jax.device_get(ev(*candidates(optimize.place(xs, where), train, idx)).cost)
+            costs = evaluate(candidates(optimize.place(xs, where), train, idx))
             fs = np.mean(np.asarray(costs, np.float64).reshape(lam, batch), axis=1)
             best = xs[int(np.argmin(fs))]
             if record(g, fs, optimize.place(best, where)):

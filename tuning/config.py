@@ -33,6 +33,7 @@ EFFORTS = ("torque", "thrust")
 OPTIMIZERS = ("lm", "lbfgs", "adam")
 #: Ways of evaluating the held-out cost (``tuning.optimize``).
 HELDOUT_PROGRAMS = ("auto", "shared", "primal")
+COMPILE_EFFORTS = ("fast", "full")
 
 DEFAULTS: dict[str, Any] = {
     # what is tuned (K_d, K_v, alpha, lambda, delta by default; K, k1, k2 optional)
@@ -85,6 +86,7 @@ DEFAULTS: dict[str, Any] = {
     "grad_mode": "forward",
     "eval_every": 5,
     "heldout_program": "auto",
+    "compile_effort": "fast",
     "patience": 4,
     "min_delta": 1e-3,
     # gradient-free baseline
@@ -357,6 +359,7 @@ def validate(section: Mapping[str, Any]) -> dict[str, Any]:
         _fail("grad_mode", "reverse mode is available with tuning.optimizer = adam only")
     out["eval_every"] = _integer("eval_every", s["eval_every"], 1)
     out["heldout_program"] = _choice("heldout_program", s["heldout_program"], HELDOUT_PROGRAMS)
+    out["compile_effort"] = _choice("compile_effort", s["compile_effort"], COMPILE_EFFORTS)
     out["patience"] = _integer("patience", s["patience"], 1)
     out["min_delta"] = _number("min_delta", s["min_delta"], allow_zero=True)
     out["baseline"] = _choice("baseline", s["baseline"], BASELINES)
@@ -447,6 +450,8 @@ KEY_DOCS = {
     "and best gains)",
     "heldout_program": "auto | shared (through the gradient's program: one compile) | primal "
     "(a plain evaluation program of its own)",
+    "compile_effort": "fast (the gradient's program compiled at XLA's optimisation level 1: "
+    "compiles sooner, runs a little slower) | full (XLA's default level)",
     "patience": "stop after this many held-out evaluations without relative gain min_delta",
     "baseline": "gradient-free baseline: cmaes (evosax, jitted) | pycma | random | none",
     "baseline_rollouts": "training rollouts of the baseline (0: as many as the gradient run)",

@@ -150,11 +150,13 @@ def primal_members(eta0: jax.Array, plants, n_members: int, p: int, dtype):
     return pad(eta0), xp.zeros((n_members, p), dtype), jax.tree.map(pad, plants)
 
 
-def jvp_members(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False):
+def jvp_members(
+    problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False, shard="auto"
+):
     """One ``jax.jvp`` over the members (``tangent_members`` or ``primal_members``) at the flat
-    unknowns ``x`` (P,), split over the devices (``sharding.map_members``): ``(out, bad,
-    d_out)`` per member, the cost (or, ``residual_form``, the stored residuals), whether it
-    diverged, and the tangent of ``out``. Traceable."""
+    unknowns ``x`` (P,), split over the devices (``sharding.map_members``; ``shard=False``: one
+    device): ``(out, bad, d_out)`` per member, the cost (or, ``residual_form``, the stored
+    residuals), whether it diverged, and the tangent of ``out``. Traceable."""
     m, p = tangents.shape
 
     def local(xx, mem):
@@ -176,13 +178,15 @@ def jvp_members(problem, x, unravel, eta_m, tangents, plants_m=None, residual_fo
         return out, bad, d_out
 
     return sharding.map_members(
-        local, x, (eta_m, tangents, plants_m), shard=sharding.use_mesh("auto", m)
+        local, x, (eta_m, tangents, plants_m), shard=bool(shard) and sharding.use_mesh(shard, m)
     )
 
 
-def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False):
+def linearise(
+    problem, x, unravel, eta_m, tangents, plants_m=None, residual_form=False, shard="auto"
+):
     """:class:`Linearisation` at the flat unknowns ``x`` (P,) from one ``jax.jvp`` over the
-    members (:func:`jvp_members`). Traceable.
+    members (:func:`jvp_members`, with its ``shard``). Traceable.
 
     residual_form False: the cost from the rollout's monitors and its directional derivative
     per member. True: the stored residuals (``cost.residuals``) and their tangents, which also
@@ -190,7 +194,9 @@ def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form
     """
     m, p = tangents.shape
     b = m // p
-    out, bad, d_out = jvp_members(problem, x, unravel, eta_m, tangents, plants_m, residual_form)
+    out, bad, d_out = jvp_members(
+        problem, x, unravel, eta_m, tangents, plants_m, residual_form, shard
+    )
     div_cost = jnp.asarray(problem.cs.divergence_cost, x.dtype)
     if residual_form:
         r = out.reshape(m, -1)
@@ -210,3 +216,17 @@ def linearise(problem, x, unravel, eta_m, tangents, plants_m=None, residual_form
     gns = jnp.where(usable[:, None, None], gns, 0.0)
     cost = jnp.mean(costs.reshape(b, p)[:, 0])
     return Linearisation(cost, jnp.mean(grads, 0), jnp.mean(gns, 0), costs, bad_b, usable)
+
+
+def combine(parts) -> Linearisation:
+    """One :class:`Linearisation` of the members of ``parts`` (a sequence of Linearisations of
+    equal numbers of poses, in member order): means of the means, the per-member and per-pose
+    fields concatenated. Traceable; one part is returned as it is."""
+    if len(parts) == 1:
+        return parts[0]
+    mean = lambda *a: sum(a) / len(a)  # noqa: E731
+    cat = lambda *a: jnp.concatenate(a)  # noqa: E731
+    return Linearisation(
+        *(mean(*f) for f in zip(*(p[:3] for p in parts), strict=True)),
+        *(cat(*f) for f in zip(*(p[3:] for p in parts), strict=True)),
+    )

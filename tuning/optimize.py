@@ -119,14 +119,19 @@ def batch_evaluator(problem: Problem) -> Callable:
     return problem.cache["eval"]
 
 
-def members_evaluator(problem: Problem) -> Callable:
+def members_evaluator(problem: Problem, parts: int = 1, effort: str = "full") -> Callable:
     """jitted ``(theta_m (leading M axis), eta0 (M, 6), plants) -> MemberResult``: every member
-    with its own gains (gradient-free candidates). Built once per problem."""
-    if "eval_members" not in problem.cache:
-        problem.cache["eval_members"] = jax.jit(
-            lambda th, e, p: members.evaluate(problem, th, e, p)
-        )
-    return problem.cache["eval_members"]
+    with its own gains (gradient-free candidates), compiled with ``COMPILE_OPTIONS[effort]``.
+    ``parts`` 1: the members split over the devices inside the program; more: the program of
+    one part, on one device (:func:`host_parts`). Built once per problem, parts and effort."""
+    key = ("eval_members", parts > 1, effort)
+    if key not in problem.cache:
+        if parts > 1:
+            fn = lambda th, e, p: members.results(problem, th, e, p)  # noqa: E731
+        else:
+            fn = lambda th, e, p: members.evaluate(problem, th, e, p)  # noqa: E731
+        problem.cache[key] = jit_placed(fn, None, COMPILE_OPTIONS[effort])
+    return problem.cache[key]
 
 
 def _finite_tree(tree) -> jax.Array:
@@ -217,6 +222,7 @@ class RunSettings:
     grad_mode: str = "forward"
     eval_every: int = 2
     heldout_program: str = "auto"
+    compile_effort: str = "full"
     patience: int = 10
     min_delta: float = 1e-3
     pose_distance: tuple = (1.0, 8.0)
@@ -244,6 +250,7 @@ def run_settings_from_config(section: Mapping) -> RunSettings:
         grad_mode=section["grad_mode"],
         eval_every=int(section["eval_every"]),
         heldout_program=section["heldout_program"],
+        compile_effort=section["compile_effort"],
         patience=int(section["patience"]),
         min_delta=float(section["min_delta"]),
         pose_distance=tuple(float(v) for v in section["pose_distance"]),
@@ -420,13 +427,59 @@ def strong(tree):
     return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
 
 
-def jit_placed(fn, where):
-    """``jax.jit`` whose outputs are put at ``where`` (a :func:`placement`)."""
-    return jax.jit(fn) if where is None else jax.jit(fn, out_shardings=where)
+def jit_placed(fn, where, compiler_options=None):
+    """``jax.jit`` whose outputs are put at ``where`` (a :func:`placement`), compiled with
+    XLA's ``compiler_options`` (None: its defaults)."""
+    kw = {} if compiler_options is None else dict(compiler_options=compiler_options)
+    return jax.jit(fn, **kw) if where is None else jax.jit(fn, out_shardings=where, **kw)
+
+
+#: XLA options of the linearisation program per ``compile_effort``. "fast": backend optimisation
+#: level 1, which compiles it sooner and runs it a little slower; a short run, the paper's five
+#: gains, is over before the slower calls add up to the compile time saved
+#: (docs/tuning-race.md#compile-time).
+COMPILE_OPTIONS = {"full": None, "fast": {"xla_backend_optimization_level": 1}}
 
 
 #: Training batches drawn on the host and sent to the devices together, as one stack.
 DRAW_BLOCK = 16
+
+
+def host_parts(m: int) -> int:
+    """Into how many calls ``m`` members split on a CPU host: one per device where the members
+    would be split over the devices (``sharding.use_mesh``) and they divide evenly, else 1 (one
+    call, its members split over the devices inside it, as on an accelerator). The parts are
+    calls of one single-device program made side by side from threads (:func:`run_parts`):
+    XLA:CPU runs concurrent calls of one executable in parallel, and the single-device program
+    compiles faster than its ``shard_map`` form, which the SPMD partitioner has to process
+    (docs/tuning-race.md#compile-time)."""
+    devs = jax.local_devices()
+    if devs[0].platform != "cpu" or len(devs) < 2 or m % len(devs):
+        return 1
+    return len(devs) if sharding.use_mesh("auto", m) else 1
+
+
+def lin_parts(rs: RunSettings, n_unknowns: int) -> int:
+    """:func:`host_parts` of a forward-mode linearisation's ``batch * n_unknowns`` members, each
+    part whole poses; 1 for reverse mode and for L-BFGS (one program with its line search)."""
+    if rs.grad_mode != "forward" or rs.optimizer == "lbfgs":
+        return 1
+    parts = host_parts(rs.batch * n_unknowns)
+    return parts if rs.batch % parts == 0 else 1
+
+
+_POOL: list = []
+
+
+def run_parts(fn, args) -> tuple:
+    """``(fn(*args[0]), fn(*args[1]), ...)``, the calls made side by side from threads and
+    waited for (:func:`host_parts`); a single call is dispatched without waiting."""
+    if len(args) == 1:
+        return (fn(*args[0]),)
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=len(jax.local_devices())))
+    later = [_POOL[0].submit(lambda a=a: jax.block_until_ready(fn(*a))) for a in args[1:]]
+    return (jax.block_until_ready(fn(*args[0])), *(f.result() for f in later))
 
 
 class _Stage(NamedTuple):
@@ -440,15 +493,19 @@ class _Stage(NamedTuple):
     n_front: int
 
 
-def _stage_calls(problem, rs, solver, unravel, where, front) -> dict:
+def _stage_calls(problem, rs, solver, unravel, where, front, parts: int = 1) -> dict:
     """The jitted calls of one fidelity.
 
     ``draws(block)``: a stack of member sets (leading axis: entries), drawn on the host and
     placed on the devices, the ``front`` held-out chunks first (poses with zero tangents;
     ``front`` is a function returning them as NumPy arrays, or None), then the training batches
     ``block * DRAW_BLOCK + (0 .. DRAW_BLOCK - 1)``, as the members the linearisation takes.
-    ``lin(x, stack, idx)``: the large program, on entry ``idx``.
-    ``update``: the solver's. Or, for a solver that is one program, ``step(state, stack, idx,
+    ``lin(x, stack, idx, part)``: the large program, on part ``part`` of the members of entry
+    ``idx`` (``parts`` equal parts, :func:`lin_parts`; one part: all of them).
+    ``lin_all(x, stack, idx)``: the tuple of every part's Linearisation, the parts run side by
+    side from threads (waited for; one part is dispatched without waiting).
+    ``update(state, lins, fresh, fresh_next)``: the solver's, on the parts combined
+    (``members.combine``). Or, for a solver that is one program, ``step(state, stack, idx,
     fresh)``.
     """
     p = problem.space.size
@@ -475,7 +532,7 @@ def _stage_calls(problem, rs, solver, unravel, where, front) -> dict:
     if rs.grad_mode == "reverse":
         reverse = _reverse_gradient(problem)
 
-        def lin(x, stack, idx):
+        def lin(x, stack, idx, part):
             eta0, plants = pick(stack, idx)
             c, g, res = reverse(unravel(x), eta0, plants)
             z = jnp.zeros((p, p), x.dtype)
@@ -485,13 +542,32 @@ def _stage_calls(problem, rs, solver, unravel, where, front) -> dict:
 
     else:
 
-        def lin(x, stack, idx):
+        def lin(x, stack, idx, part):
+            mem = pick(stack, idx)
+            if parts > 1:
+                n = mem[1].shape[0] // parts
+                mem = jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, part * n, n), mem)
             return members.linearise(
-                problem, x, unravel, *pick(stack, idx), residual_form=solver.residual_form
+                problem,
+                x,
+                unravel,
+                *mem,
+                residual_form=solver.residual_form,
+                shard="auto" if parts == 1 else False,
             )
 
-    calls["lin"] = jit_placed(lin, where)
-    calls["update"] = jit_placed(solver.update, where)
+    calls["lin"] = jit_placed(lin, where, COMPILE_OPTIONS[rs.compile_effort])
+    ids = [place(np.int32(i), where) for i in range(parts)]
+
+    def lin_all(x, stack, idx):
+        return run_parts(calls["lin"], [(x, stack, idx, i) for i in ids])
+
+    calls["lin_all"] = lin_all
+
+    def update(state, lins, fresh, fresh_next):
+        return solver.update(state, members.combine(lins), fresh, fresh_next)
+
+    calls["update"] = jit_placed(update, where)
     return calls
 
 
@@ -503,26 +579,30 @@ def _timed_compile(fn, *args) -> float:
     return time.perf_counter() - t
 
 
-def _linearisation_shapes(x, m: int, p: int, where) -> members.Linearisation:
-    """The shapes of a forward-mode :class:`members.Linearisation` of ``m`` members and ``p``
-    unknowns (what the solver's update takes), placed at ``where``, without tracing it."""
+def _linearisation_shapes(x, m: int, p: int, where, parts: int = 1) -> tuple:
+    """The shapes of the ``parts`` forward-mode :class:`members.Linearisation` of ``m`` members
+    and ``p`` unknowns in all (what the solver's update takes), placed at ``where``, without
+    tracing them."""
+    m = m // parts
     b = m // p
 
     def sds(shape, dtype):
         return jax.ShapeDtypeStruct(shape, dtype, sharding=where)
 
     f, yes = x.dtype, jnp.bool_
-    return members.Linearisation(
+    one = members.Linearisation(
         sds((), f), sds((p,), f), sds((p, p), f), sds((m,), f), sds((b,), yes), sds((b,), yes)
     )
+    return (one,) * parts
 
 
 class _Compiler:
     """Ahead-of-time compilation of several programs side by side: each is traced and lowered
     here (Python, one at a time), then compiled by a pool of threads while the next is traced.
-    XLA releases the interpreter lock while it compiles, so a small program (the solver's
-    update) submitted first compiles while the large one is traced, instead of at the first
-    step (docs/tuning-race.md#compile-time). Seconds per program (tracing and compiling) are in
+    XLA releases the interpreter lock while it compiles, so the large program (the
+    linearisation), submitted first, compiles while the small ones (the solver's update) are
+    traced and compiled beside it, instead of at the first step
+    (docs/tuning-race.md#compile-time). Seconds per program (tracing and compiling) are in
     ``seconds`` once :meth:`wait` returns."""
 
     def __init__(self, workers: int = 2):
@@ -579,7 +659,9 @@ def tune(
     n_unknowns = x.shape[0]
     fp = _fingerprint(problem, rs, theta)
     m_lin = rs.batch * n_unknowns
-    where = placement(m_lin)
+    parts = lin_parts(rs, n_unknowns)
+    # split into parts, every program is a single-device one: its arrays stay on the default one
+    where = placement(m_lin) if parts == 1 else None
 
     def place_(tree):
         return place(tree, where)
@@ -616,17 +698,23 @@ def tune(
         jax.tree.structure(theta),
         tuple((np.shape(v), str(jnp.asarray(v).dtype)) for v in jax.tree.leaves(theta)),
         where,
+        parts,
     )
     if key not in problem.cache:
         progs = []
         if rs.coarse_iterations > 0:
             pc = coarse_problem(problem, rs)
             sc = solvers.make(rs.optimizer, pc, unravel, rs)
-            progs.append((pc, sc, _stage_calls(pc, rs, sc, unravel, where, None), 0))
+            progs.append((pc, sc, _stage_calls(pc, rs, sc, unravel, where, None, parts), 0))
         sf = solvers.make(rs.optimizer, problem, unravel, rs)
         f = front if shared else None
         progs.append(
-            (problem, sf, _stage_calls(problem, rs, sf, unravel, where, f), len(sizes) * shared)
+            (
+                problem,
+                sf,
+                _stage_calls(problem, rs, sf, unravel, where, f, parts),
+                len(sizes) * shared,
+            )
         )
         problem.cache[key] = progs
     progs = problem.cache[key]
@@ -705,10 +793,11 @@ def tune(
             stack = next((v for k, v in stacks.items() if k[0] == full.start), None)
             stack = stack_of(full, 0) if stack is None else stack
             costs = [
-                full.calls["lin"](xx, stack, place_(np.int32(c))).costs for c in range(len(sizes))
+                [lin.costs for lin in full.calls["lin_all"](xx, stack, place_(np.int32(c)))]
+                for c in range(len(sizes))
             ]
             # summed on the host: an eager sum would compile a program of its own
-            costs = jax.device_get(costs)
+            costs = [np.concatenate(c) for c in jax.device_get(costs)]
             return float(
                 sum(np.sum(c[:n], dtype=np.float64) for c, n in zip(costs, sizes, strict=True))
                 / rs.heldout
@@ -734,12 +823,14 @@ def tune(
                 comp.submit(f"{tag}step", st.calls["step"], carry[0], stack, idx, fresh_at(i0))
             else:
                 f0 = fresh_at(i0)
+                # the linearisation first: the update is lowered while it compiles, and
+                # compiles beside it (the linearisation's HLO passes run on one core), instead
+                # of being lowered before it on the way to the first step
+                part0 = place_(np.int32(0))
+                comp.submit(f"{tag}linearisation", st.calls["lin"], x, stack, idx, part0)
                 if rs.grad_mode == "forward":
-                    # first: it compiles while the linearisation is traced (the compiler itself
-                    # runs on more than one core, so the two compiles would slow each other)
-                    lin_shapes = _linearisation_shapes(x, m_lin, n_unknowns, where)
+                    lin_shapes = _linearisation_shapes(x, m_lin, n_unknowns, where, parts)
                     comp.submit(f"{tag}update", st.calls["update"], carry[0], lin_shapes, f0, f0)
-                comp.submit(f"{tag}linearisation", st.calls["lin"], x, stack, idx)
         if not shared:
             comp.submit("heldout", batch_evaluator(problem), unravel(x), ho_eta, ho_plants)
         if shared and full.start > 0:
@@ -788,9 +879,9 @@ def tune(
                 if "step" in st.calls:
                     solver_state, info = st.calls["step"](solver_state, stack, idx, fresh_at(k))
                 else:
-                    lin = st.calls["lin"](pt, stack, idx)
+                    lins = st.calls["lin_all"](pt, stack, idx)
                     solver_state, info, pt = st.calls["update"](
-                        solver_state, lin, fresh_at(k), fresh_at(k + 1)
+                        solver_state, lins, fresh_at(k), fresh_at(k + 1)
                     )
                 carry = (solver_state, pt)
                 infos.append(info)
