@@ -18,7 +18,9 @@ primal P times, which a ``jax.jacfwd`` (a ``vmap`` of P tangents over one primal
 primal and tangent then share every array shape, so XLA fuses them into one set of kernels: the
 program is smaller and compiles faster, and on CPU it runs no slower (measured on the docs page,
 docs/tuning-race.md). Members are split over the devices by pose (``sharding.map_members``),
-each device rolling out all P tangents of its own poses.
+each device rolling out all P tangents of its own poses; on a CPU host the tuning loop instead
+calls the single-device program once per device on its share of the poses, from threads
+(``shard=False``, ``tuning.optimize.host_parts``).
 """
 
 from __future__ import annotations
