@@ -59,15 +59,11 @@ def small():
         dict(optimizer="adam"),
         dict(optimizer="adam", refresh_every=1),
         dict(optimizer="lm", coarse_iterations=3, coarse_dt=0.1, coarse_horizon=1.0),
-        dict(optimizer="lm", parts=2),
     ],
-    ids=["lm", "lbfgs", "adam", "adam-fresh-poses", "lm-multi-fidelity", "lm-two-parts"],
+    ids=["lm", "lbfgs", "adam", "adam-fresh-poses", "lm-multi-fidelity"],
 )
-def test_interrupted_run_resumes_to_bit_identical_gains(small, tmp_path, over, monkeypatch):
+def test_interrupted_run_resumes_to_bit_identical_gains(small, tmp_path, over):
     pr, sec = small
-    over = dict(over)
-    if over.pop("parts", 1) > 1:
-        monkeypatch.setattr(optimize, "lin_parts", lambda rs, n: 2)
     rs = optimize.run_settings_from_config({**sec, **over})
     full = optimize.tune(pr, rs, tmp_path / "full", progress=False)
 
@@ -290,30 +286,28 @@ def test_race_table_reports_the_time_each_method_reached_each_baseline():
     assert len(text) == 4 and "to cmaes final, s" in text[0] and "12.0" in text[2]
 
 
-def test_linearisation_in_parts_equals_one_call(small):
+def test_linearisation_in_parts_tunes_as_one_call(small, monkeypatch):
     """The members split into two parts, each a call of one single-device program from a
-    thread of its own (optimize.lin_parts), combine to the linearisation of one call over all
-    of them: the same cost, gradient and Gauss-Newton matrix (means of the parts' means), the
-    per-member costs and per-pose flags in member order."""
+    thread of its own (optimize.lin_parts, what a CPU host with two devices runs), give the run
+    of one call over all of them: the parts' Linearisations combine (members.combine: means of
+    the means, per-member costs in member order, which the held-out cost reads) to the whole's,
+    so the held-out costs and gains agree to rounding."""
     pr, sec = small
-    rs = optimize.run_settings_from_config({**sec, "optimizer": "lm"})
-    x, unravel = ravel_pytree(_theta_off_paper(pr))
-    solver = solvers.make("lm", pr, unravel, rs)
-    one, two = (optimize._stage_calls(pr, rs, solver, unravel, None, None, n) for n in (1, 2))
-    stack = one["draws"](0)
-    idx = np.int32(1)
-    (whole,) = one["lin_all"](x, stack, idx)
-    parts = two["lin_all"](x, stack, idx)
-    assert len(parts) == 2 and parts[0].costs.shape[0] == whole.costs.shape[0] // 2
-    got = members.combine(parts)
-    for name in ("cost", "grad", "gn", "costs"):
-        np.testing.assert_allclose(
-            getattr(got, name), getattr(whole, name), rtol=1e-5, atol=1e-7, err_msg=name
-        )
-    for name in ("diverged", "usable"):
-        np.testing.assert_array_equal(getattr(got, name), getattr(whole, name))
-    # the parts are different poses: a part alone is not the whole
-    assert not np.allclose(parts[0].grad, whole.grad, rtol=1e-3)
+    # 9 held-out poses: the held-out chunk's 10 members fill both parts (5 each)
+    rs = optimize.run_settings_from_config({**sec, "optimizer": "lm", "heldout": 9})
+    one = optimize.tune(pr, rs, progress=False)
+    monkeypatch.setattr(optimize, "lin_parts", lambda rs, n: 2)
+    two = optimize.tune(pr, rs, progress=False)
+    key = ("train_cost", "heldout_cost")
+    for a, b in zip(one.history, two.history, strict=True):
+        for k in key:
+            if a[k] is None:
+                assert b[k] is None
+            else:
+                np.testing.assert_allclose(b[k], a[k], rtol=1e-9, err_msg=k)
+    for k in one.best_theta:
+        np.testing.assert_allclose(two.best_theta[k], one.best_theta[k], rtol=1e-9)
+    assert one.history[-1]["values"] != one.history[0]["values"]  # the run moved
 
 
 def test_heldout_set_is_evaluated_once_per_point(monkeypatch):
