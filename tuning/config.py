@@ -450,8 +450,9 @@ KEY_DOCS = {
     "and best gains)",
     "heldout_program": "auto | shared (through the gradient's program: one compile) | primal "
     "(a plain evaluation program of its own)",
-    "compile_effort": "fast (the gradient's program compiled at XLA's optimisation level 1: "
-    "compiles sooner, runs a little slower) | full (XLA's default level)",
+    "compile_effort": "fast (the gradient's linearisation and the baseline's member evaluation "
+    "compiled at XLA's backend optimisation level 1: sooner, each call a little slower) | full "
+    "(XLA's default level, for long runs)",
     "patience": "stop after this many held-out evaluations without relative gain min_delta",
     "baseline": "gradient-free baseline: cmaes (evosax, jitted) | pycma | random | none",
     "baseline_rollouts": "training rollouts of the baseline (0: as many as the gradient run)",
