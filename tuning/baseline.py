@@ -240,7 +240,7 @@ def run(
 
         @jit
         def tell(state, xs, costs, g):
-            fs = fitness_of(costs)
+            fs = fitness_of(jnp.concatenate(costs))
             state, _ = es.tell(jax.random.fold_in(key, 2 * g + 2), xs, fs, state, es_params())
             return state, fs
 
@@ -250,7 +250,9 @@ def run(
             _, train, idx = train_of(g)
             gi = optimize.place(np.int32(g), where)
             xs, state, mem = ask(state, gi, train, idx)
-            state, fs = tell(state, xs, optimize.place(evaluate(mem), where), gi)
+            # the parts' costs stay on the devices: tell joins them
+            costs = [r.cost for r in optimize.run_parts(ev, mem)]
+            state, fs = tell(state, xs, costs, gi)
             rec = state.mean
             if record(g, jax.device_get(fs), rec):
                 break

@@ -32,6 +32,7 @@ solver's whole state is saved. Measurements: docs/tuning-race.md.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -434,7 +435,8 @@ def jit_placed(fn, where, compiler_options=None):
     return jax.jit(fn, **kw) if where is None else jax.jit(fn, out_shardings=where, **kw)
 
 
-#: XLA options of the linearisation program per ``compile_effort``. "fast": backend optimisation
+#: XLA options of the large programs (the linearisation, the baseline's member evaluation) per
+#: ``compile_effort``. "fast": backend optimisation
 #: level 1, which compiles it sooner and runs it a little slower; a short run, the paper's five
 #: gains, is over before the slower calls add up to the compile time saved
 #: (docs/tuning-race.md#compile-time).
@@ -468,7 +470,9 @@ def lin_parts(rs: RunSettings, n_unknowns: int) -> int:
     return parts if rs.batch % parts == 0 else 1
 
 
-_POOL: list = []
+@functools.cache
+def _pool() -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=len(jax.local_devices()))
 
 
 def run_parts(fn, args) -> tuple:
@@ -476,9 +480,7 @@ def run_parts(fn, args) -> tuple:
     waited for (:func:`host_parts`); a single call is dispatched without waiting."""
     if len(args) == 1:
         return (fn(*args[0]),)
-    if not _POOL:
-        _POOL.append(ThreadPoolExecutor(max_workers=len(jax.local_devices())))
-    later = [_POOL[0].submit(lambda a=a: jax.block_until_ready(fn(*a))) for a in args[1:]]
+    later = [_pool().submit(lambda a=a: jax.block_until_ready(fn(*a))) for a in args[1:]]
     return (jax.block_until_ready(fn(*args[0])), *(f.result() for f in later))
 
 
