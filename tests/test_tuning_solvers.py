@@ -196,6 +196,24 @@ def test_lm_solves_a_least_squares_problem_in_its_box_and_rejects_bad_steps():
     np.testing.assert_array_equal(new.x, state.x)
 
 
+def test_lm_update_is_numpy_on_the_host():
+    """The LM update touches no device: with every transfer to one refused, two iterations run
+    on NumPy linearisations and give NumPy state, info and point (an eager JAX operation in
+    them would transfer its operands, and compile a program of its own)."""
+    lin_at = _box_linear_problem(np.array([0.3, 0.55, 0.8]))
+    host = lambda lin: members.Linearisation(*(np.asarray(a) for a in lin))  # noqa: E731
+    sv = solvers.lm(1e-6)
+    state, pt = sv.init(np.zeros(3, np.float32)), np.zeros(3, np.float32)
+    for fresh in (True, False):
+        lin = host(lin_at(jnp.asarray(pt)))
+        with jax.transfer_guard("disallow"):
+            state, info, pt = sv.update(state, lin, fresh, False)
+        leaves = [*state, *info.values(), pt]
+        assert all(isinstance(a, (np.ndarray, np.generic, bool, int)) for a in leaves), leaves
+    assert pt.dtype == np.float32 and state.x.dtype == np.float32
+    assert bool(info["accepted"]) and float(state.cost) < float(lin_at(jnp.zeros(3)).cost)
+
+
 def test_lm_holds_an_unknown_on_its_bound():
     """A least-squares point outside the box: the unknown whose optimum lies beyond its bound
     ends on the bound and the others at the minimum with it held there (the active set of
@@ -233,9 +251,10 @@ def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles
         if r.getMessage().startswith("Finished XLA compilation of ")
     ]
     assert programs.count("jit(lin)") == 1, programs
-    # the update compiled ahead of time, beside the linearisation, is the one the loop calls
-    assert programs.count("jit(update)") == 1, programs
-    assert set(res.compile_s) == {"linearisation", "update"}
+    # LM's update is NumPy on the host: no program of its own
+    # (test_lm_update_is_numpy_on_the_host: nor any eager JAX operation)
+    assert "jit(update)" not in programs, programs
+    assert set(res.compile_s) == {"linearisation"}
     # the poses are drawn on the host: no program of the run draws them
     assert not any("draw" in p for p in programs), programs
     assert res.compile_s["linearisation"] > 0

@@ -223,11 +223,12 @@ def linearise(
 def combine(parts) -> Linearisation:
     """One :class:`Linearisation` of the members of ``parts`` (a sequence of Linearisations of
     equal numbers of poses, in member order): means of the means, the per-member and per-pose
-    fields concatenated. Traceable; one part is returned as it is."""
+    fields concatenated. Traceable, or NumPy for NumPy parts; one part is returned as it is."""
     if len(parts) == 1:
         return parts[0]
+    xp = _xp(parts[0].grad)
     mean = lambda *a: sum(a) / len(a)  # noqa: E731
-    cat = lambda *a: jnp.concatenate(a)  # noqa: E731
+    cat = lambda *a: xp.concatenate(a)  # noqa: E731
     return Linearisation(
         *(mean(*f) for f in zip(*(p[:3] for p in parts), strict=True)),
         *(cat(*f) for f in zip(*(p[3:] for p in parts), strict=True)),

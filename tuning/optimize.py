@@ -1,11 +1,12 @@
 """Gradient-based tuning: the tuning loop, its programs, early stopping, checkpoints and exact
 resume.
 
-An iteration is a handful of jitted calls dispatched without waiting for their results
-(``tuning.solvers``: the solver's proposal, one linearisation of the batch cost through the member
-program of ``tuning.members``, the solver's update); the host waits only every ``eval_every``
-iterations, when it evaluates the held-out cost on the device, records the history and hands the
-checkpoint to a writer thread, so that files are written while the next iterations run.
+An iteration is one linearisation of the batch cost through the member program of
+``tuning.members`` and the solver's update (``tuning.solvers``): a jitted call dispatched
+without waiting for its result (Adam), or NumPy on the host (LM, whose next point depends on the
+result anyway). Every ``eval_every`` iterations the host evaluates the held-out cost on the
+device, records the history and hands the checkpoint to a writer thread, so that files are
+written while the next iterations run.
 The linearisation program is the run's one large program: the held-out evaluation goes through it
 too (its poses as members with zero tangents) when that costs no more than a few of its calls
 (``heldout_program = "auto"``), so a run compiles it once. The programs are compiled ahead of
@@ -372,7 +373,9 @@ def _load_checkpoint(out: Path, x0, carry0):
         x = jnp.asarray(z["x"], x0.dtype)
         best = jnp.asarray(z["best_x"], x0.dtype)
         leaves0, treedef = jax.tree.flatten(carry0)
-        leaves = [jnp.asarray(z[f"opt__{i:03d}"], l0.dtype) for i, l0 in enumerate(leaves0)]
+        # a host solver's NumPy leaves stay NumPy (float64 would not survive jnp unchanged)
+        as_ = lambda l0: np.asarray if isinstance(l0, np.ndarray) else jnp.asarray  # noqa: E731
+        leaves = [as_(l0)(z[f"opt__{i:03d}"], l0.dtype) for i, l0 in enumerate(leaves0)]
     return state, x, best, jax.tree.unflatten(treedef, leaves)
 
 
@@ -507,8 +510,9 @@ def _stage_calls(problem, rs, solver, unravel, where, front, parts: int = 1) -> 
     ``lin_all(x, stack, idx)``: the tuple of every part's Linearisation, the parts run side by
     side from threads (waited for; one part is dispatched without waiting).
     ``update(state, lins, fresh, fresh_next)``: the solver's, on the parts combined
-    (``members.combine``). Or, for a solver that is one program, ``step(state, stack, idx,
-    fresh)``.
+    (``members.combine``): a jitted program, or for a host solver (``Solver.host``) NumPy on
+    the Linearisations fetched from the devices, its next point put back there. Or, for a solver
+    that is one program, ``step(state, stack, idx, fresh)``.
     """
     p = problem.space.size
     pick = lambda stack, idx: jax.tree.map(lambda a: a[idx], stack)  # noqa: E731
@@ -569,7 +573,15 @@ def _stage_calls(problem, rs, solver, unravel, where, front, parts: int = 1) -> 
     def update(state, lins, fresh, fresh_next):
         return solver.update(state, members.combine(lins), fresh, fresh_next)
 
-    calls["update"] = jit_placed(update, where)
+    if solver.host:
+
+        def host_update(state, lins, fresh, fresh_next):
+            state, info, point = update(state, jax.device_get(lins), fresh, fresh_next)
+            return state, info, place(point, where)
+
+        calls["update"] = host_update
+    else:
+        calls["update"] = jit_placed(update, where)
     return calls
 
 
@@ -602,7 +614,7 @@ class _Compiler:
     """Ahead-of-time compilation of several programs side by side: each is traced and lowered
     here (Python, one at a time), then compiled by a pool of threads while the next is traced.
     XLA releases the interpreter lock while it compiles, so the large program (the
-    linearisation), submitted first, compiles while the small ones (the solver's update) are
+    linearisation), submitted first, compiles while the small ones (Adam's update) are
     traced and compiled beside it, instead of at the first step
     (docs/tuning-race.md#compile-time). Seconds per program (tracing and compiling) are in
     ``seconds`` once :meth:`wait` returns."""
@@ -727,14 +739,23 @@ def tune(
     full = stages[-1]
 
     # the carry: the solver's state and the point the next iteration linearises at, built by
-    # one program (its operations run eagerly would each compile a program of their own)
-    carry = jit_placed(lambda x0: strong((stages[0].solver.init(x0), x0)), where)(x)
+    # one program (its operations run eagerly would each compile a program of their own); a
+    # host solver's state is NumPy
+    host = full.solver.host
+    if host:
+        carry = (full.solver.init(np.asarray(x)), place_(x))
+    else:
+        carry = jit_placed(lambda x0: strong((stages[0].solver.init(x0), x0)), where)(x)
     x = place_(x)
     if resume:
         if out is None:
             raise ValueError("--resume: needs --out")
         state, x, best_x, carry = _load_checkpoint(out, x, carry)
-        x, best_x, carry = place_((x, best_x, carry))
+        if host:
+            x, best_x, pt = place_((x, best_x, carry[1]))
+            carry = (jax.tree.map(np.asarray, carry[0]), pt)
+        else:
+            x, best_x, carry = place_((x, best_x, carry))
         if state["fingerprint"] != fp:
             raise ValueError(
                 "--resume: the checkpoint in "
@@ -786,8 +807,9 @@ def tune(
 
     def fresh_at(k):
         # a refreshed batch, or the first iteration of a fidelity: the solver drops what it
-        # remembers of the previous batch's costs
-        return place_(np.bool_(k % rs.refresh_every == 0 or k == stage_of(k).start))
+        # remembers of the previous batch's costs (a host solver takes it as it is)
+        fresh = np.bool_(k % rs.refresh_every == 0 or k == stage_of(k).start)
+        return fresh if host else place_(fresh)
 
     if shared:
 
@@ -825,12 +847,12 @@ def tune(
                 comp.submit(f"{tag}step", st.calls["step"], carry[0], stack, idx, fresh_at(i0))
             else:
                 f0 = fresh_at(i0)
-                # the linearisation first: the update is lowered while it compiles, and
-                # compiles beside it (the linearisation's HLO passes run on one core), instead
-                # of being lowered before it on the way to the first step
+                # the linearisation first: a jitted update (Adam's) is lowered while it
+                # compiles, and compiles beside it, instead of being lowered before it on the
+                # way to the first step; a host solver's (LM's) compiles nothing
                 part0 = place_(np.int32(0))
                 comp.submit(f"{tag}linearisation", st.calls["lin"], x, stack, idx, part0)
-                if rs.grad_mode == "forward":
+                if rs.grad_mode == "forward" and not st.solver.host:
                     lin_shapes = _linearisation_shapes(x, m_lin, n_unknowns, where, parts)
                     comp.submit(f"{tag}update", st.calls["update"], carry[0], lin_shapes, f0, f0)
         if not shared:
@@ -910,7 +932,7 @@ def tune(
                 )
                 for key in ("mu", "accepted", "scale", "trial_cost", "gain"):
                     if key in info:
-                        entry[key] = info[key].item()
+                        entry[key] = np.asarray(info[key]).item()
                 entries.append(entry)
             last = entries[-1]
             last["heldout_cost"] = h

@@ -1,13 +1,14 @@
-"""The gradient optimisers, each a pure ``(init, step)`` pair over the flat unknowns.
+"""The gradient optimisers, each a pure ``(init, update)`` pair over the flat unknowns.
 
 Every method works on ``x``, the flat vector of the unconstrained parameters
-(``jax.flatten_util.ravel_pytree(theta)``), and its state lives in the carry: ``init(x0)``
-gives the state, ``step(state, batch, fresh) -> (state, info)`` makes one iteration on the
-training batch ``batch = (eta0, plants)``. ``fresh`` is True when the batch differs from the
-previous iteration's (a refreshed common-random-number batch, the first iteration, a change of
-fidelity): values remembered from the previous batch are then not compared with the new one.
-``info`` is a dict of scalars for the history. Nothing is stored anywhere else, so a run
-resumes bit for bit from a saved state.
+(``jax.flatten_util.ravel_pytree(theta)``), and its state lives in the carry (JAX arrays, or
+NumPy ones for a host solver, ``Solver.host``): ``init(x0)`` gives the state, ``update(state,
+lin, fresh, fresh_next) -> (state, info, point)`` makes one iteration from the linearisation
+``lin`` of the training batch (:class:`Solver`; L-BFGS is one ``step`` program instead).
+``fresh`` is True when the batch differs from the previous iteration's (a refreshed
+common-random-number batch, the first iteration, a change of fidelity): values remembered from
+the previous batch are then not compared with the new one. ``info`` is a dict of scalars for the
+history. Nothing is stored anywhere else, so a run resumes bit for bit from a saved state.
 
 * ``adam``: ``optax.apply_if_finite(optax.chain(optax.clip_by_global_norm, optax.adam))`` on
   the batch gradient (one forward-mode linearisation per iteration, ``members.linearise``).
@@ -21,7 +22,8 @@ resumes bit for bit from a saved state.
   unknowns (each gain's place in its log-scaled range, ``tuning.params``) with an active set
   for the bounds (:func:`box_step`); the trial point's linearisation is the iteration's one
   evaluation (its cost decides acceptance, its Jacobian the next step), so an iteration costs
-  one program call whether or not the step is accepted. optimistix's ``LevenbergMarquardt``
+  one program call whether or not the step is accepted. The update itself is NumPy on the host
+  (:func:`lm`): no program to compile. optimistix's ``LevenbergMarquardt``
   would linearise the rollout itself (``jax.linearize`` and a ``vmap`` of tangents, a second,
   larger program); here the Jacobian comes from the member program that the other methods use.
 """
@@ -33,6 +35,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from tuning import members, params
@@ -65,7 +68,8 @@ class Solver(NamedTuple):
     x(state) -> the current iterate.  step: None, or ``step(state, batch, fresh) -> (state,
     info)`` for a method that evaluates inside its own update (the line search of ``lbfgs``),
     which is then one program.  residual_form: whether its linearisation needs the residual
-    form (the Gauss-Newton matrix).
+    form (the Gauss-Newton matrix).  host: the update is NumPy on the host (its state NumPy
+    arrays, ``lin`` NumPy, ``fresh`` Python bools; no program), else a jitted program.
     """
 
     name: str
@@ -74,6 +78,7 @@ class Solver(NamedTuple):
     x: Callable[[Any], jax.Array]
     step: Callable[[Any, tuple, jax.Array], tuple[Any, dict]] | None = None
     residual_form: bool = False
+    host: bool = False
 
 
 def make_adam(learning_rate: float, clip_norm: float) -> optax.GradientTransformation:
@@ -180,17 +185,29 @@ class LMState(NamedTuple):
     predicted: jax.Array
 
 
-def lm_direction(grad: jax.Array, gn: jax.Array, mu: jax.Array) -> jax.Array:
-    """The Levenberg-Marquardt step ``-(gn + mu diag(gn) + ridge I)^-1 grad`` (Marquardt's
-    scaling: each unknown damped in proportion to its own curvature).
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    """1 / (1 + exp(-x)), without overflow at either end: exp(-log(1 + exp(-x)))."""
+    return np.exp(-np.logaddexp(0.0, -x))
 
-    The damped matrix is symmetric positive definite (a Gauss-Newton matrix plus a positive
-    diagonal), so a Cholesky solve serves: it compiles to a far smaller program than the general
-    ``jnp.linalg.solve`` (docs/tuning-race.md#compile-time)."""
-    d = jnp.diag(gn)
-    ridge = LM_RIDGE * jnp.maximum(jnp.max(d), jnp.finfo(gn.dtype).tiny)
-    a = gn + jnp.diag(mu * d + ridge)
-    return -jax.scipy.linalg.solve(a, grad, assume_a="pos")
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a^-1 b``; NaN where ``a`` or ``b`` is not finite or ``a`` is singular (the caller keeps
+    its point then)."""
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        return np.full_like(b, np.nan)
+    try:
+        return np.linalg.solve(a, b)
+    except np.linalg.LinAlgError:
+        return np.full_like(b, np.nan)
+
+
+def lm_direction(grad: np.ndarray, gn: np.ndarray, mu) -> np.ndarray:
+    """The Levenberg-Marquardt step ``-(gn + mu diag(gn) + ridge I)^-1 grad`` (Marquardt's
+    scaling: each unknown damped in proportion to its own curvature), in float64."""
+    grad, gn = np.asarray(grad, np.float64), np.asarray(gn, np.float64)
+    d = np.diag(gn)
+    ridge = LM_RIDGE * max(float(np.max(d)), np.finfo(np.float64).tiny)
+    return -_solve(gn + np.diag(mu * d + ridge), grad)
 
 
 #: The box coordinates of the LM step keep this far inside (0, 1): the unknown x = logit(z)
@@ -202,15 +219,16 @@ LM_BOX_EPS = params.EDGE
 LM_BOX_PASSES = 4
 
 
-def to_box(x: jax.Array, grad: jax.Array, gn: jax.Array) -> tuple[jax.Array, jax.Array]:
+def to_box(x: np.ndarray, grad: np.ndarray, gn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Gradient and Gauss-Newton matrix with respect to z = sigmoid(x) (the position of each
     gain in its log-scaled box, ``tuning.params``) from those with respect to x:
-    dz/dx = sigmoid(x) sigmoid(-x)."""
-    d = jax.nn.sigmoid(x) * jax.nn.sigmoid(-x)
-    return grad / d, gn / jnp.outer(d, d)
+    dz/dx = sigmoid(x) sigmoid(-x). In float64."""
+    x = np.asarray(x, np.float64)
+    d = _sigmoid(x) * _sigmoid(-x)
+    return np.asarray(grad, np.float64) / d, np.asarray(gn, np.float64) / np.outer(d, d)
 
 
-def box_step(x: jax.Array, gz: jax.Array, hz: jax.Array, mu: jax.Array) -> jax.Array:
+def box_step(x: np.ndarray, gz: np.ndarray, hz: np.ndarray, mu) -> np.ndarray:
     """The Levenberg-Marquardt step in z = sigmoid(x), kept inside
     ``[LM_BOX_EPS, 1 - LM_BOX_EPS]`` by an active set.
 
@@ -220,52 +238,56 @@ def box_step(x: jax.Array, gz: jax.Array, hz: jax.Array, mu: jax.Array) -> jax.A
     distance. Unknowns on a bound whose descent direction points out of the box are held; the
     damped Gauss-Newton model is minimised over the others; an unknown whose step would leave
     the box is then fixed on its bound and the model minimised again over the rest (at most
-    ``P`` passes), so the step minimises the model on the face it ends on rather than being a
-    clipped step, which can raise the model where unknowns are correlated."""
-    z, w = jax.nn.sigmoid(x), jax.nn.sigmoid(-x)
+    ``LM_BOX_PASSES`` passes), so the step minimises the model on the face it ends on rather
+    than being a clipped step, which can raise the model where unknowns are correlated."""
+    x = np.asarray(x, np.float64)
+    z, w = _sigmoid(x), _sigmoid(-x)
     lo, hi = LM_BOX_EPS - z, w - LM_BOX_EPS
     tol = 2.0 * LM_BOX_EPS
-    hd = hz + jnp.diag(mu * jnp.diag(hz))
+    hd = hz + np.diag(mu * np.diag(hz))
 
     def model(c):
         m = c @ gz + 0.5 * c @ (hd @ c)
-        return jnp.where(jnp.isfinite(m), m, jnp.inf)
+        return m if np.isfinite(m) else np.inf
 
-    def keep_best(best, c):
+    best, best_m = np.zeros_like(gz), 0.0
+
+    def keep_best(c):
+        nonlocal best, best_m
         m = model(c)
-        return jax.tree.map(lambda a, b: jnp.where(m < best[1], a, b), (c, m), best)
-
-    def one_pass(_, carry):
-        fixed, fixed_dz, best = carry
-        free = ~fixed
-        rhs = gz + hz @ fixed_dz
-        h = jnp.where(free[:, None] & free[None, :], hz, 0.0) + jnp.diag(jnp.where(fixed, 1.0, 0.0))
-        dz = jnp.where(fixed, fixed_dz, lm_direction(jnp.where(free, rhs, 0.0), h, mu))
-        # the step clipped to the box, and its free part cut short where it first meets the
-        # box (along a descent direction of the model the model decreases up to there)
-        best = keep_best(best, jnp.clip(dz, lo, hi))
-        move = jnp.where(fixed, 0.0, dz)
-        up = jnp.where(move > 0, hi / jnp.where(move > 0, move, 1.0), jnp.inf)
-        down = jnp.where(move < 0, lo / jnp.where(move < 0, move, 1.0), jnp.inf)
-        t = jnp.clip(jnp.min(jnp.minimum(up, down)), 0.0, 1.0)
-        best = keep_best(best, jnp.clip(jnp.where(fixed, fixed_dz, t * dz), lo, hi))
-        out_lo, out_hi = free & (dz < lo), free & (dz > hi)
-        fixed_dz = jnp.where(out_lo, lo, jnp.where(out_hi, hi, fixed_dz))
-        return fixed | out_lo | out_hi, fixed_dz, best
+        if m < best_m:
+            best, best_m = c, m
 
     fixed = ((z <= tol) & (gz > 0)) | ((w <= tol) & (gz < 0))
-    zero = jnp.zeros_like(gz)
-    carry = (fixed, zero, (zero, jnp.zeros((), gz.dtype)))
-    return jax.lax.fori_loop(0, min(gz.shape[0], LM_BOX_PASSES), one_pass, carry)[2][0]
+    fixed_dz = np.zeros_like(gz)
+    for _ in range(min(gz.shape[0], LM_BOX_PASSES)):
+        free = ~fixed
+        rhs = gz + hz @ fixed_dz
+        h = np.where(free[:, None] & free[None, :], hz, 0.0) + np.diag(np.where(fixed, 1.0, 0.0))
+        dz = np.where(fixed, fixed_dz, lm_direction(np.where(free, rhs, 0.0), h, mu))
+        # the step clipped to the box, and its free part cut short where it first meets the
+        # box (along a descent direction of the model the model decreases up to there)
+        keep_best(np.clip(dz, lo, hi))
+        move = np.where(fixed, 0.0, dz)
+        up = np.where(move > 0, hi / np.where(move > 0, move, 1.0), np.inf)
+        down = np.where(move < 0, lo / np.where(move < 0, move, 1.0), np.inf)
+        t = float(np.clip(np.min(np.minimum(up, down), initial=np.inf), 0.0, 1.0))
+        keep_best(np.clip(np.where(fixed, fixed_dz, t * dz), lo, hi))
+        out_lo, out_hi = free & (dz < lo), free & (dz > hi)
+        fixed_dz = np.where(out_lo, lo, np.where(out_hi, hi, fixed_dz))
+        fixed = fixed | out_lo | out_hi
+    return best
 
 
-def from_box(x: jax.Array, dz: jax.Array) -> jax.Array:
+def from_box(x: np.ndarray, dz: np.ndarray) -> np.ndarray:
     """x moved by dz in z = sigmoid(x): logit(z + dz), with 1 - z - dz computed from
-    sigmoid(-x) (accurate near the upper bound)."""
-    z0, w0 = jax.nn.sigmoid(x), jax.nn.sigmoid(-x)
-    dz = jnp.clip(dz, LM_BOX_EPS - z0, w0 - LM_BOX_EPS)
+    sigmoid(-x) (accurate near the upper bound); in x's dtype."""
+    xf = np.asarray(x, np.float64)
+    z0, w0 = _sigmoid(xf), _sigmoid(-xf)
+    dz = np.clip(dz, LM_BOX_EPS - z0, w0 - LM_BOX_EPS)
     z, w = z0 + dz, w0 - dz
-    return jnp.log(jnp.maximum(z, LM_BOX_EPS)) - jnp.log(jnp.maximum(w, LM_BOX_EPS))
+    out = np.log(np.maximum(z, LM_BOX_EPS)) - np.log(np.maximum(w, LM_BOX_EPS))
+    return out.astype(np.asarray(x).dtype)
 
 
 def lm(mu0: float) -> Solver:
@@ -273,21 +295,28 @@ def lm(mu0: float) -> Solver:
     coordinates of the unknowns (:func:`box_step`), with Nielsen's update of the damping
     (H. B. Nielsen, IMM-REP-1999-05): after a step with gain ratio ``rho`` (actual over
     predicted decrease) ``mu *= max(1/3, 1 - (2 rho - 1)^3)``; after a rejected step
-    ``mu *= nu``, ``nu *= 2``."""
+    ``mu *= nu``, ``nu *= 2``.
+
+    The update runs on the host in NumPy (``host=True``): it is algebra on a P x P matrix
+    (P = 5 to 25), which NumPy does in microseconds, while compiling it as a program took a
+    second of a core that the linearisation's compile needed at the same time
+    (docs/tuning-race.md#compile-time). The state is NumPy arrays: the iterate ``x`` in the
+    problem's dtype (the point the program evaluates, exactly), the rest in float64."""
+    f64 = np.float64
 
     def init(x0):
+        x0 = np.asarray(x0)
         p = x0.shape[0]
-        zero = jnp.zeros((), x0.dtype)
         return LMState(
-            x0,
-            jnp.full((), jnp.inf, x0.dtype),
-            jnp.zeros(p, x0.dtype),
-            jnp.zeros((p, p), x0.dtype),
-            jnp.full((), mu0, x0.dtype),
-            jnp.full((), 2.0, x0.dtype),
-            jnp.ones((), x0.dtype),
-            jnp.zeros(p, x0.dtype),
-            zero,
+            x0.copy(),
+            np.full((), np.inf, f64),
+            np.zeros(p, f64),
+            np.zeros((p, p), f64),
+            np.full((), mu0, f64),
+            np.full((), 2.0, f64),
+            np.ones((), f64),
+            np.zeros(p, f64),
+            np.zeros((), f64),
         )
 
     def propose(state, fresh):
@@ -295,48 +324,61 @@ def lm(mu0: float) -> Solver:
         iteration) relinearises at x without moving."""
         gz, hz = to_box(state.x, state.grad, state.gn)
         dz = box_step(state.x, gz, hz, state.mu)
-        keep = fresh | ~jnp.isfinite(state.cost) | ~jnp.all(jnp.isfinite(dz))
-        dz = jnp.where(keep, jnp.zeros_like(dz), dz)
+        if fresh or not np.isfinite(state.cost) or not np.all(np.isfinite(dz)):
+            dz = np.zeros_like(dz)
         # the quadratic model's decrease at its minimum dz: -(g dz + dz H dz / 2)
-        predicted = -(gz @ dz + 0.5 * dz @ (hz @ dz))
+        predicted = np.asarray(-(gz @ dz + 0.5 * dz @ (hz @ dz)), f64)
         state = state._replace(step=dz, predicted=predicted)
         return state, from_box(state.x, state.scale * dz)
 
+    @np.errstate(all="ignore")  # a first or diverged batch's costs are inf; results are checked
     def update(state, lin, fresh, fresh_next):
-        fresh = fresh | ~jnp.isfinite(state.cost)
+        lin = members.Linearisation(*(np.asarray(a) for a in lin))
+        fresh = bool(fresh) or not np.isfinite(state.cost)
         trial = from_box(state.x, state.scale * state.step)
-        ok = jnp.isfinite(lin.cost) & jnp.all(jnp.isfinite(lin.grad))
-        tiny = jnp.finfo(state.x.dtype).tiny
-        gain = (state.cost - lin.cost) / jnp.maximum(state.predicted, tiny)
-        accept = fresh | (ok & (lin.cost < state.cost))
-        shrink = jnp.maximum(1.0 / LM_DOWN, 1.0 - (2.0 * jnp.clip(gain, 0.0, 1.0) - 1.0) ** 3)
-        mu = jnp.where(fresh, state.mu, jnp.where(accept, state.mu * shrink, state.mu * state.nu))
-        nu = jnp.where(fresh | accept, 2.0, 2.0 * state.nu)
-        mu = jnp.clip(mu, LM_MU_MIN, LM_MU_MAX).astype(state.mu.dtype)
-        # a step that gained more than the model's minimum promised: the model is short-sighted
-        # along this direction (Gauss-Newton overrates the curvature), so stretch the next one
-        scale = jnp.where(
-            gain >= 1.0,
-            jnp.minimum(LM_STRETCH * state.scale, LM_STRETCH_MAX),
-            jnp.where(gain < 0.25, jnp.maximum(state.scale / LM_STRETCH, 1.0), state.scale),
-        )
-        scale = jnp.where(fresh, state.scale, jnp.where(accept, scale, 1.0))
-        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        cost, grad, gn = f64(lin.cost), lin.grad.astype(f64), lin.gn.astype(f64)
+        ok = bool(np.isfinite(cost) and np.all(np.isfinite(grad)))
+        gain = f64((state.cost - cost) / max(float(state.predicted), np.finfo(f64).tiny))
+        accept = fresh or (ok and cost < state.cost)
+        if fresh:
+            mu, nu, scale = state.mu, f64(2.0), state.scale
+        elif accept:
+            shrink = max(1.0 / LM_DOWN, 1.0 - (2.0 * np.clip(gain, 0.0, 1.0) - 1.0) ** 3)
+            mu, nu = state.mu * shrink, f64(2.0)
+            # a step that gained more than the model's minimum promised: the model is
+            # short-sighted along this direction (Gauss-Newton overrates the curvature), so
+            # stretch the next one
+            if gain >= 1.0:
+                scale = min(LM_STRETCH * state.scale, LM_STRETCH_MAX)
+            elif gain < 0.25:
+                scale = max(state.scale / LM_STRETCH, 1.0)
+            else:
+                scale = state.scale
+        else:
+            mu, nu, scale = state.mu * state.nu, 2.0 * state.nu, f64(1.0)
         new = state._replace(
-            x=pick(trial, state.x),
-            cost=pick(lin.cost, state.cost),
-            grad=pick(lin.grad, state.grad),
-            gn=pick(lin.gn, state.gn),
-            mu=mu,
-            nu=jnp.minimum(nu, LM_MU_MAX).astype(state.nu.dtype),
-            scale=scale.astype(state.scale.dtype),
+            mu=np.asarray(np.clip(mu, LM_MU_MIN, LM_MU_MAX), f64),
+            nu=np.asarray(min(nu, LM_MU_MAX), f64),
+            scale=np.asarray(scale, f64),
         )
-        info = _info(lin, lin.grad, cost=new.cost)
-        info.update(mu=new.mu, accepted=accept, scale=new.scale, trial_cost=lin.cost, gain=gain)
-        new, point = propose(new, fresh_next)
+        if accept:
+            new = new._replace(x=trial, cost=np.asarray(cost, f64), grad=grad, gn=gn)
+        info = dict(
+            train_cost=new.cost,
+            grad_norm=f64(np.linalg.norm(lin.grad)),
+            skipped=not np.all(np.isfinite(lin.grad)),
+            train_diverged=int(np.sum(lin.diverged)),
+            evaluations=1,
+            mu=new.mu,
+            accepted=accept,
+            scale=new.scale,
+            trial_cost=cost,
+            gain=gain,
+        )
+        new, point = propose(new, bool(fresh_next))
         return new, info, point
 
-    return Solver("lm", init, update, lambda s: s.x, residual_form=True)
+    return Solver("lm", init, update, lambda s: s.x, residual_form=True, host=True)
 
 
 def make(name: str, problem, unravel, settings) -> Solver:
