@@ -214,6 +214,20 @@ def test_lm_update_is_numpy_on_the_host():
     assert bool(info["accepted"]) and float(state.cost) < float(lin_at(jnp.zeros(3)).cost)
 
 
+def test_checkpoint_keeps_a_host_solvers_state_numpy(tmp_path):
+    """A host solver's state comes back from the checkpoint as the NumPy arrays it was, float64
+    bit for bit (through jnp it would become device arrays, and float32 where x64 is off, as it
+    is outside the tests)."""
+    state = solvers.lm(1e-3).init(np.zeros(3, np.float32))._replace(mu=np.asarray(1 / 3))
+    carry = (state, jnp.zeros(3, jnp.float32))
+    x = np.zeros(3, np.float32)
+    optimize._save_checkpoint(tmp_path, {"iteration": 1}, x, x, carry, None)
+    _, _, _, (loaded, _) = optimize._load_checkpoint(tmp_path, jnp.asarray(x), carry)
+    for new, old in zip(loaded, state, strict=True):
+        assert isinstance(new, np.ndarray) and new.dtype == old.dtype, (new, old)
+        np.testing.assert_array_equal(new, old)
+
+
 def test_lm_holds_an_unknown_on_its_bound():
     """A least-squares point outside the box: the unknown whose optimum lies beyond its bound
     ends on the bound and the others at the minimum with it held there (the active set of

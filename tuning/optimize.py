@@ -374,8 +374,9 @@ def _load_checkpoint(out: Path, x0, carry0):
         best = jnp.asarray(z["best_x"], x0.dtype)
         leaves0, treedef = jax.tree.flatten(carry0)
         # a host solver's NumPy leaves stay NumPy (float64 would not survive jnp unchanged)
-        as_ = lambda l0: np.asarray if isinstance(l0, np.ndarray) else jnp.asarray  # noqa: E731
-        leaves = [as_(l0)(z[f"opt__{i:03d}"], l0.dtype) for i, l0 in enumerate(leaves0)]
+        leaves = [
+            members._xp(l0).asarray(z[f"opt__{i:03d}"], l0.dtype) for i, l0 in enumerate(leaves0)
+        ]
     return state, x, best, jax.tree.unflatten(treedef, leaves)
 
 
@@ -741,21 +742,19 @@ def tune(
     # the carry: the solver's state and the point the next iteration linearises at, built by
     # one program (its operations run eagerly would each compile a program of their own); a
     # host solver's state is NumPy
-    host = full.solver.host
+    host = stages[0].solver.host
     if host:
-        carry = (full.solver.init(np.asarray(x)), place_(x))
+        carry = (stages[0].solver.init(np.asarray(x)), place_(x))
     else:
         carry = jit_placed(lambda x0: strong((stages[0].solver.init(x0), x0)), where)(x)
     x = place_(x)
     if resume:
         if out is None:
             raise ValueError("--resume: needs --out")
-        state, x, best_x, carry = _load_checkpoint(out, x, carry)
-        if host:
-            x, best_x, pt = place_((x, best_x, carry[1]))
-            carry = (jax.tree.map(np.asarray, carry[0]), pt)
-        else:
-            x, best_x, carry = place_((x, best_x, carry))
+        state, x, best_x, (solver_state, pt) = _load_checkpoint(out, x, carry)
+        x, best_x, pt = place_((x, best_x, pt))
+        # a host solver's state stays NumPy, as _load_checkpoint gives it
+        carry = (solver_state if host else place_(solver_state), pt)
         if state["fingerprint"] != fp:
             raise ValueError(
                 "--resume: the checkpoint in "

@@ -250,14 +250,9 @@ def box_step(x: np.ndarray, gz: np.ndarray, hz: np.ndarray, mu) -> np.ndarray:
         m = c @ gz + 0.5 * c @ (hd @ c)
         return m if np.isfinite(m) else np.inf
 
-    best, best_m = np.zeros_like(gz), 0.0
-
-    def keep_best(c):
-        nonlocal best, best_m
-        m = model(c)
-        if m < best_m:
-            best, best_m = c, m
-
+    # the candidate steps; the one of least model value is taken (the zero step first: a step
+    # must lower the model to be taken)
+    steps = [np.zeros_like(gz)]
     fixed = ((z <= tol) & (gz > 0)) | ((w <= tol) & (gz < 0))
     fixed_dz = np.zeros_like(gz)
     for _ in range(min(gz.shape[0], LM_BOX_PASSES)):
@@ -267,16 +262,16 @@ def box_step(x: np.ndarray, gz: np.ndarray, hz: np.ndarray, mu) -> np.ndarray:
         dz = np.where(fixed, fixed_dz, lm_direction(np.where(free, rhs, 0.0), h, mu))
         # the step clipped to the box, and its free part cut short where it first meets the
         # box (along a descent direction of the model the model decreases up to there)
-        keep_best(np.clip(dz, lo, hi))
+        steps.append(np.clip(dz, lo, hi))
         move = np.where(fixed, 0.0, dz)
         up = np.where(move > 0, hi / np.where(move > 0, move, 1.0), np.inf)
         down = np.where(move < 0, lo / np.where(move < 0, move, 1.0), np.inf)
-        t = float(np.clip(np.min(np.minimum(up, down), initial=np.inf), 0.0, 1.0))
-        keep_best(np.clip(np.where(fixed, fixed_dz, t * dz), lo, hi))
+        t = float(np.clip(np.min(np.minimum(up, down)), 0.0, 1.0))
+        steps.append(np.clip(np.where(fixed, fixed_dz, t * dz), lo, hi))
         out_lo, out_hi = free & (dz < lo), free & (dz > hi)
         fixed_dz = np.where(out_lo, lo, np.where(out_hi, hi, fixed_dz))
         fixed = fixed | out_lo | out_hi
-    return best
+    return min(steps, key=model)
 
 
 def from_box(x: np.ndarray, dz: np.ndarray) -> np.ndarray:
