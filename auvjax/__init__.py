@@ -3,10 +3,11 @@
 The curated API: a vehicle (:func:`odin`, :func:`preset`, :func:`make_vehicle`), a controller
 (:func:`paper_controller`, :func:`make_controller`, :func:`make_gains`), the closed loop
 (:func:`make_system`, :func:`initial_state`), and its rollouts (:func:`rollout` for one vehicle,
-:func:`rollout_batch` for many). The core modules, one per stage of the model, are importable as
+:func:`rollout_batch` for many), integrated as a :class:`Sim` says; start poses
+(:mod:`auvjax.sampling`). The core modules, one per stage of the model, are importable as
 ``auvjax.<stage>``: ``vehicle``, ``kinematics``, ``dynamics``, ``regions``, ``controller``,
 ``lyapunov``, ``actuators``, ``sensing``, ``currents``, ``mismatch``, ``closed_loop``,
-``integrators``, ``rollouts``, ``batch``, ``sharding``. Above them sit ``analysis``, ``config``,
+``integrators``, ``rollouts``, ``batch``, ``sampling``, ``sharding``. Above them sit ``analysis``, ``config``,
 ``io``, ``experiments`` and ``cli``, which import this core and never the reverse.
 """
 
@@ -25,6 +26,7 @@ from auvjax import (
     mismatch as mismatch,
     regions as regions,
     rollouts as rollouts,
+    sampling as sampling,
     sensing as sensing,
     sharding as sharding,
     vehicle as vehicle,
@@ -52,6 +54,7 @@ from auvjax.currents import Current as Current, make_current as make_current
 from auvjax.rollouts import (
     Monitor as Monitor,
     Sample as Sample,
+    Sim as Sim,
     Summary as Summary,
     rollout as rollout,
 )

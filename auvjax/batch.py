@@ -4,6 +4,7 @@ one-vehicle rollouts for one system per member, split over the local devices."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
 
 import jax
@@ -12,7 +13,7 @@ import jax.numpy as jnp
 from auvjax import integrators, sharding
 from auvjax.closed_loop import State, System, initial_state
 from auvjax.kinematics import check_pose
-from auvjax.rollouts import rollout
+from auvjax.rollouts import Sim, rollout
 
 
 def initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None = None) -> State:
@@ -25,43 +26,37 @@ def initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None = None
         if eta0.ndim != 2:
             raise ValueError(f"eta0: expected a batch of poses (N, 6), got shape {eta0.shape}")
         eta0 = jnp.asarray(eta0, system.ctrl.eta_d.dtype)
+    return _initial_states(system, eta0, nu0)
+
+
+@jax.jit
+def _initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None) -> State:
+    # one program (not one per operation): a new gain set or batch of the same shapes reuses it
     if nu0 is None:
         return jax.vmap(lambda e: initial_state(system, e))(eta0)
     return jax.vmap(lambda e, n: initial_state(system, e, n))(eta0, nu0)
 
 
-@partial(
-    jax.jit,
-    static_argnames=(
-        "n_steps",
-        "method",
-        "save_every",
-        "store",
-        "monitors",
-        "checkpoint",
-        "for_gradient",
-        "batched_system",
-        "shard",
-        "rtol",
-        "atol",
-    ),
-)
+#: The static arguments of a jitted rollout.
+ROLLOUT_STATIC = ("n_steps", "sim", "store", "monitors")
+
+#: One vehicle's rollout (``auvjax.rollouts.rollout``), jitted: the jitted rollout of every
+#: command that runs one vehicle (``monitors`` may build themselves from the traced gains).
+rollout_jit = jax.jit(rollout, static_argnames=ROLLOUT_STATIC)
+
+
+@partial(jax.jit, static_argnames=(*ROLLOUT_STATIC, "batched_system", "shard"))
 def rollout_batch(
     system: System,
     x0: State,
     dt,
     n_steps: int,
     *,
-    method: str = "rk4",
-    save_every: int = 1,
+    sim: Sim = Sim(),
     store: bool = True,
-    monitors: tuple = (),
-    checkpoint: bool = False,
-    for_gradient: bool | None = None,
+    monitors: tuple | Callable = (),
     batched_system: bool = False,
     shard: bool | str = "auto",
-    rtol: float = integrators.DEFAULT_RTOL,
-    atol: float = integrators.DEFAULT_ATOL,
 ):
     """:func:`auvjax.rollouts.rollout` of every member of ``x0`` (leading batch axis), jitted.
 
@@ -69,7 +64,9 @@ def rollout_batch(
     one batch-last rollout (every stage elementwise over the members, the fastest form on CPU;
     docs/realistic-performance.md); one system per member is a ``vmap`` of one-vehicle
     rollouts. Both give the results of one-vehicle rollouts to round-off; inputs and outputs
-    have the batch axis first either way.
+    have the batch axis first either way. ``sim``, ``store`` and ``monitors`` are the
+    rollout's (``monitors`` may be a function of the system, built inside the program from
+    the traced gains: a new gain set of the same shapes does not recompile).
 
     With ``batched_system=True`` every leaf of ``system`` also carries the leading batch axis (one
     vehicle or gain set per member: robust and model-mismatch studies). Outputs gain the same
@@ -79,23 +76,14 @@ def rollout_batch(
     :mod:`auvjax.sharding`): padded with copies of the last member to a multiple of the device
     count, each device rolling out its own members (``sharding.map_members``), and trimmed
     back, so results do not depend on the device count beyond float round-off.
-    An adaptive ``method`` (``rtol``, ``atol``: its tolerances) runs as a ``vmap`` of
-    one-vehicle rollouts, so each member's substeps are chosen by its own error alone.
+    An adaptive ``sim.method`` runs as a ``vmap`` of one-vehicle rollouts, so each member's
+    substeps are chosen by its own error alone.
     ``shard="auto"`` (default) does the same except on CPU host devices when a device would get
     fewer than ``sharding.MIN_MEMBERS_PER_HOST_DEVICE`` members (small batches ran slower split
     than on one device). On one device all three are the plain batch.
     """
-    kw = dict(
-        method=method,
-        save_every=save_every,
-        store=store,
-        monitors=monitors,
-        checkpoint=checkpoint,
-        for_gradient=for_gradient,
-        rtol=rtol,
-        atol=atol,
-    )
-    per_member_steps = integrators.is_adaptive(method)
+    kw = dict(sim=sim, store=store, monitors=monitors)
+    per_member_steps = integrators.is_adaptive(sim.method)
 
     def members(shared, per_member):
         (dt, shared_system), (member_system, x0) = shared, per_member

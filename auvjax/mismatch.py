@@ -6,14 +6,15 @@ perturbation (``scale`` and ``offset`` fields: a single run) or a distribution t
 (``*_std`` fields: a Monte-Carlo study, ``vmap`` over parameters with
 ``auvjax.batch.rollout_batch(..., batched_system=True)``).
 
-Perturbations (multiplicative ones log-normal, so that the parameters stay positive and the
-inertia positive definite):
-  mass            m -> m exp(s_m n)         (weight W = m g; also M_RB)
-  volume          V -> V exp(s_V n)         (buoyancy B = rho g V)
-  r_g             r_G -> r_G + s_r n (m, each axis)
-  added mass      M_A -> M_A exp(s_a n)     (one factor for the whole matrix, stays PSD)
-  damping         D_lin, d_quad -> exp(s_d n) times (one factor each)
-with n ~ N(0, 1) independent. The inertia about the CG is kept (it is not in g(eta)).
+The one perturbation of a plant (:func:`perturb`), used by the mismatch study, robust tuning and
+the worst case's plant search alike:
+  mass            m -> f m and I_G -> f I_G (the same shape, another density: W = m g, M_RB)
+  volume          V -> f V                  (buoyancy B = rho g V)
+  r_g             r_G -> r_G + offset (m, each axis)
+  added mass      M_A -> f M_A              (one factor for the whole matrix, stays PSD)
+  damping         D_lin, d_quad -> f times  (one factor for both)
+The Monte-Carlo spreads of :class:`Mismatch` are log-normal (``f = exp(s n)``, n ~ N(0, 1)
+independent), so that the parameters stay positive and the inertia positive definite.
 """
 
 from __future__ import annotations
@@ -75,6 +76,17 @@ class Mismatch:
         )
 
 
+def _as_leaf(a: Any, f: Any) -> Any:
+    # the factor in the leaf's dtype and array module (NumPy stays NumPy: no device program)
+    return (np if isinstance(a, np.ndarray) else jnp).asarray(f, a.dtype)
+
+
+def _times(a: Any, f: Any) -> Any:
+    # a factor per member (leading axis) broadcast over the rest of a batched leaf
+    f = _as_leaf(a, f)
+    return a * f.reshape(f.shape + (1,) * (a.ndim - f.ndim))
+
+
 def perturb(
     vehicle: Vehicle,
     mass: Any = 1.0,
@@ -83,17 +95,19 @@ def perturb(
     added_mass: Any = 1.0,
     damping: Any = 1.0,
 ) -> Vehicle:
-    """The vehicle with its parameters scaled/offset (traceable: factors may be JAX arrays)."""
-    dt = vehicle.mass.dtype
-    f = lambda x: jnp.asarray(x, dt)  # noqa: E731
+    """The vehicle with its parameters scaled and offset (see the module docstring): the mass
+    factor scales the mass and the inertia I_G together. Traceable; with NumPy leaves and
+    factors it stays NumPy (a draw on the host). A factor may be one per member (leading axis n)
+    of a ``vehicle`` whose leaves all have that leading axis; ``r_g_offset``: (3,) or (n, 3)."""
     return dataclasses.replace(
         vehicle,
-        mass=vehicle.mass * f(mass),
-        volume=vehicle.volume * f(volume),
-        r_g=vehicle.r_g + f(r_g_offset),
-        m_a=vehicle.m_a * f(added_mass),
-        d_lin=vehicle.d_lin * f(damping),
-        d_quad=vehicle.d_quad * f(damping),
+        mass=_times(vehicle.mass, mass),
+        i_g=_times(vehicle.i_g, mass),
+        volume=_times(vehicle.volume, volume),
+        r_g=vehicle.r_g + _as_leaf(vehicle.r_g, r_g_offset),
+        m_a=_times(vehicle.m_a, added_mass),
+        d_lin=_times(vehicle.d_lin, damping),
+        d_quad=_times(vehicle.d_quad, damping),
     )
 
 

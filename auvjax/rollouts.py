@@ -28,6 +28,7 @@ still written for one vehicle: the rollout maps them over the batch.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -77,6 +78,44 @@ class Monitor(NamedTuple):
 
     init: Callable[[Sample], Any]
     update: Callable[[Any, Sample, jax.Array], Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class Sim:
+    """How a rollout integrates and what its program keeps: static and hashable, built once
+    (from a config's ``[sim]``: ``auvjax.config.sim_of``) and passed to every rollout.
+
+    method: integrator (``integrators.METHODS``).  rtol, atol: tolerances of an adaptive
+    ``method`` (``integrators.adaptive``), which integrates each step of ``dt`` in as many
+    substeps as they need; no effect on the fixed-step methods.  save_every: a stored sample
+    every n steps (the final time always).  checkpoint: rematerialise each saved segment, and
+    each step within it, under reverse-mode differentiation (memory grows with the segments
+    plus one segment's steps).  for_gradient: the program's form (None: as ``checkpoint``):
+    True writes RK4's stages out and fences by value (``integrators.rk4_unrolled``,
+    ``layout.Token``), which compiles more slowly but differentiates faster; False runs the
+    stages as a loop, which compiles and evaluates faster.
+    """
+
+    method: str = "rk4"
+    rtol: float = integrators.DEFAULT_RTOL
+    atol: float = integrators.DEFAULT_ATOL
+    save_every: int = 1
+    checkpoint: bool = False
+    for_gradient: bool | None = None
+
+    def __post_init__(self):
+        if self.method not in integrators.METHODS:
+            raise ValueError(f"method: expected one of {', '.join(integrators.METHODS)}, got {self.method!r}")
+        tolerances = [v for v in (self.rtol, self.atol) if isinstance(v, (int, float))]
+        if not all(v > 0 for v in tolerances):  # traced tolerances (one program for many) pass
+            raise ValueError(f"rtol, atol: must be positive, got {self.rtol}, {self.atol}")
+        if self.save_every < 1:
+            raise ValueError(f"save_every: must be >= 1, got {self.save_every}")
+
+    @property
+    def grad_form(self) -> bool:
+        """Whether the program takes the form written out for gradients."""
+        return self.checkpoint if self.for_gradient is None else bool(self.for_gradient)
 
 
 class Summary(NamedTuple):
@@ -139,31 +178,20 @@ def rollout(
     dt: float,
     n_steps: int,
     *,
-    method: str = "rk4",
-    save_every: int = 1,
+    sim: Sim = Sim(),
     store: bool = True,
-    monitors: tuple[Monitor, ...] = (),
-    checkpoint: bool = False,
-    for_gradient: bool | None = None,
-    rtol: float = integrators.DEFAULT_RTOL,
-    atol: float = integrators.DEFAULT_ATOL,
+    monitors: tuple[Monitor, ...] | Callable[[System], tuple[Monitor, ...]] = (),
 ) -> tuple[Sample | None, Summary]:
-    """Simulate one closed loop for ``n_steps`` steps of ``dt`` seconds from ``x0``.
+    """Simulate one closed loop for ``n_steps`` steps of ``dt`` seconds from ``x0``, integrated
+    as ``sim`` says (:class:`Sim`).
 
     Returns ``(trajectory, summary)``. ``trajectory`` is a Sample with a leading time axis of
-    ``n_steps // save_every + 1`` entries at t = 0, save_every*dt, ..., n_steps*dt (the final
-    time is always included), or None when ``store=False``. ``n_steps`` must be a multiple of
-    ``save_every``. ``checkpoint=True`` rematerialises each saved segment under reverse-mode
-    differentiation, and within it each step, so memory grows with the number of segments plus
-    the steps of one segment, not with the steps times their intermediates.
-    ``for_gradient`` (None: as ``checkpoint``) picks the program's form: True writes RK4's
-    stages out and fences by value (``integrators.rk4_unrolled``, ``layout.Token``), which
-    compiles more slowly but differentiates faster in either mode; False runs the stages as a
-    loop with fences that compute inside, which compiles faster and evaluates faster.
-    ``n_steps``, ``save_every``, ``method``, ``store``, ``checkpoint``, ``for_gradient`` and
-    ``monitors`` are static. ``rtol``, ``atol`` (static): tolerances of an adaptive ``method``
-    (``integrators.adaptive``; reverse-mode differentiable when ``checkpoint``, else forward
-    mode), which integrates each step of ``dt`` with as many substeps as they need.
+    ``n_steps // sim.save_every + 1`` entries at t = 0, save_every*dt, ..., n_steps*dt (the
+    final time is always included), or None when ``store=False``. ``n_steps`` must be a multiple
+    of ``sim.save_every``. ``monitors``: running statistics folded in (:class:`Monitor`), or a
+    function of the system that builds them (so that monitors of traced gains are built inside
+    the program that traces them; hashable, as it is static). ``n_steps``, ``sim``, ``store``
+    and ``monitors`` are static.
     In quaternion attitude (``System.attitude``) the quaternion is renormalised after every step
     and ``eta``'s angles are recomputed from it (``closed_loop.project``); a member then counts as
     diverged only where its state is non-finite.
@@ -171,16 +199,20 @@ def rollout(
     x0: one vehicle's state (eta (6,)), or a batch with the batch axes last (eta (6, N), every
     other leaf likewise); every output leaf then ends with the batch axes (``t`` is broadcast).
     """
-    if n_steps < 1 or save_every < 1 or n_steps % save_every:
+    save_every, checkpoint, grad_form = sim.save_every, sim.checkpoint, sim.grad_form
+    if n_steps < 1 or n_steps % save_every:
         raise ValueError(
             f"save_every: n_steps ({n_steps}) must be a positive multiple of "
             f"save_every ({save_every})"
         )
+    if callable(monitors):
+        monitors = monitors(system)
     batch = batch_shape(x0.eta)
     # for gradients: the stages written out and the fences by value, the fast form to
     # differentiate (integrators.rk4_unrolled, layout.Token)
-    grad_form = checkpoint if for_gradient is None else bool(for_gradient)
-    step_fn = integrators.get(method, unrolled=grad_form, rtol=rtol, atol=atol, reverse=checkpoint)
+    step_fn = integrators.get(
+        sim.method, unrolled=grad_form, rtol=sim.rtol, atol=sim.atol, reverse=checkpoint
+    )
     terms = dynamics.inertia_terms(system.plant)
     m = terms.m_rb + system.plant.m_a
     dt = jnp.asarray(dt, x0.eta.dtype)

@@ -51,7 +51,7 @@ GRADIENT = {
     "lm": dict(optimizer="lm"),
     "lbfgs": dict(optimizer="lbfgs"),
     "adam": dict(optimizer="adam", refresh_every=1, iterations=100),
-    "lm-mf": dict(optimizer="lm", coarse_iterations=15, coarse_dt=0.1, coarse_horizon=25.0),
+    "lm-mf": {"optimizer": "lm", "coarse.iterations": 15, "coarse.dt": 0.1, "coarse.t_final": 25.0},
 }
 #: Gradient-free baselines (``tuning.baseline``), at the budget below.
 BASELINES = ("cmaes", "pycma", "random")
@@ -59,7 +59,7 @@ BUDGET = 3200
 #: Iterations of the gradient runs (Adam's are set above).
 ITERATIONS = {"scalar": 40, "per_axis": 60}
 #: The race's held-out cadence: every iteration and every generation, so that curves are fine.
-RACE_SETTINGS = dict(eval_every=1, baseline_eval_every=1, patience=10_000)
+RACE_SETTINGS = {"eval_every": 1, "baseline.eval_every": 1, "patience": 10_000}
 #: The CMA-ES run that gets three times the gradient's wall time (acceptance on 25 unknowns).
 LONG_FACTOR = 3.0
 
@@ -79,65 +79,37 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
     configure_host_devices()
     import jax.numpy as jnp
 
+    import tuning
     from auvjax import config as scenario
     from auvjax.io.results import run_metadata
-    from tuning import baseline, config as tconfig, optimize
-    from tuning.run import problem_from_config
 
-    tconfig.register()
     kind = problem.split("-")[0]
-    section = {**tconfig.DEFAULTS, **PROBLEMS[problem], **RACE_SETTINGS, "seed": seed}
-    section["iterations"] = ITERATIONS[kind]
-    if method in GRADIENT:
-        section.update(GRADIENT[method])
-    tsec = tconfig.validate(section)
-    setup = problem_from_config(scenario.load_config(), tsec, jnp.float32)
-    space, pr, rs = setup.space, setup.problem, setup.rs
+    keys = {**PROBLEMS[problem], **RACE_SETTINGS, "seed": seed, "iterations": ITERATIONS[kind]}
+    keys.update(GRADIENT.get(method, {}))
+    cfg = scenario.load_config({"tuning": keys})
+    pr, settings = tuning.from_config(cfg, jnp.float32)
     load_before = load_average()
     t0 = time.perf_counter()
     if method in GRADIENT:
-        res = optimize.tune(pr, rs, progress=False)
-        wall = time.perf_counter() - t0
-        heldout_s, curve = 0.0, []
-        for h in res.history:
-            heldout_s += h.get("split", {}).get("heldout_s", 0.0)
-            if h.get("heldout_cost") is not None:
-                curve.append(
-                    dict(
-                        wall_s=h["wall_s"],
-                        heldout_cost=h["heldout_cost"],
-                        rollouts=h["rollouts"],
-                        step=h["iteration"],
-                        heldout_s=heldout_s,
-                    )
-                )
-        compile_s, ran = res.compile_s, rs.optimizer
+        res = tuning.tune(pr, settings, progress=False)
     else:
         budget = BUDGET if time_limit is None else 10**9
-        res = baseline.run(
-            pr,
-            rs,
-            budget,
-            method,
-            tsec["baseline_batch"],
-            tsec["baseline_sigma"],
-            progress=False,
-            eval_every=1,
-            time_limit_s=time_limit,
-        )
-        wall = time.perf_counter() - t0
-        curve = [
-            dict(
-                wall_s=h["wall_s"],
-                heldout_cost=h["heldout_cost"],
-                rollouts=h["rollouts"],
-                step=h["generation"],
-                heldout_s=h["heldout_s"],
+        res = tuning.baseline(pr, settings, budget, method, progress=False, time_limit_s=time_limit)
+    wall = time.perf_counter() - t0
+    heldout_s, curve = 0.0, []
+    for h in res.history:
+        heldout_s += h.get("split", {}).get("heldout_s", 0.0)
+        if h.get("heldout_cost") is not None:
+            curve.append(
+                dict(
+                    wall_s=h["wall_s"],
+                    heldout_cost=h["heldout_cost"],
+                    rollouts=h["rollouts"],
+                    step=h["iteration"],
+                    heldout_s=heldout_s,
+                )
             )
-            for h in res.history
-            if h.get("heldout_cost") is not None
-        ]
-        compile_s, ran = res.compile_s, res.method
+    compile_s, ran = res.compile_s, res.method
     meta = run_metadata(None, seed, jnp.float32)
     meta.pop("config", None)
     return dict(
@@ -145,7 +117,7 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
         ran=ran,
         problem=problem,
         seed=seed,
-        unknowns=space.size,
+        unknowns=pr.space.size,
         time_limit_s=time_limit,
         wall_s=wall,
         compile_s=compile_s,

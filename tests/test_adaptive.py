@@ -20,7 +20,13 @@ from auvjax.experiments import montecarlo
 SOLVE_IVP_TOL = 1e-5
 #: relative gap of a forward-mode derivative to central differences
 GRAD_RTOL = 5e-5
-BATCH_TOL = 1e-12
+#: Tsit5's tolerances in the batch-against-one-vehicle test
+BATCH_RTOL, BATCH_ATOL = 1e-8, 1e-10
+#: The batch and one-vehicle programs round differently (their fusions differ), and the step-size
+#: controller turns a rounding difference into slightly different accepted steps: the results
+#: then differ by a small part of the error it admits per step (atol + rtol |y|), here a hundredth
+#: of it. A member mixed up with another differs by the size of the state itself.
+BATCH_SHARE = 1e-2
 PAPER_ETA0 = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
 #: the two violent starts of ``montecarlo --n 4000 --seed 3`` and their confirmed settling
 #: times (an independent DOP853 solution at rtol 1e-11)
@@ -94,14 +100,15 @@ def test_batch_equals_one_vehicle_rollouts_inside_jit_and_vmap():
     system = A.make_system(A.odin(), A.paper_controller(), attitude="quaternion")
     eta0 = np.array([PAPER_ETA0, [3.0, 1.0, 2.0, 0.3, -0.4, 0.5], [9.0, -2.0, 6.0, -0.1, 0.2, 0]])
     x0 = A.initial_states(system, eta0)
-    kw = dict(method="tsit5", save_every=50, rtol=1e-8, atol=1e-10)
+    kw = dict(method="tsit5", save_every=50, rtol=BATCH_RTOL, atol=BATCH_ATOL)
+    tol = dict(rtol=BATCH_SHARE * BATCH_RTOL, atol=BATCH_SHARE * BATCH_ATOL)
     traj_b, summ_b = A.rollout_batch(system, x0, 0.01, 200, **kw)
     for i, e in enumerate(eta0):
         traj, summ = jax.jit(lambda s, x: A.rollout(s, x, 0.01, 200, **kw))(
             system, A.initial_state(system, e)
         )
-        np.testing.assert_allclose(traj_b.eta[i], traj.eta, rtol=0, atol=BATCH_TOL)
-        np.testing.assert_allclose(traj_b.quat[i], traj.quat, rtol=0, atol=BATCH_TOL)
+        np.testing.assert_allclose(traj_b.eta[i], traj.eta, **tol)
+        np.testing.assert_allclose(traj_b.quat[i], traj.quat, **tol)
     assert not np.any(summ_b.diverged)
 
 

@@ -1,10 +1,65 @@
 """Gain tuning for auvjax controllers (imports auvjax; auvjax never imports it). docs/tuning.md.
 
-Modules: ``config`` (the ``[tuning]`` section), ``params`` (bounded log-sigmoid parametrisation),
-``sampling`` (seeded poses and perturbed vehicles), ``cost`` (the cost as a rollout monitor),
-``optimize`` (per-member forward/reverse gradients, optax, early stopping, checkpoints),
-``baseline`` (CMA-ES or random search at the same rollout budget), ``report`` (held-out tables
-and figures), ``worst`` (worst-case search), ``minmax`` (tuning against an adversarial pool of
-starts), ``run`` (one tuning run from a config: its problem, then min-max or plain tuning),
-``cli`` (``auvjax tune``), ``worst_cli`` (``auvjax worst``).
+The curated API::
+
+    import tuning
+    problem, settings = tuning.from_config(cfg, dtype)      # cfg: a config with [tuning]
+    settings = tuning.settings({"iterations": 20, "cost.t_final": 10.0})
+    result = tuning.tune(problem, settings)                 # the method settings.optimizer names
+    tuning.gains(problem, result.best_theta)                # the config's keys of the tuned gains
+
+The floors, bottom up: the ``[tuning]`` schema (``config``); the problem and its pieces
+(``params``, ``cost``, ``sampling``, ``members``, ``problem``, the worst-case problem ``worst``);
+the methods, each one value of one shape (``methods``); the one driver and its checkpoints
+(``loop``, ``checkpoint``); runs, reports and figures (``run``, ``report``, ``figures``); the
+commands (``cli``).
 """
+
+from tuning import config as _config
+from tuning.config import PRESETS as PRESETS, Tuning as Tuning, settings as settings
+from tuning.methods import build as plan
+from tuning.params import as_config as _as_config
+from tuning.problem import (
+    Problem as Problem,
+    from_config as from_config,
+    heldout_draw as heldout_draw,
+    initial_theta as initial_theta,
+    make_problem as make_problem,
+)
+from tuning.report import evaluate as evaluate, format_table as format_table
+from tuning.run import (
+    Found as Found,
+    Tuned as Tuned,
+    baseline as baseline,
+    search_worst as search_worst,
+    tune as tune,
+)
+
+_config.register()
+
+
+def gains(problem: Problem, theta) -> dict[str, dict]:
+    """The tuned values of ``theta`` under the scenario config's keys (``[controller]``,
+    ``[regions]``): what ``gains.toml`` holds."""
+    return _as_config(problem.space, theta, problem.system)
+
+
+__all__ = [
+    "PRESETS",
+    "Found",
+    "Problem",
+    "Tuned",
+    "Tuning",
+    "baseline",
+    "evaluate",
+    "format_table",
+    "from_config",
+    "gains",
+    "heldout_draw",
+    "initial_theta",
+    "make_problem",
+    "plan",
+    "search_worst",
+    "settings",
+    "tune",
+]

@@ -48,78 +48,84 @@ nominal vehicle in every study here, including robust tuning, where only the pla
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from auvjax import integrators
+from auvjax.analysis import monitors
 from auvjax.closed_loop import System, initial_state
 from auvjax.dynamics import restoring
 from auvjax.kinematics import PITCH_LIMIT
 from auvjax.layout import sum_rows
-from auvjax.rollouts import Monitor, Sample, rollout
+from auvjax.config.sections import Settle, Sim as SimTable
+from auvjax.rollouts import Monitor, Sample, Sim, rollout
 
 
 class CostSettings(NamedTuple):
-    """Static settings of the cost (hashable: plain floats, ints and tuples).
+    """Static settings of the cost (hashable: plain floats, ints and tuples), built by
+    :func:`settings_of` from the config's tables (each value is defined there once).
 
-    horizon: T, s.  dt: step, s.  method: integrator.  segment: steps per checkpointed segment.
+    t_final: T, s.  dt: step, s.  method: integrator.  segment: steps per checkpointed segment.
     w_error, w_torque: weights.  error_scale: (6,) m, m, m, rad, rad, rad.  torque_scale: (6,)
-    N, N, N, N m, N m, N m.  divergence_cost: cost of a diverged member.  settle_position (m),
-    settle_angle (rad): tolerances of the settling metrics.  effort: "torque" (the force beyond
-    gravity compensation) or "thrust" (the thrusts and their saturation, see the module
-    docstring).  w_saturation: weight of the saturation term (effort "thrust" only).
-    w_divergence: weight of the smooth penalty on the pitch's approach to the divergence limit
-    (0: off, the term is not computed).  rtol, atol: tolerances of an adaptive ``method``
-    (the scenario's ``sim.rtol`` and ``sim.atol``; no effect on the fixed-step methods).
+    N, N, N, N m, N m, N m.  divergence_cost: cost of a diverged member.  w_divergence: weight of
+    the smooth penalty on the pitch's approach to the divergence limit (0: off, the term is not
+    computed).  effort: "torque" (the force beyond gravity compensation) or "thrust" (the thrusts
+    and their saturation, see the module docstring).  w_saturation: weight of the saturation
+    term (effort "thrust" only).  pos_tol (m), ang_tol (rad): the settling tolerances of
+    ``[settle]``.  rtol, atol: tolerances of an adaptive ``method`` (``[sim]``'s; no effect on
+    the fixed-step methods).
     """
 
-    horizon: float = 25.0
-    dt: float = 0.05
-    method: str = "rk4"
-    segment: int = 25
-    w_error: float = 1.0
-    w_torque: float = 1.0
-    error_scale: tuple = (1.0, 1.0, 1.0, 0.1, 0.1, 0.1)
-    torque_scale: tuple = (1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0)
-    divergence_cost: float = 100.0
-    settle_position: float = 0.1
-    settle_angle: float = 0.05
-    effort: str = "torque"
-    w_saturation: float = 0.0
-    w_divergence: float = 0.0
-    rtol: float = integrators.DEFAULT_RTOL
-    atol: float = integrators.DEFAULT_ATOL
+    t_final: float
+    dt: float
+    method: str
+    segment: int
+    w_error: float
+    w_torque: float
+    error_scale: tuple
+    torque_scale: tuple
+    divergence_cost: float
+    w_divergence: float
+    effort: str
+    w_saturation: float
+    pos_tol: float
+    ang_tol: float
+    rtol: float
+    atol: float
 
     @property
     def n_steps(self) -> int:
-        """Integration steps of the horizon, horizon / dt."""
-        return round(self.horizon / self.dt)
+        """Integration steps of the horizon, t_final / dt."""
+        return round(self.t_final / self.dt)
+
+    def sim(self, for_gradient: bool, checkpoint: bool = False) -> Sim:
+        """The rollouts' :class:`~auvjax.rollouts.Sim`: this integrator and its tolerances; the
+        form for gradients or the stage loop (``for_gradient``); ``checkpoint``: segments of
+        ``segment`` steps rematerialised under reverse mode."""
+        return Sim(
+            method=self.method,
+            rtol=self.rtol,
+            atol=self.atol,
+            save_every=self.segment if checkpoint else 1,
+            checkpoint=checkpoint,
+            for_gradient=for_gradient,
+        )
 
 
-def settings_from_config(section, settle=None, sim=None) -> CostSettings:
-    """CostSettings of a validated ``[tuning]`` section, the scenario's ``[settle]`` section
-    (``pos_tol`` m, ``ang_tol`` rad; defaults 0.1 and 0.05) and its ``[sim]`` section (``rtol``,
-    ``atol`` of an adaptive ``tuning.method``; defaults those of ``auvjax.integrators``)."""
-    settle, sim = settle or {}, sim or {}
+def settings_of(cost, settle=None, sim=None) -> CostSettings:
+    """CostSettings of a ``[tuning.cost]`` table, the scenario's ``[settle]`` table (its
+    ``pos_tol``, ``ang_tol``) and its ``[sim]`` table (``rtol``, ``atol`` of an adaptive
+    ``tuning.cost.method``); None: those tables' defaults."""
+    settle = Settle() if settle is None else settle
+    sim = SimTable() if sim is None else sim
     return CostSettings(
-        horizon=float(section["horizon"]),
-        dt=float(section["dt"]),
-        method=section["method"],
-        segment=int(section["segment"]),
-        w_error=float(section["w_error"]),
-        w_torque=float(section["w_torque"]),
-        error_scale=tuple(float(v) for v in section["error_scale"]),
-        torque_scale=tuple(float(v) for v in section["torque_scale"]),
-        divergence_cost=float(section["divergence_cost"]),
-        settle_position=float(settle.get("pos_tol", 0.1)),
-        settle_angle=float(settle.get("ang_tol", 0.05)),
-        effort=section.get("effort", "torque"),
-        w_saturation=float(section.get("w_saturation", 0.0)),
-        w_divergence=float(section.get("w_divergence", 0.0)),
-        rtol=float(sim.get("rtol", integrators.DEFAULT_RTOL)),
-        atol=float(sim.get("atol", integrators.DEFAULT_ATOL)),
+        **{f.name: getattr(cost, f.name) for f in dataclasses.fields(cost)},
+        pos_tol=settle.pos_tol,
+        ang_tol=settle.ang_tol,
+        rtol=sim.rtol,
+        atol=sim.atol,
     )
 
 
@@ -215,22 +221,10 @@ def cost_monitor(eta_d: jax.Array, model, cs: CostSettings, thrusters=None) -> M
 
 
 def settle_monitor(eta_d: jax.Array, cs: CostSettings) -> Monitor:
-    """Monitor of the last time the pose was outside the settling tolerance (-1 if never).
-
-    Outside means |p - p_d| > settle_position or any |angle error| > settle_angle. Squared norms
-    only, so it is smooth everywhere it is differentiated (it never is: it only feeds reports).
-    """
-    tol_p2 = cs.settle_position**2
-
-    def init(s: Sample) -> jax.Array:
-        return -jnp.ones((), s.t.dtype)
-
-    def update(last: jax.Array, s: Sample, w: jax.Array) -> jax.Array:
-        eb = s.eta - eta_d
-        outside = (jnp.sum(eb[:3] * eb[:3]) > tol_p2) | jnp.any(jnp.abs(eb[3:]) > cs.settle_angle)
-        return jnp.where(outside, s.t, last)
-
-    return Monitor(init, update)
+    """Monitor of the settling time: the first time from which the pose stays inside the
+    ``[settle]`` tolerance ball (``inf``: outside at the horizon), as the Monte Carlo defines it
+    (:func:`auvjax.analysis.monitors.ball_monitor`)."""
+    return monitors.ball_monitor(tuple(float(v) for v in eta_d), cs.pos_tol, cs.ang_tol)
 
 
 class MemberResult(NamedTuple):
@@ -239,8 +233,9 @@ class MemberResult(NamedTuple):
     cost: () penalised cost.  error, torque: () the two weighted, normalised terms (finite, also
     for a diverged member, whose state was frozen); with ``w_divergence > 0`` the cost of a
     member that did not diverge is their sum plus the divergence penalty.  diverged: () bool.
-    settle_time: () s, last time outside tolerance (-1 if never; = T-ish if not settled).
-    settled: () bool, inside the tolerance at T and not diverged.  peak_tau: (6,) max |tau|.
+    settle_time: () s, the settling time (``inf``: not settled by the horizon).
+    settled: () bool, inside the tolerance from settle_time on and not diverged.
+    peak_tau: (6,) max |tau|.
     """
 
     cost: jax.Array
@@ -281,25 +276,19 @@ def member(
         x0,
         cs.dt,
         cs.n_steps,
-        method=cs.method,
-        save_every=cs.segment if checkpoint else 1,
+        sim=cs.sim(for_gradient, checkpoint),
         store=False,
         monitors=(cost_mon, settle_mon),
-        checkpoint=checkpoint,
-        for_gradient=for_gradient,
-        rtol=cs.rtol,
-        atol=cs.atol,
     )
-    terms, last_out = summ.monitors
-    t_final = cs.n_steps * cs.dt
+    terms, settle_time = summ.monitors
     err, tq, pen = combine(cs, terms)
     raw = err + tq + pen if cs.w_divergence else err + tq
     bad = summ.diverged | ~jnp.isfinite(raw)
     # double where: the unselected branch must not carry a non-finite value into the gradient
     safe = jnp.where(bad, jnp.zeros_like(raw), raw)
     cost = jnp.where(bad, jnp.asarray(cs.divergence_cost, raw.dtype), safe)
-    settled = (~summ.diverged) & (last_out < t_final - 0.5 * cs.dt)
-    return MemberResult(cost, err, tq, summ.diverged, last_out, settled, summ.peak_tau)
+    settled = (~summ.diverged) & jnp.isfinite(settle_time)
+    return MemberResult(cost, err, tq, summ.diverged, settle_time, settled, summ.peak_tau)
 
 
 class Residuals(NamedTuple):
@@ -326,17 +315,7 @@ def residuals(system: System, eta0: jax.Array, cs: CostSettings) -> Residuals:
     instead of summed, so that the cost's Gauss-Newton matrix ``J^T J`` can be formed from
     their tangents. The trajectory is stored (``store=True``), nothing else differs."""
     x0 = initial_state(system, eta0)
-    traj, summ = rollout(
-        system,
-        x0,
-        cs.dt,
-        cs.n_steps,
-        method=cs.method,
-        store=True,
-        for_gradient=False,
-        rtol=cs.rtol,
-        atol=cs.atol,
-    )
+    traj, summ = rollout(system, x0, cs.dt, cs.n_steps, sim=cs.sim(for_gradient=False))
     dtype = eta0.dtype
     n, t_final = cs.n_steps, cs.n_steps * cs.dt
     k = jnp.arange(n + 1, dtype=dtype)

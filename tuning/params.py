@@ -87,22 +87,22 @@ def make_space(
     b = []
     for n in names:
         if n not in bounds:
-            raise ValueError(f"tuning.bounds_{n}: missing bounds")
+            raise ValueError(f"tuning.bounds.{n}: missing bounds")
         lo, hi = (float(v) for v in bounds[n])
         if not (lo > 0 and hi > lo and math.isfinite(hi)):
-            raise ValueError(f"tuning.bounds_{n}: need 0 < lo < hi, got [{lo}, {hi}]")
+            raise ValueError(f"tuning.bounds.{n}: need 0 < lo < hi, got [{lo}, {hi}]")
         b.append((lo, hi))
     order = [n for n in TUNABLE if n in names]
     b = [b[names.index(n)] for n in order]
     return Space(tuple(order), tuple(n for n in order if n in per_axis), tuple(b))
 
 
-def space_from_config(section: Mapping) -> Space:
-    """The :class:`Space` of a validated ``[tuning]`` section."""
+def space_of(settings) -> Space:
+    """The :class:`Space` of a ``[tuning]`` table (:class:`tuning.config.Tuning`)."""
     return make_space(
-        section["params"],
-        [n for n in section["per_axis"] if n in section["params"]],
-        {n: section[f"bounds_{n}"] for n in section["params"]},
+        settings.params,
+        [n for n in settings.per_axis if n in settings.params],
+        {n: getattr(settings.bounds, n) for n in settings.params},
     )
 
 
@@ -159,7 +159,7 @@ def _adaptive(system: System):
 
 
 def encode(space: Space, values: Mapping[str, np.ndarray], dtype=None) -> dict[str, jax.Array]:
-    """theta for the given values; ValueError naming ``tuning.bounds_<name>`` if outside."""
+    """theta for the given values; ValueError naming ``tuning.bounds.<name>`` if outside."""
     dt = jnp.result_type(float) if dtype is None else dtype
     theta = {}
     for n in space.names:
@@ -168,7 +168,7 @@ def encode(space: Space, values: Mapping[str, np.ndarray], dtype=None) -> dict[s
         s = np.log(v / lo) / math.log(hi / lo)
         if not np.all(np.isfinite(s)) or np.any(s < -EDGE_SLACK) or np.any(s > 1 + EDGE_SLACK):
             raise ValueError(
-                f"tuning.bounds_{n}: the starting value {v.tolist()} is outside [{lo}, {hi}]"
+                f"tuning.bounds.{n}: the starting value {v.tolist()} is outside [{lo}, {hi}]"
             )
         # a value on a bound (a tuned gain that ended there, rounded to float32) starts just
         # inside it, where theta is finite

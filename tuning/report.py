@@ -1,4 +1,5 @@
-"""Held-out figures of merit, the before/after table and the tuning figures."""
+"""Held-out figures of merit, the before/after table, the wall-time table of a race, and the
+entries of ``worst.json``."""
 
 from __future__ import annotations
 
@@ -6,10 +7,9 @@ import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from matplotlib.figure import Figure
-
 from auvjax.analysis import statistics
-from tuning import optimize
+from tuning import params, worst
+from tuning.problem import Problem
 
 #: Columns of the before/after table: (key, header, format).
 COLUMNS = (
@@ -25,7 +25,7 @@ COLUMNS = (
 )
 
 
-def evaluate(problem: optimize.Problem, theta, eta0, plants=None) -> dict:
+def evaluate(problem: Problem, theta, eta0, plants=None) -> dict:
     """Figures of merit of ``theta`` over the poses ``eta0`` (N, 6) (and plants, if given).
 
     The settling time and the percentiles are those of the Monte Carlo
@@ -39,13 +39,12 @@ def evaluate(problem: optimize.Problem, theta, eta0, plants=None) -> dict:
     the largest |tau| component over members (translational / rotational axes). success_rate:
     the fraction settled in the tolerance ball and not diverged, which is the Monte Carlo's
     ``settled_rate`` (its ``success_rate`` also counts members inside the paper's target set).
+    ``at_bound``: the tuned parameters that ended on a bound of their box (:func:`at_bound`) is
+    the caller's to add.
     """
-    r = optimize.batch_evaluator(problem)(theta, eta0, plants)
+    r = problem.programs.evaluate(theta, eta0, plants)
     r = {k: np.asarray(v) for k, v in r._asdict().items()}
-    dt = problem.cs.dt
-    # last sample outside the tolerance at t -> settled from t + dt; never outside -> 0
-    entered = np.where(r["settle_time"] < 0, 0.0, r["settle_time"] + dt)
-    settle = np.where(r["settled"], entered, np.inf)[~r["diverged"].astype(bool)]
+    settle = np.where(r["settled"], r["settle_time"], np.inf)[~r["diverged"].astype(bool)]
 
     def pct(q):
         v = statistics.percentile(settle, q)
@@ -166,80 +165,35 @@ def format_race(rows: Sequence[Mapping]) -> str:
     )
 
 
-def curve_figure(history: Sequence[Mapping], baselines: Sequence = ()):
-    """Tuning curves: train and held-out cost vs iteration (left); held-out cost vs training
-    rollouts spent (middle) and vs wall time from the start, compilation included (right), for
-    the gradient run and each baseline."""
-    fig = Figure(figsize=(16, 4))
-    ax1, ax2, ax3 = fig.subplots(1, 3)
-    tr = [(h["iteration"], h["train_cost"]) for h in history if h.get("train_cost") is not None]
-    ho = [(h["iteration"], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
-    if tr:
-        ax1.plot(*zip(*tr, strict=True), ".-", lw=1, ms=3, label="train (its batch)")
-    ax1.plot(*zip(*ho, strict=True), "o-", ms=4, label="held-out")
-    ax1.set_xlabel("iteration")
-    ax1.set_ylabel("cost")
-    ax1.set_yscale("log")
-    ax1.set_title("gradient tuning")
-    ax1.legend()
-    for ax, key, xlabel, title in (
-        (ax2, "rollouts", "training rollouts spent", "held-out cost vs budget"),
-        (ax3, "wall_s", "wall time, s (compilation included)", "held-out cost vs wall time"),
-    ):
-        hr = [(h[key], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
-        ax.plot(*zip(*hr, strict=True), "o-", ms=3, label="gradient")
-        for b in baselines:
-            pts = [
-                (h[key], h["heldout_cost"]) for h in b.history if h.get("heldout_cost") is not None
-            ]
-            ax.plot(*zip(*pts, strict=True), "s-", ms=3, label=f"{b.method} (gradient-free)")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("held-out cost")
-        ax.set_yscale("log")
-        ax.set_title(title)
-        ax.legend()
-    fig.tight_layout()
-    return fig
+def bound_hits(space, theta, rel: float = 1e-3) -> list[str]:
+    """The tuned parameters (``name`` or ``name[i]`` per axis) whose value lies within ``rel`` of
+    its log-range of a bound of its box: a gain the bounds stopped, which the report names."""
+    hits = []
+    for name, v in params.decode(space, theta).items():
+        lo, hi = space.bound(name)
+        s = np.log(np.asarray(v, np.float64) / lo) / math.log(hi / lo)
+        for i, si in np.ndenumerate(np.atleast_1d(s)):
+            if si < rel or si > 1.0 - rel:
+                side = "lower" if si < rel else "upper"
+                hits.append((f"{name}[{i[0]}]" if np.ndim(s) else name) + f" ({side})")
+    return hits
 
 
-def before_after_figure(rows: Mapping[str, Mapping], title: str = "held-out set"):
-    """Grouped bars of the held-out figures of merit, one group per metric, one bar per row."""
-    keys = [
-        ("cost", "cost"),
-        ("settle_p50_s", "settle p50 [s]"),
-        ("settle_p90_s", "settle p90 [s]"),
-        ("peak_force_N", "peak force [N]"),
-        ("peak_moment_Nm", "peak moment [N m]"),
-        ("success_rate", "success rate"),
-    ]
-    fig = Figure(figsize=(2.2 * len(keys) + 1, 3.4))
-    axes = fig.subplots(1, len(keys))
-    names = list(rows)
-    colors = [f"C{i}" for i in range(len(names))]
-    for ax, (key, label) in zip(axes, keys, strict=True):
-        vals = [rows[n].get(key) for n in names]
-        ys = [np.nan if v is None else v for v in vals]
-        ax.bar(range(len(names)), ys, color=colors)
-        ax.set_xlim(-0.6, len(names) - 0.4)
-        if all(v is None for v in vals):
-            ax.set_ylim(0, 1)
-            ax.set_yticks([])
-        else:
-            ax.set_ylim(bottom=0)
-        for i, v in enumerate(vals):
-            if v is None:
-                ax.text(
-                    i,
-                    0.02,
-                    "n/a",
-                    ha="center",
-                    va="bottom",
-                    fontsize=8,
-                    rotation=90,
-                    transform=ax.get_xaxis_transform(),
-                )
-        ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
-        ax.set_title(label, fontsize=9)
-    fig.suptitle(title)
-    fig.tight_layout()
-    return fig
+def worst_entry(problem: worst.Problem, res) -> dict:
+    """The ``methods.<name>`` entry of ``worst.json`` of a search's result
+    (``tuning.run.Found``): the worst case, the values at it, the re-simulated objective and
+    its relative difference, the budget spent and the curve."""
+    re = worst.resimulate(problem, res.z)
+    again = re[problem.objective]
+    rel = abs(again - res.worst) / max(abs(res.worst), np.finfo(np.float64).tiny)
+    return dict(
+        worst_cost=res.worst,
+        **worst.case_dict(problem, res.z),
+        rollouts=res.rollouts,
+        wall_s=res.wall_s,
+        values=res.values,
+        resimulated=again,
+        resimulated_values=re,
+        rel_diff=rel,
+        curve=res.curve,
+    )

@@ -1,91 +1,178 @@
-"""One tuning run from a scenario config: the problem it describes, then min-max or plain tuning.
+"""Runs: a method's plan handed to the driver, with the settings of the ``[tuning]`` table, and its
+result in the caller's terms (gains, a worst case).
 
-``auvjax tune`` (``tuning.cli``) and the worst-case benchmarks (``benchmarks/worst_case.py``)
-both go through :func:`tune_config`, so a config tunes the same way whoever runs it.
+``auvjax tune`` and ``auvjax worst`` (``tuning.cli``), the notebooks and the benchmarks all go
+through these functions, so a config tunes the same way whoever runs it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
 from pathlib import Path
 from typing import NamedTuple
 
-from auvjax import config as scenario
-from auvjax.closed_loop import System
-from tuning import cost, minmax, optimize, params
+import numpy as np
+
+from tuning import loop, methods, worst
+from tuning.config import Tuning
+from tuning.methods import search, worst as worst_methods
+from tuning.methods.base import Plan
+from tuning.problem import Problem
 
 
-class Setup(NamedTuple):
-    """What a config describes: the nominal closed loop (its gains are the starting point), the
-    tuned parameters, the tuning problem and the optimiser's settings."""
+class Tuned(NamedTuple):
+    """A tuning run's result: ``method`` that ran; ``best_theta``: the gains of the best score
+    (``best_score``; the held-out cost, or min-max's held-out objective); ``last_theta``: the
+    gains after the last step; ``history``: one entry for the start and one per step;
+    ``best_heldout``: the held-out mean cost at the best gains; ``iterations``,
+    ``stopped_early``, ``rollouts`` (training rollouts), ``wall_s``, ``compile_s`` (name -> s)."""
 
-    system: System
-    space: params.Space
-    problem: optimize.Problem
-    rs: optimize.RunSettings
+    method: str
+    best_theta: dict
+    last_theta: dict
+    history: list
+    best_score: float
+    best_heldout: float
+    iterations: int
+    stopped_early: bool
+    rollouts: int
+    wall_s: float
+    compile_s: dict
 
 
-def problem_from_config(cfg: Mapping, tsec: Mapping, dtype) -> Setup:
-    """The tuning problem of a scenario config ``cfg`` and its validated ``[tuning]`` section
-    ``tsec`` (``tuning.cli.load_settings``), in ``dtype``; the cost's settling tolerances are
-    the config's ``[settle]`` section's."""
-    system = scenario.build_system(cfg, dtype)
-    space = params.space_from_config(tsec)
-    problem = optimize.make_problem(
-        system, space, cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
+def loop_settings(settings: Tuning) -> loop.Settings:
+    """The driver's settings of a ``[tuning]`` table: its budget, cadence and early stopping."""
+    return loop.Settings(
+        settings.iterations, settings.eval_every, settings.patience, settings.min_delta
     )
-    return Setup(system, space, problem, optimize.run_settings_from_config(tsec))
 
 
-def tune_setup(
-    setup: Setup,
-    tsec: Mapping,
+def _tuned(plan: Plan, res: loop.Result) -> Tuned:
+    best = next(h for h in res.history if h["iteration"] == res.best_iteration)
+    return Tuned(
+        plan.method.name,
+        plan.value(res.best),
+        plan.value(res.last),
+        res.history,
+        res.best_score,
+        best.get("heldout_cost", math.nan),
+        res.iterations,
+        res.stopped_early,
+        res.rollouts,
+        res.wall_s,
+        res.compile_s,
+    )
+
+
+def tune(
+    problem: Problem,
+    settings: Tuning,
     out: str | Path | None = None,
+    *,
     resume: bool = False,
     progress: bool = True,
+    callback=None,
     metadata: dict | None = None,
-) -> optimize.TuneResult:
-    """Tune ``setup``: min-max tuning (``tuning.minmax.tune``, with the ``minmax_*`` keys
-    of ``tsec``) when ``tsec["minmax_every"]`` is set, else ``tuning.optimize.tune`` (``out``,
-    ``resume`` and ``metadata`` are its: checkpoints and history; a min-max run writes none and
-    cannot be resumed, so ``resume`` is refused there)."""
-    if tsec["minmax_every"]:
-        if resume:
-            raise ValueError("--resume: a min-max run (tuning.minmax_every) cannot be resumed")
-        return minmax.tune(
-            setup.problem,
-            setup.rs,
-            tsec["minmax_every"],
-            tsec["minmax_pool"],
-            tsec["minmax_steps"],
-            tsec["minmax_lr"],
-            progress,
-            objective=tsec["minmax_objective"],
-            q=tsec["minmax_q"],
-            temperature=tsec["minmax_temperature"],
-            w_average=tsec["minmax_w_average"],
-            keep=tsec["minmax_keep"],
-            warmup=tsec["minmax_warmup"],
-        )
-    return optimize.tune(
-        setup.problem,
-        setup.rs,
-        out,
+    theta0: dict | None = None,
+    plan: Plan | None = None,
+) -> Tuned:
+    """Tune ``problem`` with ``settings.optimizer`` from ``theta0`` (default: the system's
+    gains). ``out``: folder of ``checkpoint.npz``/``.json`` and ``history.json`` (None: nothing
+    written); ``resume``: continue from its checkpoint (the result equals an uninterrupted
+    run's); ``callback``, ``metadata``: the driver's (``tuning.loop.run``). ``plan``: a plan
+    built before (``tuning.methods.build``; its programs are then not compiled again)."""
+    plan = methods.build(problem, settings, theta0) if plan is None else plan
+    res = loop.run(
+        plan.method,
+        plan.evaluator,
+        loop_settings(settings),
+        out=out,
         resume=resume,
         progress=progress,
+        callback=callback,
         metadata=metadata,
+        fingerprint=plan.fingerprint,
+        describe=plan.describe,
     )
+    return _tuned(plan, res)
 
 
-def tune_config(
-    cfg: Mapping,
-    tsec: Mapping,
-    dtype,
+def baseline(
+    problem: Problem,
+    settings: Tuning,
+    budget: int,
+    name: str | None = None,
+    *,
+    progress: bool = True,
+    time_limit_s: float | None = None,
+    plan: Plan | None = None,
+) -> Tuned:
+    """A gradient-free search (``name``, default ``[tuning.baseline]``'s method) spending at
+    most ``budget`` training rollouts (whole generations) from the starting gains, its held-out
+    cost every ``[tuning.baseline] eval_every`` generations, stopped after the generation that
+    passes ``time_limit_s`` seconds (None: no limit); nothing written."""
+    name = settings.baseline.method if name is None else name
+    plan = search.build(problem, settings, name) if plan is None else plan
+    n_gen = search.generations(problem, budget, settings.baseline.batch)
+    run = loop.Settings(n_gen, settings.baseline.eval_every, time_limit_s=time_limit_s)
+    res = loop.run(plan.method, plan.evaluator, run, progress=progress, describe=plan.describe)
+    return _tuned(plan, res)
+
+
+class Found(NamedTuple):
+    """A worst-case search's result: ``method``; ``worst``: the objective of the worst case
+    found; ``z``: (d,) that case; ``values``: every objective at it (dict); ``rollouts``;
+    ``wall_s`` (compilation included); ``curve``: [[rollouts, worst so far], ...] after each
+    call; ``history``: the driver's."""
+
+    method: str
+    worst: float
+    z: np.ndarray
+    values: dict
+    rollouts: int
+    wall_s: float
+    curve: list
+    history: list
+
+
+def search_worst(
+    problem: worst.Problem,
+    method: str,
+    budget: int,
+    *,
+    batch: int = 8,
+    seed: int = 0,
+    learning_rate: float = 0.2,
+    sigma: float = 0.5,
+    starts: int = 16,
+    progress: bool = True,
     out: str | Path | None = None,
     resume: bool = False,
-    progress: bool = True,
-    metadata: dict | None = None,
-) -> tuple[Setup, optimize.TuneResult]:
-    """:func:`problem_from_config`, then :func:`tune_setup`; returns both."""
-    setup = problem_from_config(cfg, tsec, dtype)
-    return setup, tune_setup(setup, tsec, out, resume, progress, metadata)
+    callback=None,
+    patience: int | None = None,
+) -> Found:
+    """The worst case of ``problem`` that ``method`` finds spending ``budget`` rollouts
+    (``tuning.methods.worst``); ``out``, ``resume``, ``callback``: the driver's checkpoints
+    and exact resume; ``patience``: stop after that many calls that found nothing worse (None:
+    never)."""
+    plan, n_calls = worst_methods.build(
+        problem, method, budget, batch, seed, learning_rate, sigma, starts
+    )
+    res = loop.run(
+        plan.method,
+        plan.evaluator,
+        loop.Settings(n_calls, 1, patience),
+        out=out,
+        resume=resume,
+        progress=progress,
+        callback=callback,
+        fingerprint=plan.fingerprint,
+    )
+    case = res.best
+    values = {k: np.asarray(v).item() for k, v in case.values._asdict().items()}
+    curve = [[h["rollouts"], h["worst"]] for h in res.history[1:]]
+    return Found(
+        method, float(case.value), np.asarray(case.z), values, res.rollouts, res.wall_s, curve,
+        res.history,
+    )
+

@@ -3,8 +3,8 @@ one rollout of fixed gains.
 
 The searched case is a flat vector ``z`` (d,): the initial pose ``eta0`` (6,) (at rest, eps(0) =
 0), then, when searched, the NED current (3,) m/s, then the plant factors (4,) of mass and
-inertia, added mass, drag and buoyancy (``tuning.sampling.Perturbation``: each factor in
-``[1 - x, 1 + x]``, the controller's model stays nominal). The set (:class:`SearchSpace`) is the
+inertia, added mass, damping and volume (``tuning.sampling.FACTORS``, ``[tuning.perturb]``'s
+spreads: each factor in ``[1 - x, 1 + x]``, the controller's model stays nominal). The set (:class:`SearchSpace`) is the
 tuning's pose set (position offset from the target at a distance in ``[lo, hi]`` m, each Euler
 angle within ``+- angle`` rad of the target's), a box of currents and the box of factors;
 :func:`project` maps any ``z`` back into it (radially for the position, clipping for the rest).
@@ -26,51 +26,36 @@ A diverged rollout scores ``divergence_cost`` (zero gradient), and is flagged. S
 Gauss-Markov current draw from one fixed key (``noise_seed``), the same for every case, so the
 objective is a deterministic function of ``z``.
 
-Methods, all spending the same number of rollouts: projected gradient ascent (optax Adam in unit
-coordinates of the set, cosine-decayed, ``starts`` cases ascending together, the gradient by
-reverse mode through the checkpointed scan, each case's gradient counted as one rollout), random
-search (uniform draws from the set, ``batch`` per call), CMA-ES (evosax, jitted; ``pycma``: the
-``cma`` package; population ``batch``) in the same unit coordinates, evaluating the projection of
-each candidate.
-The worst case of each method is then simulated again by the plain :func:`auvjax.rollout` with
-the trajectory stored, and its objective recomputed from the trajectory in float64 NumPy.
-Measured comparisons: docs/worst-case.md.
+The searches of this set (gradient ascent, random search, CMA-ES) are methods of the driver's
+shape (``tuning.methods.worst``); measured comparisons: docs/worst-case.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
-from matplotlib.figure import Figure
-from tqdm.auto import tqdm
 
-from auvjax import rollouts
+from auvjax import batch, rollouts
 from auvjax.closed_loop import System, initial_state
 from auvjax.currents import Current
 from auvjax.dynamics import restoring
 from auvjax.layout import sum_rows
 from auvjax.rollouts import Monitor, Sample
-from auvjax.vehicle import Vehicle
+from auvjax.sampling import poses_jax
 from tuning import cost as cost_mod, sampling
-from tuning.baseline import CMA_ES, cma_available, evosax_available
+from tuning.config import Perturb
 
 OBJECTIVES = ("cost", "settle", "peak_thrust", "peak_tau", "final_error")
-METHODS = ("gradient", "random", "cmaes", "pycma")
 #: Slope of the smooth hinge of the settling surrogate (per unit of scaled excess).
 SETTLE_SHARPNESS = 10.0
 #: Added under square roots (scaled, dimensionless) so that their gradients stay finite at zero.
 SQRT_FLOOR = 1e-12
-#: Weight of the squared distance of a CMA-ES candidate from its projection (unit coordinates):
-#: the candidates are ranked by the objective at their projection, minus this penalty.
-CMA_PENALTY = 1.0
 #: Time constant of a current created for the search where the config has none, s (unused:
 #: the searched current is constant).
 DEFAULT_T_C = 60.0
@@ -91,7 +76,7 @@ class SearchSpace:
     angle: float
     current_lo: tuple | None = None
     current_hi: tuple | None = None
-    plant: sampling.Perturbation | None = None
+    plant: Perturb | None = None
 
     @property
     def search_current(self) -> bool:
@@ -120,8 +105,8 @@ class SearchSpace:
         return np.concatenate(lo), np.concatenate(hi)
 
 
-def _spreads(p: sampling.Perturbation) -> tuple:
-    return (p.mass, p.added_mass, p.drag, p.buoyancy)
+def _spreads(p) -> tuple:
+    return tuple(getattr(p, name) for name in sampling.FACTORS)
 
 
 def make_space(
@@ -130,14 +115,14 @@ def make_space(
     angle: float,
     current_lo: Sequence[float] | None = None,
     current_hi: Sequence[float] | None = None,
-    plant: sampling.Perturbation | None = None,
+    plant: Perturb | None = None,
 ) -> SearchSpace:
     """Validated :class:`SearchSpace`; ValueError naming the bound that is wrong."""
     dlo, dhi = (float(v) for v in distance)
     if not (0 <= dlo <= dhi) or not math.isfinite(dhi):
-        raise ValueError(f"tuning.pose_distance: expected 0 <= lo <= hi, got {[dlo, dhi]}")
+        raise ValueError(f"tuning.poses.distance: expected 0 <= lo <= hi, got {[dlo, dhi]}")
     if not (0 <= angle < 1.2):
-        raise ValueError(f"tuning.pose_angle: expected 0 <= angle < 1.2 rad, got {angle}")
+        raise ValueError(f"tuning.poses.angle: expected 0 <= angle < 1.2 rad, got {angle}")
     if (current_lo is None) != (current_hi is None):
         raise ValueError("--current-lo/--current-hi: give both bounds of the current, or neither")
     if current_lo is not None:
@@ -200,23 +185,12 @@ def to_unit(space: SearchSpace, z: jax.Array) -> jax.Array:
     return (z - jnp.asarray(c, z.dtype)) / jnp.asarray(h, z.dtype)
 
 
-def _poses(key: jax.Array, n: int, eta_d, distance, angle: float, dtype) -> jax.Array:
-    """n poses (n, 6) distributed as ``tuning.sampling.poses`` draws them on the host, drawn
-    here with a JAX key so that the searches can draw inside their jitted programs."""
-    u = jax.random.uniform(key, (n, 7), dtype)
-    v = jnp.maximum(2.0 * u[:, :3] - 1.0, jnp.nextafter(jnp.asarray(-1.0, dtype), 0.0))
-    d = jnp.sqrt(jnp.asarray(2.0, dtype)) * jax.scipy.special.erfinv(v)
-    d = d / jnp.linalg.norm(d, axis=1, keepdims=True)
-    r = distance[0] + (distance[1] - distance[0]) * u[:, 3:4]
-    a = angle * (2.0 * u[:, 4:] - 1.0)
-    return jnp.asarray(eta_d, dtype)[None, :] + jnp.concatenate([r * d, a], axis=1)
-
-
 def draw(space: SearchSpace, key: jax.Array, n: int, dtype) -> jax.Array:
-    """n cases (n, d) from the set: poses as ``tuning.sampling.poses`` draws them (a random
-    direction, a distance uniform in [lo, hi], angles uniform), the rest uniform in its box."""
+    """n cases (n, d) from the set: poses as the tuning draws them (``auvjax.sampling``, kind
+    shell: a random direction, a distance uniform in [lo, hi], angles about the target's), the
+    rest uniform in its box."""
     k1, k2 = jax.random.split(key)
-    eta0 = _poses(k1, n, space.eta_d, space.distance, space.angle, dtype)
+    eta0 = poses_jax(k1, n, space.eta_d, space.distance, space.angle, "shell", dtype)
     lo, hi = space.box()
     if space.dim == 6:
         return eta0
@@ -225,24 +199,10 @@ def draw(space: SearchSpace, key: jax.Array, n: int, dtype) -> jax.Array:
     return jnp.concatenate([eta0, rest], axis=1)
 
 
-def perturbed_plant(nominal: Vehicle, f: jax.Array) -> Vehicle:
-    """The plant with factors f (4,): mass and inertia, added mass, drag (linear and
-    quadratic), displaced volume (as ``tuning.sampling.perturbed_vehicles``)."""
-    return dataclasses.replace(
-        nominal,
-        mass=nominal.mass * f[0],
-        i_g=nominal.i_g * f[0],
-        m_a=nominal.m_a * f[1],
-        d_lin=nominal.d_lin * f[2],
-        d_quad=nominal.d_quad * f[2],
-        volume=nominal.volume * f[3],
-    )
-
-
 class Values(NamedTuple):
     """Every objective (see the module docstring) and report figures of a batch of cases, each
     (M,): cost, settle, peak_thrust (NaN without thrusters), peak_tau, final_error; diverged
-    (bool); settle_time (s, last time outside the tolerance, -1 if never)."""
+    (bool); settle_time (s, the settling time; ``inf``: not settled by the horizon)."""
 
     cost: jax.Array
     settle: jax.Array
@@ -283,7 +243,7 @@ def _settle_surrogate_monitor(eta_d, cs: cost_mod.CostSettings) -> Monitor:
 
     def update(acc, s: Sample, w):
         eb = s.eta - eta_d
-        dp, da = eb[:3] / cs.settle_position, eb[3:] / cs.settle_angle
+        dp, da = eb[:3] / cs.pos_tol, eb[3:] / cs.ang_tol
         e = jnp.sqrt(sum_rows(dp * dp) + sum_rows(da * da) + SQRT_FLOOR)
         h = jax.nn.softplus(SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
         return acc + w * s.t * h
@@ -354,7 +314,7 @@ def system_of(problem: Problem, z: jax.Array, system: System | None = None) -> S
         sys = dataclasses.replace(sys, current=cur)
         i += 3
     if sp.plant is not None:
-        sys = dataclasses.replace(sys, plant=perturbed_plant(sys.plant, z[i : i + 4]))
+        sys = dataclasses.replace(sys, plant=sampling.perturbed_plant(sys.plant, z[i : i + 4]))
     return sys
 
 
@@ -369,16 +329,7 @@ def values(
     cs = problem.cs
     key = noise_key(problem)
     base = problem.system if system is None else system
-    kw = dict(
-        method=cs.method,
-        rtol=cs.rtol,
-        atol=cs.atol,
-        save_every=cs.segment if for_gradient else 1,
-        store=False,
-        monitors=problem.monitors,
-        checkpoint=for_gradient,
-        for_gradient=for_gradient,
-    )
+    kw = dict(sim=cs.sim(for_gradient, checkpoint=for_gradient), store=False, monitors=problem.monitors)
     if problem.space.dim == 6:
         x0 = jax.vmap(lambda e: initial_state(base, e, key=key))(z)
         x0 = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
@@ -398,7 +349,7 @@ def values(
 def _values_of(problem: Problem, summ) -> Values:
     cs = problem.cs
     t_final = cs.n_steps * cs.dt
-    terms, last_out, surrogate = summ.monitors[:3]
+    terms, settle_time, surrogate = summ.monitors[:3]
     err, tq, pen = cost_mod.combine(cs, terms)
     raw = err + tq + pen if cs.w_divergence else err + tq
     settle = 2.0 / t_final**2 * surrogate
@@ -420,7 +371,7 @@ def _values_of(problem: Problem, summ) -> Values:
         return jnp.where(b, div, jnp.where(b, jnp.zeros_like(v), v))
 
     peak_f = peak_f if _thrusters(problem.system) is None else guard(peak_f)
-    return Values(guard(raw), guard(settle), peak_f, guard(peak_tau), guard(final), bad, last_out)
+    return Values(guard(raw), guard(settle), peak_f, guard(peak_tau), guard(final), bad, settle_time)
 
 
 def objective_of(problem: Problem, v: Values) -> jax.Array:
@@ -439,157 +390,12 @@ def objective_fn(problem: Problem, for_gradient: bool = True):
     return f
 
 
-class MethodResult(NamedTuple):
-    """method: its name.  worst: the objective of the worst case found.  z: (d,) that case.
-    values: every objective at it (dict).  rollouts: rollouts spent.  wall_s: seconds,
-    compilation included.  curve: [[rollouts, worst so far], ...] after each call."""
-
-    method: str
-    worst: float
-    z: np.ndarray
-    values: dict
-    rollouts: int
-    wall_s: float
-    curve: list
-
-
-def _values_row(v: Values, i: int) -> dict:
-    return {k: np.asarray(getattr(v, k))[i].item() for k in Values._fields}
-
-
-class _Tracker:
-    """Best case so far and the worst-found-vs-budget curve."""
-
-    def __init__(self, name: str, n_calls: int, progress: bool):
-        self.best, self.z, self.vals, self.spent, self.curve = -math.inf, None, None, 0, []
-        self.bar = tqdm(total=n_calls, desc=f"worst {name}", unit="call", disable=not progress)
-
-    def add(self, z, v: Values, obj) -> None:
-        obj = np.asarray(obj, np.float64)
-        i = int(np.argmax(obj))
-        if obj[i] > self.best:
-            self.best, self.z, self.vals = float(obj[i]), np.asarray(z)[i], _values_row(v, i)
-        self.spent += obj.shape[0]
-        self.curve.append([self.spent, self.best])
-        self.bar.set_postfix_str(f"worst={self.best:.5g}")
-        self.bar.update(1)
-
-
 def check_budget(budget: int, batch: int, name: str = "--batch") -> None:
     """ValueError naming ``--budget`` or ``name`` (the cases per call) unless both are >= 1."""
     if budget < 1:
         raise ValueError(f"--budget: must be >= 1 rollout, got {budget}")
     if batch < 1:
         raise ValueError(f"{name}: must be >= 1, got {batch}")
-
-
-def search(
-    problem: Problem,
-    method: str,
-    budget: int,
-    batch: int = 8,
-    seed: int = 0,
-    learning_rate: float = 0.2,
-    sigma: float = 0.5,
-    progress: bool = True,
-    starts: int = 16,
-) -> MethodResult:
-    """Spend ``budget // batch`` calls of ``batch`` cases each with ``method`` (see the module
-    docstring; the gradient ascends from ``starts`` cases, ``budget // starts`` steps) and return
-    its worst case. ``seed`` picks the starts and draws."""
-    if method not in METHODS:
-        raise ValueError(f"--methods: unknown method {method!r} (known: {', '.join(METHODS)})")
-    check_budget(budget, batch)
-    if method == "gradient":
-        check_budget(budget, starts, "--starts")
-        batch = starts
-    batch = min(batch, budget)
-    n_calls = budget // batch
-    t0 = time.perf_counter()
-    sp, dtype = problem.space, problem.dtype
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), METHODS.index(method))
-    tr = _Tracker(method, n_calls, progress)
-    d = sp.dim
-    if method == "gradient":
-        schedule = optax.cosine_decay_schedule(learning_rate, max(n_calls, 1), alpha=0.1)
-        opt = optax.adam(schedule)
-
-        @jax.jit
-        def step(u, state):
-            (_, (obj, vals)), g = jax.value_and_grad(total, has_aux=True)(u)
-            # ascent: optax minimises, so it is given the negated gradient
-            g = jnp.where(jnp.isfinite(g), g, 0.0)
-            upd, state = opt.update(-g, state, u)
-            u_new = to_unit(sp, project(sp, from_unit(sp, optax.apply_updates(u, upd))))
-            return u_new, state, obj, vals
-
-        def total(uu):
-            v = values(problem, project(sp, from_unit(sp, uu)), for_gradient=True)
-            obj = objective_of(problem, v)
-            return jnp.sum(obj), (obj, v)
-
-        u = to_unit(sp, draw(sp, key, batch, dtype))
-        state = opt.init(u)
-        for _ in range(n_calls):
-            z = jax.device_get(project(sp, from_unit(sp, u)))
-            u, state, obj, vals = step(u, state)
-            tr.add(z, vals, obj)
-    elif method == "random":
-        ev = jax.jit(lambda z: values(problem, z))
-        for c in range(n_calls):
-            z = draw(sp, jax.random.fold_in(key, c), batch, dtype)
-            v = ev(z)
-            tr.add(z, v, objective_of(problem, v))
-    elif method == "cmaes":
-        if not evosax_available():
-            raise ValueError("--methods: cmaes needs the evosax package (extra cmaes)")
-        es = CMA_ES(population_size=batch, solution=jnp.zeros(d, dtype))
-
-        def es_params():
-            return es.default_params.replace(std_init=jnp.asarray(sigma))
-
-        @jax.jit
-        def gen(state, g):
-            xs, state = es.ask(jax.random.fold_in(key, 2 * g + 1), state, es_params())
-            z = project(sp, from_unit(sp, xs.astype(dtype)))
-            v = values(problem, z)
-            obj = objective_of(problem, v)
-            gap = xs - to_unit(sp, z)
-            fit = -obj + CMA_PENALTY * jnp.sum(gap * gap, axis=1)
-            state, _ = es.tell(jax.random.fold_in(key, 2 * g + 2), xs, fit, state, es_params())
-            return state, z, v, obj
-
-        state = jax.jit(lambda: es.init(jax.random.fold_in(key, 0), jnp.zeros(d), es_params()))()
-        for g in range(n_calls):
-            state, z, v, obj = gen(state, np.int32(g))
-            tr.add(z, v, obj)
-    else:
-        if not cma_available():
-            raise ValueError("--methods: pycma needs the cma package (extra cmaes)")
-        import cma
-
-        es = cma.CMAEvolutionStrategy(
-            np.zeros(d), sigma, {"seed": seed + 1, "popsize": batch, "verbose": -9}
-        )
-        ev = jax.jit(lambda xs: _cma_eval(problem, xs))
-        for _ in range(n_calls):
-            xs = np.asarray(es.ask())
-            z, v, obj, fit = ev(jnp.asarray(xs, dtype))
-            es.tell(list(xs), np.asarray(fit, np.float64).tolist())
-            tr.add(z, v, obj)
-    tr.bar.close()
-    return MethodResult(
-        method, tr.best, tr.z, tr.vals, tr.spent, time.perf_counter() - t0, tr.curve
-    )
-
-
-def _cma_eval(problem: Problem, xs):
-    sp = problem.space
-    z = project(sp, from_unit(sp, xs))
-    v = values(problem, z)
-    obj = objective_of(problem, v)
-    gap = xs - to_unit(sp, z)
-    return z, v, obj, -obj + CMA_PENALTY * jnp.sum(gap * gap, axis=1)
 
 
 def resimulate(problem: Problem, z: np.ndarray) -> dict:
@@ -600,12 +406,7 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     zz = jnp.asarray(z, problem.dtype)
     sys = system_of(problem, zz)
     x0 = initial_state(sys, zz[:6], key=noise_key(problem))
-    run = jax.jit(
-        lambda s, x: rollouts.rollout(
-            s, x, cs.dt, cs.n_steps, method=cs.method, store=True, rtol=cs.rtol, atol=cs.atol
-        )
-    )
-    traj, summ = run(sys, x0)
+    traj, summ = batch.rollout_jit(sys, x0, cs.dt, cs.n_steps, sim=cs.sim(for_gradient=False))
     g = np.asarray(jax.vmap(lambda e: restoring(sys.model, e))(traj.eta), np.float64)
     t = np.asarray(traj.t, np.float64)
     eta = np.asarray(traj.eta, np.float64)
@@ -629,7 +430,7 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     if cs.w_divergence:
         r = eta[:, 4] / cost_mod.PITCH_LIMIT
         cost += cs.w_divergence / t_final * np.sum(w * r ** (2 * cost_mod.DIVERGENCE_POWER))
-    dp, da = eb[:, :3] / cs.settle_position, eb[:, 3:] / cs.settle_angle
+    dp, da = eb[:, :3] / cs.pos_tol, eb[:, 3:] / cs.ang_tol
     e = np.sqrt(np.sum(dp**2, axis=1) + np.sum(da**2, axis=1) + SQRT_FLOOR)
     h = np.logaddexp(0.0, SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
     out = dict(
@@ -659,53 +460,5 @@ def case_dict(problem: Problem, z: np.ndarray) -> dict:
         out["current"] = z[i : i + 3].tolist()
         i += 3
     if problem.space.plant is not None:
-        names = ("mass", "added_mass", "drag", "buoyancy")
-        out["plant"] = dict(zip(names, z[i : i + 4].tolist(), strict=True))
+        out["plant"] = dict(zip(sampling.FACTORS, z[i : i + 4].tolist(), strict=True))
     return out
-
-
-def method_entry(problem: Problem, res: MethodResult) -> dict:
-    """The ``methods.<name>`` entry of ``worst.json``: the worst case, the values at it, the
-    re-simulated objective and its relative difference, the budget spent and the curve."""
-    re = resimulate(problem, res.z)
-    again = re[problem.objective]
-    rel = abs(again - res.worst) / max(abs(res.worst), np.finfo(np.float64).tiny)
-    return dict(
-        worst_cost=res.worst,
-        **case_dict(problem, res.z),
-        rollouts=res.rollouts,
-        wall_s=res.wall_s,
-        values=res.values,
-        resimulated=again,
-        resimulated_values=re,
-        rel_diff=rel,
-        curve=res.curve,
-    )
-
-
-def curve_figure(curves: dict, objective: str, title: str = ""):
-    """Worst objective found against rollouts spent, one line per method (``curves``: name ->
-    [[rollouts, worst], ...], or name -> list of such curves, one per seed)."""
-    fig = Figure(figsize=(6.4, 3.8))
-    ax = fig.subplots()
-    for i, (name, cs) in enumerate(curves.items()):
-        runs = cs if cs and isinstance(cs[0][0], (list, tuple)) else [cs]
-        for j, c in enumerate(runs):
-            x, y = zip(*c, strict=True)
-            ax.plot(
-                x,
-                y,
-                color=f"C{i}",
-                lw=1.2,
-                alpha=0.85,
-                ls=("-", "--", ":", "-.")[j % 4],
-                label=name if j == 0 else None,
-                gid=f"{name}:{j}",
-            )
-    ax.set_xlabel("rollouts spent")
-    ax.set_ylabel(f"worst {objective} found")
-    ax.set_title(title or f"worst-case search: {objective}")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    return fig

@@ -36,6 +36,29 @@ def _since(t_in: jax.Array, inside: jax.Array, t: jax.Array) -> jax.Array:
     return jnp.where(inside, jnp.minimum(t_in, t), jnp.inf)
 
 
+def _in_ball(eb: jax.Array, pos_tol: float, ang_tol: float) -> tuple[jax.Array, jax.Array]:
+    """(squared position error, inside the tolerance ball) of the pose error ``eb`` (6,)."""
+    d2 = eb[0] * eb[0] + eb[1] * eb[1] + eb[2] * eb[2]
+    return d2, (d2 <= pos_tol * pos_tol) & jnp.all(jnp.abs(eb[3:]) <= ang_tol)
+
+
+@functools.lru_cache(maxsize=64)
+def ball_monitor(eta_d: tuple[float, ...], pos_tol: float, ang_tol: float) -> Monitor:
+    """Monitor of the settling time alone: the time since which the pose has stayed inside the
+    tolerance ball (``inf`` while outside; :class:`SettleState`'s ``ball``). Cached, as
+    :func:`settle_monitor`."""
+    target = np.asarray(eta_d, float)
+
+    def init(s: Sample) -> jax.Array:
+        return jnp.full_like(s.t, jnp.inf)
+
+    def update(t_in: jax.Array, s: Sample, w) -> jax.Array:
+        _, inside = _in_ball(s.eta - jnp.asarray(target, s.eta.dtype), pos_tol, ang_tol)
+        return _since(t_in, inside, s.t)
+
+    return Monitor(init, update)
+
+
 @functools.lru_cache(maxsize=64)
 def settle_monitor(
     eta_d: tuple[float, ...],
@@ -61,9 +84,8 @@ def settle_monitor(
 
     def update(state: SettleState, s: Sample, w) -> SettleState:
         eb = s.eta - jnp.asarray(target, s.eta.dtype)
-        d2 = eb[0] * eb[0] + eb[1] * eb[1] + eb[2] * eb[2]
+        d2, in_ball = _in_ball(eb, pos_tol, ang_tol)
         in_axes = jnp.abs(eb) <= jnp.asarray(tol, s.eta.dtype)
-        in_ball = (d2 <= pos_tol * pos_tol) & jnp.all(in_axes[3:])
         in_region = d2 <= r1 * r1
         if inner == "repulsive":
             in_region = in_region & (d2 >= r2 * r2)
@@ -133,16 +155,22 @@ def fold(monitor: Monitor, samples: Sample, dt: float | None = None):
 
 class MonitorSpec(NamedTuple):
     """The gain-independent part of the settling and V-check monitors: hashable, so it can be a
-    static argument of a jitted rollout while the gains stay traced data
-    (:func:`settling_monitors_of` builds the monitors from it inside the jitted function).
+    static argument of a jitted rollout while the gains stay traced data. Called with a system
+    (``spec(system)``, what a rollout's ``monitors`` may be) it builds the monitors inside the
+    program, from the system's gains (:func:`settling_monitors_of`).
 
     settle: the arguments of :func:`settle_monitor`.  v_rtol: relative V tolerance.
     v_atol_per_scale: ``v_ulps * eps``; the absolute tolerance is this times S of the gains.
+    extra: monitors that follow those two (hashable: the cached constructors' monitors).
     """
 
     settle: tuple
     v_rtol: float
     v_atol_per_scale: float
+    extra: tuple = ()
+
+    def __call__(self, system) -> tuple[Monitor, ...]:
+        return (*settling_monitors_of(self, system), *self.extra)
 
 
 def gain_scale(gains) -> jax.Array:

@@ -11,8 +11,10 @@ exits with status 130. ``--x64`` switches JAX to float64 before any array is bui
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
+import warnings
 from collections.abc import Sequence
 from importlib import metadata
 
@@ -20,6 +22,7 @@ import jax
 import matplotlib
 
 from auvjax.cli.common import add_common_arguments as add_common_arguments
+from auvjax.config import RenamedKey
 from auvjax.sharding import configure_host_devices
 
 #: Modules of this package that add a subcommand (each has ``register(subparsers)``).
@@ -88,6 +91,26 @@ def use_file_backend() -> None:
         matplotlib.use("Agg")
 
 
+@contextlib.contextmanager
+def _notes():
+    """A key renamed since an earlier version (:class:`auvjax.config.RenamedKey`) is reported as
+    one line ``auvjax: note: ...`` on stderr, once; other warnings as Python shows them."""
+    seen: set[str] = set()
+    show = warnings.showwarning
+
+    def note(message, category, *args, **kwargs):
+        if not issubclass(category, RenamedKey):
+            return show(message, category, *args, **kwargs)
+        if str(message) not in seen:
+            seen.add(str(message))
+            print(f"{PROG}: note: {message}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", RenamedKey)
+        warnings.showwarning = note
+        yield
+
+
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return text or type(exc).__name__
@@ -110,7 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         enable_x64(bool(getattr(args, "x64", False)))
         use_file_backend()
-        status = args.func(args)
+        with _notes():
+            status = args.func(args)
     except ValueError as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return 2

@@ -7,7 +7,8 @@ import argparse
 
 def add_common_arguments(parser: argparse.ArgumentParser, x64: bool = True) -> None:
     """Add the options every scenario command takes: ``--config FILE``, repeatable
-    ``--set section.key=value`` and (unless ``x64=False``) ``--x64``."""
+    ``--set section.key=value`` (a nested table's key by its dotted path,
+    ``--set tuning.minmax.every=5``) and (unless ``x64=False``) ``--x64``."""
     parser.add_argument(
         "--config",
         metavar="FILE",
@@ -19,8 +20,9 @@ def add_common_arguments(parser: argparse.ArgumentParser, x64: bool = True) -> N
         metavar="SECTION.KEY=VALUE",
         action="append",
         default=[],
-        help="override one config value, VALUE in TOML syntax (repeatable), "
-        "e.g. --set controller.k_d=250 --set target.eta_d=[8,0,5,0,0,0]",
+        help="override one config value, VALUE in TOML syntax (repeatable); a nested table's "
+        "key by its dotted path, e.g. --set controller.k_d=250 --set target.eta_d=[8,0,5,0,0,0] "
+        "--set tuning.minmax.every=5",
     )
     if x64:
         parser.add_argument(

@@ -64,8 +64,7 @@ def config_of_args(args: argparse.Namespace) -> dict:
     if args.save_every is not None:
         cfg = config.merge(cfg, {"montecarlo": {"save_every": args.save_every}}, "--save-every")
     if getattr(args, "no_verify", False):
-        cfg = config.merge(cfg, {"montecarlo": {"verify": False}}, "--no-verify")
-    config.validate(cfg)
+        cfg = config.merge(cfg, {"montecarlo": {"verify": {"enabled": False}}}, "--no-verify")
     return cfg
 
 

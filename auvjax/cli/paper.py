@@ -23,7 +23,6 @@ def config_of_args(args: argparse.Namespace) -> dict:
     for (section, key), val in flags.items():
         if val is not None:
             cfg = config.merge(cfg, {section: {key: val}}, f"--{key.replace('_', '-')}")
-    config.validate(cfg)
     return cfg
 
 
@@ -34,11 +33,11 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     summaries = paper.run(cfg, dtype, out, compare=args.compare, figures=not args.no_figures)
     # with adaptive compensation the rollout's function is W of the adaptive loop, not V
-    fn = "W" if cfg["controller"]["compensation"] == "adaptive" else "V"
+    fn = "W" if cfg.controller.compensation == "adaptive" else "V"
     for name, s in summaries.items():
         ts = s["settling_time_s"]["pose"]
         print(
-            f"{name} law, {cfg['regions']['inner']} inner: final position error "
+            f"{name} law, {cfg.regions.inner} inner: final position error "
             f"{s['final_error']['position_norm_m']:.3g} m, angle error "
             f"{s['final_error']['angle_max_abs_rad']:.3g} rad, settling time "
             f"{'not settled' if ts is None else f'{ts:.2f} s'}, largest {fn} increase "

@@ -17,8 +17,7 @@ def _config(args) -> tuple[dict, Any]:
     if args.t_final is not None:
         cfg = config.merge(cfg, {"sim": {"t_final": args.t_final}}, "--t-final")
     if getattr(args, "no_verify", False):
-        cfg = config.merge(cfg, {"montecarlo": {"verify": False}}, "--no-verify")
-    config.validate(cfg)
+        cfg = config.merge(cfg, {"montecarlo": {"verify": {"enabled": False}}}, "--no-verify")
     return cfg, config.dtype_of(cfg, args.x64)
 
 

@@ -1,12 +1,13 @@
 """Scenario configuration: TOML files of sections, merged over built-in defaults, validated, and
 turned into a closed loop.
 
-The built-in default is the paper's scenario (docs/paper.md). :mod:`~auvjax.config.schema` holds the
-registry of sections and the value machinery, :mod:`~auvjax.config.sections` every built-in
-section in the order ``config show`` writes them, :mod:`~auvjax.config.realism` the parsers of the
-realistic-condition sections, :mod:`~auvjax.config.build` the system, dtype and monitors a config
-describes. Other packages add sections with :func:`register_section` (``tuning`` adds
-``[tuning]``).
+The built-in default is the paper's scenario (docs/paper.md). :mod:`~auvjax.config.schema` holds
+the machinery (a section is one frozen dataclass whose fields carry default, doc and check; the
+registry; merging, dotted overrides, renamed keys, TOML output), :mod:`~auvjax.config.sections`
+every built-in section in the order ``config show`` writes them, :mod:`~auvjax.config.realism`
+the parsers of the realistic-condition sections, :mod:`~auvjax.config.build` the system, dtype
+and monitors a config describes. Other packages add sections with :func:`register` (``tuning``
+adds ``[tuning]``).
 """
 
 from auvjax._toml import read_toml as read_toml
@@ -19,6 +20,7 @@ from auvjax.config.build import (
     initial_pose as initial_pose,
     monitor_spec as monitor_spec,
     settling_monitors as settling_monitors,
+    sim_of as sim_of,
     summary_settings as summary_settings,
     v_rule as v_rule,
     v_tolerances_of as v_tolerances_of,
@@ -31,14 +33,22 @@ from auvjax.config.realism import (
 from auvjax.config.schema import (
     _SECTIONS as _SECTIONS,
     KINDS as KINDS,
+    Config as Config,
+    Invalid as Invalid,
+    Key as Key,
+    RenamedKey as RenamedKey,
     Section as Section,
     _toml_value as _toml_value,
     config_to_toml as config_to_toml,
     defaults as defaults,
+    keys as keys,
     merge as merge,
+    parse as parse,
     parse_override as parse_override,
-    register_section as register_section,
+    register as register,
+    replace as replace,
     sections as sections,
+    to_table as to_table,
 )
 from auvjax.config.sections import (
     BUILTIN as BUILTIN,
@@ -52,9 +62,9 @@ from auvjax.config.sections import (
     METHOD_NAMES as METHOD_NAMES,
     PAPER_ETA0 as PAPER_ETA0,
     PAPER_ETA_D as PAPER_ETA_D,
+    apply_overrides as apply_overrides,
     builtin as builtin,
     config_from_args as config_from_args,
     load_config as load_config,
     n_steps as n_steps,
-    validate as validate,
 )

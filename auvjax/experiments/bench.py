@@ -39,7 +39,7 @@ from auvjax import batch, config, reference, sharding
 from auvjax.controller import PAPER_TARGET
 from auvjax.io import results
 from auvjax.layout import sum_rows
-from auvjax.rollouts import GRAD_MODES, Monitor
+from auvjax.rollouts import GRAD_MODES, Monitor, Sim
 
 DT = 0.01
 N_STEPS = 2000
@@ -126,7 +126,12 @@ def make_cost(
 
     for_gradient: the rollout's program form (``auvjax.rollouts.rollout``; None: as
     ``checkpoint``)."""
-    save_every = segment if checkpoint else 1
+    sim = Sim(
+        method=METHOD,
+        save_every=segment if checkpoint else 1,
+        checkpoint=checkpoint,
+        for_gradient=for_gradient,
+    )
 
     def cost(log_gains, system, x0):
         _, summ = batch.rollout_batch(
@@ -134,12 +139,9 @@ def make_cost(
             x0,
             DT,
             n_steps,
-            method=METHOD,
-            save_every=save_every,
+            sim=sim,
             store=False,
             monitors=(COST_MONITOR,),
-            checkpoint=checkpoint,
-            for_gradient=for_gradient,
         )
         return jnp.mean(summ.monitors[0]) / (n_steps * DT)
 
@@ -148,7 +150,7 @@ def make_cost(
 
 def _forward_fn(n_steps: int):
     def fwd(system, x0):
-        return batch.rollout_batch(system, x0, DT, n_steps, method=METHOD, store=False)
+        return batch.rollout_batch(system, x0, DT, n_steps, sim=Sim(method=METHOD), store=False)
 
     return fwd
 

@@ -24,8 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import batch, config, sensing
-from auvjax.analysis.monitors import settling_monitors_of
-from auvjax.closed_loop import initial_state
 from auvjax.config import monitor_spec
 from auvjax.experiments import montecarlo, paper, studies
 from auvjax.io import plots
@@ -118,15 +116,15 @@ class Exploration(NamedTuple):
     batch: dict[str, np.ndarray]
     eta0: np.ndarray
     eta0_batch: np.ndarray
-    cfg: dict
+    cfg: config.Config
 
 
-def base_config(t_final: float = T_FINAL) -> dict:
+def base_config(t_final: float = T_FINAL) -> config.Config:
     """The explorer's starting config: the paper's scenario over ``t_final`` seconds."""
     return config.load_config({"sim": {"t_final": float(t_final)}})
 
 
-def config_of(settings: Settings, base: Mapping[str, Any] | None = None) -> dict:
+def config_of(settings: Settings, base: Mapping[str, Any] | None = None) -> config.Config:
     """The validated config that ``settings`` describe over ``base`` (default
     :func:`base_config`); a bad value raises a ValueError naming ``section.key``."""
     base = base_config() if base is None else base
@@ -143,13 +141,11 @@ def config_of(settings: Settings, base: Mapping[str, Any] | None = None) -> dict
         over["sensing"] = {
             "position_std": studies.STUDY_SENSING["position_std"],
             "attitude_std": studies.STUDY_SENSING["attitude_std"],
-            "period": sensing.period_steps(SENSING_RATE_HZ, base["sim"]["dt"]),
+            "period": sensing.period_steps(SENSING_RATE_HZ, base.sim.dt),
         }
     if settings.current:
         over["current"] = {"velocity": [float(v) for v in CURRENT_VELOCITY]}
-    cfg = config.merge(base, over, "explorer")
-    config.validate(cfg)
-    return cfg
+    return config.merge(base, over, "explorer")
 
 
 def start_pose(settings: Settings, cfg: Mapping[str, Any]) -> np.ndarray:
@@ -157,40 +153,22 @@ def start_pose(settings: Settings, cfg: Mapping[str, Any]) -> np.ndarray:
     ``start_seed`` of the ``[poses]`` distribution about the target."""
     if not settings.random_start:
         return check_pose(settings.eta0, field="eta0")
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    p = cfg["poses"]
-    return montecarlo.draw_poses(1, int(settings.start_seed), eta_d, p["radius"], p["angle"])[0]
+    return montecarlo.poses_of(cfg, 1, int(settings.start_seed))[0]
 
 
 @functools.lru_cache(maxsize=8)
-def batch_starts(n: int, seed: int, eta_d: tuple, radius: float, angle: float) -> np.ndarray:
-    """The batch's starts (n, 6): :func:`auvjax.experiments.montecarlo.draw_poses` (cached)."""
-    out = montecarlo.draw_poses(n, seed, eta_d, radius, angle)
+def batch_starts(n: int, seed: int, eta_d: tuple, poses) -> np.ndarray:
+    """The batch's starts (n, 6): :func:`auvjax.experiments.montecarlo.draw_poses` of the
+    ``[poses]`` table ``poses`` (cached)."""
+    out = montecarlo.draw_poses(n, seed, eta_d, poses.distance, poses.angle, poses.kind)
     out.setflags(write=False)
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("n_steps", "method", "save_every", "spec"))
-def _explore_jit(system, eta0, dt, n_steps, method, save_every, spec):
-    # the monitors and the initial states are built here, from the traced gains and starts: new
-    # values of the same shapes reuse this compilation (only ``spec``, free of gains, is static)
-    monitors = settling_monitors_of(spec, system)
-    x0 = jax.vmap(lambda e: initial_state(system, e))(eta0)
-    return batch.rollout_batch(
-        system,
-        x0,
-        dt,
-        n_steps,
-        method=method,
-        save_every=save_every,
-        monitors=monitors,
-    )
-
-
 def compiled_programs() -> int:
-    """How many programs :func:`explore` has compiled in this process (one per combination of
-    toggles, dtype and sizes)."""
-    return _explore_jit._cache_size()
+    """How many rollout programs (``auvjax.batch.rollout_batch``) this process has compiled: the
+    explorer's alone, one per combination of toggles, dtype and sizes."""
+    return batch.rollout_batch._cache_size()
 
 
 def explore(
@@ -222,22 +200,17 @@ def explore(
         raise ValueError(f"n_batch: must be >= 1, got {n_batch}")
     system = config.build_system(cfg, dtype)
     eta0 = start_pose(settings, cfg)
-    p = cfg["poses"]
-    eta0_batch = batch_starts(
-        int(n_batch),
-        int(batch_seed),
-        tuple(float(v) for v in cfg["target"]["eta_d"]),
-        float(p["radius"]),
-        float(p["angle"]),
-    )
-    traj, summ = _explore_jit(
+    eta0_batch = batch_starts(int(n_batch), int(batch_seed), cfg.target.eta_d, cfg.poses)
+    starts = jnp.asarray(np.concatenate([eta0[None], eta0_batch]), dtype)
+    # the monitors are built inside the program from the traced gains, and the starts are
+    # traced: a slider move reuses the compiled program
+    traj, summ = batch.rollout_batch(
         system,
-        jnp.asarray(np.concatenate([eta0[None], eta0_batch]), dtype),
-        cfg["sim"]["dt"],
+        batch.initial_states(system, starts),
+        cfg.sim.dt,
         steps,
-        cfg["sim"]["method"],
-        int(save_every),
-        monitor_spec(cfg, dtype),
+        sim=config.sim_of(cfg, save_every=int(save_every)),
+        monitors=monitor_spec(cfg, dtype),
     )
     traj, summ = jax.device_get((traj, summ))
     res = montecarlo.result_arrays(traj, summ)

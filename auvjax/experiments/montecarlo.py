@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from auvjax import batch, config, rollouts
+from auvjax import batch, config, rollouts, sampling
 from auvjax.analysis import verification
 from auvjax.analysis.monitors import (
     SettleState as SettleState,
@@ -46,18 +46,26 @@ from auvjax.io import plots, results
 from auvjax.vehicle import AXES as AXES
 
 
-def draw_poses(n: int, seed: int, eta_d, radius: float = 10.0, angle: float = 0.5) -> np.ndarray:
-    """N initial poses (N, 6), float64: positions uniform in the ball of ``radius`` (m) about the
-    target position, each Euler angle uniform in [-angle, angle] (rad)."""
+def draw_poses(
+    n: int,
+    seed: int,
+    eta_d,
+    distance=(0.0, 10.0),
+    angle: float = 0.5,
+    kind: sampling.Kind = "ball",
+) -> np.ndarray:
+    """N initial poses (N, 6), float64, of the seeded draw ``seed`` (:func:`auvjax.sampling.poses`:
+    by default positions uniform in the ball of 10 m about the target position, each Euler angle
+    uniform in [-angle, angle] rad)."""
     if n < 1:
         raise ValueError(f"montecarlo.n: must be >= 1, got {n}")
-    rng = np.random.default_rng(seed)
-    direction = rng.normal(size=(n, 3))
-    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-300)
-    r = radius * rng.uniform(size=(n, 1)) ** (1.0 / 3.0)
-    p = np.asarray(eta_d, float)[:3] + r * direction
-    ang = rng.uniform(-angle, angle, size=(n, 3))
-    return np.concatenate([p, ang], axis=1)
+    return sampling.poses(np.random.default_rng(seed), n, eta_d, distance, angle, kind)
+
+
+def poses_of(cfg: config.Config, n: int, seed: int) -> np.ndarray:
+    """:func:`draw_poses` of the config's target and ``[poses]``."""
+    p = cfg.poses
+    return draw_poses(n, seed, cfg.target.eta_d, p.distance, p.angle, p.kind)
 
 
 #: Per-member result arrays of a chunk (leading axis: members), in the order they are written.
@@ -83,41 +91,18 @@ RESULT_KEYS = (
 NONFINITE_OK = ("settle_time", "settle_time_axis", "target_set_time")
 
 
-@functools.partial(
-    jax.jit, static_argnames=("n_steps", "method", "save_every", "spec", "rtol", "atol")
-)
-def _batch_jit(system, x0, dt, n_steps, method, save_every, spec, rtol, atol):
-    # monitors built from the traced gains: a new gain set (same shapes) does not recompile
-    monitors = (*settling_monitors_of(spec, system), attitude_monitor())
-    return batch.rollout_batch(
-        system,
-        x0,
-        dt,
-        n_steps,
-        method=method,
-        save_every=save_every,
-        monitors=monitors,
-        rtol=rtol,
-        atol=atol,
-    )
-
-
-def _run_chunk(system, eta0_chunk, cfg: dict, dtype, steps: int, save_every: int) -> dict:
+def _run_chunk(system, eta0_chunk, cfg: config.Config, dtype, steps: int, save_every: int) -> dict:
     """Roll out one (padded) chunk of poses ``eta0_chunk`` (C, 6); NumPy arrays of
     :data:`RESULT_KEYS` (leading axis C) plus ``t`` (T',), and ``quat`` (C, T', 4) in
     quaternion attitude."""
     x0 = batch.initial_states(system, jnp.asarray(eta0_chunk, dtype))
-    sim = cfg["sim"]
-    traj, summ = _batch_jit(
+    traj, summ = batch.rollout_batch(
         system,
         x0,
-        sim["dt"],
+        cfg.sim.dt,
         steps,
-        sim["method"],
-        save_every,
-        monitor_spec(cfg, dtype),
-        sim["rtol"],
-        sim["atol"],
+        sim=config.sim_of(cfg, save_every=save_every),
+        monitors=monitor_spec(cfg, dtype, extra=(attitude_monitor(),)),
     )
     return result_arrays(traj, summ)
 
@@ -138,17 +123,8 @@ def _verify_jit(
         monitors = (*settling_monitors_of(spec, sys), attitude_monitor())
         if chatter is not None:
             monitors = (*monitors, chatter_monitor_traced(dt, chatter))
-        return rollouts.rollout(
-            sys,
-            x,
-            dt,
-            n_steps,
-            method=VERIFY_METHOD,
-            save_every=save_every,
-            monitors=monitors,
-            rtol=rtol,
-            atol=atol,
-        )
+        sim = rollouts.Sim(method=VERIFY_METHOD, rtol=rtol, atol=atol, save_every=save_every)
+        return rollouts.rollout(sys, x, dt, n_steps, sim=sim, monitors=monitors)
 
     return jax.vmap(one, in_axes=(0 if batched_system else None, 0))(system, x0)
 
@@ -157,7 +133,7 @@ def _rerun(
     system,
     eta0: np.ndarray,
     members: np.ndarray,
-    cfg: dict,
+    cfg: config.Config,
     dtype,
     level: int,
     *,
@@ -167,7 +143,7 @@ def _rerun(
     chatter: float | None = None,
 ) -> dict[str, np.ndarray]:
     """The members ``members`` (K,) of the batch with starts ``eta0`` (N, 6) rolled out by
-    :data:`VERIFY_METHOD` at verification level ``level`` (rtol = verify_rtol / 10^level,
+    :data:`VERIFY_METHOD` at verification level ``level`` (rtol = ``verify.rtol`` / 10^level,
     atol = rtol / 100); arrays of :func:`result_arrays` (leading axis K). Padded to a power of
     two (at least 8), so few sizes compile.
 
@@ -188,16 +164,16 @@ def _rerun(
         x0 = batch.initial_states(system, starts)
     if keys is not None:
         x0 = with_keys(x0, np.asarray(keys)[sel])
-    mc = cfg["montecarlo"]
-    rtol = mc["verify_rtol"] * 10.0**-level
+    mc = cfg.montecarlo
+    rtol = mc.verify.rtol * 10.0**-level
     traj, summ = _verify_jit(
         system,
         x0,
-        jnp.asarray(cfg["sim"]["dt"], dtype),
+        jnp.asarray(cfg.sim.dt, dtype),
         jnp.asarray(rtol, dtype),
         jnp.asarray(rtol * 1e-2, dtype),
         config.n_steps(cfg),
-        int(save_every or mc["save_every"]),
+        int(save_every or mc.save_every),
         monitor_spec(cfg, dtype),
         batched_system,
         chatter,
@@ -215,7 +191,7 @@ def verify_members(
     system,
     eta0: np.ndarray,
     res: dict[str, np.ndarray],
-    cfg: dict,
+    cfg: config.Config,
     dtype,
     *,
     keys=None,
@@ -228,7 +204,7 @@ def verify_members(
     (criteria and confirmation: :mod:`auvjax.analysis.verification`).
 
     Members flagged for the Euler singularity are re-run in quaternion attitude, the others in
-    the run's own. Level j uses :data:`VERIFY_METHOD` at rtol = ``montecarlo.verify_rtol`` /
+    the run's own. Level j uses :data:`VERIFY_METHOD` at rtol = ``montecarlo.verify.rtol`` /
     10^j; a member is confirmed when levels j - 1 and j agree, and takes level j's results.
     Returns the batch with the replaced members and ``verification`` (N,) int8: 0 not flagged,
     1 resolved, 2 unresolved (its results then are those of the last level tried).
@@ -241,16 +217,16 @@ def verify_members(
     a rise of V flags a member; default: the paper's ideal loop whose model is the plant (never
     for a batch of plants).
     """
-    mc, sim = cfg["montecarlo"], cfg["sim"]
-    dt = sim["dt"]
+    mc, sim = cfg.montecarlo, cfg.sim
+    dt = sim.dt
     if theorem_applies is None:
         theorem_applies = not batched_system and is_ideal(system) and system.model is system.plant
     flags = verification.flag(
         res,
         dt,
-        sim["attitude"],
-        mc["verify_pitch_margin"],
-        mc["verify_max_rotation"],
+        sim.attitude,
+        mc.verify.pitch_margin,
+        mc.verify.max_rotation,
         theorem_applies,
     )
     res = dict(res)
@@ -266,9 +242,9 @@ def verify_members(
         prev = _rerun(sys_v, eta0, idx, cfg, dtype, 0, **kw)
         final = {k: np.array(prev[k]) for k in keys_}
         open_ = np.arange(idx.size)
-        for level in range(1, mc["verify_levels"]):
+        for level in range(1, mc.verify.levels):
             cur = _rerun(sys_v, eta0, idx[open_], cfg, dtype, level, **kw)
-            ok = verification.agree(prev, cur, dt, mc["verify_agree"])
+            ok = verification.agree(prev, cur, dt, mc.verify.agree)
             for k in keys_:
                 final[k][open_] = cur[k]
             status[idx[open_[ok]]] = verification.RESOLVED
@@ -317,14 +293,14 @@ def result_arrays(traj, summ) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def batch_statistics(res: dict[str, np.ndarray], cfg: dict, dtype) -> dict[str, Any]:
+def batch_statistics(res: dict[str, np.ndarray], cfg: config.Config, dtype) -> dict[str, Any]:
     """The statistics of ``summary.json`` (:func:`auvjax.analysis.statistics.statistics`) of the
     batch ``res`` (the arrays of :func:`simulate_batch`) under the config's tolerances."""
     v_tol = v_tolerance(res["V"][:, 0], *v_tolerances_of(cfg, dtype))
     status = res.get("verification")
     stats = statistics(
         eta_final=res["eta_final"],
-        eta_d=np.asarray(cfg["target"]["eta_d"], float),
+        eta_d=np.asarray(cfg.target.eta_d, float),
         settle=SettleState(res["settle_time"], res["settle_time_axis"], res["target_set_time"]),
         peak_tau=res["peak_tau"],
         v_max_increase=res["v_max_increase"],
@@ -419,7 +395,7 @@ def _load_chunk(path: Path, rows: int) -> dict[str, np.ndarray]:
     return part
 
 
-def check_save_every(cfg: dict, save_every: int) -> int:
+def check_save_every(cfg: config.Config, save_every: int) -> int:
     """The number of integration steps of ``cfg``; ValueError unless ``save_every`` divides it."""
     steps = config.n_steps(cfg)
     if save_every < 1 or steps % save_every:
@@ -437,7 +413,7 @@ def chunk_path(partial: Path, i: int) -> Path:
 def simulate_batch(
     system,
     eta0: np.ndarray,
-    cfg: dict,
+    cfg: config.Config,
     dtype,
     *,
     chunk: int | None = None,
@@ -461,8 +437,8 @@ def simulate_batch(
     """
     eta0 = np.asarray(eta0, float)
     n = eta0.shape[0]
-    chunk = min(int(chunk or cfg["montecarlo"]["chunk"]), n)
-    save_every = int(save_every or cfg["montecarlo"]["save_every"])
+    chunk = min(int(chunk or cfg.montecarlo.chunk), n)
+    save_every = int(save_every or cfg.montecarlo.save_every)
     steps = check_save_every(cfg, save_every)
     starts = list(range(0, n, chunk))
     parts = []
@@ -504,7 +480,7 @@ PARTIAL = "partial"
 PROGRESS = "progress.json"
 
 
-def settings_hash(cfg: dict, dtype) -> str:
+def settings_hash(cfg: config.Config, dtype) -> str:
     """SHA-256 of the full config and dtype: the identity of a run's settings for ``--resume``."""
     text = json.dumps(
         {"config": results.to_jsonable(cfg), "dtype": str(np.dtype(dtype))}, sort_keys=True
@@ -512,16 +488,16 @@ def settings_hash(cfg: dict, dtype) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _prepare_partial(out: Path, cfg: dict, dtype, resume: bool, n_chunks: int) -> Path:
+def _prepare_partial(out: Path, cfg: config.Config, dtype, resume: bool, n_chunks: int) -> Path:
     """The folder of finished chunks, checked against ``progress.json`` when resuming."""
     partial = out / PARTIAL
     progress = partial / PROGRESS
-    mc = cfg["montecarlo"]
+    mc = cfg.montecarlo
     record = {
         "settings_sha256": settings_hash(cfg, dtype),
-        "n": mc["n"],
-        "seed": mc["seed"],
-        "chunk": min(mc["chunk"], mc["n"]),
+        "n": mc.n,
+        "seed": mc.seed,
+        "chunk": min(mc.chunk, mc.n),
         "n_chunks": n_chunks,
         "dtype": str(np.dtype(dtype)),
     }
@@ -559,7 +535,7 @@ class Study:
     closed loop, the seeded pose draw ``eta0`` (N, 6), the folder of finished chunks and how many
     of the ``n_chunks`` chunks were already there (``resumed``: loaded, not run)."""
 
-    cfg: dict
+    cfg: config.Config
     dtype: Any
     out: Path
     system: Any
@@ -569,17 +545,16 @@ class Study:
     resumed: int
 
 
-def prepare(cfg: dict, dtype, out: str | Path, resume: bool = False) -> Study:
+def prepare(cfg: config.Config, dtype, out: str | Path, resume: bool = False) -> Study:
     """Build the system, draw the poses and check the output folder (``resume``: it must hold an
     interrupted run of the same settings; otherwise it must not hold one). Everything that can be
     refused is refused here, before a rollout runs."""
     out = Path(out)
-    mc = cfg["montecarlo"]
+    mc = cfg.montecarlo
     system = config.build_system(cfg, dtype)
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    eta0 = draw_poses(mc["n"], mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
-    check_save_every(cfg, mc["save_every"])  # before anything is written to out
-    n_chunks = -(-mc["n"] // min(mc["chunk"], mc["n"]))
+    eta0 = poses_of(cfg, mc.n, mc.seed)
+    check_save_every(cfg, mc.save_every)  # before anything is written to out
+    n_chunks = -(-mc.n // min(mc.chunk, mc.n))
     partial = _prepare_partial(out, cfg, dtype, resume, n_chunks)
     resumed = sum(chunk_path(partial, i).exists() for i in range(n_chunks))
     return Study(cfg, dtype, out, system, eta0, partial, n_chunks, resumed)
@@ -587,7 +562,7 @@ def prepare(cfg: dict, dtype, out: str | Path, resume: bool = False) -> Study:
 
 def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, np.ndarray]:
     """:func:`simulate_batch` of the study's poses, each finished chunk kept in its folder,
-    then (``montecarlo.verify``) :func:`verify_members`."""
+    then (``montecarlo.verify.enabled``) :func:`verify_members`."""
     res = simulate_batch(
         study.system,
         study.eta0,
@@ -597,7 +572,7 @@ def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, 
         partial=study.partial,
         on_chunk=on_chunk,
     )
-    if study.cfg["montecarlo"]["verify"]:
+    if study.cfg.montecarlo.verify.enabled:
         res = verify_members(study.system, study.eta0, res, study.cfg, study.dtype)
     return res
 
@@ -607,16 +582,16 @@ def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool 
     (``figures``) the figures into the study's folder, removes the chunk folder, and returns the
     summary. ``wall``: seconds the rollouts took (recorded as ``wall_time_s``)."""
     cfg, dtype, out = study.cfg, study.dtype, study.out
-    mc = cfg["montecarlo"]
+    mc = cfg.montecarlo
     stats = batch_statistics(res, cfg, dtype)
     settings = config.summary_settings(
         cfg,
         dtype,
-        regions=cfg["regions"],
-        seed=mc["seed"],
-        n=mc["n"],
-        stored_every_steps=mc["save_every"],
-        verify=mc["verify"],
+        regions=config.to_table(cfg.regions),
+        seed=mc.seed,
+        n=mc.n,
+        stored_every_steps=mc.save_every,
+        verify=mc.verify.enabled,
     )
     summary = {
         "settings": settings,
@@ -624,7 +599,7 @@ def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool 
         "wall_time_s": wall,
         "chunks": {"total": study.n_chunks, "resumed_from_disk": study.resumed},
         "peak_rss_mb": results.peak_rss_mb(),
-        "metadata": results.run_metadata(cfg, mc["seed"], dtype),
+        "metadata": results.run_metadata(cfg, mc.seed, dtype),
     }
     out.mkdir(parents=True, exist_ok=True)
     arrays = dict(res)
@@ -646,7 +621,7 @@ def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool 
 
 
 def run(
-    cfg: dict,
+    cfg: config.Config,
     dtype,
     out: str | Path,
     *,

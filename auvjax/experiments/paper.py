@@ -9,16 +9,14 @@ passive and printed laws.
 
 from __future__ import annotations
 
-import functools
 import math
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
-from auvjax import config, integrators, rollouts
-from auvjax.analysis.monitors import settling_monitors_of, v_tolerance
+from auvjax import batch, config, integrators
+from auvjax.analysis.monitors import v_tolerance
 from auvjax.closed_loop import initial_state
 from auvjax.config import monitor_spec, v_rule, v_tolerances_of
 from auvjax.io import plots, results
@@ -28,27 +26,7 @@ from auvjax.vehicle import AXES, FORCE_AXES
 COMPARE_LAWS = ("passive", "printed")
 
 
-@functools.partial(
-    jax.jit, static_argnames=("n_steps", "method", "save_every", "spec", "rtol", "atol")
-)
-def _rollout_jit(system, x0, dt, n_steps, method, save_every, spec, rtol, atol):
-    # the monitors are built here, from the traced gains: a new gain set of the same shapes
-    # reuses this compilation (only ``spec``, free of gains, is static)
-    monitors = settling_monitors_of(spec, system)
-    return rollouts.rollout(
-        system,
-        x0,
-        dt,
-        n_steps,
-        method=method,
-        save_every=save_every,
-        monitors=monitors,
-        rtol=rtol,
-        atol=atol,
-    )
-
-
-def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
+def simulate(cfg: config.Config, dtype, save_every: int | None = None) -> dict[str, Any]:
     """One rollout of the config's scenario.
 
     Returns a dict with ``trajectory`` (NumPy arrays t (T,), eta, nu, tau, eps (T, 6), V (T,),
@@ -61,16 +39,13 @@ def simulate(cfg: dict, dtype, save_every: int | None = None) -> dict[str, Any]:
     eta0, nu0 = config.initial_pose(cfg)
     x0 = initial_state(system, eta0, nu0)
     steps = config.n_steps(cfg)
-    save_every = int(save_every or cfg["sim"]["save_every"])
+    save_every = int(save_every or cfg.sim.save_every)
     if save_every < 1 or steps % save_every:
         raise ValueError(
             f"decimate: {save_every} must be a positive divisor of the number of steps {steps}"
         )
-    spec = monitor_spec(cfg, dtype)
-    sim = cfg["sim"]
-    traj, summ = _rollout_jit(
-        system, x0, sim["dt"], steps, sim["method"], save_every, spec, sim["rtol"], sim["atol"]
-    )
+    sim = config.sim_of(cfg, save_every=save_every)
+    traj, summ = batch.rollout_jit(system, x0, cfg.sim.dt, steps, sim=sim, monitors=monitor_spec(cfg, dtype))
     traj = trajectory_arrays(traj)
     return {"trajectory": traj, "summary": summarize(traj, summ, cfg, dtype), "system": system}
 
@@ -92,12 +67,12 @@ def trajectory_arrays(traj) -> dict[str, np.ndarray]:
     return out
 
 
-def summarize(traj: dict[str, np.ndarray], summ, cfg: dict, dtype) -> dict[str, Any]:
+def summarize(traj: dict[str, np.ndarray], summ, cfg: config.Config, dtype) -> dict[str, Any]:
     """The JSON-ready summary of one rollout: final errors, settling times, peak forces and the V
     check. traj: :func:`trajectory_arrays` of the rollout; summ: its
     :class:`~auvjax.rollouts.Summary` with the monitors of :func:`settling_monitors_of`."""
     settle, vcheck = summ.monitors
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    eta_d = np.asarray(cfg.target.eta_d, float)
     eb = np.asarray(summ.final.eta, float) - eta_d
     v0 = float(traj["V"][0])
     tol = float(v_tolerance(v0, *v_tolerances_of(cfg, dtype)))
@@ -142,34 +117,33 @@ def _time(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def settings_of(cfg: dict, dtype) -> dict[str, Any]:
+def settings_of(cfg: config.Config, dtype) -> dict[str, Any]:
     """The settings recorded in ``summary.json``."""
+    tables = {name: config.to_table(cfg[name]) for name in ("vehicle", "controller", "regions")}
     return {
-        "vehicle": cfg["vehicle"],
-        "controller": cfg["controller"],
-        "regions": cfg["regions"],
-        "target": cfg["target"],
-        "initial": cfg["initial"],
-        "dt": cfg["sim"]["dt"],
-        "t_final": cfg["sim"]["t_final"],
-        "method": cfg["sim"]["method"],
+        **tables,
+        "target": config.to_table(cfg.target),
+        "initial": config.to_table(cfg.initial),
+        "dt": cfg.sim.dt,
+        "t_final": cfg.sim.t_final,
+        "method": cfg.sim.method,
         "dtype": str(np.dtype(dtype)),
-        "attitude": cfg["sim"]["attitude"],
+        "attitude": cfg.sim.attitude,
         **(
-            {"rtol": cfg["sim"]["rtol"], "atol": cfg["sim"]["atol"]}
-            if integrators.is_adaptive(cfg["sim"]["method"])
+            {"rtol": cfg.sim.rtol, "atol": cfg.sim.atol}
+            if integrators.is_adaptive(cfg.sim.method)
             else {}
         ),
-        "settle": cfg["settle"],
+        "settle": config.to_table(cfg.settle),
     }
 
 
-def run(cfg: dict, dtype, out: str | Path, compare: bool = False, figures: bool = True) -> dict:
+def run(cfg: config.Config, dtype, out: str | Path, compare: bool = False, figures: bool = True) -> dict:
     """The paper scenario of ``cfg`` (``compare``: and the other law of :data:`COMPARE_LAWS`);
     writes ``trajectory.npz`` (the other law's as ``trajectory_<law>.npz``), ``summary.json`` and
     (``figures``) the figures into ``out``. Returns ``law -> summary`` of each run, in order."""
     out = Path(out)
-    law = cfg["controller"]["law"]
+    law = cfg.controller.law
     laws = [law] + [other for other in COMPARE_LAWS if other != law] if compare else [law]
     runs, cfgs = {}, {}
     for name in laws:
@@ -186,7 +160,7 @@ def run(cfg: dict, dtype, out: str | Path, compare: bool = False, figures: bool 
     summary = {
         "settings": settings_of(cfg, dtype),
         **first["summary"],
-        "stored_every_steps": cfg["sim"]["save_every"],
+        "stored_every_steps": cfg.sim.save_every,
     }
     if compare:
         summary["compare"] = {name: r["summary"] for name, r in runs.items()}

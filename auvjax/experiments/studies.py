@@ -20,7 +20,7 @@ degrade; writes ``mismatch.json`` and ``mismatch.png``. With ``controller.compen
 ``integral`` or ``adaptive`` it runs every compensation mode (none, integral, adaptive) on the
 same plants and poses, reports each, and the figure overlays them.
 
-Both studies verify their members as ``auvjax montecarlo`` does (``montecarlo.verify*`` keys,
+Both studies verify their members as ``auvjax montecarlo`` does (``[montecarlo.verify]``,
 ``--no-verify``; :mod:`auvjax.analysis.verification`): in each sensing variant, and in each spread
 level of each compensation mode, the flagged members are re-run by the adaptive integrator, each
 with its own PRNG key and its own plant, and their confirmed results replace the fixed step's.
@@ -51,7 +51,6 @@ from auvjax.analysis import verification
 from auvjax.analysis.monitors import attitude_monitor, chatter_monitor
 from auvjax.analysis.statistics import outcomes, percentiles
 from auvjax.experiments import montecarlo
-from auvjax.experiments.montecarlo import draw_poses
 from auvjax.io import plots, results
 
 #: Sensor of the sensing study for the [sensing] keys the config leaves at their defaults:
@@ -78,15 +77,12 @@ METHOD_TEXT = {
 MISMATCH_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2)
 
 
-def _study_sensing(cfg: dict) -> dict:
-    """The study's sensor: each [sensing] key the config leaves at its default takes the value of
+def _study_sensing(cfg: config.Config):
+    """The study's ``[sensing]``: each key the config leaves at its default takes the value of
     :data:`STUDY_SENSING` (so ``--set sensing.period=10`` changes the rate and keeps the noise)."""
-    defaults = config.defaults()["sensing"]
-    sec = dict(cfg["sensing"])
-    for key, value in STUDY_SENSING.items():
-        if sec[key] == defaults[key]:
-            sec[key] = value
-    return sec
+    default = type(cfg.sensing)()
+    changed = {k: v for k, v in STUDY_SENSING.items() if getattr(cfg.sensing, k) == getattr(default, k)}
+    return dataclasses.replace(cfg.sensing, **changed)
 
 
 def _batch(system, eta0, keys, cfg, dtype, monitors, save_every):
@@ -94,31 +90,24 @@ def _batch(system, eta0, keys, cfg, dtype, monitors, save_every):
     if keys is not None:
         x0 = closed_loop.with_keys(x0, keys)
     steps = config.n_steps(cfg)
-    return batch.rollout_batch(
-        system,
-        x0,
-        cfg["sim"]["dt"],
-        steps,
-        method=cfg["sim"]["method"],
-        save_every=save_every,
-        monitors=monitors,
-    )
+    sim = config.sim_of(cfg, save_every=save_every)
+    return batch.rollout_batch(system, x0, cfg.sim.dt, steps, sim=sim, monitors=monitors)
 
 
-def _monitors(cfg: dict, dtype, chatter: float | None = None) -> tuple:
+def _monitors(cfg: config.Config, dtype, chatter: float | None = None) -> tuple:
     """The studies' monitors: settling and V check (``[settle]``), the attitude monitor that
     verification reads, and with ``chatter`` (the window start, s) the chatter monitor; in the
     order :func:`~auvjax.experiments.montecarlo.result_arrays` reads them."""
     out = (*config.settling_monitors(cfg, dtype), attitude_monitor())
     if chatter is not None:
-        out = (*out, chatter_monitor(cfg["sim"]["dt"], chatter))
+        out = (*out, chatter_monitor(cfg.sim.dt, chatter))
     return out
 
 
 def _verified(system, eta0, res, cfg, dtype, **kw) -> dict[str, np.ndarray]:
     """``res`` after :func:`~auvjax.experiments.montecarlo.verify_members` (keywords: its
-    own), or ``res`` itself when ``montecarlo.verify`` is off."""
-    if not cfg["montecarlo"]["verify"]:
+    own), or ``res`` itself when ``montecarlo.verify.enabled`` is off."""
+    if not cfg.montecarlo.verify.enabled:
         return res
     return montecarlo.verify_members(system, eta0, res, cfg, dtype, **kw)
 
@@ -155,25 +144,24 @@ def _stats(res: dict[str, np.ndarray], eta_d) -> dict[str, Any]:
 
 
 def sensing_study(
-    cfg: dict, dtype, n: int, save_every: int = 10, methods=METHODS
+    cfg: config.Config, dtype, n: int, save_every: int = 10, methods=METHODS
 ) -> dict[str, Any]:
     """Run the three sensing variants and the exact-pose reference (``methods``: a subset of
     :data:`METHODS`; the table and the files need all four) on ``n`` poses; returns a dict of
     results (NumPy), per method its ``stats``, the stored grid ``t``, the position errors, member
     0's force and ``members`` (the per-member arrays of ``result_arrays``).
 
-    With ``montecarlo.verify`` each variant's members are verified
+    With ``montecarlo.verify.enabled`` each variant's members are verified
     (:func:`~auvjax.experiments.montecarlo.verify_members`, each re-run with its own noise key;
     the V-rise criterion only for the exact-pose reference, the paper's loop) and the chatter of
     a replaced member is recomputed in its re-run."""
     sec = _study_sensing(cfg)
     config.build_system(cfg, dtype)  # validates every section, [sensing] included
-    base = config.build_system(config.merge(cfg, {"sensing": config.defaults()["sensing"]}), dtype)
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    mc = cfg["montecarlo"]
-    eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
-    keys = sensing.member_keys(sec["seed"], n)
-    window = 0.5 * cfg["sim"]["t_final"]
+    base = config.build_system(cfg.replace(sensing=type(cfg.sensing)()), dtype)
+    eta_d = np.asarray(cfg.target.eta_d, float)
+    eta0 = montecarlo.poses_of(cfg, n, cfg.montecarlo.seed)
+    keys = sensing.member_keys(sec.seed, n)
+    window = 0.5 * cfg.sim.t_final
     monitors = _monitors(cfg, dtype, window)
     steps = config.n_steps(cfg)
     save_every = math.gcd(save_every, steps)
@@ -181,7 +169,9 @@ def sensing_study(
     for method in methods:
         law = "passive" if method in ("exact", "filter") else "measured"
         source = "difference" if method == "finite-difference" else "sensor"
-        sensor = None if method == "exact" else config.sensor_of({**sec, "velocity": source}, dtype)
+        sensor = None
+        if method != "exact":
+            sensor = config.sensor_of(dataclasses.replace(sec, velocity=source), dtype)
         ctrl = dataclasses.replace(base.ctrl, law=law)
         system = dataclasses.replace(base, ctrl=ctrl, sensor=sensor)
         t0 = time.perf_counter()
@@ -228,15 +218,15 @@ def sensing_table(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def mismatch_modes(cfg: dict) -> tuple[str, ...]:
+def mismatch_modes(cfg: config.Config) -> tuple[str, ...]:
     """The compensation modes the mismatch study runs: the config's alone when it is "none",
     else every mode (``compensation.MODES``), so that they share plants and poses."""
-    mode = cfg["controller"]["compensation"]
+    mode = cfg.controller.compensation
     return (mode,) if mode == "none" else tuple(compensation.MODES)
 
 
 def mismatch_study(
-    cfg: dict, dtype, n: int, levels=MISMATCH_LEVELS, save_every: int | None = None
+    cfg: config.Config, dtype, n: int, levels=MISMATCH_LEVELS, save_every: int | None = None
 ) -> dict[str, Any]:
     """Success rate and final error of ``n`` perturbed plants per spread level (same poses, same
     plants for every compensation mode of :func:`mismatch_modes`). ``results`` holds the config's
@@ -246,17 +236,16 @@ def mismatch_study(
     increase of the adaptive loop's function W (``lyapunov.lyapunov_adaptive``), over the members
     whose true parameters lie inside the projection box.
 
-    With ``montecarlo.verify`` each (mode, level)'s members are verified
+    With ``montecarlo.verify.enabled`` each (mode, level)'s members are verified
     (:func:`~auvjax.experiments.montecarlo.verify_members`), each re-run with its own plant (and
     noise key); a rise of V flags nothing here (Theorem 1 is for the model that is the plant)."""
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    mc = cfg["montecarlo"]
-    eta0 = draw_poses(n, mc["seed"], eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
+    eta_d = np.asarray(cfg.target.eta_d, float)
+    eta0 = montecarlo.poses_of(cfg, n, cfg.montecarlo.seed)
     monitors = _monitors(cfg, dtype)
     steps = config.n_steps(cfg)
     save_every = save_every or steps
-    fixed = config.mismatch_of(cfg["mismatch"])
-    own = cfg["controller"]["compensation"]
+    fixed = config.mismatch_of(cfg.mismatch)
+    own = cfg.controller.compensation
     out: dict[str, Any] = {"levels": list(levels), "modes": {}, "compensation": own}
     out["members"] = {}
     for mode in mismatch_modes(cfg):
@@ -264,7 +253,7 @@ def mismatch_study(
         nominal = config.build_system(mode_cfg, dtype)
         keys = None
         if nominal.sensor is not None or nominal.current is not None:
-            keys = sensing.member_keys(cfg["sensing"]["seed"], n)
+            keys = sensing.member_keys(cfg.sensing.seed, n)
         r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
         per_level, members = [], []
         for level in levels:
@@ -276,7 +265,7 @@ def mismatch_study(
                 damping_std=level,
                 r_g_std=level * r_g,
             )
-            key = jax.random.PRNGKey(cfg["mismatch"]["seed"])
+            key = jax.random.PRNGKey(cfg.mismatch.seed)
             plants = mismatch.sample_plants(nominal.model, mm, key, n)
             systems = mismatch.batched_systems(nominal, plants)
             x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
@@ -285,10 +274,9 @@ def mismatch_study(
             traj, summ = batch.rollout_batch(
                 systems,
                 x0,
-                cfg["sim"]["dt"],
+                cfg.sim.dt,
                 steps,
-                method=cfg["sim"]["method"],
-                save_every=save_every,
+                sim=config.sim_of(cfg, save_every=save_every),
                 store=False,
                 monitors=monitors,
                 batched_system=True,
@@ -361,7 +349,7 @@ def mismatch_table(res: dict[str, Any]) -> str:
 
 
 def write_sensing(
-    res: dict[str, Any], cfg: dict, dtype, n: int, out: str | Path, figures: bool = True
+    res: dict[str, Any], cfg: config.Config, dtype, n: int, out: str | Path, figures: bool = True
 ) -> dict[str, Any]:
     """Write ``sensing.json``, ``sensing.npz`` and (``figures``) ``sensing.png`` of a
     :func:`sensing_study` result into ``out``; returns the summary (``table_markdown`` included)."""
@@ -369,12 +357,12 @@ def write_sensing(
     out.mkdir(parents=True, exist_ok=True)
     table = sensing_table(res)
     summary = {
-        "settings": config.summary_settings(cfg, dtype, n=n, verify=cfg["montecarlo"]["verify"]),
+        "settings": config.summary_settings(cfg, dtype, n=n, verify=cfg.montecarlo.verify.enabled),
         "sensing": res["sensing"],
         "methods": {m: res["methods"][m]["stats"] for m in METHODS},
         "wall_time_s": {m: res["methods"][m]["wall_s"] for m in METHODS},
         "table_markdown": table,
-        "metadata": results.run_metadata(cfg, cfg["montecarlo"]["seed"], dtype),
+        "metadata": results.run_metadata(cfg, cfg.montecarlo.seed, dtype),
     }
     results.write_json(out / "sensing.json", summary)
     arrays = {"t": res["methods"]["filter"]["t"], "eta0": res["eta0"]}
@@ -389,7 +377,7 @@ def write_sensing(
 
 
 def write_mismatch(
-    res: dict[str, Any], cfg: dict, dtype, n: int, out: str | Path, figures: bool = True
+    res: dict[str, Any], cfg: config.Config, dtype, n: int, out: str | Path, figures: bool = True
 ) -> dict[str, Any]:
     """Write ``mismatch.json`` and (``figures``) ``mismatch.png`` of a :func:`mismatch_study`
     result into ``out``; returns the summary (``table_markdown`` included)."""
@@ -397,14 +385,14 @@ def write_mismatch(
     out.mkdir(parents=True, exist_ok=True)
     table = mismatch_table(res)
     summary = {
-        "settings": config.summary_settings(cfg, dtype, n=n, verify=cfg["montecarlo"]["verify"]),
+        "settings": config.summary_settings(cfg, dtype, n=n, verify=cfg.montecarlo.verify.enabled),
         "spread_definition": "log-normal std = level for mass, volume, added mass and damping; "
         "CG offset std = level * |r_G| per axis; the controller keeps the nominal model",
         "compensation": res.get("compensation", "none"),
         "results": res["results"],
         "modes": res.get("modes", {}),
         "table_markdown": table,
-        "metadata": results.run_metadata(cfg, cfg["mismatch"]["seed"], dtype),
+        "metadata": results.run_metadata(cfg, cfg.mismatch.seed, dtype),
     }
     results.write_json(out / "mismatch.json", summary)
     if figures:

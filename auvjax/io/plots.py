@@ -104,14 +104,14 @@ def _equal_3d(ax, pts: np.ndarray) -> None:
     ax.set_box_aspect((1, 1, 1))
 
 
-def paper_figures(runs: dict[str, dict[str, np.ndarray]], cfg: dict) -> dict[str, Any]:
+def paper_figures(runs: dict[str, dict[str, np.ndarray]], cfg) -> dict[str, Any]:
     """The seed's Figs. 5-13 and V(t) for one or more runs (``--compare`` overlays the laws).
 
     runs: label (law name) -> trajectory dict with t (T,), eta, tau (T, 6), V (T,).
     cfg: the config (target, regions). Returns name -> Figure (see :data:`PAPER_FIGURES`).
     """
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    r1 = float(cfg["regions"]["r1"])
+    eta_d = np.asarray(cfg.target.eta_d, float)
+    r1 = float(cfg.regions.r1)
     several = len(runs) > 1
     figs: dict[str, Any] = {}
 
@@ -255,14 +255,14 @@ MC_FIGURES = {
 }
 
 
-def montecarlo_figures(res: dict[str, np.ndarray], cfg: dict, max_paths: int = 100) -> dict:
+def montecarlo_figures(res: dict[str, np.ndarray], cfg, max_paths: int = 100) -> dict:
     """Spaghetti of paths, error envelopes, settling-time histogram and torque envelopes.
 
     res: the arrays of :func:`auvjax.experiments.montecarlo.simulate_batch` (t, eta, tau, diverged,
     settle_time). Diverged members are left out of the envelopes. Returns name -> Figure.
     """
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    r1 = float(cfg["regions"]["r1"])
+    eta_d = np.asarray(cfg.target.eta_d, float)
+    r1 = float(cfg.regions.r1)
     ok = ~np.asarray(res["diverged"], bool)
     t = np.asarray(res["t"], float)
     eta = np.asarray(res["eta"], float)[ok]
@@ -297,10 +297,10 @@ def montecarlo_figures(res: dict[str, np.ndarray], cfg: dict, max_paths: int = 1
         _band(axs[0], t, pos, "C0", "|p - p_d|", "position_error")
         _band(axs[1], t, ang, "C1", "max |angle error|", "angle_error")
     axs[0].axhline(
-        cfg["settle"]["pos_tol"], color="k", linestyle=":", linewidth=0.8, label="tolerance"
+        cfg.settle.pos_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance"
     )
     axs[1].axhline(
-        cfg["settle"]["ang_tol"], color="k", linestyle=":", linewidth=0.8, label="tolerance"
+        cfg.settle.ang_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance"
     )
     for a, ylabel in zip(axs, ("position error (m)", "angle error (rad)"), strict=True):
         a.set_yscale("log")
@@ -350,7 +350,7 @@ def montecarlo_figures(res: dict[str, np.ndarray], cfg: dict, max_paths: int = 1
 
 
 def worst_members_figure(
-    res: dict[str, np.ndarray], eta0: np.ndarray, cfg: dict, worst: dict[str, Any]
+    res: dict[str, np.ndarray], eta0: np.ndarray, cfg, worst: dict[str, Any]
 ):
     """Why the worst members of a batch are worst: each member's settling time against its start
     distance with the worst ones ringed (left), and the position error of each worst member
@@ -360,7 +360,7 @@ def worst_members_figure(
     (N, 6); worst: :func:`auvjax.experiments.montecarlo.worst_members`. Lines carry the gids
     ``"batch:settle"``, ``"<member>:worst_settle"`` and ``"<member>:position_error"``.
     """
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    eta_d = np.asarray(cfg.target.eta_d, float)
     t = np.asarray(res["t"], float)
     ok = ~np.asarray(res["diverged"], bool)
     ts = np.asarray(res["settle_time"], float)
@@ -387,7 +387,7 @@ def worst_members_figure(
         )
         _line(ax1, t, pos[i], str(i), "position_error", color=color, label=f"member {i}")
     ax1.axhline(
-        cfg["settle"]["pos_tol"], color="k", linestyle=":", linewidth=0.8, label="tolerance"
+        cfg.settle.pos_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance"
     )
     ax1.set_yscale("log")
     _finish(
@@ -402,7 +402,7 @@ SMALL_MULTIPLE_COLUMNS = 4
 
 
 def paths_small_multiples(
-    runs: dict[str, dict[str, np.ndarray]], cfg: dict, n: int = 8, title: str = ""
+    runs: dict[str, dict[str, np.ndarray]], cfg, n: int = 8, title: str = ""
 ):
     """One panel per start: the path from above (north-east) of every run from that start, the
     target sphere's outline, and each run's settling time in the panel's title.
@@ -411,8 +411,8 @@ def paths_small_multiples(
     starts in the same order, e.g. the paper's and the tuned gains). The first ``n`` starts are
     drawn. Lines carry the gid ``"<label>:<member>:path_xy"``.
     """
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    r1 = float(cfg["regions"]["r1"])
+    eta_d = np.asarray(cfg.target.eta_d, float)
+    r1 = float(cfg.regions.r1)
     first = next(iter(runs.values()))
     n = min(int(n), np.asarray(first["eta"]).shape[0])
     cols = min(SMALL_MULTIPLE_COLUMNS, n)
@@ -539,7 +539,7 @@ def _plain_number(v: float, _pos=None) -> str:
 
 
 def explorer_figures(
-    traj: dict[str, np.ndarray], res: dict[str, np.ndarray], cfg: dict, numbers: dict
+    traj: dict[str, np.ndarray], res: dict[str, np.ndarray], cfg, numbers: dict
 ) -> dict[str, Any]:
     """The gain explorer's two figures (:data:`EXPLORER_FIGURES`), filled by
     :func:`update_explorer_figures`.
@@ -552,8 +552,8 @@ def explorer_figures(
     (``rollout`` summary, ``batch`` statistics) for the titles. Every line carries a ``gid``
     (``"start:<quantity>"``, ``"<member>:path_xy"``, ``"batch:settle"``, ``"batch:not_settled"``).
     """
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
-    r1 = float(cfg["regions"]["r1"])
+    eta_d = np.asarray(cfg.target.eta_d, float)
+    r1 = float(cfg.regions.r1)
     empty = np.empty(0)
     figs: dict[str, Any] = {}
 
@@ -628,13 +628,13 @@ def update_explorer_figures(
     figs: dict[str, Any],
     traj: dict[str, np.ndarray],
     res: dict[str, np.ndarray],
-    cfg: dict,
+    cfg,
     numbers: dict,
 ) -> dict[str, Any]:
     """Put new data into figures made by :func:`explorer_figures` (same target, same batch size)
     and rescale their axes: what a slider move costs, without building figures again. Returns
     ``figs``."""
-    eta_d = np.asarray(cfg["target"]["eta_d"], float)
+    eta_d = np.asarray(cfg.target.eta_d, float)
     t, eta, tau = np.asarray(traj["t"]), np.asarray(traj["eta"]), np.asarray(traj["tau"])
     v = np.asarray(traj["V"], float)
     r, b = numbers["rollout"], numbers["batch"]

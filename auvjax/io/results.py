@@ -6,6 +6,7 @@ the destination with ``os.replace``, so an interrupted run never leaves a half-w
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import io
 import json
@@ -22,6 +23,7 @@ import jax
 import numpy as np
 
 from auvjax import __version__
+from auvjax.config import schema
 
 try:  # Unix only
     import resource
@@ -64,6 +66,11 @@ def to_jsonable(obj: Any) -> Any:
     """
     if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        # a config table as config show writes it; any other dataclass field by field
+        if hasattr(obj, "__config_doc__"):
+            return to_jsonable(schema.to_table(obj))
+        return to_jsonable({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)})
     if isinstance(obj, (list, tuple)):
         return [to_jsonable(v) for v in obj]
     if isinstance(obj, Path):

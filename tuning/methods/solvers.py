@@ -1,4 +1,5 @@
-"""The gradient optimisers, each a pure ``(init, update)`` pair over the flat unknowns.
+"""The gradient optimisers' update rules, each a pure ``(init, update)`` pair over the flat
+unknowns (``tuning.methods.gradient`` makes them methods of the driver's shape).
 
 Every method works on ``x``, the flat vector of the unconstrained parameters
 (``jax.flatten_util.ravel_pytree(theta)``), and its state lives in the carry (JAX arrays, or
@@ -39,7 +40,7 @@ import numpy as np
 import optax
 
 from tuning import members, params
-from tuning.config import OPTIMIZERS
+from tuning.config import GRADIENT_METHODS
 
 #: Global L2 norm of a pytree (``optax.tree.norm`` in recent optax, ``global_norm`` before).
 _norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
@@ -377,12 +378,14 @@ def lm(mu0: float) -> Solver:
 
 
 def make(name: str, problem, unravel, settings) -> Solver:
-    """The solver ``name`` (one of :data:`OPTIMIZERS`) with the run's settings
-    (``learning_rate``, ``clip_norm``, ``lbfgs_memory``, ``lm_damping``)."""
+    """The solver ``name`` (one of :data:`GRADIENT_METHODS`) with the ``[tuning]`` table's
+    settings (``[tuning.adam]``, ``[tuning.lbfgs]``, ``[tuning.lm]``)."""
     if name == "adam":
-        return adam(settings.learning_rate, settings.clip_norm)
+        return adam(settings.adam.learning_rate, settings.adam.clip_norm)
     if name == "lbfgs":
-        return lbfgs(problem, unravel, settings.lbfgs_memory)
+        return lbfgs(problem, unravel, settings.lbfgs.memory)
     if name == "lm":
-        return lm(settings.lm_damping)
-    raise ValueError(f"tuning.optimizer: expected one of {', '.join(OPTIMIZERS)}, got {name!r}")
+        return lm(settings.lm.damping)
+    raise ValueError(
+        f"tuning.optimizer: expected one of {', '.join(GRADIENT_METHODS)}, got {name!r}"
+    )

@@ -1,10 +1,12 @@
-"""``auvjax worst``: search the worst case of the config's gains (``tuning.worst``).
+"""``auvjax worst``: search the worst case of the config's gains (``tuning.worst``,
+``tuning.methods.worst``).
 
 Registered through the entry-point group ``auvjax.commands`` (``worst =
-"tuning.worst_cli:register"``), as ``auvjax tune`` is. The set, horizon, step and cost scales
-are the ``[tuning]`` section's (``pose_distance``, ``pose_angle``, ``horizon``, ``dt``, ...; the
-plant spreads ``perturb_*``); the gains are the config's (``--config DIR/gains.toml`` of a tuning
-run, or ``--set controller.k_d=...``). Writes into ``--out DIR``:
+"tuning.cli.worst:register"``), as ``auvjax tune`` is. The set, horizon, step and cost scales
+are the ``[tuning]`` section's (``[tuning.poses]``, ``[tuning.cost]``; the plant spreads
+``[tuning.perturb]``); the gains are the config's (``--config DIR/gains.toml`` of a tuning run,
+or ``--set controller.k_d=...``). Each method's search keeps its checkpoint in ``DIR/<method>/``
+and ``--resume`` continues them. Writes into ``--out DIR``:
 
 * ``worst.json``: run metadata; the objective, budget and set; per method
   ``methods.<name>.worst_cost``, ``.eta0`` (and ``.current``, ``.plant`` when searched),
@@ -23,7 +25,9 @@ from pathlib import Path
 from auvjax import config as scenario
 from auvjax.cli import add_common_arguments
 from auvjax.io.results import run_metadata, save_figure, write_json
-from tuning import cli as tune_cli, config as tconfig, cost, sampling, worst
+from tuning import config as tconfig, cost, figures, report, run as runs, worst
+from tuning.cli import load_config
+from tuning.methods import worst as worst_methods
 
 tconfig.register()
 
@@ -55,7 +59,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--methods",
         default="gradient,random,cmaes",
-        help=f"comma-separated, of {', '.join(worst.METHODS)} (default gradient,random,cmaes)",
+        help=f"comma-separated, of {', '.join(worst_methods.METHODS)} (default "
+        "gradient,random,cmaes)",
     )
     p.add_argument(
         "--batch", type=int, default=8, help="cases per call of random search and CMA-ES"
@@ -76,7 +81,11 @@ def register(subparsers) -> None:
     p.add_argument(
         "--search-plant",
         action="store_true",
-        help="search the plant too: mass, added mass, drag and buoyancy within tuning.perturb_*",
+        help="search the plant too: mass, added mass, damping and volume within "
+        "[tuning.perturb]",
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="continue each method's search from DIR/<method>/"
     )
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the one noise draw")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -87,18 +96,19 @@ def register(subparsers) -> None:
 def problem_from_args(args: argparse.Namespace):
     """(scenario config, dtype, :class:`tuning.worst.Problem`) of the command's arguments;
     ValueError naming the option or key that is wrong."""
-    cfg, tsec = tune_cli.load_settings(args)
+    cfg = load_config(args)
     dtype = scenario.dtype_of(cfg, bool(getattr(args, "x64", False)))
     system = scenario.build_system(cfg, dtype)
+    settings = cfg.tuning
     space = worst.make_space(
-        cfg["target"]["eta_d"],
-        tsec["pose_distance"],
-        tsec["pose_angle"],
+        cfg.target.eta_d,
+        settings.poses.distance,
+        settings.poses.angle,
         args.current_lo,
         args.current_hi,
-        sampling.perturbation_from_config(tsec) if args.search_plant else None,
+        settings.perturb if args.search_plant else None,
     )
-    cs = cost.settings_from_config(tsec, cfg.get("settle"), cfg.get("sim"))
+    cs = cost.settings_of(settings.cost, cfg.settle, cfg.sim)
     return cfg, dtype, worst.make_problem(system, cs, args.objective, space, args.noise_seed)
 
 
@@ -106,10 +116,33 @@ def _methods(text: str) -> list[str]:
     names = [m for m in text.replace(",", " ").split() if m]
     if not names:
         raise ValueError("--methods: no method given")
+    known = worst_methods.METHODS
     for m in names:
-        if m not in worst.METHODS:
-            raise ValueError(f"--methods: unknown method {m!r} (known: {', '.join(worst.METHODS)})")
+        if m not in known:
+            raise ValueError(f"--methods: unknown method {m!r} (known: {', '.join(known)})")
     return names
+
+
+def _summary(cfg, dtype, args, problem, entries: dict) -> dict:
+    sp = problem.space
+    return dict(
+        metadata=run_metadata(cfg, args.seed, dtype),
+        objective=args.objective,
+        budget=args.budget,
+        batch=min(args.batch, args.budget),
+        starts=min(args.starts, args.budget),
+        noise_seed=args.noise_seed,
+        space=dict(
+            eta_d=sp.eta_d,
+            distance=sp.distance,
+            angle=sp.angle,
+            current_lo=sp.current_lo,
+            current_hi=sp.current_hi,
+            plant=None if sp.plant is None else sp.plant,
+        ),
+        methods=entries,
+        worst_method=max(entries, key=lambda m: entries[m]["worst_cost"]),
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,45 +155,30 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     entries = {}
     for m in methods:
-        res = worst.search(
+        (out / m).mkdir(exist_ok=True)
+        res = runs.search_worst(
             problem,
             m,
             args.budget,
-            args.batch,
-            args.seed,
-            args.learning_rate,
-            args.sigma,
-            progress=not args.no_progress,
+            batch=args.batch,
+            seed=args.seed,
+            learning_rate=args.learning_rate,
+            sigma=args.sigma,
             starts=args.starts,
+            progress=not args.no_progress,
+            out=out / m,
+            resume=args.resume,
         )
-        entries[m] = worst.method_entry(problem, res)
-    best = max(entries, key=lambda m: entries[m]["worst_cost"])
-    summary = dict(
-        metadata=run_metadata(cfg, args.seed, dtype),
-        objective=args.objective,
-        budget=args.budget,
-        batch=min(args.batch, args.budget),
-        starts=min(args.starts, args.budget),
-        noise_seed=args.noise_seed,
-        space=dict(
-            eta_d=problem.space.eta_d,
-            distance=problem.space.distance,
-            angle=problem.space.angle,
-            current_lo=problem.space.current_lo,
-            current_hi=problem.space.current_hi,
-            plant=None if problem.space.plant is None else problem.space.plant.__dict__,
-        ),
-        methods=entries,
-        worst_method=best,
-    )
+        entries[m] = report.worst_entry(problem, res)
+    summary = _summary(cfg, dtype, args, problem, entries)
     write_json(out / "worst.json", summary)
-    fig = worst.curve_figure({m: e["curve"] for m, e in entries.items()}, args.objective)
-    save_figure(fig, out / "worst_curve.png")
+    curves = {m: e["curve"] for m, e in entries.items()}
+    save_figure(figures.worst_figure(curves, args.objective), out / "worst_curve.png")
     print(f"{'method':<10} {'worst ' + args.objective:>16} {'re-simulated':>14} {'rel diff':>9}")
     for m, e in entries.items():
         print(
             f"{m:<10} {e['worst_cost']:>16.6g} {e['resimulated']:>14.6g} {e['rel_diff']:>9.1e}"
             f"  eta0={[round(v, 3) for v in e['eta0']]}"
         )
-    print(f"worst found by {best}; wrote {out}/worst.json")
+    print(f"worst found by {summary['worst_method']}; wrote {out}/worst.json")
     return 0
