@@ -87,7 +87,6 @@ nav:
           - auvjax.batch: api/batch.md
           - auvjax.sharding: api/sharding.md
           - auvjax.layout: api/layout.md
-          - auvjax.reference: api/reference.md
       - auvjax.analysis:
           - auvjax.analysis.monitors: api/analysis/monitors.md
           - auvjax.analysis.statistics: api/analysis/statistics.md

@@ -105,7 +105,9 @@ class Sim:
 
     def __post_init__(self):
         if self.method not in integrators.METHODS:
-            raise ValueError(f"method: expected one of {', '.join(integrators.METHODS)}, got {self.method!r}")
+            raise ValueError(
+                f"method: expected one of {', '.join(integrators.METHODS)}, got {self.method!r}"
+            )
         tolerances = [v for v in (self.rtol, self.atol) if isinstance(v, (int, float))]
         if not all(v > 0 for v in tolerances):  # traced tolerances (one program for many) pass
             raise ValueError(f"rtol, atol: must be positive, got {self.rtol}, {self.atol}")

@@ -37,7 +37,9 @@ def _check(n: int, distance: Sequence[float], angle: float, kind: str) -> tuple[
         raise ValueError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
     lo, hi = (float(v) for v in distance)
     if not (0.0 <= lo <= hi) or not np.isfinite(hi) or not (0.0 <= angle):
-        raise ValueError(f"distance: expected 0 <= lo <= hi and angle >= 0, got {[lo, hi]}, {angle}")
+        raise ValueError(
+            f"distance: expected 0 <= lo <= hi and angle >= 0, got {[lo, hi]}, {angle}"
+        )
     return lo, hi
 
 

@@ -36,6 +36,7 @@ import numpy as np
 
 from auvjax import batch, closed_loop, compensation, config, mismatch, sensing
 from auvjax.experiments.montecarlo import draw_poses
+from auvjax.rollouts import Sim
 
 NAMES = ("W - B, N", "x_G W - x_B B, N m", "y_G W - y_B B, N m", "z_G W - z_B B, N m")
 
@@ -51,12 +52,12 @@ def beta_sweep(betas, sets, n=256):
         )
         dtype = config.dtype_of(cfg)
         system = config.build_system(cfg, dtype)
-        eta_d = np.asarray(cfg["target"]["eta_d"])
-        eta0 = draw_poses(n, 0, eta_d, cfg["poses"]["radius"], cfg["poses"]["angle"])
+        eta_d = np.asarray(cfg.target.eta_d)
+        eta0 = draw_poses(n, 0, eta_d, cfg.poses.radius, cfg.poses.angle)
         x0 = batch.initial_states(system, jnp.asarray(eta0))
         mons = config.settling_monitors(cfg, dtype)
         _, summ = batch.rollout_batch(
-            system, x0, cfg["sim"]["dt"], config.n_steps(cfg), store=False, monitors=mons
+            system, x0, cfg.sim.dt, config.n_steps(cfg), store=False, monitors=mons
         )
         count = np.asarray(summ.monitors[1].count)
         inc = float(np.max(np.asarray(summ.v_max_increase)))
@@ -67,7 +68,7 @@ def _noise_stats(cfg, sets, n):
     """One configuration of the noise check: the noisy and the noise-free run, summarised."""
     dtype = config.dtype_of(cfg)
     system = config.build_system(cfg, dtype)
-    eta_d = np.asarray(cfg["target"]["eta_d"])
+    eta_d = np.asarray(cfg.target.eta_d)
     eta0 = jnp.asarray(draw_poses(n, 0, eta_d, 10.0, 0.5), dtype)
     nominal = system.model
     mm = mismatch.Mismatch(
@@ -87,11 +88,11 @@ def _noise_stats(cfg, sets, n):
         traj, summ = batch.rollout_batch(
             mismatch.batched_systems(sys, plants),
             x0,
-            cfg["sim"]["dt"],
+            cfg.sim.dt,
             config.n_steps(cfg),
-            save_every=100,
             batched_system=True,
             monitors=mons,
+            sim=Sim(save_every=100),
         )
         eta = jnp.moveaxis(traj.eta, -1, 0)
         chi = jnp.moveaxis(traj.comp, -1, 0)
@@ -152,7 +153,7 @@ def _noise_stats(cfg, sets, n):
                 ],
             )
         )
-    c = cfg["controller"]
+    c = cfg.controller
     return dict(
         sets=sets,
         sigma=float(c["sigma"]),

@@ -103,9 +103,9 @@ def run(n_moves: int = 30) -> dict:
     cfg = first.cfg
     return {
         "what": "gain explorer: one slider move once compiled",
-        "t_final_s": cfg["sim"]["t_final"],
-        "dt_s": cfg["sim"]["dt"],
-        "n_steps": int(round(cfg["sim"]["t_final"] / cfg["sim"]["dt"])),
+        "t_final_s": cfg.sim.t_final,
+        "dt_s": cfg.sim.dt,
+        "n_steps": int(round(cfg.sim.t_final / cfg.sim.dt)),
         "n_batch": explorer.N_BATCH,
         "rollouts_per_move": explorer.N_BATCH + 1,
         "first_call_s": first_call_s,

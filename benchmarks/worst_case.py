@@ -281,7 +281,7 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0, overrides=(), out=VEHICLE_J
     }
     systems = {k: params.apply(space, th, system) for k, th in thetas.items()}
     wsp = worst.make_space(
-        cfg["target"]["eta_d"],
+        cfg.target.eta_d,
         tsec["pose_distance"],
         tsec["pose_angle"],
         plant=sampling.perturbation_from_config(tsec),

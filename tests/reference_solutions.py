@@ -1,11 +1,10 @@
-"""Solutions of the independent NumPy closed loop (``auvjax.reference``) by scipy's DOP853 at
+"""Solutions of the independent NumPy closed loop (``reference.py`` beside it) by scipy's DOP853 at
 tight tolerance: the reference trajectories the integrator tests compare against. A helper
 module of the tests (imported as ``reference_solutions``; pytest puts this folder on the path)."""
 
 import numpy as np
+import reference
 from scipy.integrate import solve_ivp
-
-from auvjax import reference
 
 
 def dop853(eta0, t_eval, t_final, c=None, law="passive", inner="printed", p=None):

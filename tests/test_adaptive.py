@@ -52,12 +52,16 @@ def test_paper_scenario_matchesdop853(tmp_path, method):
 def test_adaptive_step_beats_rk4_on_a_violent_start():
     """At dt = 0.01 RK4 overshoots the pitch limit from member 357 (Euler attitude) and freezes
     it as diverged; Tsit5 on the same output grid shrinks its substeps and follows it."""
-    eta0 = montecarlo.draw_poses(4000, 3, np.asarray(A.controller.PAPER_TARGET), 10.0, 0.5)[357]
+    eta0 = montecarlo.draw_poses(4000, 3, np.asarray(A.controller.PAPER_TARGET), (0.0, 10.0), 0.5)[
+        357
+    ]
     system = A.make_system(A.odin(), A.paper_controller())
     x0 = A.initial_state(system, eta0)
     outs = {}
     for method in ("rk4", "tsit5"):
-        fn = jax.jit(lambda s, x, m=method: A.rollout(s, x, 0.01, 100, method=m, store=False))
+        fn = jax.jit(
+            lambda s, x, m=method: A.rollout(s, x, 0.01, 100, store=False, sim=A.Sim(method=m))
+        )
         outs[method] = fn(system, x0)[1]
     assert bool(outs["rk4"].diverged)
     assert not bool(outs["tsit5"].diverged)
@@ -82,7 +86,9 @@ def _final_eta(k_d, method, n_steps=300, rtol=1e-10, atol=1e-12):
     )
     system = A.make_system(A.odin(), ctrl)
     x0 = A.initial_state(system, jnp.asarray(PAPER_ETA0))
-    _, summ = A.rollout(system, x0, 0.01, n_steps, method=method, store=False, rtol=rtol, atol=atol)
+    _, summ = A.rollout(
+        system, x0, 0.01, n_steps, store=False, sim=A.Sim(method=method, rtol=rtol, atol=atol)
+    )
     return summ.final.eta
 
 
@@ -100,7 +106,7 @@ def test_batch_equals_one_vehicle_rollouts_inside_jit_and_vmap():
     system = A.make_system(A.odin(), A.paper_controller(), attitude="quaternion")
     eta0 = np.array([PAPER_ETA0, [3.0, 1.0, 2.0, 0.3, -0.4, 0.5], [9.0, -2.0, 6.0, -0.1, 0.2, 0]])
     x0 = A.initial_states(system, eta0)
-    kw = dict(method="tsit5", save_every=50, rtol=BATCH_RTOL, atol=BATCH_ATOL)
+    kw = dict(sim=A.Sim(method="tsit5", save_every=50, rtol=BATCH_RTOL, atol=BATCH_ATOL))
     tol = dict(rtol=BATCH_SHARE * BATCH_RTOL, atol=BATCH_SHARE * BATCH_ATOL)
     traj_b, summ_b = A.rollout_batch(system, x0, 0.01, 200, **kw)
     for i, e in enumerate(eta0):
@@ -134,7 +140,7 @@ def violent_batch():
     the default float32 run, before and after verification."""
     cfg = config.load_config()
     dtype = jnp.float32
-    eta0 = montecarlo.draw_poses(4000, 3, cfg["target"]["eta_d"], 10.0, 0.5)[[*VIOLENT, 0, 1]]
+    eta0 = montecarlo.draw_poses(4000, 3, cfg.target.eta_d, (0.0, 10.0), 0.5)[[*VIOLENT, 0, 1]]
     system = config.build_system(cfg, dtype)
     raw = montecarlo.simulate_batch(system, eta0, cfg, dtype, progress=False)
     res = montecarlo.verify_members(system, eta0, raw, cfg, dtype)
@@ -145,7 +151,7 @@ def violent_batch():
 @pytest.mark.slow
 def test_violent_members_are_verified_and_confirmed(violent_batch):
     cfg, dtype, _, _, raw, res = violent_batch
-    eta_d = np.asarray(cfg["target"]["eta_d"])
+    eta_d = np.asarray(cfg.target.eta_d)
     # the fixed step got both wrong: one frozen as diverged, one with a jump of V
     assert raw["diverged"][0] and raw["v_increase_count"][1] > 0
     err = np.linalg.norm(res["eta_final"][:2, :3] - eta_d[:3], axis=1)
@@ -173,7 +179,7 @@ def test_unconfirmed_members_are_unresolved_and_not_successes(violent_batch, mon
     monkeypatch.setattr(
         verification, "agree", lambda a, b, dt, tol: np.zeros(len(a["diverged"]), bool)
     )
-    cfg = config.merge(cfg, {"montecarlo": {"verify_levels": 2}})
+    cfg = config.merge(cfg, {"montecarlo": {"verify": {"levels": 2}}})
     res = montecarlo.verify_members(system, eta0, raw, cfg, dtype)
     stats = montecarlo.batch_statistics(res, cfg, dtype)
     assert stats["verification"]["unresolved_indices"] == [0, 1]

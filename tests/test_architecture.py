@@ -2,11 +2,13 @@
 inside functions too), and the curated API.
 
 The rule: ``cli -> experiments -> io -> config -> analysis -> core``, and ``tuning`` above all of
-them. A module imports only modules on its own floor or below. The core (the physics and the
-rollout machinery: the top-level modules of ``auvjax``) imports nothing above it and none of
-argparse, matplotlib, tqdm or tuning. An import inside a function is allowed only for an
-optional dependency, listed in :data:`DEFERRED_OK`. No import cycle exists among the modules of
-``auvjax``.
+them, with floors of its own (:data:`TUNING_FLOORS`: its settings, the problem and its pieces,
+the methods, the driver, the runs and reports, the curated API, the commands). A module imports
+only modules on its own floor or below. The core (the physics and the rollout machinery: the
+top-level modules of ``auvjax``) imports nothing above it and none of argparse, matplotlib, tqdm
+or tuning. An import inside a function is allowed only for an optional dependency, listed in
+:data:`DEFERRED_OK`. No import cycle exists among the modules of either package. No function
+of ``tuning`` is longer than :data:`MAX_FUNCTION_LINES`, and the driver names no method.
 """
 
 from __future__ import annotations
@@ -28,12 +30,33 @@ from auvjax import actuators, config, controller, integrators, regions, rollouts
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("auvjax", "tuning")
 
-#: Floors, bottom up; a module's floor is that of its sub-package (top-level modules: core).
+#: Floors, bottom up; a module's floor is that of its sub-package (top-level modules: core);
+#: ``tuning``'s modules sit above all of them, on the floors of :data:`TUNING_FLOORS`.
 FLOORS = ("core", "analysis", "config", "io", "experiments", "cli", "tuning")
+#: The floors of ``tuning``, bottom up, each with its modules (a sub-package: every module in it).
+TUNING_FLOORS = {
+    "settings": ("tuning.config",),
+    "problem": (
+        "tuning.params",
+        "tuning.cost",
+        "tuning.sampling",
+        "tuning.members",
+        "tuning.problem",
+        "tuning.worst",
+    ),
+    "methods": ("tuning.methods",),
+    "loop": ("tuning.loop", "tuning.checkpoint"),
+    "runs": ("tuning.run", "tuning.report", "tuning.figures"),
+    "api": ("tuning",),
+    "cli": ("tuning.cli",),
+}
 #: Outside packages a floor may import only from the given floor up (by name, not by module).
 EXTERNAL_FROM = {"argparse": "cli", "matplotlib": "io", "tqdm": "experiments", "tuning": "tuning"}
-#: The only imports allowed inside functions: optional dependencies that may be missing.
-DEFERRED_OK = {"cma"}
+#: The only imports allowed inside functions: optional dependencies that may be missing (none:
+#: the optional CMA-ES packages are imported at the top of their module, in a try).
+DEFERRED_OK: set[str] = set()
+#: The longest a function of ``tuning`` may be, in lines.
+MAX_FUNCTION_LINES = 80
 
 
 def _modules() -> dict[str, Path]:
@@ -51,13 +74,30 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def floor(module: str) -> int:
+def tuning_floor(module: str) -> str:
+    """The floor of a module of ``tuning`` (a module on no floor fails the test that places
+    them)."""
+    for name, members in TUNING_FLOORS.items():
+        if any(module == m or (m != "tuning" and module.startswith(m + ".")) for m in members):
+            return name
+    raise KeyError(module)
+
+
+def floor(module: str) -> float:
+    """The floor of a module, as a number: the auvjax floors 0, 1, ...; tuning's above them,
+    in steps of a tenth from ``FLOORS.index("tuning")``."""
     parts = module.split(".")
     if parts[0] == "tuning":
-        return FLOORS.index("tuning")
+        return FLOORS.index("tuning") + list(TUNING_FLOORS).index(tuning_floor(module)) / 10
     if len(parts) > 1 and parts[1] in FLOORS:
         return FLOORS.index(parts[1])
     return FLOORS.index("core")
+
+
+def floor_name(module: str) -> str:
+    if module.split(".")[0] == "tuning":
+        return f"tuning/{tuning_floor(module)}"
+    return FLOORS[int(floor(module))]
 
 
 def _resolve(node: ast.ImportFrom | ast.Import, module: str) -> list[str]:
@@ -104,10 +144,14 @@ IMPORTS = _imports()
 
 
 def test_every_floor_has_modules():
-    """The floors exist (a renamed folder must not turn this test into a check of nothing)."""
-    seen = {FLOORS[floor(m)] for m in MODULES}
+    """The floors exist (a renamed folder must not turn this test into a check of nothing), and
+    every module of ``tuning`` is on one of its floors."""
+    seen = {FLOORS[int(floor(m))] for m in MODULES}
     assert seen == set(FLOORS)
     assert len(IMPORTS) > 200
+    tuning_modules = [m for m in MODULES if m.split(".")[0] == "tuning"]
+    placed = {tuning_floor(m) for m in tuning_modules}  # KeyError names a module on no floor
+    assert placed == set(TUNING_FLOORS)
 
 
 def test_imports_point_only_down():
@@ -116,7 +160,7 @@ def test_imports_point_only_down():
         top = target.split(".")[0]
         if top in PACKAGES:
             if floor(target) > floor(module):
-                bad.append(f"{module}:{line} imports {target} (floor {FLOORS[floor(target)]})")
+                bad.append(f"{module}:{line} imports {target} (floor {floor_name(target)})")
         elif top in EXTERNAL_FROM and floor(module) < FLOORS.index(EXTERNAL_FROM[top]):
             bad.append(f"{module}:{line} imports {target} below floor {EXTERNAL_FROM[top]}")
     assert not bad, "\n".join(bad)
@@ -134,8 +178,9 @@ def test_deferred_imports_are_optional_dependencies_only():
     assert used == DEFERRED_OK
 
 
-def test_no_import_cycle_in_auvjax():
-    graph: dict[str, set[str]] = {m: set() for m in MODULES if m.startswith("auvjax")}
+@pytest.mark.parametrize("package", PACKAGES)
+def test_no_import_cycle(package):
+    graph: dict[str, set[str]] = {m: set() for m in MODULES if m.split(".")[0] == package}
     for module, _, target, _ in IMPORTS:
         if module in graph and target in graph and target != module:
             graph[module].add(target)
@@ -181,14 +226,14 @@ def test_rollout_is_a_function_with_keyword_only_options():
     x0 = A.initial_state(system, [1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
     traj, summary = A.rollout(system, x0, dt=0.01, n_steps=10)
     assert traj.eta.shape == (11, 6) and not bool(summary.diverged)
-    for fn, first_option in ((A.rollout, "method"), (A.rollout_batch, "method")):
+    for fn, first_option in ((A.rollout, "sim"), (A.rollout_batch, "sim")):
         params = inspect.signature(fn).parameters
         names = list(params)
         assert names[:4] == ["system", "x0", "dt", "n_steps"]
         assert names[4] == first_option
         assert all(params[n].kind is inspect.Parameter.KEYWORD_ONLY for n in names[4:])
     with pytest.raises(TypeError):
-        A.rollout(system, x0, 0.01, 10, "rk4")
+        A.rollout(system, x0, 0.01, 10, A.Sim())
 
 
 def test_version_comes_from_the_package_metadata():
@@ -197,8 +242,8 @@ def test_version_comes_from_the_package_metadata():
 
 def test_mode_names_are_defined_once():
     """Every list of mode names is one object, spelled out once (its ``Literal`` type, where
-    the mode is implemented) and nowhere else (the NumPy reference keeps its own copies: it is
-    independent of the package by design)."""
+    the mode is implemented) and nowhere else in the packages (the NumPy reference of the tests
+    keeps its own copies: it is independent of the package by design)."""
     assert config.LAW_NAMES is controller.LAWS
     assert config.INNER_NAMES is regions.INNER_FORMS
     assert config.METHOD_NAMES is integrators.METHODS
@@ -219,8 +264,6 @@ def test_mode_names_are_defined_once():
     }
     spelled: dict[str, list[str]] = {name: [] for name in lists.values()}
     for module, path in MODULES.items():
-        if module == "auvjax.reference":
-            continue
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Tuple | ast.List) and node.elts:
                 if all(isinstance(e, ast.Constant) and isinstance(e.value, str) for e in node.elts):
@@ -283,3 +326,40 @@ def test_timing_pattern_catches_what_it_is_for():
         assert TIMING.search(text), text
     for text in ("dt 0.01 s, 60 s, float32", "a 50 Hz pose fix", "every 25 steps"):
         assert not TIMING.search(text), text
+
+
+# ---- tuning: short functions, and a driver that names no method --------------------------------
+
+
+def test_no_function_of_tuning_is_longer_than_the_limit():
+    long = []
+    for module, path in MODULES.items():
+        if module.split(".")[0] != "tuning":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{module}:{node.lineno} {node.name}: {n} lines")
+    assert not long, "\n".join(long)
+
+
+def test_the_driver_names_no_method():
+    """The driver (``tuning.loop``) imports no method's module (only the shape,
+    ``tuning.methods.base``) and holds no method's name: it cannot branch on which one runs."""
+    from tuning.config import OPTIMIZERS
+    from tuning.methods import worst as worst_methods
+
+    names = set(OPTIMIZERS) | set(worst_methods.METHODS) | {"solver", "evosax", "cma", "pycma"}
+    tree = ast.parse(MODULES["tuning.loop"].read_text())
+    imported = {t for m, _, t, _ in IMPORTS if m == "tuning.loop" and t.startswith("tuning.")}
+    assert imported == {"tuning.checkpoint", "tuning.methods.base"}, imported
+    said = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            said.update(node.value.replace(".", " ").replace("_", " ").split())
+        elif isinstance(node, ast.Name | ast.arg):
+            said.add(getattr(node, "id", None) or node.arg)
+        elif isinstance(node, ast.Attribute):
+            said.add(node.attr)
+    assert not names & said, names & said

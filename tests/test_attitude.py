@@ -6,9 +6,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 
 import auvjax as A
-from auvjax import closed_loop, kinematics, reference
+from auvjax import closed_loop, kinematics
 from auvjax.cli import main
 from auvjax.experiments import montecarlo
 
@@ -27,7 +28,7 @@ VIOLENT = [357, 1534]
 
 def violent_starts() -> np.ndarray:
     eta_d = np.asarray(A.controller.PAPER_TARGET)
-    return montecarlo.draw_poses(4000, 3, eta_d, 10.0, 0.5)[VIOLENT]
+    return montecarlo.draw_poses(4000, 3, eta_d, (0.0, 10.0), 0.5)[VIOLENT]
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -85,7 +86,7 @@ def _rollout_final(system, eta0, dt, n_steps, save_every):
     x0 = A.batch.initial_states(system, eta0)
     fn = jax.jit(
         jax.vmap(
-            lambda x: A.rollout(system, x, dt, n_steps, save_every=save_every),
+            lambda x: A.rollout(system, x, dt, n_steps, sim=A.Sim(save_every=save_every)),
         )
     )
     return fn(x0)
@@ -142,7 +143,7 @@ def test_initial_quaternion_and_projection():
         ("sim.rtol=0", "sim.rtol"),
         ("sim.atol=-1", "sim.atol"),
         ('sim.method="rk45"', "sim.method"),
-        ("montecarlo.verify_levels=1", "montecarlo.verify_levels"),
+        ("montecarlo.verify.levels=1", "montecarlo.verify.levels"),
     ],
 )
 @pytest.mark.parametrize("command", ["paper", "montecarlo"])

@@ -29,9 +29,16 @@ def test_batch_equals_loop_of_single_rollouts():
         montecarlo.v_check_monitor(1e-9),
     )
     traj_b, sum_b = A.rollout_batch(
-        system, A.initial_states(system, eta0), DT, N_STEPS, save_every=SAVE, monitors=mons
+        system,
+        A.initial_states(system, eta0),
+        DT,
+        N_STEPS,
+        monitors=mons,
+        sim=A.Sim(save_every=SAVE),
     )
-    single = jax.jit(lambda s, x: A.rollout(s, x, DT, N_STEPS, save_every=SAVE, monitors=mons))
+    single = jax.jit(
+        lambda s, x: A.rollout(s, x, DT, N_STEPS, monitors=mons, sim=A.Sim(save_every=SAVE))
+    )
     for i in range(eta0.shape[0]):
         traj, summ = single(system, A.initial_state(system, eta0[i]))
         for a, b in zip(
@@ -55,10 +62,17 @@ def test_batch_over_systems_equals_loop():
     eta0 = _poses(3, seed=1)
     stacked = A.batch.stack_systems(systems)
     _, sum_b = A.rollout_batch(
-        stacked, A.initial_states(base, eta0), DT, N_STEPS, save_every=SAVE, batched_system=True
+        stacked,
+        A.initial_states(base, eta0),
+        DT,
+        N_STEPS,
+        batched_system=True,
+        sim=A.Sim(save_every=SAVE),
     )
     for i, system in enumerate(systems):
-        _, summ = A.rollout(system, A.initial_state(system, eta0[i]), DT, N_STEPS, save_every=SAVE)
+        _, summ = A.rollout(
+            system, A.initial_state(system, eta0[i]), DT, N_STEPS, sim=A.Sim(save_every=SAVE)
+        )
         np.testing.assert_allclose(
             np.asarray(sum_b.final.eta[i]), np.asarray(summ.final.eta), rtol=1e-12
         )
@@ -66,7 +80,9 @@ def test_batch_over_systems_equals_loop():
 
 def test_no_recompile_for_new_poses_or_gains():
     system = A.make_system(A.odin(), A.paper_controller())
-    run = lambda s, e: A.rollout_batch(s, A.initial_states(s, e), DT, N_STEPS, save_every=SAVE)  # noqa: E731
+    run = lambda s, e: A.rollout_batch(
+        s, A.initial_states(s, e), DT, N_STEPS, sim=A.Sim(save_every=SAVE)
+    )  # noqa: E731
     jax.block_until_ready(run(system, _poses(4, seed=2)))
     before = A.rollout_batch._cache_size()
     new_gains = A.make_gains(k_d=250.0, alpha=0.7)
@@ -113,7 +129,7 @@ def test_realistic_batch_last_equals_vmapped_single_rollouts(name):
     eta0 = _poses(6, seed=4)
     x0 = A.initial_states(system, eta0)
     mons = (montecarlo.settle_monitor(tuple(controller.PAPER_TARGET), 0.1, 0.05, 1.0, 1.0),)
-    kw = dict(save_every=SAVE // 2, monitors=mons)
+    kw = dict(sim=A.Sim(save_every=SAVE // 2), monitors=mons)
     got = A.rollout_batch(system, x0, DT, N_STEPS // 2, **kw)
     single = jax.jit(jax.vmap(lambda x: A.rollout(system, x, DT, N_STEPS // 2, **kw)))
     want = single(x0)

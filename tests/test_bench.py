@@ -18,13 +18,12 @@ REQUIRED = (
     "grad_peak_mem_gb_f32_n4096",
     "compile_s_forward",
     "compile_s_grad",
-    "numpy_baseline_vsps",
     "devices",
 )
 
 # The quick workload's shape (float32, N = 1024, gradient at 1024, memory at 4096) with a short
 # horizon: the keys are the same, and compile time does not depend on the horizon.
-SMALL = dict(n_steps=40, segment=10, repeats=1, numpy_steps=4)
+SMALL = dict(n_steps=40, segment=10, repeats=1)
 
 
 @pytest.mark.slow

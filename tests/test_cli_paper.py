@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from auvjax import batch
 from auvjax.cli import main
 from auvjax.experiments import paper
 from auvjax.io import plots, results
@@ -302,8 +303,8 @@ def test_new_gains_do_not_recompile_the_rollout():
         cfg = config.load_config(overrides=["sim.t_final=1.0", f"controller.k_d={k_d}"])
         runs.append(paper.simulate(cfg, np.float32))
         if k_d == 300.0:
-            size = paper._rollout_jit._cache_size()
-    assert paper._rollout_jit._cache_size() == size
+            size = batch.rollout_jit._cache_size()
+    assert batch.rollout_jit._cache_size() == size
     a, b = (r["summary"]["v_check"] for r in runs)
     assert b["tolerance"] < a["tolerance"]
     assert not np.allclose(runs[0]["trajectory"]["tau"], runs[1]["trajectory"]["tau"])

@@ -6,10 +6,10 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+import reference
 from reference_solutions import dop853
 
 import auvjax as A
-from auvjax import reference
 
 SOLVE_IVP_TOL = 2e-5  # max |eta_rk4 - eta_dop853| over 60 s, every pose component
 ORDER_TOL = 0.3
@@ -21,7 +21,7 @@ def _rk4_eta(system, eta0, dt, t_final, save_every):
     x0 = A.initial_state(system, eta0)
     n = round(t_final / dt)
     fn = jax.jit(
-        lambda s, x: A.rollout(s, x, dt, n, save_every=save_every)[0].eta,
+        lambda s, x: A.rollout(s, x, dt, n, sim=A.Sim(save_every=save_every))[0].eta,
     )
     return np.asarray(fn(system, x0))
 

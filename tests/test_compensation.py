@@ -29,6 +29,7 @@ from auvjax import (
     vehicle,
 )
 from auvjax.experiments.montecarlo import draw_poses
+from auvjax.rollouts import Sim
 
 jax.config.update("jax_enable_x64", True)
 
@@ -52,7 +53,7 @@ def _system(mode="adaptive", plant=None, sets=(), **keys):
 
 
 def _poses(n, seed=0, radius=10.0, angle=0.5):
-    return jnp.asarray(draw_poses(n, seed, TARGET, radius, angle), F64)
+    return jnp.asarray(draw_poses(n, seed, TARGET, (0.0, radius), angle), F64)
 
 
 # ---- the parametrisation: g = Y theta = J^T Z theta, Z = d phi / d eta --------------------------
@@ -141,7 +142,7 @@ def test_estimates_stay_inside_their_bounds():
     plant = mismatch.perturb(nominal, 1.5, 1.0, jnp.asarray([0.02, -0.02, 0.0]))
     system = _system("adaptive", plant, theta_bound="[200,5,5,5]")
     x0 = batch.initial_states(system, _poses(8, seed=3))
-    traj, summ = batch.rollout_batch(system, x0, 0.01, 3000, save_every=10)
+    traj, summ = batch.rollout_batch(system, x0, 0.01, 3000, sim=Sim(save_every=10))
     assert not bool(np.any(summ.diverged))
     comp = system.ctrl.comp
     _, lo, hi = compensation.box(comp, system.model)
@@ -159,7 +160,7 @@ def test_estimates_stay_inside_their_bounds():
 
     integ = _system("integral", plant, iota_max="[100,100,100,5,5,5]")
     x0 = batch.initial_states(integ, _poses(8, seed=3))
-    traj, _ = batch.rollout_batch(integ, x0, 0.01, 3000, save_every=10)
+    traj, _ = batch.rollout_batch(integ, x0, 0.01, 3000, sim=Sim(save_every=10))
     lim = np.asarray(integ.ctrl.comp.iota_max)[None, None, :]
     assert np.all(np.abs(np.asarray(traj.comp)) <= lim * (1 + 1e-12))
     assert np.max(np.abs(np.asarray(traj.comp))[..., 2]) > 0.99 * 100.0
@@ -173,7 +174,7 @@ def _w_check(system, n, seed=0):
     x0 = batch.initial_states(system, _poses(n, seed))
     mons = config.settling_monitors(cfg, F64)
     traj, summ = batch.rollout_batch(
-        system, x0, 0.01, config.n_steps(cfg), save_every=100, store=True, monitors=mons
+        system, x0, 0.01, config.n_steps(cfg), store=True, monitors=mons, sim=Sim(save_every=100)
     )
     w0 = np.asarray(traj.v[:, 0])
     return np.asarray(summ.v_max_increase), w0, np.asarray(summ.monitors[1].count), summ
@@ -218,14 +219,19 @@ def test_batch_last_vmapped_and_single_agree(mode):
     system = _system(mode, plant)
     eta0 = _poses(3, seed=6)
     x0 = batch.initial_states(system, eta0)
-    last, s_last = batch.rollout_batch(system, x0, 0.01, 400, save_every=40)
+    last, s_last = batch.rollout_batch(system, x0, 0.01, 400, sim=Sim(save_every=40))
     vm, s_vm = batch.rollout_batch(
-        batch.stack_systems([system] * 3), x0, 0.01, 400, save_every=40, batched_system=True
+        batch.stack_systems([system] * 3),
+        x0,
+        0.01,
+        400,
+        batched_system=True,
+        sim=Sim(save_every=40),
     )
     # one compiled program for the three single rollouts (eager calls would each compile)
     single = jax.jit(
         lambda e: rollouts.rollout(
-            system, closed_loop.initial_state(system, e), 0.01, 400, save_every=40
+            system, closed_loop.initial_state(system, e), 0.01, 400, sim=Sim(save_every=40)
         )[0]
     )
     for i in range(3):
@@ -235,7 +241,9 @@ def test_batch_last_vmapped_and_single_agree(mode):
             np.testing.assert_allclose(np.asarray(getattr(last, f))[i], ref, rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(np.asarray(getattr(vm, f))[i], ref, rtol=1e-9, atol=1e-9)
     quat = closed_loop.with_attitude(system, "quaternion")
-    qt, _ = batch.rollout_batch(quat, batch.initial_states(quat, eta0), 0.01, 400, save_every=40)
+    qt, _ = batch.rollout_batch(
+        quat, batch.initial_states(quat, eta0), 0.01, 400, sim=Sim(save_every=40)
+    )
     # the two attitudes integrate different coordinates: equal to the step's truncation error
     np.testing.assert_allclose(np.asarray(qt.eta), np.asarray(last.eta), atol=1e-4)
     np.testing.assert_allclose(np.asarray(qt.comp), np.asarray(last.comp), rtol=1e-5, atol=1e-4)
@@ -279,7 +287,7 @@ def test_gradient_in_gamma_forward_reverse_differences():
         s = dataclasses.replace(system, ctrl=dataclasses.replace(system.ctrl, comp=comp))
         x = closed_loop.initial_state(s, x0.eta)
         traj, summ = rollouts.rollout(
-            s, x, 0.02, 150, save_every=10, checkpoint=True, for_gradient=False
+            s, x, 0.02, 150, sim=Sim(save_every=10, checkpoint=True, for_gradient=False)
         )
         eb = traj.eta - jnp.asarray(TARGET)
         return jnp.sum(eb * eb) + 1e-6 * jnp.sum(traj.comp**2)
@@ -297,7 +305,7 @@ def test_gradient_in_gamma_forward_reverse_differences():
     np.testing.assert_allclose(rev, cd, rtol=1e-5, atol=1e-9 * np.max(np.abs(cd)))
 
 
-# ---- leakage (controller.sigma) ----------------------------------------------------------------
+# ---- leakage (controller.leak_rate) ----------------------------------------------------------------
 
 
 def test_sigma_zero_is_the_law_without_leakage_bit_for_bit():
@@ -314,6 +322,10 @@ def test_sigma_zero_is_the_law_without_leakage_bit_for_bit():
     eta0 = (9.5, -1.0, 6.0, 0.1, 0.0, 0.3)  # make_adaptive_run.ETA0
     for dtype, name in ((jnp.float64, "f64"), (jnp.float32, "f32")):
         system = config.build_system(config.load_config(None, sets), dtype)
+        # the stored run's plant: its mass factor left the inertia as it was (mismatch.perturb
+        # has scaled the inertia with the mass since)
+        plant = dataclasses.replace(system.plant, i_g=system.model.i_g)
+        system = dataclasses.replace(system, plant=plant)
         assert system.ctrl.comp.leakage == "unexcited" and float(system.ctrl.comp.sigma) == 0.0
         x0 = closed_loop.initial_state(system, jnp.asarray(eta0, dtype))
         traj = rollouts.rollout(system, x0, 0.01, 200)[0]
@@ -371,7 +383,9 @@ def test_leakage_rate_matches_an_independent_numpy_law(leakage):
     """controller.compensation_rate with sigma > 0 equals the update law written out in NumPy,
     at random poses and estimates (one of them past the inner band, where the fade acts)."""
     gamma = np.array([1500.0, 120.0, 250.0, 80.0])
-    system = _system("adaptive", sigma=0.07, leakage=leakage, gamma="[1500,120,250,80]", beta=0.03)
+    system = _system(
+        "adaptive", leak_rate=0.07, leakage=leakage, gamma="[1500,120,250,80]", beta=0.03
+    )
     ctrl, model = system.ctrl, system.model
     eta_d = np.asarray(ctrl.eta_d)
     w, b = float(model.weight), float(model.buoyancy)
@@ -415,11 +429,11 @@ def test_leakage_stops_the_noise_driven_drift_along_the_unexcited_direction():
     2.4 + 0.6 N m with q the mean 1 - r(eta_m) . r(eta_d) and r_0 the drift rate without
     leakage; docs/compensation.md; it settles near 2 N m) and has stopped drifting."""
     sets = ["sensing.position_std=0.02", "sensing.attitude_std=0.02", "sensing.period=2"]
-    members = [_system("adaptive", sigma=sg, sets=sets) for sg in (0.0, 0.0, 0.2, 0.2)]
+    members = [_system("adaptive", leak_rate=sg, sets=sets) for sg in (0.0, 0.0, 0.2, 0.2)]
     eta0 = jnp.asarray(np.tile(TARGET, (4, 1)))
     x0 = closed_loop.with_keys(batch.initial_states(members[0], eta0), sensing.member_keys(0, 4))
     traj, summ = batch.rollout_batch(
-        batch.stack_systems(members), x0, 0.01, 3500, save_every=250, batched_system=True
+        batch.stack_systems(members), x0, 0.01, 3500, batched_system=True, sim=Sim(save_every=250)
     )
     assert not bool(np.any(summ.diverged))
     comp = members[0].ctrl.comp
@@ -446,8 +460,8 @@ def test_leakage_stops_the_noise_driven_drift_along_the_unexcited_direction():
         ("controller.gamma=[1,2,3]", "controller.gamma"),
         ("controller.gamma=[1,2,0,4]", "controller.gamma"),
         ("controller.beta=-0.1", "controller.beta"),
-        ("controller.sigma=-0.01", "controller.sigma"),
-        ("controller.sigma=nan", "controller.sigma"),
+        ("controller.leak_rate=-0.01", "controller.leak_rate"),
+        ("controller.leak_rate=nan", "controller.leak_rate"),
         ("controller.leakage=partial", "controller.leakage"),
         ("controller.theta_bound=[1,2,3,nan]", "controller.theta_bound"),
         ("controller.k_i=0", "controller.k_i"),
@@ -493,7 +507,7 @@ def test_gamma_is_a_tuning_parameter():
     x_last = x_last._replace(
         comp=compensation.init(members.ctrl.comp, system.model, system.ctrl.eta_d, x_last.eta)
     )
-    traj, _ = rollouts.rollout(members, x_last, 0.01, 200, save_every=50)
+    traj, _ = rollouts.rollout(members, x_last, 0.01, 200, sim=Sim(save_every=50))
     for i, g in enumerate(gammas):
         one = dataclasses.replace(
             system,
@@ -502,7 +516,7 @@ def test_gamma_is_a_tuning_parameter():
             ),
         )
         ref, _ = rollouts.rollout(
-            one, closed_loop.initial_state(one, eta0[i]), 0.01, 200, save_every=50
+            one, closed_loop.initial_state(one, eta0[i]), 0.01, 200, sim=Sim(save_every=50)
         )
         np.testing.assert_allclose(np.asarray(traj.eta)[..., i], ref.eta, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(np.asarray(traj.comp)[..., i], ref.comp, rtol=1e-9, atol=1e-9)

@@ -1,13 +1,21 @@
-"""Scenario configs: defaults, round trip through TOML, overrides, errors naming section.key."""
+"""Scenario configs: the schema (one dataclass per section: defaults, docs, checks), round trip
+through TOML, dotted overrides, errors naming the key's path, keys of earlier versions."""
 
+import dataclasses
+import importlib.util
 import tomllib
+import warnings
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tuning
 from auvjax import config
 from auvjax.cli import main
+from auvjax.config import schema
+from auvjax.config.sections import Sim as SimTable
 
 BUILTINS = tuple(config.BUILTIN)
 
@@ -32,13 +40,13 @@ def test_config_show_round_trips(tmp_path, capsys, name):
 
 def test_default_is_the_paper_scenario():
     cfg = config.load_config()
-    assert cfg["controller"]["law"] == "passive"
-    assert cfg["regions"]["inner"] == "printed"
-    assert cfg["target"]["eta_d"] == [8.0, 0.0, 5.0, 0.2, 0.15, 0.2]
-    assert cfg["initial"]["eta0"] == [1.5, 0.0, 1.0, 0.0, 0.0, 0.0]
-    assert (cfg["sim"]["dt"], cfg["sim"]["t_final"], cfg["sim"]["dtype"]) == (0.01, 60.0, "float32")
-    c, r = cfg["controller"], cfg["regions"]
-    assert (c["k_d"], c["k_v"], c["lam"], c["delta"], c["k_filt"], c["alpha"]) == (
+    assert cfg.controller.law == "passive"
+    assert cfg.regions.inner == "printed"
+    assert cfg.target.eta_d == (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
+    assert cfg.initial.eta0 == (1.5, 0.0, 1.0, 0.0, 0.0, 0.0)
+    assert (cfg.sim.dt, cfg.sim.t_final, cfg.sim.dtype) == (0.01, 60.0, "float32")
+    c, r = cfg.controller, cfg.regions
+    assert (c.k_d, c.k_v, c.lam, c.delta, c.k_filt, c.alpha) == (
         300.0,
         400.0,
         1.0,
@@ -46,7 +54,7 @@ def test_default_is_the_paper_scenario():
         1.0,
         0.5,
     )
-    assert (r["k1"], r["k2"], r["r1"], r["r2"]) == (18.0, 9.4, 1.0, 1.0)
+    assert (r.k1, r.k2, r.r1, r.r2) == (18.0, 9.4, 1.0, 1.0)
 
 
 def test_show_applies_overrides(capsys):
@@ -79,6 +87,12 @@ def test_show_applies_overrides(capsys):
         ),  # fmt: skip
         (["--set", 'regions.extra=[{type = "cone", k = 1}]'], "regions.extra[0].type"),
         (["--set", "justtext"], "section.key=value"),
+        (["--set", "tuning.minmax.q=2.0"], "tuning.minmax.q"),
+        (["--set", "tuning.minmax.nosuch=1"], "tuning.minmax.nosuch"),
+        (["--set", "tuning.minmax=3"], "tuning.minmax"),
+        (["--set", "tuning.bounds.k_d=[5.0, 1.0]"], "tuning.bounds.k_d"),
+        (["--set", "tuning.cost.segment=7"], "tuning.cost.segment"),
+        (["--set", "montecarlo.verify.levels=1"], "montecarlo.verify.levels"),
     ],
 )
 def test_bad_values_fail_naming_the_key(capsys, argv, key):
@@ -120,12 +134,12 @@ def test_missing_config_file(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("text", "expected"),
     [
-        ("sim.dt=0.02", ("sim", "dt", 0.02)),
-        ("controller.law=printed", ("controller", "law", "printed")),
-        ('controller.law="printed"', ("controller", "law", "printed")),
-        ("sim.save_every = 10", ("sim", "save_every", 10)),
-        ("target.eta_d=[1, 2, 3, 0, 0, 0]", ("target", "eta_d", [1, 2, 3, 0, 0, 0])),
-        ("montecarlo.n=5", ("montecarlo", "n", 5)),
+        ("sim.dt=0.02", ("sim.dt", 0.02)),
+        ("controller.law=printed", ("controller.law", "printed")),
+        ('controller.law="printed"', ("controller.law", "printed")),
+        ("sim.save_every = 10", ("sim.save_every", 10)),
+        ("target.eta_d=[1, 2, 3, 0, 0, 0]", ("target.eta_d", [1, 2, 3, 0, 0, 0])),
+        ("tuning.minmax.every=5", ("tuning.minmax.every", 5)),
     ],
 )
 def test_parse_override(text, expected):
@@ -134,7 +148,7 @@ def test_parse_override(text, expected):
 
 def test_numbers_accept_integers_and_gains_accept_vectors():
     cfg = config.load_config({"controller": {"k_d": 250, "k_v": [1, 2, 3, 4, 5, 6]}})
-    assert cfg["controller"]["k_d"] == 250.0 and isinstance(cfg["controller"]["k_d"], float)
+    assert cfg.controller.k_d == 250.0 and isinstance(cfg.controller.k_d, float)
     system = config.build_system(cfg, jnp.float64)
     np.testing.assert_array_equal(system.ctrl.gains.k_d, np.full(6, 250.0))
     np.testing.assert_array_equal(system.ctrl.gains.k_v, np.arange(1.0, 7.0))
@@ -194,15 +208,17 @@ def test_vehicle_file_and_its_errors(tmp_path):
 
 
 def test_registered_section_with_apply_hook():
-    import dataclasses
+    @schema.table("test section")
+    class Scale:
+        scale: float = schema.number(1.0, "mass factor")
 
     def apply(section, system):
-        if section["scale"] <= 0:
+        if section.scale <= 0:
             raise ValueError("scale: must be positive")
-        plant = dataclasses.replace(system.plant, mass=system.plant.mass * section["scale"])
+        plant = dataclasses.replace(system.plant, mass=system.plant.mass * section.scale)
         return dataclasses.replace(system, plant=plant)
 
-    config.register_section("testscale", {"scale": 1.0}, "test section", apply=apply)
+    config.register("testscale", Scale, apply=apply)
     try:
         cfg = config.load_config(overrides=["testscale.scale=2"])
         assert float(config.build_system(cfg, jnp.float64).plant.mass) == 250.0
@@ -216,7 +232,191 @@ def test_registered_section_with_apply_hook():
 
 
 def test_toml_writer_round_trips_awkward_values():
-    cfg = config.load_config()
-    cfg["regions"]["extra"] = [{"type": "band", "lo": -1e-7, "hi": 1e300, "k": 0.5, "axis": 1}]
+    extra = [{"type": "band", "lo": -1e-7, "hi": 1e300, "k": 0.5, "axis": 1}]
+    cfg = config.load_config({"regions": {"extra": extra}})
     text = config.config_to_toml(cfg)
-    assert config.load_config(tomllib.loads(text)) == config.load_config(cfg)
+    assert config.load_config(tomllib.loads(text)) == cfg
+    assert cfg.regions.extra[0]["hi"] == 1e300
+
+
+# ---- one schema: Python, config show, the docs and validation read the same fields ---------------
+
+
+def _walk(table: dict, prefix: str = ""):
+    """(dotted key, value) of every leaf of a nested table."""
+    for key, value in table.items():
+        if isinstance(value, dict):
+            yield from _walk(value, f"{prefix}{key}.")
+        else:
+            yield prefix + key, value
+
+
+def test_python_defaults_equal_config_show_field_by_field(capsys):
+    """Every key ``config show`` prints, [tuning] and its nested tables included, has the value of
+    the Python default of its field (the class instantiated with no arguments), and the other
+    way round; a TOML list and a tuple compare as the values they hold."""
+    status, text, err = _run(capsys, ["config", "show"])
+    assert status == 0, err
+    shown = tomllib.loads(text)
+    assert "tuning" in shown and "minmax" in shown["tuning"]
+    for name, sec in config.sections().items():
+        python = dict(_walk(schema.to_table(sec.cls())))
+        printed = dict(_walk(shown[name]))
+        assert set(printed) == set(python), name
+        for key, value in python.items():
+            assert printed[key] == value, f"{name}.{key}: {printed[key]!r} != {value!r}"
+            field_default = {k.path: k.default for k in schema.keys(sec.cls)}[key]
+            as_table = list(field_default) if isinstance(field_default, tuple) else field_default
+            if key in ("params", "per_axis"):
+                as_table = " ".join(field_default)
+            assert as_table == value, f"{name}.{key}"
+    # the objects a Python caller builds are the objects the command line builds
+    assert tuning.Tuning() == config.load_config().tuning
+    assert tuning.settings({"cost.t_final": 10.0, "cost.segment": 5, "minmax.every": 7}) == (
+        config.load_config(
+            overrides=["tuning.cost.t_final=10", "tuning.cost.segment=5", "tuning.minmax.every=7"]
+        ).tuning
+    )
+
+
+def _docs_hooks():
+    path = Path(__file__).resolve().parents[1] / "docs" / "hooks" / "generate.py"
+    spec = importlib.util.spec_from_file_location("docs_hooks", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_field_added_to_a_class_shows_in_config_show_the_docs_and_validation(capsys):
+    """One field added to the ``[sim]`` class, nothing else edited: ``config show`` writes it with
+    its doc, the docs' key table has its row, its check refuses a bad value naming its key, and
+    ``cfg.sim`` carries it; a nested table added to ``[tuning]`` likewise, under its path."""
+
+    @schema.table(SimTable.__config_doc__)
+    class Sim(SimTable):
+        added_key: float = schema.number(2.5, "a key added by the test", schema.positive)
+
+    @schema.table("a table added by the test")
+    class Added:
+        depth: int = schema.integer(3, "an integer of the added table", schema.at_least(1))
+
+    @schema.table(tuning.Tuning.__config_doc__, renamed=tuning.Tuning.__config_renamed__)
+    class Tuning(tuning.Tuning):
+        added: Added = schema.sub(Added)
+
+    saved = dict(config._SECTIONS)
+    try:
+        config.register("sim", Sim)
+        config.register("tuning", Tuning)
+        status, text, err = _run(capsys, ["config", "show"])
+        assert status == 0, err
+        assert "# a key added by the test\nadded_key = 2.5" in text
+        assert "[tuning.added]\n# an integer of the added table\ndepth = 3" in text
+        table = _docs_hooks().config_table()
+        assert (
+            '<tr id="sim.added_key"><td><code>added_key</code></td><td><code>2.5</code></td>'
+            in table
+        )
+        assert '<tr id="tuning.added.depth">' in table and "{#section-tuning-added}" in table
+        for bad, key in (
+            ("sim.added_key=-1", "sim.added_key"),
+            ("tuning.added.depth=0", "tuning.added.depth"),
+        ):
+            status, _, err = _run(capsys, ["config", "show", "--set", bad])
+            assert status == 2 and err.startswith(f"auvjax: error: {key}: "), err
+        cfg = config.load_config(overrides=["sim.added_key=4", "tuning.added.depth=5"])
+        assert cfg.sim.added_key == 4.0 and cfg.tuning.added.depth == 5
+    finally:
+        config._SECTIONS.clear()
+        config._SECTIONS.update(saved)
+
+
+#: A config file of the previous version: flat [tuning] keys, and keys that were renamed.
+OLD_CONFIG = """
+[controller]
+sigma = 0.1
+
+[poses]
+radius = 4.0
+
+[current]
+sigma = [0.01, 0.0, 0.0]
+
+[montecarlo]
+verify = false
+verify_rtol = 1e-5
+
+[tuning]
+horizon = 10.0
+segment = 5
+bounds_k_d = [5.0, 500.0]
+minmax_every = 3
+minmax_pool = 8
+learning_rate = 0.3
+baseline = "cmaes"
+baseline_sigma = 0.3
+perturb_drag = 0.4
+perturb_buoyancy = 0.05
+pose_distance = [2.0, 6.0]
+"""
+
+#: What the earlier keys above are now.
+OLD_AT_NEW_PLACE = {
+    "controller.leak_rate": 0.1,
+    "poses.distance": [0.0, 4.0],
+    "current.drift_std": [0.01, 0.0, 0.0],
+    "montecarlo.verify.enabled": False,
+    "montecarlo.verify.rtol": 1e-5,
+    "tuning.cost.t_final": 10.0,
+    "tuning.cost.segment": 5,
+    "tuning.bounds.k_d": [5.0, 500.0],
+    "tuning.minmax.every": 3,
+    "tuning.optimizer": "minmax",
+    "tuning.minmax.pool": 8,
+    "tuning.adam.learning_rate": 0.3,
+    "tuning.baseline.method": "cmaes",
+    "tuning.baseline.sigma": 0.3,
+    "tuning.perturb.damping": 0.4,
+    "tuning.perturb.volume": 0.05,
+    "tuning.poses.distance": [2.0, 6.0],
+}
+
+
+def test_a_config_of_the_previous_version_loads_each_old_key_with_a_note(tmp_path, capsys):
+    path = tmp_path / "old.toml"
+    path.write_text(OLD_CONFIG)
+    status, text, err = _run(capsys, ["config", "show", "--config", str(path), "--no-comments"])
+    assert status == 0, err
+    now = dict(_walk(tomllib.loads(text)))
+    for key, value in OLD_AT_NEW_PLACE.items():
+        assert now[key] == value, key
+    notes = err.strip().splitlines()
+    old_keys = [line for line in OLD_CONFIG.splitlines() if "=" in line]
+    assert len(notes) == len(old_keys), notes
+    assert all(n.startswith("auvjax: note: ") and str(path) in n for n in notes)
+    assert (
+        f"auvjax: note: tuning.minmax_every ({path}) is now tuning.minmax.every and "
+        'tuning.optimizer = "minmax"'
+    ) in notes
+    assert f"auvjax: note: poses.radius ({path}) is now poses.distance = [0.0, 4.0]" in notes
+    # a ball of radius 4 as before: the same poses
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", config.RenamedKey)
+        old = config.load_config(path)
+    assert old.poses.kind == "ball" and old.poses.distance == (0.0, 4.0)
+
+
+def test_gains_toml_of_the_previous_version_loads(tmp_path):
+    """A ``gains.toml`` as ``auvjax tune`` wrote it before the schema (float and per-axis gains,
+    a region gain) loads as a config, and its gains reach the closed loop."""
+    path = tmp_path / "gains.toml"
+    path.write_text(
+        "[controller]\nk_d = [250.5, 260.0, 270.0, 20.0, 21.0, 22.0]\nk_v = 410.25\n"
+        "lam = 0.8\nalpha = 0.45\n\n[regions]\nk1 = 17.5\n"
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no key of it was renamed
+        cfg = config.load_config(path)
+    system = config.build_system(cfg, jnp.float64)
+    np.testing.assert_array_equal(system.ctrl.gains.k_d, [250.5, 260.0, 270.0, 20.0, 21.0, 22.0])
+    assert float(system.ctrl.gains.k_v[0]) == 410.25 and float(system.ctrl.regions[0].k) == 17.5

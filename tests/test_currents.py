@@ -15,6 +15,7 @@ from auvjax import (
     rollouts as rollout,
     vehicle,
 )
+from auvjax.rollouts import Sim
 
 #: Steady-state offset after 150 s vs the closed form (the slowest closed-loop mode has decayed).
 STEADY_ATOL = 1e-6
@@ -211,9 +212,8 @@ def test_remus_steady_state_in_a_current(remus_params):
     J(eta)^T K_d tanh(Lambda eb) = -C_A(nu_r) nu_r - D(nu_r) nu_r, with a Munk moment from the
     non-spherical added mass. Solved for eb with scipy on the NumPy reference's C and D, and
     compared with a 150 s rollout."""
+    import reference
     from scipy.optimize import fsolve
-
-    from auvjax import reference
 
     target = np.array([8.0, 0.0, 5.0, 0.0, 0.1, 0.6])
     v_c = np.array([0.25, 0.15, 0.0])
@@ -254,7 +254,7 @@ def test_gauss_markov_statistics_inside_a_rollout():
     eta0 = np.array([TARGET, TARGET])
     x0 = closed_loop.with_keys(batch.initial_states(system, eta0), sensing.member_keys(3, 2))
     n = 30000
-    traj, _ = batch.rollout_batch(system, x0, dt, n, save_every=1)
+    traj, _ = batch.rollout_batch(system, x0, dt, n, sim=Sim(save_every=1))
     v = np.asarray(traj.current)[:, 200:]  # (2, N, 3), after the start at the mean has decayed
     n_s = v.shape[1]
     a = np.exp(-dt / t_c)

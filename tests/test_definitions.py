@@ -7,8 +7,9 @@ import json
 import jax.numpy as jnp
 import numpy as np
 
+import tuning
 from auvjax import cli, config as scenario
-from tuning import config as tconfig, cost, optimize, params, report
+from tuning import cost, params, report
 
 T_FINAL, DT = 12.0, 0.01
 
@@ -27,26 +28,18 @@ def test_tuning_report_and_monte_carlo_agree_on_the_same_members(tmp_path):
     # a horizon short enough that some members are not settled yet: percentiles see inf
     assert 0 < np.isfinite(settle_mc).sum() < len(settle_mc)
 
-    cfg = scenario.builtin("paper")
-    for s in sets:
-        key, value = s.split("=")
-        section, name = key.split(".")
-        cfg[section][name] = float(value)
-    scenario.validate(cfg)
+    cfg = scenario.load_config(overrides=sets)
     system = scenario.build_system(cfg, jnp.float64)
-    sec = tconfig.validate(
-        {**tconfig.DEFAULTS, "horizon": T_FINAL, "dt": DT, "segment": 20, "method": "rk4"}
+    settings = tuning.settings({"cost.t_final": T_FINAL, "cost.dt": DT, "cost.segment": 20})
+    problem = tuning.make_problem(
+        system, params.space_of(settings), cost.settings_of(settings.cost, cfg.settle)
     )
-    problem = optimize.make_problem(
-        system, params.space_from_config(sec), cost.settings_from_config(sec, cfg["settle"])
-    )
-    theta = optimize.initial_theta(problem)
-    # member by member: the last time outside the tolerance plus a step is the Monte Carlo's
-    # first time after which the pose stays inside
-    r = optimize.batch_evaluator(problem)(theta, jnp.asarray(eta0), None)
-    last_out = np.asarray(r.settle_time)
-    entered = np.where(np.asarray(r.settled), np.where(last_out < 0, 0.0, last_out + DT), np.inf)
-    np.testing.assert_allclose(entered, settle_mc, rtol=0, atol=1e-9)
+    theta = tuning.initial_theta(problem)
+    # member by member: the tuning's evaluation program (batch-last, the tuning's monitors)
+    # gives the Monte Carlo's settling times (its batch program and monitors)
+    r = problem.programs.evaluate(theta, jnp.asarray(eta0), None)
+    np.testing.assert_allclose(np.asarray(r.settle_time), settle_mc, rtol=0, atol=1e-9)
+    assert np.array_equal(np.asarray(r.settled), np.isfinite(settle_mc))
     # the sample tells the percentile definitions apart (numpy's "higher" rank differs)
     done = np.sort(settle_mc)
     assert any(

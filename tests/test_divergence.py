@@ -11,9 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 
 import auvjax as A
-from auvjax import kinematics, reference, regions
+from auvjax import kinematics, regions
 
 DT, N_STEPS = 0.01, 300
 ETA_D = [8.0, 0.0, 5.0, 0.0, 1.54, 0.0]

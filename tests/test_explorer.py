@@ -74,7 +74,7 @@ def _check_against_direct(ex: explorer.Exploration, tol: float = TOL_IDEAL) -> N
     tr = single["trajectory"]
     system = config.build_system(cfg, DTYPE)
     mc = montecarlo.simulate_batch(system, ex.eta0_batch, cfg, DTYPE, save_every=SAVE_EVERY)
-    eta_d = np.asarray(cfg["target"]["eta_d"])
+    eta_d = np.asarray(cfg.target.eta_d)
     lines = _lines(ex.figures)
 
     _close(lines["start:path_xy"][0], tr["eta"][:, 0], tol)
@@ -145,7 +145,7 @@ def test_slider_moves_match_direct_rollouts_and_never_recompile(compiles):
         ex, n = _explore(settings, compiles, reuse=figs)
         assert (n > 0) == (i == 0), (i, n)
         _check_against_direct(ex, TOL_TOGGLED)
-    assert ex.cfg["actuators"]["thrusters"] == "odin" and ex.cfg["current"]["velocity"][0] > 0
+    assert ex.cfg.actuators.thrusters == "odin" and ex.cfg.current.velocity[0] > 0
     # back to the ideal loop, new gains: the first program is still there
     ex, n = _explore(dataclasses.replace(paper_gains, k_d=50.0), compiles, reuse=figs)
     assert n == 0
@@ -162,13 +162,13 @@ def test_settings_become_the_config_sections():
     cfg = explorer.config_of(
         explorer.Settings(k_d=10.0, k1=5.0, thrusters=True, sensing=True, current=True)
     )
-    assert cfg["controller"]["k_d"] == 10.0 and cfg["regions"]["k1"] == 5.0
-    assert cfg["actuators"]["thrusters"] == "odin" and cfg["actuators"]["lag"] is True
+    assert cfg.controller.k_d == 10.0 and cfg.regions.k1 == 5.0
+    assert cfg.actuators.thrusters == "odin" and cfg.actuators.lag is True
     # a 50 Hz fix at the scenario's step of 0.01 s: every second step
-    assert cfg["sensing"]["period"] == 2 and cfg["sensing"]["position_std"] > 0
-    assert cfg["current"]["velocity"] == list(explorer.CURRENT_VELOCITY)
+    assert cfg.sensing.period == 2 and cfg.sensing.position_std > 0
+    assert cfg.current.velocity == tuple(explorer.CURRENT_VELOCITY)
     plain = explorer.config_of(explorer.Settings())
-    assert plain["actuators"]["thrusters"] == "" and plain["sensing"]["period"] == 1
+    assert plain.actuators.thrusters == "" and plain.sensing.period == 1
     assert explorer.Settings(sensing=True).structure() != explorer.Settings().structure()
 
 
@@ -179,8 +179,8 @@ def test_random_start_is_drawn_from_the_pose_distribution():
     c = explorer.start_pose(explorer.Settings(random_start=True, start_seed=3), cfg)
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
-    eta_d = np.asarray(cfg["target"]["eta_d"])
-    assert np.linalg.norm(a[:3] - eta_d[:3]) <= cfg["poses"]["radius"]
+    eta_d = np.asarray(cfg.target.eta_d)
+    assert np.linalg.norm(a[:3] - eta_d[:3]) <= cfg.poses.distance[1]
 
 
 @pytest.mark.parametrize(

@@ -95,6 +95,7 @@ WRONG_TYPE = {
     "vector": ('"abc"', "1.0", '["a", "b", "c"]', "[true, false, true]", "{a = 1}"),
     "gain": ('"abc"', "true", "[1.0, 2.0]", "[1, 2, 3, 4, 5, 6, 7]", '["a"]'),
     "tables": ("1", '"x"', "[1, 2]", "true"),
+    "names": ("1", "2.5", "true", "[1]"),
 }
 #: key -> "pos" (must be > 0) or "nonneg" (must be >= 0); negative values are never valid.
 SIGNED = {
@@ -102,7 +103,7 @@ SIGNED = {
     "controller.k_i": "pos",
     "controller.iota_max": "pos",
     "controller.beta": "nonneg",
-    "controller.sigma": "nonneg",
+    "controller.leak_rate": "nonneg",
     "regions.k1": "nonneg",
     "regions.k2": "nonneg",
     "regions.r1": "pos",
@@ -110,7 +111,6 @@ SIGNED = {
     "sim.dt": "pos",
     "sim.t_final": "pos",
     "sim.save_every": "pos",
-    "poses.radius": "nonneg",
     "poses.angle": "nonneg",
     "montecarlo.n": "pos",
     "montecarlo.chunk": "pos",
@@ -140,8 +140,8 @@ DISABLED_FEATURE_VALUES = (
     *((f"sensing.{k}", v) for k in ("position_std", "angular_rate_std") for v in ("nan", "-1.0")),
     ("sensing.attitude_std", "-inf"),
     ("sensing.period", "0"),
-    ("current.sigma", "[-1.0, 0.0, 0.0]"),
-    ("current.sigma", "[nan, 0.0, 0.0]"),
+    ("current.drift_std", "[-1.0, 0.0, 0.0]"),
+    ("current.drift_std", "[nan, 0.0, 0.0]"),
     ("current.time_constant", "-1.0"),
     ("current.time_constant", "nan"),
     ("actuators.tau_max", "nan"),
@@ -155,11 +155,15 @@ def _fields(only: str | None = None) -> list[tuple[str, str, object]]:
     # [tuning] is checked by `auvjax tune` alone (test_bad_tuning_value); whether it is
     # registered yet depends on what was imported before, so it is left out here
     return [
-        (f"{name}.{key}", sec.kinds[key], sec.defaults[key])
+        (f"{name}.{key.path}", key.kind, key.default)
         for name, sec in config.sections().items()
         if (name == only if only else name != "tuning")
-        for key in sec.defaults
+        for key in config.keys(sec.cls)
     ]
+
+
+#: every key's kind (dotted path -> kind)
+KINDS = {field: kind for field, kind, _ in _fields()}
 
 
 FIELDS = _fields()
@@ -193,7 +197,7 @@ def bad_value(draw) -> tuple[str, str]:
         return field, bad
     if case == "negative":
         field = draw(st.sampled_from(sorted(SIGNED)))
-        kind = config.sections()[field.split(".")[0]].kinds[field.split(".")[1]]
+        kind = KINDS[field]
         if kind == "int":
             hi = 0 if SIGNED[field] == "pos" else -1
             return field, str(draw(st.integers(-(10**6), hi)))
@@ -222,13 +226,13 @@ def bad_value(draw) -> tuple[str, str]:
         return "sim.t_final", repr(round((k + frac) * 0.05, 6))
     section = draw(st.sampled_from([*config.sections(), "bogus"]))
     key = draw(st.text(string.ascii_lowercase + "_", min_size=1, max_size=8))
-    if section in config.sections() and key in config.sections()[section].defaults:
+    if f"{section}.{key}" in KINDS or (section in config.sections() and key == "verify"):
         key = key + "_x"
     return f"{section}.{key}", "1.0"
 
 
 def _names(field: str) -> tuple[str, ...]:
-    section, key = field.split(".")
+    section = field.split(".")[0]
     return (field,) if section in config.sections() else (section,)
 
 
@@ -255,7 +259,7 @@ def test_bad_config_value_is_one_line_naming_the_field(bad, via, workdir):
     if via == "set":
         argv += [*SHORT, "--set", f"{field}={text}"]
     else:
-        section, key = field.split(".")
+        section, key = field.rsplit(".", 1)
         path = workdir / "bad.toml"
         path.write_text(f"[{section}]\n{key} = {text}\n")
         # --set is applied after the file: leave out the one that would replace the bad value
@@ -277,7 +281,7 @@ def test_bad_config_value_is_one_line_naming_the_field(bad, via, workdir):
         st.text(string.ascii_lowercase + "_", min_size=1, max_size=12),  # no "="
         st.builds(
             lambda k, v: f"{k}={v}",
-            st.sampled_from(("k_d", ".k_d", "controller.", "a.b.c")),
+            st.sampled_from(("k_d", ".k_d", "controller.", "a..b")),
             st.sampled_from(("1", "2.5")),
         ),
         st.builds(
@@ -433,14 +437,15 @@ def bad_tuning_value(draw) -> tuple[str, str]:
     field, kind, default = draw(st.sampled_from(fields))
     case = draw(st.sampled_from(("type", "bad_number", "name", "steps")))
     if case == "steps":  # more steps than one rollout can hold
-        field = draw(st.sampled_from(("tuning.dt", "tuning.horizon")))
+        field = draw(st.sampled_from(("tuning.cost.dt", "tuning.cost.t_final")))
         return field, repr(
-            draw(st.sampled_from((1e-300, 1e-12))) if field == "tuning.dt" else 1e300
+            draw(st.sampled_from((1e-300, 1e-12))) if field == "tuning.cost.dt" else 1e300
         )
     if case == "name" or kind == "string":
-        field = draw(st.sampled_from(["tuning.params", "tuning.per_axis", "tuning.method"]))
+        method = "tuning.cost.method"
+        field = draw(st.sampled_from(["tuning.params", "tuning.per_axis", method]))
         word = draw(st.text(string.ascii_lowercase, min_size=1, max_size=8))
-        return field, json.dumps(f"k_d {word}x" if field != "tuning.method" else word + "x")
+        return field, json.dumps(f"k_d {word}x" if field != method else word + "x")
     if case == "type" or kind in ("bool", "tables"):
         return field, draw(st.sampled_from(WRONG_TYPE[kind]))
     if kind == "int":
@@ -553,7 +558,7 @@ def test_valid_montecarlo_run_writes_finite_results(seed, radius, angle, workdir
     out = _fresh(workdir, "mc")
     argv = ["montecarlo", "--out", str(out), "--no-figures", "--quiet", *SHORT]
     argv += ["--n", str(n), "--chunk", "3", "--seed", str(seed), "--save-every", "1"]
-    argv += ["--set", f"poses.radius={radius!r}", "--set", f"poses.angle={angle!r}"]
+    argv += ["--set", f"poses.distance=[0.0, {radius!r}]", "--set", f"poses.angle={angle!r}"]
     code, _, err = run_cli(argv)
     assert code == 0, (argv, err)
     # settling times are inf when a rollout has not settled: the only non-finite arrays allowed

@@ -31,7 +31,7 @@ def _batch(law, inner, t_final, n=N_POSES):
     system = A.make_system(A.odin(), A.paper_controller(law, inner))
     x0 = A.initial_states(system, random_poses(system.ctrl.eta_d, n, seed=7))
     n_steps = round(t_final / DT)
-    traj, summary = A.rollout_batch(system, x0, DT, n_steps, save_every=n_steps // 10)
+    traj, summary = A.rollout_batch(system, x0, DT, n_steps, sim=A.Sim(save_every=n_steps // 10))
     return traj, summary
 
 

@@ -7,15 +7,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 
-from auvjax import config, reference
+from auvjax import batch, config
 from auvjax.analysis.monitors import SettleState, fold, settle_monitor, v_check_monitor
 from auvjax.analysis.statistics import percentile
 from auvjax.cli import main
 from auvjax.closed_loop import initial_state
 from auvjax.experiments import montecarlo
 from auvjax.io import results
-from auvjax.rollouts import Sample, rollout
+from auvjax.rollouts import Sample, Sim, rollout
 
 ETA_D = (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
 DT = 0.1
@@ -180,7 +181,7 @@ def test_statistics_of_a_synthetic_batch():
 
 
 def test_pose_distribution():
-    poses = montecarlo.draw_poses(4000, 3, ETA_D, radius=10.0, angle=0.5)
+    poses = montecarlo.draw_poses(4000, 3, ETA_D, distance=(0.0, 10.0), angle=0.5)
     r = np.linalg.norm(poses[:, :3] - np.asarray(ETA_D[:3]), axis=1)
     assert poses.shape == (4000, 6)
     assert r.max() <= 10.0
@@ -203,7 +204,9 @@ def test_batch_of_256_equals_single_rollouts():
     )
     assert res["eta"].shape == (256, 11, 6) and res["t"][-1] == pytest.approx(1.0)
     mons = montecarlo.settling_monitors(cfg, dtype)
-    single = jax.jit(lambda x: rollout(system, x, 0.01, 100, save_every=SAVE_EVERY, monitors=mons))
+    single = jax.jit(
+        lambda x: rollout(system, x, 0.01, 100, monitors=mons, sim=Sim(save_every=SAVE_EVERY))
+    )
     for i in range(256):
         traj, summ = single(initial_state(system, jnp.asarray(eta0[i])))
         for key, arr in (("eta", traj.eta), ("nu", traj.nu), ("tau", traj.tau), ("V", traj.v)):
@@ -282,9 +285,9 @@ def test_new_gains_do_not_recompile_the_batch():
         system = config.build_system(cfg, jnp.float64)
         res = montecarlo.simulate_batch(system, eta0, cfg, jnp.float64, chunk=4, progress=False)
         if k_d == 300.0:
-            size = montecarlo._batch_jit._cache_size()
+            size = batch.rollout_batch._cache_size()
         finals.append(res["eta_final"])
         tols.append(montecarlo.v_tolerances_of(cfg, jnp.float64)[1])
-    assert montecarlo._batch_jit._cache_size() == size
+    assert batch.rollout_batch._cache_size() == size
     assert not np.allclose(finals[0], finals[1])  # the new gains took effect
     assert tols[1] < tols[0]  # and the tolerance follows them (S = sum k_d / lam + ...)

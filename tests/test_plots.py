@@ -8,7 +8,7 @@ from auvjax.experiments import montecarlo
 from auvjax.io import plots
 
 CFG = config.load_config()
-ETA_D = np.asarray(CFG["target"]["eta_d"])
+ETA_D = np.asarray(CFG.target.eta_d)
 
 
 def _trajectory(seed: int, n: int = 50) -> dict:
@@ -188,7 +188,7 @@ from auvjax.io import plots, results
 
 cfg = config.load_config()
 t = np.linspace(0.0, 1.0, 11)
-run = {"t": t, "eta": np.tile(cfg["target"]["eta_d"], (11, 1)) + t[:, None],
+run = {"t": t, "eta": np.tile(cfg.target.eta_d, (11, 1)) + t[:, None],
        "tau": np.ones((11, 6)), "V": 1.0 + t}
 figs = plots.paper_figures({"passive": run}, cfg)
 buf = io.BytesIO()

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from auvjax import reference as ref
+import reference as ref
 
 # docs/development.md: the vectors are float64 values from an independent implementation.
 RTOL = 1e-9

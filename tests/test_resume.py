@@ -1,16 +1,21 @@
-"""Interrupting ``auvjax montecarlo`` and resuming it gives the uninterrupted run's results.
+"""Interrupting a run and resuming it gives the uninterrupted run's results: ``auvjax
+montecarlo`` (Ctrl-C and SIGKILL), and every tuning method and worst-case search (SIGKILL between
+a checkpoint's two files).
 
-The interruption is made deterministic by letting the chunk runner raise KeyboardInterrupt (what
-Ctrl-C raises) on its second call. (Gain tuning has its own resume test in test_tuning.py.)
+The Monte-Carlo interruption is made deterministic by letting the chunk runner raise
+KeyboardInterrupt (what Ctrl-C raises) on its second call; a tuning run is killed while it is
+held between its checkpoint files.
 """
 
 from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
+import tuning_cases
 
 from auvjax import cli
 from auvjax.experiments import montecarlo
@@ -325,10 +330,107 @@ def test_sigkill_during_a_chunk_write_then_resume(tmp_path, uninterrupted_consol
     _same_results(cut, uninterrupted_console)
 
 
-# ---- SIGKILL of gain tuning between its two checkpoint files ------------------------------------
+# ---- SIGKILL of every tuning method between its two checkpoint files ---------------------------
 
 #: A real `auvjax tune` run, small: six iterations of the smoke preset.
 TUNE_ARGS = ["tune", "--preset", "smoke", "--set", "tuning.iterations=6", "--no-progress"]
+#: The tuning tests' cases (problems and one run of each method), also run as a script.
+CASES = Path(__file__).with_name("tuning_cases.py")
+#: History keys that hold timings (they differ between runs).
+TIMINGS = ("wall_s", "split")
+
+
+def _checkpoint(out):
+    with np.load(out / "checkpoint.npz") as z:
+        record = json.loads(str(z["record_json"]))
+        arrays = {k: z[k] for k in z.files if k != "record_json"}
+    kinds = record["state_kinds"] + record["best_kinds"]
+    # a library's own state object is compared through the results it gives, not its pickle
+    names = [f"state__{i:03d}" for i in range(len(record["state_kinds"]))]
+    names += [f"best__{i:03d}" for i in range(len(record["best_kinds"]))]
+    arrays = {n: arrays[n] for n, kind in zip(names, kinds, strict=True) if kind != "pickle"}
+    return record, arrays
+
+
+def _untimed(history):
+    return [{k: v for k, v in h.items() if k not in TIMINGS} for h in history]
+
+
+def _same_results(a, b):
+    """Two runs' results equal bit for bit: points, history, budget."""
+    for field in a._fields:
+        x, y = getattr(a, field), getattr(b, field)
+        if field in ("wall_s", "compile_s"):
+            continue
+        if field == "history":
+            assert _untimed(x) == _untimed(y)
+        elif isinstance(x, dict):
+            assert sorted(x) == sorted(y), field
+            for k in x:
+                np.testing.assert_array_equal(np.asarray(x[k]), np.asarray(y[k]), err_msg=k)
+        else:
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [*tuning_cases.METHODS, *tuning_cases.WORST])
+def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_path, name):
+    """A run of the method killed (SIGKILL) after its second checkpoint's npz reached the disk
+    and before its readable copy did, then resumed from what the kill left: its result, history
+    and final checkpoint equal the uninterrupted run's bit for bit."""
+    import subprocess
+    import sys
+
+    full = tuning_cases.run_method(name, tmp_path / "full")
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen(
+        [sys.executable, str(CASES), name, str(cut), "2"], stderr=subprocess.PIPE
+    )
+    _kill_when(proc, cut / "held")
+    record, _ = _checkpoint(cut)
+    readable = json.loads((cut / "checkpoint.json").read_text())
+    assert readable["iteration"] < record["iteration"]  # the kill fell between the two files
+    assert record["iteration"] < full.history[-1]["iteration"]  # and before the end
+    resumed = tuning_cases.run_method(name, cut, resume=True)
+    _same_results(full, resumed)
+    (ra, xa), (rb, xb) = _checkpoint(tmp_path / "full"), _checkpoint(cut)
+    assert sorted(xa) == sorted(xb) and xa
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+    assert _untimed(ra.pop("history")) == _untimed(rb.pop("history")) and ra == rb
+
+
+@pytest.mark.slow
+def test_sigkill_between_the_tuning_checkpoint_files_then_resume_the_command(tmp_path):
+    """The same for ``auvjax tune`` as a real process (its default method, on two host
+    devices): the resumed command's gains, history and checkpoint equal the uninterrupted
+    command's."""
+    import subprocess
+    import sys
+
+    full = tmp_path / "full"
+    _console(*TUNE_ARGS, "--out", str(full))
+    cut = tmp_path / "cut"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD_CHECKPOINT_JSON, "3", *TUNE_ARGS, "--out", str(cut)],
+        stderr=subprocess.PIPE,
+    )
+    _kill_when(proc, cut / "held")
+    record, _ = _checkpoint(cut)
+    readable = json.loads((cut / "checkpoint.json").read_text())
+    assert readable["iteration"] < record["iteration"]  # the kill fell between the two files
+    assert not (cut / "gains.json").exists()
+    _console(*TUNE_ARGS, "--out", str(cut), "--resume")
+    a, b = (json.loads((d / "gains.json").read_text()) for d in (full, cut))
+    assert a == b
+    ha, hb = (json.loads((d / "history.json").read_text())["iterations"] for d in (full, cut))
+    assert _untimed(ha) == _untimed(hb)
+    (_, xa), (_, xb) = _checkpoint(full), _checkpoint(cut)
+    assert sorted(xa) == sorted(xb)
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
 #: Runs the command with the rename of checkpoint.json held at its ``n``-th write: the process
 #: then sits after checkpoint.npz of that iteration reached the disk and before checkpoint.json
 #: did, so a SIGKILL lands between the two files.
@@ -349,42 +451,3 @@ from auvjax.cli import main
 sys.argv = ["auvjax", *sys.argv[2:]]
 sys.exit(main())
 """
-
-
-def _tune_state(out):
-    with np.load(out / "checkpoint.npz") as z:
-        return json.loads(str(z["state_json"])), {k: z[k] for k in z.files if k != "state_json"}
-
-
-@pytest.mark.slow
-def test_sigkill_between_the_tuning_checkpoint_files_then_resume(tmp_path):
-    """SIGKILL after checkpoint.npz of a step was renamed into place and before checkpoint.json
-    was: the readable copy is a step behind, the resume reads the npz only, and the resumed
-    run's gains, history and checkpoint equal the uninterrupted run's bit for bit."""
-    import subprocess
-    import sys
-
-    full = tmp_path / "full"
-    _console(*TUNE_ARGS, "--out", str(full))
-    cut = tmp_path / "cut"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", HOLD_CHECKPOINT_JSON, "3", *TUNE_ARGS, "--out", str(cut)],
-        stderr=subprocess.PIPE,
-    )
-    _kill_when(proc, cut / "held")
-    state, _ = _tune_state(cut)
-    readable = json.loads((cut / "checkpoint.json").read_text())
-    assert readable["iteration"] < state["iteration"]  # the kill fell between the two files
-    assert not (cut / "gains.json").exists()
-    _console(*TUNE_ARGS, "--out", str(cut), "--resume")
-    a, b = (json.loads((d / "gains.json").read_text()) for d in (full, cut))
-    assert a == b
-    ha, hb = (json.loads((d / "history.json").read_text())["iterations"] for d in (full, cut))
-    strip = ("wall_s", "split", "heldout_s", "seconds")
-    assert [{k: v for k, v in h.items() if k not in strip} for h in ha] == [
-        {k: v for k, v in h.items() if k not in strip} for h in hb
-    ]
-    (_, xa), (_, xb) = _tune_state(full), _tune_state(cut)
-    assert sorted(xa) == sorted(xb)
-    for k in xa:
-        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)

@@ -11,8 +11,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import reference
 
-from auvjax import controller, dynamics, kinematics, lyapunov, reference, regions, vehicle
+from auvjax import controller, dynamics, kinematics, lyapunov, regions, vehicle
 
 N_STATES = 128
 STAGE_RTOL = 1e-12

@@ -21,6 +21,7 @@ from auvjax.analysis import verification
 from auvjax.analysis.monitors import attitude_monitor, chatter_monitor
 from auvjax.analysis.statistics import percentiles
 from auvjax.experiments import montecarlo, studies
+from auvjax.rollouts import Sim
 
 DTYPE = jnp.float64
 N = 3
@@ -42,7 +43,7 @@ pytestmark = pytest.mark.xdist_group("studies-verify")
 
 
 def _cfg(rotation, verify=True):
-    mc = {"verify_levels": 2, "verify_max_rotation": rotation, "verify": verify}
+    mc = {"verify": {"levels": 2, "max_rotation": rotation, "enabled": verify}}
     return config.load_config({"sim": {"t_final": 2.0}, "montecarlo": mc})
 
 
@@ -53,18 +54,17 @@ def _tsit5(system, x0, rtol, dt, n_steps, save_every, monitors):
         x0,
         dt,
         n_steps,
-        method=montecarlo.VERIFY_METHOD,
-        save_every=save_every,
         monitors=monitors,
-        rtol=rtol,
-        atol=rtol * 1e-2,
+        sim=Sim(
+            method=montecarlo.VERIFY_METHOD, save_every=save_every, rtol=rtol, atol=rtol * 1e-2
+        ),
     )
 
 
 def _tight_rollout(system, x0, cfg, monitors, save_every):
-    """One vehicle by Tsit5 at the last verification level (verify_levels = 2: level 1)."""
-    rtol = jnp.asarray(cfg["montecarlo"]["verify_rtol"] * 0.1, DTYPE)
-    return _tsit5(system, x0, rtol, cfg["sim"]["dt"], config.n_steps(cfg), save_every, monitors)
+    """One vehicle by Tsit5 at the last verification level (verify.levels = 2: level 1)."""
+    rtol = jnp.asarray(cfg.montecarlo.verify.rtol * 0.1, DTYPE)
+    return _tsit5(system, x0, rtol, cfg.sim.dt, config.n_steps(cfg), save_every, monitors)
 
 
 def _assert_stats_close(got, want):
@@ -95,27 +95,19 @@ def _member_plant_system(cfg, j):
     nominal = config.build_system(cfg, DTYPE)
     r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
     mm = dataclasses.replace(
-        config.mismatch_of(cfg["mismatch"]),
+        config.mismatch_of(cfg.mismatch),
         mass_std=LEVEL,
         volume_std=LEVEL,
         added_mass_std=LEVEL,
         damping_std=LEVEL,
         r_g_std=LEVEL * r_g,
     )
-    plants = mismatch.sample_plants(
-        nominal.model, mm, jax.random.PRNGKey(cfg["mismatch"]["seed"]), N
-    )
+    plants = mismatch.sample_plants(nominal.model, mm, jax.random.PRNGKey(cfg.mismatch.seed), N)
     return nominal, plants, dataclasses.replace(nominal, plant=jax.tree.map(lambda a: a[j], plants))
 
 
 def _poses(cfg):
-    return montecarlo.draw_poses(
-        N,
-        cfg["montecarlo"]["seed"],
-        cfg["target"]["eta_d"],
-        cfg["poses"]["radius"],
-        cfg["poses"]["angle"],
-    )
+    return montecarlo.poses_of(cfg, N, cfg.montecarlo.seed)
 
 
 def test_mismatch_study_replaces_a_flagged_member_by_its_own_plants_rerun(mismatch_runs):
@@ -147,7 +139,7 @@ def test_mismatch_study_replaces_a_flagged_member_by_its_own_plants_rerun(mismat
     for k in ("diverged", "eta_final", "settle_time", "target_set_time"):
         expected[k][FLAGGED] = ref[k][0]
     expected["verification"] = res["verification"]
-    want = studies._stats(expected, np.asarray(cfg["target"]["eta_d"]))
+    want = studies._stats(expected, np.asarray(cfg.target.eta_d))
     _assert_stats_close({k: stats[k] for k in want}, want)
     # the other members keep their fixed-step results
     for k in ("eta_final", "settle_time", "diverged", "pitch_max"):
@@ -167,13 +159,12 @@ def test_mismatch_study_without_verification_is_the_plain_batch(mismatch_runs):
     _, summ = batch.rollout_batch(
         systems,
         x0,
-        cfg["sim"]["dt"],
+        cfg.sim.dt,
         steps,
-        method=cfg["sim"]["method"],
-        save_every=steps,
         store=False,
         monitors=(config.settling_monitors(cfg, DTYPE)[0],),
         batched_system=True,
+        sim=Sim(method=cfg.sim.method, save_every=steps),
     )
     res = off["members"]["none"][0]
     assert "verification" not in res and "verification" not in off["results"][0]
@@ -185,10 +176,10 @@ def test_mismatch_study_without_verification_is_the_plain_batch(mismatch_runs):
     ok = ~np.asarray(summ.diverged)
     ball, region = np.asarray(summ.monitors[0].ball), np.asarray(summ.monitors[0].region)
     assert stats["success_rate"] == np.mean((np.isfinite(ball) | np.isfinite(region)) & ok)
-    pos = np.asarray(summ.final.eta)[:, :3] - np.asarray(cfg["target"]["eta_d"])[:3]
+    pos = np.asarray(summ.final.eta)[:, :3] - np.asarray(cfg.target.eta_d)[:3]
     assert stats["final_position_error_m"] == percentiles(np.linalg.norm(pos, axis=1)[ok])
     # and member 1 is flagged under these settings: verification on would have replaced it
-    flags = verification.flag(res, cfg["sim"]["dt"], "euler", 0.05, MISMATCH_ROTATION, False)
+    flags = verification.flag(res, cfg.sim.dt, "euler", 0.05, MISMATCH_ROTATION, False)
     assert flags.flagged.tolist() == [False, True, False]
 
 
@@ -196,8 +187,8 @@ def test_mismatch_command_verifies_unless_no_verify(tmp_path, mismatch_runs):
     off, on = mismatch_runs
     # the fixture's settings: its compiled programs serve
     argv = ["mismatch", "--n", str(N), "--levels", str(LEVEL), "--t-final", "2", "--x64"]
-    argv += ["--no-figures", "--set", "montecarlo.verify_levels=2"]
-    argv += ["--set", f"montecarlo.verify_max_rotation={MISMATCH_ROTATION}"]
+    argv += ["--no-figures", "--set", "montecarlo.verify.levels=2"]
+    argv += ["--set", f"montecarlo.verify.max_rotation={MISMATCH_ROTATION}"]
     summaries = []
     for extra in ([], ["--no-verify"]):
         out = tmp_path / f"mm{len(extra)}"
@@ -228,7 +219,7 @@ def _filter_system(cfg):
     held pose."""
     sec = studies._study_sensing(cfg)
     base = config.build_system(config.merge(cfg, {"sensing": config.defaults()["sensing"]}), DTYPE)
-    sensor = config.sensor_of({**sec, "velocity": "sensor"}, DTYPE)
+    sensor = config.sensor_of(dataclasses.replace(sec, velocity="sensor"), DTYPE)
     ctrl = dataclasses.replace(base.ctrl, law="passive")
     return dataclasses.replace(base, ctrl=ctrl, sensor=sensor), sec
 
@@ -242,14 +233,14 @@ def test_sensing_study_reruns_a_flagged_member_with_its_own_noise(sensing_runs):
     assert got["stats"]["verification"]["flagged"] == 1
     # the reference: member 1 alone with its own key of the study's draws, Tsit5
     system, sec = _filter_system(cfg)
-    key = sensing.member_keys(sec["seed"], N)[FLAGGED]
+    key = sensing.member_keys(sec.seed, N)[FLAGGED]
     eta0 = jnp.asarray(_poses(cfg)[FLAGGED], DTYPE)
     x0 = closed_loop.initial_state(system, eta0, key=key)
-    window = 0.5 * cfg["sim"]["t_final"]
+    window = 0.5 * cfg.sim.t_final
     monitors = (
         *config.settling_monitors(cfg, DTYPE),
         attitude_monitor(),
-        chatter_monitor(cfg["sim"]["dt"], window),
+        chatter_monitor(cfg.sim.dt, window),
     )
     save_every = 10
     traj, summ = _tight_rollout(system, x0, cfg, monitors, save_every)
@@ -259,10 +250,10 @@ def test_sensing_study_reruns_a_flagged_member_with_its_own_noise(sensing_runs):
     for k in ("eta_final", "eta", "tau", "settle_time", "chatter_sq", "chatter_t"):
         np.testing.assert_allclose(res[k][FLAGGED], ref[k][0], rtol=1e-9, atol=RERUN_TOL)
     # the stored position errors follow the re-run too
-    err = np.linalg.norm(ref["eta"][0, :, :3] - np.asarray(cfg["target"]["eta_d"])[:3], axis=-1)
+    err = np.linalg.norm(ref["eta"][0, :, :3] - np.asarray(cfg.target.eta_d)[:3], axis=-1)
     np.testing.assert_allclose(got["pos_error"][FLAGGED], err, atol=RERUN_TOL)
     # the noise is the member's own: another key's draws end elsewhere
-    other = closed_loop.initial_state(system, eta0, key=sensing.member_keys(sec["seed"], N)[0])
+    other = closed_loop.initial_state(system, eta0, key=sensing.member_keys(sec.seed, N)[0])
     _, summ_other = _tight_rollout(system, other, cfg, monitors, save_every)
     assert np.linalg.norm(summ_other.final.eta[:3] - ref["eta_final"][0, :3]) > 1e3 * RERUN_TOL
     # the statistics: the plain batch with member 1 replaced
@@ -272,7 +263,7 @@ def test_sensing_study_reruns_a_flagged_member_with_its_own_noise(sensing_runs):
         expected[k][FLAGGED] = ref[k][0]
     expected["chatter_t"][FLAGGED] = ref["chatter_t"][0]
     expected["verification"] = res["verification"]
-    want = studies._stats(expected, np.asarray(cfg["target"]["eta_d"]))
+    want = studies._stats(expected, np.asarray(cfg.target.eta_d))
     _assert_stats_close(got["stats"], want)
 
 
@@ -283,19 +274,18 @@ def test_sensing_study_without_verification_is_the_plain_batch(sensing_runs):
     assert "verification" not in plain["members"] and "verification" not in plain["stats"]
     # the flagged member by the fixed step, alone with its key and the study's former monitors
     system, sec = _filter_system(cfg)
-    key = sensing.member_keys(sec["seed"], N)[FLAGGED]
+    key = sensing.member_keys(sec.seed, N)[FLAGGED]
     x0 = closed_loop.initial_state(system, jnp.asarray(_poses(cfg)[FLAGGED], DTYPE), key=key)
-    window = 0.5 * cfg["sim"]["t_final"]
-    monitors = (config.settling_monitors(cfg, DTYPE)[0], chatter_monitor(cfg["sim"]["dt"], window))
+    window = 0.5 * cfg.sim.t_final
+    monitors = (config.settling_monitors(cfg, DTYPE)[0], chatter_monitor(cfg.sim.dt, window))
     _, summ = jax.jit(
         lambda s, x: rollouts.rollout(
             s,
             x,
-            cfg["sim"]["dt"],
+            cfg.sim.dt,
             config.n_steps(cfg),
-            method=cfg["sim"]["method"],
-            save_every=10,
             monitors=monitors,
+            sim=Sim(method=cfg.sim.method, save_every=10),
         )
     )(system, x0)
     m = plain["members"]

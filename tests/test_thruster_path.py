@@ -205,7 +205,12 @@ def test_rollout_gradient_through_thrusters_agrees():
         )
         sys_ = dataclasses.replace(system, ctrl=dataclasses.replace(system.ctrl, gains=gains))
         _, summ = A.rollout_batch(
-            sys_, x0, 0.01, 30, save_every=10, store=False, checkpoint=True, for_gradient=True
+            sys_,
+            x0,
+            0.01,
+            30,
+            store=False,
+            sim=A.Sim(save_every=10, checkpoint=True, for_gradient=True),
         )
         return summ.final.eta[0]
 

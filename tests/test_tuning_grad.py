@@ -15,8 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tuning
 from auvjax import make_system, odin, paper_controller
-from tuning import config as tconfig, cost, optimize, params
+from tuning import cost, params
 
 #: reverse vs forward mode, relative to the gradient's norm: both are exact derivatives of the
 #: same float64 program and differ by rounding only
@@ -45,20 +46,17 @@ POSES = {
 
 def _problem(method, dt):
     # k1 and k2 tuned too, so the region gains' derivative through max(0, f) is checked
-    sec = tconfig.validate(
+    settings = tuning.settings(
         {
-            **tconfig.DEFAULTS,
-            "horizon": 2.0,
-            "dt": dt,
-            "segment": 2,
-            "method": method,
+            "cost.t_final": 2.0,
+            "cost.dt": dt,
+            "cost.segment": 2,
+            "cost.method": method,
             "params": "k_d k_v lam delta alpha k_filt k1 k2",
         }
     )
     system = make_system(odin(jnp.float64), paper_controller("passive", "printed", jnp.float64))
-    return optimize.make_problem(
-        system, params.space_from_config(sec), cost.settings_from_config(sec)
-    )
+    return tuning.make_problem(system, params.space_of(settings), cost.settings_of(settings.cost))
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +77,7 @@ def _flat(tree, names):
 
 
 def _central_differences(problem, theta, eta0):
-    ev = optimize.batch_evaluator(problem)
+    ev = problem.programs.evaluate
     names = problem.space.names
     out = []
     for n in names:
@@ -99,13 +97,13 @@ def _central_differences(problem, theta, eta0):
 @pytest.mark.slow
 @pytest.mark.parametrize("pose", list(POSES))
 def test_reverse_equals_forward_equals_finite_differences(problem, pose):
-    theta = optimize.initial_theta(problem)
+    theta = tuning.initial_theta(problem)
     # move off the paper's gains so that no symmetry makes a component vanish by accident
     theta = {k: v + 0.1 * (i + 1) for i, (k, v) in enumerate(theta.items())}
     eta0 = jnp.asarray(POSES[pose])[None, :]
     names = problem.space.names
-    c_rev, g_rev, res = optimize.batch_gradient(problem, "reverse")(theta, eta0, None)
-    c_fwd, g_fwd, _ = optimize.batch_gradient(problem, "forward")(theta, eta0, None)
+    c_rev, g_rev, res = problem.programs.gradient["reverse"](theta, eta0, None)
+    c_fwd, g_fwd, _ = problem.programs.gradient["forward"](theta, eta0, None)
     rev, fwd = _flat(g_rev, names), _flat(g_fwd, names)
     assert rev.shape == (problem.space.size,)
     assert np.all(np.isfinite(rev)) and np.all(np.isfinite(fwd))
@@ -125,10 +123,10 @@ def test_reverse_equals_forward_equals_finite_differences(problem, pose):
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["forward", "reverse"])
 def test_diverged_member_contributes_zero_gradient_not_nan(problem, mode):
-    theta = optimize.initial_theta(problem)
+    theta = tuning.initial_theta(problem)
     bad = TARGET.copy()
     bad[4] = 1.565  # beyond the pitch limit: flagged diverged at the first step
-    c, g, res = optimize.batch_gradient(problem, mode)(theta, jnp.asarray(bad)[None, :], None)
+    c, g, res = problem.programs.gradient[mode](theta, jnp.asarray(bad)[None, :], None)
     assert bool(res.diverged[0])
     assert float(c) == problem.cs.divergence_cost
     flat = _flat(g, problem.space.names)
@@ -137,10 +135,10 @@ def test_diverged_member_contributes_zero_gradient_not_nan(problem, mode):
 
 @pytest.mark.slow
 def test_rk4_forward_mode_equals_finite_differences(problem_rk4):
-    theta = optimize.initial_theta(problem_rk4)
+    theta = tuning.initial_theta(problem_rk4)
     theta = {k: v + 0.1 * (i + 1) for i, (k, v) in enumerate(theta.items())}
     eta0 = jnp.asarray(POSES["generic"])[None, :]
-    _, g, _ = optimize.batch_gradient(problem_rk4, "forward")(theta, eta0, None)
+    _, g, _ = problem_rk4.programs.gradient["forward"](theta, eta0, None)
     fwd = _flat(g, problem_rk4.space.names)
     assert np.all(np.isfinite(fwd)) and np.linalg.norm(fwd) > 1e-6
     fd = _central_differences(problem_rk4, theta, eta0)
@@ -155,25 +153,20 @@ def _realistic_problem(overrides, params_per_axis=""):
     build from the paper scenario, in float64."""
     from auvjax import config as scenario
 
-    cfg = scenario.builtin("paper")
-    for key, value in overrides.items():
-        section, name = key.split(".")
-        cfg[section][name] = value
-    scenario.validate(cfg)
+    cfg = scenario.load_config(overrides)
     system = scenario.build_system(cfg, jnp.float64)
-    sec = tconfig.validate(
+    settings = tuning.settings(
         {
-            **tconfig.DEFAULTS,
-            "horizon": 2.0,
-            "dt": 0.01,
-            "segment": 2,
-            "method": "euler",
+            "cost.t_final": 2.0,
+            "cost.dt": 0.01,
+            "cost.segment": 2,
+            "cost.method": "euler",
             "params": "k_d k_v lam delta alpha",
             "per_axis": params_per_axis,
         }
     )
-    space = params.space_from_config(sec)
-    return optimize.make_problem(system, space, cost.settings_from_config(sec)), sec
+    space = params.space_of(settings)
+    return tuning.make_problem(system, space, cost.settings_of(settings.cost)), settings
 
 
 def _check_forward_against_differences(problem, theta, eta0, plants):
@@ -182,14 +175,14 @@ def _check_forward_against_differences(problem, theta, eta0, plants):
     path in test_thruster_path.py: compiling the reverse pass of this large program would cost
     more than the rest of the test."""
     names = problem.space.names
-    _, g_fwd, res = optimize.batch_gradient(problem, "forward")(theta, eta0, plants)
+    _, g_fwd, res = problem.programs.gradient["forward"](theta, eta0, plants)
     fwd = _flat(g_fwd, names)
     assert fwd.shape == (problem.space.size,)
     assert np.all(np.isfinite(fwd))
     assert not np.any(np.asarray(res.diverged))
     scale = np.linalg.norm(fwd)
     assert scale > 1e-6  # a real gradient is compared
-    ev = optimize.batch_evaluator(problem)
+    ev = problem.programs.evaluate
     fd = []
     for n in names:
         base = np.asarray(theta[n])
@@ -225,7 +218,7 @@ def test_realistic_problem_gradient():
             "sensing.attitude_std": 0.005,
             "sensing.period": 2,
             "current.velocity": [0.2, -0.1, 0.0],
-            "current.sigma": [0.05, 0.05, 0.01],
+            "current.drift_std": [0.05, 0.05, 0.01],
             "current.time_constant": 5.0,
             "actuators.thrusters": "odin",
             "actuators.saturation": "clip",
@@ -235,12 +228,12 @@ def test_realistic_problem_gradient():
         params_per_axis="k_d k_v lam delta",
     )
     assert problem.space.size == 25
-    theta = optimize.initial_theta(problem)
+    theta = tuning.initial_theta(problem)
     rng = np.random.default_rng(4)
     theta = {k: v + jnp.asarray(rng.uniform(-0.3, 0.3, np.shape(v))) for k, v in theta.items()}
     eta0 = jnp.asarray([POSES["generic"], TARGET + np.array([-2.0, 2.5, -1.0, -0.2, 0.1, 0.3])])
     plants = sampling.perturbed_vehicles(
-        sampling.stream(2, "train_models"), 2, problem.system.plant, sampling.Perturbation()
+        sampling.stream(2, "train_models"), 2, problem.system.plant, tuning.Tuning().perturb
     )
     assert float(plants.mass[0]) != float(plants.mass[1])
     # the thrust commanded at t = 0 (at rest, eps = 0): the ideal loop's force, allocated
@@ -257,5 +250,5 @@ def rollout_first_sample(system, x0):
     """The first stored sample of a one-step rollout: its body force tau(0) (6,)."""
     import auvjax as A
 
-    traj, _ = A.rollout(system, x0, dt=0.01, n_steps=1)
+    traj, _ = A.rollout(system, x0, 0.01, 1)
     return np.asarray(traj.tau)[0]

@@ -1,7 +1,8 @@
-"""Tuning's solvers and loop: exact resume for every optimiser (and across the change of
-fidelity), the residual form and its Gauss-Newton matrix against central finite differences
-(float64), the Levenberg-Marquardt step and its acceptance on a problem with a known solution,
-one compile of the linearisation program per run, and the history's timing split."""
+"""Tuning's solvers and the gradient methods: the residual form and its Gauss-Newton matrix
+against central finite differences (float64), the Levenberg-Marquardt step and its acceptance on
+a problem with a known solution, one compile of the linearisation program per run, the history's
+timing split, the linearisation in parts, and one held-out evaluation per point. (Every method's
+exact resume after SIGKILL: test_resume.py.)"""
 
 import json
 import logging
@@ -10,12 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tuning_cases
 from jax.flatten_util import ravel_pytree
 
-from auvjax import make_system, odin, paper_controller
-from tuning import config as tconfig, cost, members, optimize, params, solvers
-
-tconfig.register()
+import tuning
+from tuning import checkpoint, members, run
+from tuning.methods import gradient, solvers
 
 #: residual-form derivatives vs central finite differences, relative to the largest entry
 FD_RTOL = 1e-5
@@ -24,75 +25,19 @@ FD_STEP = 1e-5
 #: the two forms of the cost and gradient agree to round-off (float64)
 FORM_RTOL = 1e-10
 
-SMALL = dict(
-    horizon=1.0,
-    dt=0.05,
-    segment=5,
-    batch=2,
-    heldout=2,
-    iterations=6,
-    eval_every=2,
-    refresh_every=3,
-    patience=10,
-)
-
-
-def _problem(dtype, **over):
-    sec = tconfig.validate({**tconfig.DEFAULTS, **SMALL, **over})
-    system = make_system(odin(dtype), paper_controller("passive", "printed", dtype=dtype))
-    pr = optimize.make_problem(
-        system, params.space_from_config(sec), cost.settings_from_config(sec)
-    )
-    return pr, sec
-
 
 @pytest.fixture(scope="module")
 def small():
-    return _problem(jnp.float32)
-
-
-@pytest.mark.parametrize(
-    "over",
-    [
-        dict(optimizer="lm"),
-        dict(optimizer="lbfgs"),
-        dict(optimizer="adam"),
-        dict(optimizer="adam", refresh_every=1),
-        dict(optimizer="lm", coarse_iterations=3, coarse_dt=0.1, coarse_horizon=1.0),
-    ],
-    ids=["lm", "lbfgs", "adam", "adam-fresh-poses", "lm-multi-fidelity"],
-)
-def test_interrupted_run_resumes_to_bit_identical_gains(small, tmp_path, over):
-    pr, sec = small
-    rs = optimize.run_settings_from_config({**sec, **over})
-    full = optimize.tune(pr, rs, tmp_path / "full", progress=False)
-
-    def interrupt(entry):
-        if entry["iteration"] == 4:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        optimize.tune(pr, rs, tmp_path / "cut", progress=False, callback=interrupt)
-    assert json.loads((tmp_path / "cut" / "checkpoint.json").read_text())["iteration"] == 4
-    resumed = optimize.tune(pr, rs, tmp_path / "cut", resume=True, progress=False)
-    assert resumed.iterations == full.iterations == SMALL["iterations"]
-    for k in full.best_theta:
-        np.testing.assert_array_equal(resumed.best_theta[k], full.best_theta[k])
-        np.testing.assert_array_equal(resumed.last_theta[k], full.last_theta[k])
-    key = ("train_cost", "heldout_cost", "values", "rollouts")
-    assert [{k: h[k] for k in key} for h in resumed.history] == [
-        {k: h[k] for k in key} for h in full.history
-    ]
-    assert full.history[-1]["values"] != full.history[0]["values"]  # the run moved
+    return tuning_cases.problem(jnp.float32)
 
 
 @pytest.fixture(scope="module")
 def small64():
-    return _problem(jnp.float64, params="k_d k_v lam delta alpha k1")
+    return tuning_cases.problem(jnp.float64, params="k_d k_v lam delta alpha k1")
 
 
 def _theta_off_paper(pr):
-    theta = optimize.initial_theta(pr)
+    theta = tuning.initial_theta(pr)
     # away from the paper's gains, so that no symmetry makes an entry vanish by accident
     return {k: v + 0.1 * (i + 1) for i, (k, v) in enumerate(theta.items())}
 
@@ -217,15 +162,19 @@ def test_lm_update_is_numpy_on_the_host():
 def test_checkpoint_keeps_a_host_solvers_state_numpy(tmp_path):
     """A host solver's state comes back from the checkpoint as the NumPy arrays it was, float64
     bit for bit (through jnp it would become device arrays, and float32 where x64 is off, as it
-    is outside the tests)."""
+    is outside the tests); a JAX leaf comes back a JAX array of its dtype, a Python scalar as
+    itself."""
     state = solvers.lm(1e-3).init(np.zeros(3, np.float32))._replace(mu=np.asarray(1 / 3))
-    carry = (state, jnp.zeros(3, jnp.float32))
+    carry = (state, jnp.zeros(3, jnp.float32), 7, 0.25)
     x = np.zeros(3, np.float32)
-    optimize._save_checkpoint(tmp_path, {"iteration": 1}, x, x, carry, None)
-    _, _, _, (loaded, _) = optimize._load_checkpoint(tmp_path, jnp.asarray(x), carry)
+    checkpoint.save(tmp_path, {"iteration": 1}, *checkpoint.frozen(carry, x), None)
+    _, (loaded, pt, n, f), best = checkpoint.load(tmp_path, carry, x)
     for new, old in zip(loaded, state, strict=True):
         assert isinstance(new, np.ndarray) and new.dtype == old.dtype, (new, old)
         np.testing.assert_array_equal(new, old)
+    assert isinstance(pt, jax.Array) and pt.dtype == jnp.float32
+    assert (n, f) == (7, 0.25) and type(n) is int and type(f) is float
+    assert isinstance(best, np.ndarray) and best.dtype == np.float32
 
 
 def test_lm_holds_an_unknown_on_its_bound():
@@ -249,14 +198,14 @@ def test_lm_holds_an_unknown_on_its_bound():
 
 
 def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles(caplog):
-    pr, sec = _problem(jnp.float32)  # a problem of its own: no program compiled before
-    rs = optimize.run_settings_from_config({**sec, "heldout_program": "shared"})
+    # a problem of its own: no program compiled before
+    pr, settings = tuning_cases.problem(jnp.float32, heldout_program="shared", iterations=6)
     # the global flag, not the context manager: the programs compile in threads of their own
-    # (optimize._Compiler), which a thread-local setting would not reach
+    # (gradient._Compiler), which a thread-local setting would not reach
     jax.config.update("jax_log_compiles", True)
     try:
         with caplog.at_level(logging.WARNING):
-            res = optimize.tune(pr, rs, progress=False)
+            res = run.tune(pr, settings, progress=False)
     finally:
         jax.config.update("jax_log_compiles", False)
     programs = [
@@ -276,13 +225,12 @@ def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles
 
 
 def test_history_records_compile_times_and_the_split_of_each_iteration(small, tmp_path):
-    pr, sec = small
-    rs = optimize.run_settings_from_config(sec)
-    res = optimize.tune(pr, rs, tmp_path, progress=False)
+    pr, settings = small
+    res = run.tune(pr, settings, tmp_path, progress=False)
     saved = json.loads((tmp_path / "history.json").read_text())
     assert saved["compile_s"] == pytest.approx(res.compile_s)
     entries = saved["iterations"][1:]
-    assert len(entries) == SMALL["iterations"]
+    assert len(entries) == settings.iterations
     for h in entries:
         assert set(h["split"]) == {"compute_s", "heldout_s", "host_s"}
         assert all(v >= 0 for v in h["split"].values())
@@ -292,24 +240,16 @@ def test_history_records_compile_times_and_the_split_of_each_iteration(small, tm
 
 def test_race_table_reports_the_time_each_method_reached_each_baseline():
     from tuning import report
-    from tuning.baseline import BaselineResult
-    from tuning.optimize import TuneResult
 
     hist = [
         dict(iteration=i, wall_s=10.0 + i, heldout_cost=c) for i, c in enumerate([1.0, 0.8, 0.7])
     ]
-    res = TuneResult({}, {}, hist, 0.7, 2, False, 64, 12.5, {"linearisation": 9.0})
-    base = BaselineResult(
-        "cmaes",
-        {},
-        [
-            dict(generation=g, wall_s=2.0 * g + 5, heldout_cost=c)
-            for g, c in enumerate([1.0, 0.9, 0.75])
-        ],
-        128,
-        9.0,
-        {"evaluation": 4.0},
-    )
+    res = run.Tuned("lm", {}, {}, hist, 0.7, 0.7, 2, False, 64, 12.5, {"linearisation": 9.0})
+    history = [
+        dict(iteration=g, wall_s=2.0 * g + 5, heldout_cost=c)
+        for g, c in enumerate([1.0, 0.9, 0.75])
+    ]
+    base = run.Tuned("cmaes", {}, {}, history, 0.75, 0.75, 2, False, 128, 9.0, {"evaluation": 4.0})
     rows = report.race_rows("lm", res, [base])
     assert [r["method"] for r in rows] == ["gradient (lm)", "cmaes"]
     # the gradient reached CMA-ES's final 0.75 at its second point; CMA-ES at its last
@@ -319,23 +259,21 @@ def test_race_table_reports_the_time_each_method_reached_each_baseline():
     assert len(text) == 4 and "to cmaes final, s" in text[0] and "12.0" in text[2]
 
 
-def test_linearisation_in_parts_tunes_as_one_call(small, monkeypatch):
+def test_linearisation_in_parts_tunes_as_one_call(monkeypatch):
     """The members split into two parts, each a call of one single-device program from a
-    thread of its own (optimize.lin_parts, what a CPU host with two devices runs), give the run
+    thread of its own (gradient.lin_parts, what a CPU host with two devices runs), give the run
     of one call over all of them: the parts' Linearisations combine (members.combine: means of
     the means, per-member costs in member order, which the held-out cost reads) to the whole's,
     so the held-out costs and gains agree to rounding."""
-    pr, sec = small
     # 9 held-out poses: the held-out chunk's 10 members fill both parts (5 each)
-    rs = optimize.run_settings_from_config({**sec, "optimizer": "lm", "heldout": 9})
-    one = optimize.tune(pr, rs, progress=False)
-    monkeypatch.setattr(optimize, "lin_parts", lambda rs, n: 2)
-    two = optimize.tune(pr, rs, progress=False)
-    key = ("train_cost", "heldout_cost")
+    pr, settings = tuning_cases.problem(jnp.float32, optimizer="lm", heldout=9)
+    one = run.tune(pr, settings, progress=False)
+    monkeypatch.setattr(gradient, "lin_parts", lambda settings, n: 2)
+    two = run.tune(pr, settings, progress=False)
     for a, b in zip(one.history, two.history, strict=True):
-        for k in key:
-            if a[k] is None:
-                assert b[k] is None
+        for k in ("train_cost", "heldout_cost"):
+            if a.get(k) is None:
+                assert b.get(k) is None
             else:
                 np.testing.assert_allclose(b[k], a[k], rtol=1e-9, err_msg=k)
     for k in one.best_theta:
@@ -348,11 +286,10 @@ def test_heldout_set_is_evaluated_once_per_point(monkeypatch):
     rejected LM step) reuses the held-out cost of that point: the held-out chunk is rolled out
     once per distinct point of the history, and the history is that of every evaluation."""
     calls = []
-    stage_calls = optimize._stage_calls
+    lin_program = gradient._lin_program
 
     def counting(*args, **kwargs):
-        c = stage_calls(*args, **kwargs)
-        lin = c["lin"]
+        lin = lin_program(*args, **kwargs)
 
         def wrapped(x, stack, idx, part):
             if int(part) == 0:
@@ -360,21 +297,19 @@ def test_heldout_set_is_evaluated_once_per_point(monkeypatch):
             return lin(x, stack, idx, part)
 
         wrapped.lower = lin.lower
-        c["lin"] = wrapped
-        return c
+        return wrapped
 
-    monkeypatch.setattr(optimize, "_stage_calls", counting)
-    pr, sec = _problem(jnp.float32, iterations=8)
-    rs = optimize.run_settings_from_config(
-        {**sec, "optimizer": "lm", "heldout_program": "shared", "eval_every": 1}
+    monkeypatch.setattr(gradient, "_lin_program", counting)
+    pr, settings = tuning_cases.problem(
+        jnp.float32, optimizer="lm", iterations=8, heldout_program="shared", eval_every=1
     )
-    res = optimize.tune(pr, rs, progress=False)
+    res = run.tune(pr, settings, progress=False)
     values = [h["values"] for h in res.history]
     distinct = 1 + sum(a != b for a, b in zip(values, values[1:], strict=False))
     assert distinct < len(values)  # the first iteration does not move
     # entry 0 of the stack is the held-out chunk; the rest are training batches
     assert calls.count(0) == distinct, (calls, distinct)
-    assert len(calls) - calls.count(0) == rs.iterations
+    assert len(calls) - calls.count(0) == settings.iterations
     costs = [h["heldout_cost"] for h in res.history]
     for a, b, ca, cb in zip(values, values[1:], costs, costs[1:], strict=False):
         if a == b:

@@ -106,4 +106,4 @@ def test_bad_target_and_save_grid():
         controller.make_controller(controller.make_gains(), (), [0, 0, 0, 0, 2.0, 0])
     system = A.make_system(A.odin(), A.paper_controller())
     with pytest.raises(ValueError, match="save_every"):
-        A.rollout(system, A.initial_state(system, np.zeros(6)), 0.01, 100, save_every=7)
+        A.rollout(system, A.initial_state(system, np.zeros(6)), 0.01, 100, sim=A.Sim(save_every=7))

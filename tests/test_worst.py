@@ -4,6 +4,7 @@ searched current and plant) equals forward mode and central differences in float
 case re-simulates to its reported value, ``worst.json`` has its keys, and bad input gets one line
 and exit status 2."""
 
+import dataclasses
 import json
 import tomllib
 from importlib import metadata
@@ -14,10 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import tuning
 from auvjax import cli, config as scenario
-from tuning import config as tconfig, cost, sampling, worst
-
-tconfig.register()
+from tuning import config as tconfig, cost, report, run, worst
+from tuning.methods import minmax
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Central-difference step in unit coordinates (1 unit = 8 m of position, 0.3 rad of angle) and
@@ -27,7 +28,7 @@ GRAD_RTOL = 1e-6
 #: The worst case simulated again (a different program form, float32): round-off only.
 RESIM_RTOL = 1e-4
 #: A short horizon keeps each compile and rollout to seconds.
-SHORT = dict(horizon=2.0, dt=0.05, segment=10)
+SHORT = {"cost.t_final": 2.0, "cost.dt": 0.05, "cost.segment": 10}
 
 
 @pytest.fixture
@@ -36,7 +37,7 @@ def entry_points(monkeypatch):
     installed metadata may predate them)."""
     declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
     eps = declared[cli.ENTRY_POINT_GROUP]
-    assert eps["worst"] == "tuning.worst_cli:register"
+    assert eps["worst"] == "tuning.cli.worst:register"
 
     def entry_points(group):
         return metadata.EntryPoints(metadata.EntryPoint(n, v, group) for n, v in eps.items())
@@ -67,17 +68,17 @@ def _problem(
         )
     if gains:
         cfg = scenario.merge(cfg, {"controller": gains})
-    tsec = tconfig.validate({**cfg["tuning"], **SHORT})
+    settings = tuning.settings(SHORT)
     system = scenario.build_system(cfg, dtype)
     space = worst.make_space(
-        cfg["target"]["eta_d"],
-        tsec["pose_distance"],
-        tsec["pose_angle"],
+        cfg.target.eta_d,
+        settings.poses.distance,
+        settings.poses.angle,
         (-0.3, -0.2, 0.0) if current else None,
         (0.3, 0.2, 0.1) if current else None,
-        sampling.Perturbation() if plant else None,
+        settings.perturb if plant else None,
     )
-    cs = cost.settings_from_config(tsec, cfg["settle"])
+    cs = cost.settings_of(settings.cost, cfg.settle)
     return worst.make_problem(system, cs, objective, space)
 
 
@@ -173,9 +174,9 @@ def test_objective_gradients_through_the_thruster_path():
 def test_worst_case_resimulates_to_the_reported_value():
     pr = _problem("cost", dtype=jnp.float32)
     for method in ("gradient", "random"):
-        res = worst.search(pr, method, budget=8, batch=4, progress=False, starts=4)
+        res = run.search_worst(pr, method, 8, batch=4, progress=False, starts=4)
         assert res.rollouts == 8 and len(res.curve) == 2
-        e = worst.method_entry(pr, res)
+        e = report.worst_entry(pr, res)
         assert e["rel_diff"] < RESIM_RTOL, e
         # the reported case lies in the set and its curve never decreases
         r = np.linalg.norm(np.asarray(e["eta0"][:3]) - np.asarray(pr.space.eta_d[:3]))
@@ -203,7 +204,7 @@ def test_worst_json(tmp_path, entry_points):
     for e in d["methods"].values():
         assert {"worst_cost", "eta0", "rollouts", "current", "plant", "curve"} <= set(e)
         assert e["rollouts"] == 4 and len(e["eta0"]) == 6 and len(e["current"]) == 3
-        assert set(e["plant"]) == {"mass", "added_mass", "drag", "buoyancy"}
+        assert set(e["plant"]) == {"mass", "added_mass", "damping", "volume"}
         assert e["rel_diff"] < RESIM_RTOL
     assert (out / "worst_curve.png").stat().st_size > 1000
 
@@ -214,7 +215,7 @@ def test_worst_json(tmp_path, entry_points):
         (["--budget", "0"], "--budget"),
         (["--objective", "overshoot"], "--objective"),
         (["--current-lo", "0", "0", "0", "--current-hi", "-1", "0", "0"], "--current-lo"),
-        (["--set", "tuning.pose_distance=[3.0, 1.0]"], "tuning.pose_distance"),
+        (["--set", "tuning.poses.distance=[3.0, 1.0]"], "tuning.poses.distance"),
         (["--methods", "gradient,annealing"], "--methods"),
         (["--objective", "peak_thrust"], "--objective"),
     ],
@@ -242,45 +243,45 @@ def test_thrust_cost_monitor_equals_its_residuals():
     """Effort "thrust" (the vehicle preset's cost): the monitor's cost equals the sum of the
     squared residuals the Levenberg-Marquardt solver works on (float64), and it charges the
     saturation term."""
-    from tuning import members, optimize, params
+    from tuning import members, params
 
     cfg = scenario.merge(
         scenario.load_config(),
         {"actuators": {"thrusters": "odin", "lag": True, "saturation": "tanh", "tau_max": 500.0}},
     )
-    tsec = tconfig.validate({**cfg["tuning"], **SHORT, "effort": "thrust", "w_saturation": 2.0})
+    settings = tuning.settings({**SHORT, "cost.effort": "thrust", "cost.w_saturation": 2.0})
     system = scenario.build_system(cfg, jnp.float64)
-    space = params.space_from_config(tsec)
-    cs = cost.settings_from_config(tsec, cfg["settle"])
-    pr = optimize.make_problem(system, space, cs)
-    theta = optimize.initial_theta(pr)
+    space = params.space_of(settings)
+    cs = cost.settings_of(settings.cost, cfg.settle)
+    pr = tuning.make_problem(system, space, cs)
+    theta = tuning.initial_theta(pr)
     eta0 = jnp.asarray([[9.5, 1.0, 5.5, 0.3, 0.1, 0.25], [6.0, -2.0, 4.0, 0.0, 0.3, 0.1]])
     res = members.results(pr, members.broadcast(theta, 2), eta0)
     r = members.residuals(pr, members.broadcast(theta, 2), eta0)
     assert r.r.shape[-1] == 6 + 2 * system.actuator.thrusters.n
     np.testing.assert_allclose(res.cost, np.sum(np.asarray(r.r) ** 2, axis=(1, 2)), rtol=1e-10)
-    no_sat = optimize.make_problem(system, space, cs._replace(w_saturation=0.0))
+    no_sat = tuning.make_problem(system, space, cs._replace(w_saturation=0.0))
     lower = members.results(no_sat, members.broadcast(theta, 2), eta0).cost
     assert np.all(np.asarray(res.cost) > np.asarray(lower))
 
 
-def test_minmax_preset_refuses_a_robust_or_non_adam_run(tmp_path, capsys):
+def test_minmax_preset_refuses_a_robust_run(tmp_path, capsys):
     status = cli.main(
         ["tune", "--preset", "minmax", "--set", "tuning.robust=true", "--out", str(tmp_path)]
     )
     err = capsys.readouterr().err.strip()
-    assert status == 2 and err.startswith("auvjax: error: tuning.minmax_every"), err
+    assert status == 2 and err.startswith("auvjax: error: tuning.robust"), err
 
 
 @pytest.mark.parametrize(
     "setting, key",
     [
-        ('tuning.minmax_objective="max"', "minmax_objective"),
-        ("tuning.minmax_q=1.5", "minmax_q"),
-        ("tuning.minmax_temperature=0", "minmax_temperature"),
-        ("tuning.minmax_w_average=1.0", "minmax_w_average"),
-        ("tuning.minmax_keep=17", "minmax_keep"),
-        ("tuning.minmax_warmup=40", "minmax_warmup"),
+        ('tuning.minmax.objective="max"', "minmax.objective"),
+        ("tuning.minmax.q=1.5", "minmax.q"),
+        ("tuning.minmax.temperature=0", "minmax.temperature"),
+        ("tuning.minmax.w_average=1.0", "minmax.w_average"),
+        ("tuning.minmax.keep=17", "minmax.keep"),
+        ("tuning.minmax.warmup=40", "minmax.warmup"),
     ],
 )
 def test_minmax_bad_objective_settings_one_line_exit_2(tmp_path, capsys, setting, key):
@@ -300,30 +301,30 @@ EDGE = [11.729, 3.0909, -1.3672, 0.316, 0.45, 0.4664]
 
 
 def _penalty_problem(w_divergence, dtype=jnp.float64):
-    from tuning import optimize, params
+    from tuning import params
 
     cfg = scenario.merge(scenario.load_config(), {"controller": STIFF})
-    tsec = tconfig.validate({**cfg["tuning"], **SHORT, "w_divergence": w_divergence})
+    settings = tuning.settings({**SHORT, "cost.w_divergence": w_divergence})
     system = scenario.build_system(cfg, dtype)
-    space = params.space_from_config(tsec)
-    return optimize.make_problem(system, space, cost.settings_from_config(tsec, cfg["settle"]))
+    space = params.space_of(settings)
+    return tuning.make_problem(system, space, cost.settings_of(settings.cost, cfg.settle))
 
 
 def test_divergence_penalty_gradient_near_the_singularity():
-    """The smooth divergence penalty (``tuning.w_divergence``) near the Euler singularity: its
+    """The smooth divergence penalty (``tuning.cost.w_divergence``) near the Euler singularity: its
     gradient in the gains is finite and nonzero, and the cost's forward-mode gradient equals
     central differences (float64); with the weight at 0 the cost is the plain one."""
     from jax.flatten_util import ravel_pytree
 
     from auvjax.closed_loop import initial_state
     from auvjax.rollouts import rollout
-    from tuning import optimize, params
+    from tuning import params
 
     on, off = _penalty_problem(1000.0), _penalty_problem(0.0)
     eta0 = jnp.asarray(NEAR, jnp.float64)
     traj, summ = rollout(on.system, initial_state(on.system, eta0), 0.05, 40, store=True)
     assert not bool(summ.diverged) and float(jnp.max(jnp.abs(traj.eta[:, 4]))) > 1.3
-    x0, unravel = ravel_pytree(optimize.initial_theta(on))
+    x0, unravel = ravel_pytree(tuning.initial_theta(on))
 
     def costs(x):
         """(cost with the penalty, cost without it, diverged) at gains x."""
@@ -356,10 +357,10 @@ def test_divergence_penalty_monitor_equals_residuals_and_stored_sum():
     """The penalty's monitor integral equals its residual row (the cost is the residuals' sum
     of squares) and the trapezoid sum over the stored trajectory (float64); the worst-case
     search's cost is the tuning's."""
-    from tuning import members, optimize
+    from tuning import members
 
     pr = _penalty_problem(1000.0)
-    theta = optimize.initial_theta(pr)
+    theta = tuning.initial_theta(pr)
     eta0 = jnp.asarray([NEAR, [6.0, -2.0, 4.0, 0.0, 0.3, 0.1]], jnp.float64)
     res = jax.jit(lambda th, e: members.results(pr, members.broadcast(th, 2), e))(theta, eta0)
     r = jax.jit(lambda th, e: members.residuals(pr, members.broadcast(th, 2), e))(theta, eta0)
@@ -376,12 +377,10 @@ def test_divergence_penalty_monitor_equals_residuals_and_stored_sum():
 def test_pool_ascent_does_not_step_into_divergence():
     """A min-max pool member whose ascent step would end where the gains diverge keeps its
     start (and is reported held); a member elsewhere takes its step."""
-    from tuning import minmax, optimize
-
     pr = _penalty_problem(1000.0, jnp.float32)
     sp = worst.make_space(np.asarray(pr.system.ctrl.eta_d), [1.0, 8.0], 0.3)
     wp = worst.make_problem(pr.system, pr.cs, "cost", sp)
-    theta = optimize.initial_theta(pr)
+    theta = tuning.initial_theta(pr)
     z = jnp.asarray([NEAR, [6.0, -2.0, 4.0, 0.0, 0.1, 0.1]], jnp.float32)
     # one evaluation (one compile): the edge diverges, the pool's two starts do not
     div = np.asarray(worst.values(wp, jnp.concatenate([jnp.asarray([EDGE], z.dtype), z])).diverged)
@@ -405,8 +404,6 @@ def test_minmax_objective_weights_the_pools_worst_members():
     mean's direction."""
     from jax.flatten_util import ravel_pytree
 
-    from tuning import minmax, optimize
-
     costs = jnp.asarray([1.0, 3.0, 2.0, 5.0, 0.5, 0.7])
     usable = jnp.asarray([True, True, True, False, True, True])  # member 3 diverged
     w = np.asarray(minmax.objective_weights(costs, usable, 4, "cvar", 0.5, w_average=0.2))
@@ -418,7 +415,7 @@ def test_minmax_objective_weights_the_pools_worst_members():
     np.testing.assert_allclose(w, np.full(6, 1 / 6), rtol=1e-7)
 
     pr = _penalty_problem(0.0, jnp.float32)
-    theta = optimize.initial_theta(pr)
+    theta = tuning.initial_theta(pr)
     eta0 = jnp.asarray(
         [
             [6.0, -2.0, 4.0, 0.0, 0.1, 0.1],
@@ -429,7 +426,7 @@ def test_minmax_objective_weights_the_pools_worst_members():
     )
     c, g, ok = minmax.member_gradients(pr)(theta, eta0)
     assert np.all(np.asarray(ok))
-    c_mean, g_mean, _ = optimize.batch_gradient(pr, "forward")(theta, eta0, None)
+    c_mean, g_mean, _ = pr.programs.gradient["forward"](theta, eta0, None)
     flat = np.asarray(ravel_pytree(g_mean)[0])
     w = minmax.objective_weights(c, ok, 3, "mean")
     np.testing.assert_allclose(np.asarray(w @ g), flat, rtol=1e-4, atol=1e-6 * np.abs(flat).max())
@@ -440,19 +437,27 @@ def test_minmax_objective_weights_the_pools_worst_members():
     assert np.asarray(w).tolist() == [1.0 if b == worst_b else 0.0 for b in range(3)]
     # (that pose three times: the same program as above, no second compile)
     again = jnp.repeat(eta0[worst_b : worst_b + 1], 3, axis=0)
-    _, g_one, _ = optimize.batch_gradient(pr, "forward")(theta, again, None)
+    _, g_one, _ = pr.programs.gradient["forward"](theta, again, None)
     one = np.asarray(ravel_pytree(g_one)[0])
     np.testing.assert_allclose(np.asarray(w @ g), one, rtol=1e-4, atol=1e-6 * np.abs(one).max())
     # and it is not the mean's direction
     assert np.linalg.norm(one - flat) > 0.1 * np.linalg.norm(flat)
 
 
-def test_minmax_run_cannot_resume(tmp_path, capsys):
-    """The one tuning entry point (``tuning.run``) refuses --resume for a min-max run, which
-    writes no checkpoint."""
-    status = cli.main(["tune", "--preset", "minmax", "--resume", "--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip()
-    assert status == 2 and err.startswith("auvjax: error: --resume"), err
+def test_minmax_scores_its_gains_by_its_objective_on_the_heldout_set():
+    """A min-max run picks its gains by the held-out objective (the mean of the costliest
+    quarter blended with the mean), not by the mean, and reports both."""
+    costs = np.array([1.0, 2.0, 3.0, 10.0])
+    mm = tuning.Tuning().minmax
+    assert (mm.objective, mm.q, mm.w_average) == ("cvar", 0.25, 0.35)
+    assert minmax.heldout_objective(costs, mm) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
+    assert minmax.heldout_objective(costs, dataclasses.replace(mm, objective="mean")) == 4.0
+    soft = dataclasses.replace(mm, objective="softmax")
+    # t = 0.05 * 4 = 0.2: the smooth maximum is the maximum to rounding; t = 4: log-sum-exp
+    assert minmax.heldout_objective(costs, soft) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
+    lse = 4.0 * np.log(np.sum(np.exp(costs / 4.0)))
+    warm = dataclasses.replace(soft, temperature=1.0)
+    assert minmax.heldout_objective(costs, warm) == pytest.approx(0.65 * lse + 0.35 * 4.0)
 
 
 def test_vehicle_preset_starting_gains_yield_to_a_config_and_set(tmp_path):
@@ -460,17 +465,17 @@ def test_vehicle_preset_starting_gains_yield_to_a_config_and_set(tmp_path):
     gives gains of its own (a tuned gains.toml passed back keeps its values)."""
     import argparse
 
-    from tuning import cli as tune_cli
+    from tuning.cli import load_config
 
     def controller(config=None, overrides=()):
         args = argparse.Namespace(config=config, overrides=list(overrides), preset="vehicle")
-        return tune_cli.load_settings(args)[0]["controller"]
+        return load_config(args).controller
 
     start = tconfig.START_PRESETS["vehicle"]["controller"]
     c = controller()
-    assert c["k_d"] == start["k_d"] and c["k_v"] == start["k_v"]
+    assert list(c.k_d) == start["k_d"] and list(c.k_v) == start["k_v"]
     path = tmp_path / "gains.toml"
     path.write_text("[controller]\nk_d = 200.0\n")
     c = controller(str(path))
-    assert c["k_d"] == 200.0 and c["k_v"] == start["k_v"]
-    assert controller(str(path), ["controller.k_d=150.0"])["k_d"] == 150.0
+    assert c.k_d == 200.0 and list(c.k_v) == start["k_v"]
+    assert controller(str(path), ["controller.k_d=150.0"]).k_d == 150.0

@@ -7,6 +7,7 @@ The curated API::
     settings = tuning.settings({"iterations": 20, "cost.t_final": 10.0})
     result = tuning.tune(problem, settings)                 # the method settings.optimizer names
     tuning.gains(problem, result.best_theta)                # the config's keys of the tuned gains
+    tuning.evaluate(problem, result.best_theta, *tuning.heldout_draw(problem, settings))
 
 The floors, bottom up: the ``[tuning]`` schema (``config``); the problem and its pieces
 (``params``, ``cost``, ``sampling``, ``members``, ``problem``, the worst-case problem ``worst``);
@@ -18,7 +19,8 @@ commands (``cli``).
 from tuning import config as _config
 from tuning.config import PRESETS as PRESETS, Tuning as Tuning, settings as settings
 from tuning.methods import build as plan
-from tuning.params import as_config as _as_config
+from tuning import params as _params
+from tuning.figures import before_after_figure as before_after_figure, curve_figure as curve_figure
 from tuning.problem import (
     Problem as Problem,
     from_config as from_config,
@@ -41,11 +43,25 @@ _config.register()
 def gains(problem: Problem, theta) -> dict[str, dict]:
     """The tuned values of ``theta`` under the scenario config's keys (``[controller]``,
     ``[regions]``): what ``gains.toml`` holds."""
-    return _as_config(problem.space, theta, problem.system)
+    return _params.as_config(problem.space, theta, problem.system)
+
+
+def describe(problem: Problem, theta) -> str:
+    """The tuned values of ``theta`` as one short line (``k_d=300 k_v=400 ...``)."""
+    return _params.describe(problem.space, theta)
+
+
+def with_gains(problem: Problem, theta):
+    """The problem's closed loop (``auvjax.closed_loop.System``) with the gains of ``theta``."""
+    return _params.apply(problem.space, theta, problem.system)
 
 
 __all__ = [
     "PRESETS",
+    "before_after_figure",
+    "curve_figure",
+    "describe",
+    "with_gains",
     "Found",
     "Problem",
     "Tuned",

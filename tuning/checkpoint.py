@@ -58,7 +58,9 @@ def thaw(kinds: list[str], arrays: list[np.ndarray], template: Any) -> Any:
     of the kind and dtype it was saved as, a JAX leaf placed as the template's leaf is."""
     leaves0, treedef = jax.tree.flatten(template)
     if len(leaves0) != len(kinds):
-        raise ValueError(f"--resume: the checkpoint holds {len(kinds)} leaves, the run {len(leaves0)}")
+        raise ValueError(
+            f"--resume: the checkpoint holds {len(kinds)} leaves, the run {len(leaves0)}"
+        )
     out = []
     for kind, a, t in zip(kinds, arrays, leaves0, strict=True):
         if kind == "pickle":

@@ -66,7 +66,8 @@ class Cost:
     dt: float = number(0.05, "integration step of the cost rollouts, s", positive)
     method: str = text("rk4", "integrator of the cost rollouts (as sim.method)", one_of(METHODS))
     segment: int = integer(
-        25, "steps per checkpointed segment of reverse-mode gradients (divides t_final/dt)",
+        25,
+        "steps per checkpointed segment of reverse-mode gradients (divides t_final/dt)",
         at_least(1),
     )
     w_error: float = number(
@@ -76,12 +77,16 @@ class Cost:
         1.0, "weight of the effort term (1/T) int |(tau - g)/torque_scale|^2 dt", nonneg
     )
     error_scale: tuple = vector(
-        (1.0, 1.0, 1.0, 0.1, 0.1, 0.1), "pose-error scales [m, m, m, rad, rad, rad]",
-        schema.length(6), positive,
+        (1.0, 1.0, 1.0, 0.1, 0.1, 0.1),
+        "pose-error scales [m, m, m, rad, rad, rad]",
+        schema.length(6),
+        positive,
     )
     torque_scale: tuple = vector(
-        (1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0), "effort scales [N, N, N, N m, N m, N m]",
-        schema.length(6), positive,
+        (1000.0, 1000.0, 1000.0, 100.0, 100.0, 100.0),
+        "effort scales [N, N, N, N m, N m, N m]",
+        schema.length(6),
+        positive,
     )
     divergence_cost: float = number(
         100.0, "cost of a rollout that diverged (its gradient counts as zero)", positive
@@ -109,9 +114,13 @@ class Cost:
 
     def check(self):
         if self.n_steps % self.segment:
-            raise Invalid("segment", f"must divide the number of steps ({self.n_steps} = t_final / dt)")
+            raise Invalid(
+                "segment", f"must divide the number of steps ({self.n_steps} = t_final / dt)"
+            )
         if self.w_error == 0 and self.w_torque == 0:
-            raise Invalid("w_error", "w_error and w_torque are both zero: the cost would be constant")
+            raise Invalid(
+                "w_error", "w_error and w_torque are both zero: the cost would be constant"
+            )
 
 
 #: The tuning's pose set: the scenario's ``[poses]`` keys with the tuning's defaults.
@@ -137,7 +146,9 @@ def _bound(lo: float, hi: float, name: str) -> Any:
     return vector((lo, hi), f"[lo, hi] of {name}, 0 < lo < hi", _box)
 
 
-@table("Box of each tunable parameter, [lo, hi] with 0 < lo < hi: the parametrisation never leaves it.")
+@table(
+    "Box of each tunable parameter, [lo, hi] with 0 < lo < hi: the parametrisation never leaves it."
+)
 class Bounds:
     k_d: tuple = _bound(10.0, 3000.0, "k_d")
     k_v: tuple = _bound(10.0, 3000.0, "k_v")
@@ -217,7 +228,9 @@ class Minmax:
     every: int = integer(5, "refresh the adversarial pool every n steps", at_least(1))
     pool: int = integer(16, "starts in the adversarial pool", at_least(1))
     steps: int = integer(8, "projected ascent steps of the pool per refresh", at_least(1))
-    lr: float = number(0.2, "Adam step of the pool's ascent, in unit coordinates of the pose set", positive)
+    lr: float = number(
+        0.2, "Adam step of the pool's ascent, in unit coordinates of the pose set", positive
+    )
     objective: str = text(
         "cvar",
         "the gains' objective: mean (mean cost over pool and fresh batch) | cvar (mean of the "
@@ -275,8 +288,17 @@ RENAMED = (
     *(
         Rename(k, f"cost.{k}")
         for k in (
-            "dt", "method", "segment", "w_error", "w_torque", "error_scale", "torque_scale",
-            "divergence_cost", "w_divergence", "effort", "w_saturation",
+            "dt",
+            "method",
+            "segment",
+            "w_error",
+            "w_torque",
+            "error_scale",
+            "torque_scale",
+            "divergence_cost",
+            "w_divergence",
+            "effort",
+            "w_saturation",
         )
     ),
     Rename("pose_distance", "poses.distance"),
@@ -289,7 +311,10 @@ RENAMED = (
     Rename("coarse_dt", "coarse.dt"),
     Rename("coarse_horizon", "coarse.t_final"),
     Rename("baseline", "baseline.method", when=lambda v: isinstance(v, str)),
-    *(Rename(f"baseline_{k}", f"baseline.{k}") for k in ("rollouts", "batch", "sigma", "eval_every")),
+    *(
+        Rename(f"baseline_{k}", f"baseline.{k}")
+        for k in ("rollouts", "batch", "sigma", "eval_every")
+    ),
     Rename("minmax_every", "minmax.every", also=_was_minmax, when=lambda v: v != 0),
     Rename(
         "minmax_every",
@@ -299,7 +324,17 @@ RENAMED = (
     ),
     *(
         Rename(f"minmax_{k}", f"minmax.{k}")
-        for k in ("pool", "steps", "lr", "objective", "q", "temperature", "w_average", "keep", "warmup")
+        for k in (
+            "pool",
+            "steps",
+            "lr",
+            "objective",
+            "q",
+            "temperature",
+            "w_average",
+            "keep",
+            "warmup",
+        )
     ),
     Rename("perturb_mass", "perturb.mass"),
     Rename("perturb_added_mass", "perturb.added_mass"),
@@ -342,8 +377,13 @@ class Tuning:
         "numbers, a fixed batch for n steps)",
         at_least(1),
     )
-    heldout: int = integer(64, "held-out poses (one fixed, separate draw); all reports use them", at_least(1))
-    robust: bool = flag(False, "train over perturbed plants ([tuning.perturb]; the controller's model stays nominal)")
+    heldout: int = integer(
+        64, "held-out poses (one fixed, separate draw); all reports use them", at_least(1)
+    )
+    robust: bool = flag(
+        False,
+        "train over perturbed plants ([tuning.perturb]; the controller's model stays nominal)",
+    )
     grad_mode: str = text(
         "forward",
         "forward (one jvp over B x P tangent members) | reverse (jax.grad through the "
@@ -351,8 +391,9 @@ class Tuning:
         one_of(GRAD_MODES),
     )
     eval_every: int = integer(
-        5, "held-out evaluation, history and checkpoint every n steps (early stopping and best "
-        "gains)", at_least(1),
+        5,
+        "held-out evaluation, history and checkpoint every n steps (early stopping and best gains)",
+        at_least(1),
     )
     heldout_program: str = text(
         "auto",
@@ -370,7 +411,9 @@ class Tuning:
     patience: int = integer(
         4, "stop after this many held-out evaluations without relative gain min_delta", at_least(1)
     )
-    min_delta: float = number(1e-3, "relative gain of the held-out cost that counts as progress", nonneg)
+    min_delta: float = number(
+        1e-3, "relative gain of the held-out cost that counts as progress", nonneg
+    )
     cost: Cost = sub(Cost)
     poses: Any = sub(Poses)
     bounds: Bounds = sub(Bounds)
@@ -386,7 +429,9 @@ class Tuning:
         if not self.params:
             raise Invalid("params", "nothing to tune (empty list)")
         if self.grad_mode == "reverse" and self.optimizer != "adam":
-            raise Invalid("grad_mode", "reverse mode is available with tuning.optimizer = adam only")
+            raise Invalid(
+                "grad_mode", "reverse mode is available with tuning.optimizer = adam only"
+            )
         if self.optimizer == "minmax":
             if self.robust:
                 raise Invalid("robust", "min-max tuning runs on nominal plants")
@@ -398,8 +443,10 @@ class Tuning:
 
 
 def register() -> bool:
-    """Register ``[tuning]`` with the scenario config (idempotent). Returns True."""
-    scenario.register("tuning", Tuning)
+    """Register ``[tuning]`` with the scenario config, unless a ``[tuning]`` is registered
+    already (idempotent). Returns True."""
+    if "tuning" not in scenario.sections():
+        scenario.register("tuning", Tuning)
     return True
 
 

@@ -56,10 +56,10 @@ import jax.numpy as jnp
 
 from auvjax.analysis import monitors
 from auvjax.closed_loop import System, initial_state
+from auvjax.config.sections import Settle, Sim as SimTable
 from auvjax.dynamics import restoring
 from auvjax.kinematics import PITCH_LIMIT
 from auvjax.layout import sum_rows
-from auvjax.config.sections import Settle, Sim as SimTable
 from auvjax.rollouts import Monitor, Sample, Sim, rollout
 
 

@@ -86,6 +86,8 @@ def before_after_figure(rows: Mapping[str, Mapping], title: str = "held-out set"
     fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
 def worst_figure(curves: dict, objective: str, title: str = ""):
     """Worst objective found against rollouts spent, one line per method (``curves``: name ->
     [[rollouts, worst], ...], or name -> list of such curves, one per seed)."""

@@ -81,11 +81,11 @@ class _Scorer:
         self.sign = 1.0 if evaluator.sense == "min" else -1.0
 
     def __call__(self, point) -> tuple[float, dict]:
-        host = [np.asarray(a) for a in jax.tree.leaves(jax.device_get(point))]
+        now = [np.asarray(a) for a in jax.tree.leaves(jax.device_get(point))]
         seen = self.last[0]
-        if seen is None or len(seen) != len(host) or not all(map(np.array_equal, seen, host)):
+        if seen is None or len(seen) != len(now) or not all(map(np.array_equal, seen, now)):
             record = {k: _plain(v) for k, v in self.evaluator.fn(point).items()}
-            self.last = (host, record)
+            self.last = (now, record)
         record = self.last[1]
         value = record[self.evaluator.key]
         return (math.inf if value is None else self.sign * value), record
@@ -120,7 +120,9 @@ class _Writer:
 
 
 def _described(describe, point) -> dict:
-    return {k: _plain(v) if np.ndim(v) == 0 else v for k, v in describe(jax.device_get(point)).items()}
+    return {
+        k: _plain(v) if np.ndim(v) == 0 else v for k, v in describe(jax.device_get(point)).items()
+    }
 
 
 def _start(method: Method, out, resume: bool, fingerprint: str, describe) -> tuple:
@@ -134,9 +136,17 @@ def _start(method: Method, out, resume: bool, fingerprint: str, describe) -> tup
             best_score=math.inf,
             best_iteration=0,
             bad_evals=0,
+            started=False,
             stopped_early=False,
             timed_out=False,
-            history=[dict(iteration=0, rollouts=0, train_cost=None, **_described(describe, method.point(state)))],
+            history=[
+                dict(
+                    iteration=0,
+                    rollouts=0,
+                    train_cost=None,
+                    **_described(describe, method.point(state)),
+                )
+            ],
         )
         return record, state, method.point(state)
     if out is None:
@@ -164,16 +174,16 @@ def _steps(method: Method, state, first: int, end: int, deadline: float | None):
 
 
 def _entries(record: dict, infos, points) -> list[dict]:
-    """The history entries of one block (cumulative rollouts, every info scalar, the host copy
+    """The history entries of one block (cumulative rollouts, every info scalar, a NumPy copy
     of the step's point under ``point``), the record's iteration and budget moved on."""
-    infos, hosts = jax.device_get((infos, points))
+    infos, copies = jax.device_get((infos, points))
     entries = []
-    for info, host in zip(infos, hosts, strict=True):
+    for info, copy in zip(infos, copies, strict=True):
         record["iteration"] += 1
         record["rollouts"] += int(info["rollouts"])
         entry = dict(iteration=record["iteration"], rollouts=record["rollouts"])
         entry.update({k: _plain(v) for k, v in info.items() if k != "rollouts"})
-        entry["point"] = host
+        entry["point"] = copy
         entries.append(entry)
     return entries
 
@@ -231,14 +241,16 @@ def run(
     )
     deadline = None if settings.time_limit_s is None else t_start + settings.time_limit_s
     try:
-        if history[0].get(evaluator.key) is None:
+        if not record["started"]:
             score, ev = scorer(method.point(state))
             history[0].update(ev, wall_s=time.perf_counter() - t_start)
-            record["best_score"] = score
+            record.update(best_score=score, started=True)
         while _go_on(record, settings):
             state, best, entries = _block(method, state, best, record, settings, scorer, deadline)
             for entry in entries:
-                entry.update(_described(describe, entry.pop("point")), wall_s=time.perf_counter() - t_start)
+                entry.update(
+                    _described(describe, entry.pop("point")), wall_s=time.perf_counter() - t_start
+                )
             history.extend(entries)
             snapshot = checkpoint.frozen(state, best)
             writer.submit(dict(record, history=list(history)), snapshot, metadata, dict(compile_s))
@@ -273,7 +285,7 @@ def _go_on(record: dict, settings: Settings) -> bool:
 
 def _block(method, state, best, record, settings, scorer, deadline):
     """One block of steps up to the next evaluation: the state after it, the best point, and
-    its history entries (each with its host ``point``, for the caller to describe)."""
+    its history entries (each with a NumPy copy of its ``point``, for the caller to describe)."""
     i = record["iteration"]
     end = min((i // settings.eval_every + 1) * settings.eval_every, settings.iterations)
     t0 = time.perf_counter()

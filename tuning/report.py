@@ -7,6 +7,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+
 from auvjax.analysis import statistics
 from tuning import params, worst
 from tuning.problem import Problem

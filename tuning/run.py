@@ -172,7 +172,12 @@ def search_worst(
     values = {k: np.asarray(v).item() for k, v in case.values._asdict().items()}
     curve = [[h["rollouts"], h["worst"]] for h in res.history[1:]]
     return Found(
-        method, float(case.value), np.asarray(case.z), values, res.rollouts, res.wall_s, curve,
+        method,
+        float(case.value),
+        np.asarray(case.z),
+        values,
+        res.rollouts,
+        res.wall_s,
+        curve,
         res.history,
     )
-

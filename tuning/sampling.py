@@ -61,7 +61,11 @@ def perturbed_plant(nominal: Vehicle, f) -> Vehicle:
     axis n). Traceable; NumPy in, NumPy out."""
     by = dict(zip(FACTORS, (f[..., j] for j in range(4)), strict=True))
     return mismatch.perturb(
-        nominal, mass=by["mass"], volume=by["volume"], added_mass=by["added_mass"], damping=by["damping"]
+        nominal,
+        mass=by["mass"],
+        volume=by["volume"],
+        added_mass=by["added_mass"],
+        damping=by["damping"],
     )
 
 

@@ -329,7 +329,9 @@ def values(
     cs = problem.cs
     key = noise_key(problem)
     base = problem.system if system is None else system
-    kw = dict(sim=cs.sim(for_gradient, checkpoint=for_gradient), store=False, monitors=problem.monitors)
+    kw = dict(
+        sim=cs.sim(for_gradient, checkpoint=for_gradient), store=False, monitors=problem.monitors
+    )
     if problem.space.dim == 6:
         x0 = jax.vmap(lambda e: initial_state(base, e, key=key))(z)
         x0 = jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), x0)
@@ -371,7 +373,9 @@ def _values_of(problem: Problem, summ) -> Values:
         return jnp.where(b, div, jnp.where(b, jnp.zeros_like(v), v))
 
     peak_f = peak_f if _thrusters(problem.system) is None else guard(peak_f)
-    return Values(guard(raw), guard(settle), peak_f, guard(peak_tau), guard(final), bad, settle_time)
+    return Values(
+        guard(raw), guard(settle), peak_f, guard(peak_tau), guard(final), bad, settle_time
+    )
 
 
 def objective_of(problem: Problem, v: Values) -> jax.Array:

@@ -45,7 +45,9 @@ def build_vehicle(cfg: Config, dtype=None):
     """The plant of ``cfg.vehicle``."""
     v = cfg.vehicle
     if v.file:
-        return _prefixed(f"vehicle.file ({v.file})", lambda: vehicle.load_vehicle_toml(v.file, dtype))
+        return _prefixed(
+            f"vehicle.file ({v.file})", lambda: vehicle.load_vehicle_toml(v.file, dtype)
+        )
     return _prefixed("vehicle.preset", lambda: vehicle.preset(v.preset, dtype))
 
 

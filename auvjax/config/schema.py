@@ -292,7 +292,7 @@ def whole_steps(t_final: float, dt: float, t_name: str, dt_name: str) -> int:
     """``t_final / dt`` as a whole number of steps that fits an int32; :class:`Invalid` naming
     the key ``t_name`` (or ``dt_name`` when there are too many steps) of the table."""
     if not t_final / dt <= MAX_STEPS:  # also inf: the scan's step count must fit an int32
-        raise Invalid(dt_name, f"{dt} gives more than {MAX_STEPS} steps up to {t_name}")
+        raise Invalid(dt_name, f"{dt} gives more than {MAX_STEPS} steps up to {{table}}.{t_name}")
     n = round(t_final / dt)
     if n < 1 or abs(n * dt - t_final) > 1e-9 * max(1.0, t_final):
         raise Invalid(t_name, f"must be a whole number of steps {dt_name} ({dt}), got {t_final}")
@@ -358,7 +358,8 @@ _EXPECTED = {
 
 class Invalid(ValueError):
     """A table's check failing on its key ``key`` (a field name, or a dotted path below the
-    table): :func:`parse` reports it as ``table.key: message``."""
+    table): :func:`parse` reports it as ``table.key: message``, with ``{table}`` in the message
+    replaced by the table's path (to name a sibling key)."""
 
     def __init__(self, key: str, message: str):
         super().__init__(f"{key}: {message}")
@@ -380,7 +381,7 @@ def _prefixed(where: str, fn: Callable[[], Any]) -> Any:
     try:
         return fn()
     except Invalid as e:
-        raise ValueError(f"{where}.{e.key}: {e.message}") from None
+        raise ValueError(f"{where}.{e.key}: {e.message.replace('{table}', where)}") from None
     except ValueError as e:
         msg = str(e)
         raise ValueError(msg if msg.startswith(where) else f"{where}: {msg}") from None
@@ -582,9 +583,9 @@ def defaults() -> Config:
 
 
 def merge(base: Mapping[str, Any], data: Mapping[str, Any], source: str = "config") -> Config:
-    """``data`` (section -> table, nested tables and dotted keys allowed) over ``base`` (a
-    Config, or plain tables), every section checked again; sections ``base`` lacks start from
-    their defaults."""
+    """``data`` (section -> table: a dict, nested tables and dotted keys allowed, or a section's
+    instance) over ``base`` (a Config, or plain tables), every section checked again; sections
+    ``base`` lacks start from their defaults."""
     tables = {n: (s.cls() if n not in base else base[n]) for n, s in _SECTIONS.items()}
     for name, table in data.items():
         head, _, rest = name.partition(".")
@@ -592,13 +593,16 @@ def merge(base: Mapping[str, Any], data: Mapping[str, Any], source: str = "confi
             name, table = head, {rest: table}
         if name not in _SECTIONS:
             raise ValueError(f"{name}: unknown section in {source} (known: {', '.join(_SECTIONS)})")
+        if dataclasses.is_dataclass(table) and not isinstance(table, type):
+            table = to_table(table)
         if not isinstance(table, Mapping):
             raise ValueError(f"{name}: expected a table [{name}] in {source}")
         cls = _SECTIONS[name].cls
         old = tables[name]
         old = to_table(old) if dataclasses.is_dataclass(old) else old
-        tables[name] = parse(cls, deep_merge(old, _renamed(cls, dict(table), name, source)), name,
-                             source)
+        tables[name] = parse(
+            cls, deep_merge(old, _renamed(cls, dict(table), name, source)), name, source
+        )
     for name, value in tables.items():
         if not dataclasses.is_dataclass(value):
             tables[name] = parse(_SECTIONS[name].cls, value, name, source)

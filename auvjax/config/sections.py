@@ -13,7 +13,17 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from auvjax import compensation, controller, integrators, kinematics, regions, sampling, vehicle
+from auvjax import (
+    actuators,
+    compensation,
+    controller,
+    integrators,
+    kinematics,
+    regions,
+    sampling,
+    sensing,
+    vehicle,
+)
 from auvjax._toml import read_toml
 from auvjax.config import realism, schema
 from auvjax.config.schema import (
@@ -57,10 +67,14 @@ N_THETA = compensation.N_THETA
 MAX_STEPS = schema.MAX_STEPS
 
 
-@table("Vehicle: a built-in preset (odin, remus100, ...) or a vehicle TOML file (file wins if set).")
+@table(
+    "Vehicle: a built-in preset (odin, remus100, ...) or a vehicle TOML file (file wins if set)."
+)
 class Vehicle:
     preset: str = text("odin", "built-in vehicle name")
-    file: str = text("", "path of a vehicle TOML file with a [vehicle] table; empty: use the preset")
+    file: str = text(
+        "", "path of a vehicle TOML file with a [vehicle] table; empty: use the preset"
+    )
 
     def check(self):
         if not self.file:
@@ -122,7 +136,9 @@ class Controller:
         "sigma-modification, biased)",
         one_of(LEAKAGE_NAMES),
     )
-    k_i: float = gain(20.0, "integral: gain K_i of iota' = K_i tanh(Lambda eb), N/s and N m/s", positive)
+    k_i: float = gain(
+        20.0, "integral: gain K_i of iota' = K_i tanh(Lambda eb), N/s and N m/s", positive
+    )
     iota_max: float = gain(
         (800.0, 800.0, 800.0, 50.0, 50.0, 50.0),
         "integral: anti-windup bound of |iota| per axis, N and N m",
@@ -176,7 +192,9 @@ class Sim:
         "rk4", "rk4 | euler (fixed step) | tsit5 | dopri5 (adaptive, diffrax)", one_of(METHOD_NAMES)
     )
     dtype: str = text("float32", "float32 | float64 (--x64 forces float64)", one_of(DTYPE_NAMES))
-    save_every: int = integer(1, "store every n-th step of single runs (1: every step)", at_least(1))
+    save_every: int = integer(
+        1, "store every n-th step of single runs (1: every step)", at_least(1)
+    )
     attitude: str = text(
         "euler",
         "euler (the plant integrates ZYX Euler angles, the seed's model; singular at pitch "
@@ -300,23 +318,33 @@ class Settle:
     )
 
 
+def _limit(value) -> None:
+    """Limits of |tau|: positive, inf for none."""
+    if not all(v > 0 for v in schema._values(value)):  # also refuses NaN
+        raise ValueError(f"limits must be positive (inf: none), got {schema._shown(value)}")
+
+
 @table(
     "Actuators (off by default: the ideal force of the paper): per-axis saturation of tau, "
     "a thruster layout with pseudo-inverse allocation and limits, optional first-order lag."
 )
 class Actuators:
     saturation: str = text(
-        "none", "none | clip (hard limit) | tanh (smooth, tau_max tanh(tau / tau_max))"
+        "none",
+        "none | clip (hard limit) | tanh (smooth, tau_max tanh(tau / tau_max))",
+        one_of(actuators.SATURATIONS),
     )
-    tau_max: float = gain(math.inf, "per-axis limit(s) of |tau|, N and N m (a number or 6 values)")
+    tau_max: float = gain(
+        math.inf, "per-axis limit(s) of |tau|, N and N m (a number or 6 values)", _limit
+    )
     thrusters: str = text(
         "", 'thruster layout: "" (none), a shipped name (odin) or a TOML file path'
     )
     thrust_max: float = number(
-        0.0, "per-thruster limit |f| <= thrust_max, N (0: the layout's value)"
+        0.0, "per-thruster limit |f| <= thrust_max, N (0: the layout's value)", nonneg
     )
     lag: bool = flag(False, "first-order thruster lag on/off (needs thrusters)")
-    t_lag: float = number(0.0, "thruster time constant, s (0: the layout's value)")
+    t_lag: float = number(0.0, "thruster time constant, s (0: the layout's value)", nonneg)
 
 
 @table(
@@ -325,12 +353,16 @@ class Actuators:
     renamed=(Rename("sigma", "drift_std"),),
 )
 class Current:
-    velocity: tuple = vector((0.0, 0.0, 0.0), "mean current [north, east, down], m/s")
+    velocity: tuple = vector(
+        (0.0, 0.0, 0.0), "mean current [north, east, down], m/s", length(3), finite
+    )
     drift_std: tuple = vector(
         (0.0, 0.0, 0.0),
         "stationary std of the Gauss-Markov drift per axis, m/s (0: constant current)",
+        length(3),
+        nonneg,
     )
-    time_constant: float = number(60.0, "Gauss-Markov time constant, s")
+    time_constant: float = number(60.0, "Gauss-Markov time constant, s", positive)
 
 
 @table(
@@ -339,20 +371,23 @@ class Current:
     "sensor or from finite differences of the noisy pose."
 )
 class Sensing:
-    position_std: float = number(0.0, "std of the position noise, m (each NED axis)")
-    attitude_std: float = number(0.0, "std of the Euler-angle noise, rad")
-    velocity_std: float = number(0.0, "std of the linear-velocity sensor noise, m/s ('measured' law)")
+    position_std: float = number(0.0, "std of the position noise, m (each NED axis)", nonneg)
+    attitude_std: float = number(0.0, "std of the Euler-angle noise, rad", nonneg)
+    velocity_std: float = number(
+        0.0, "std of the linear-velocity sensor noise, m/s ('measured' law)", nonneg
+    )
     angular_rate_std: float = number(
-        0.0, "std of the angular-rate sensor noise, rad/s ('measured' law)"
+        0.0, "std of the angular-rate sensor noise, rad/s ('measured' law)", nonneg
     )
     period: int = integer(
-        1, "integration steps between samples (sensor rate = 1 / (period * sim.dt))"
+        1, "integration steps between samples (sensor rate = 1 / (period * sim.dt))", at_least(1)
     )
     velocity: str = text(
         "sensor",
         "sensor (noisy velocity sensor) | difference (finite differences of the noisy pose)",
+        one_of(sensing.VELOCITY_SOURCES),
     )
-    seed: int = integer(0, "seed of the per-member noise keys")
+    seed: int = integer(0, "seed of the per-member noise keys", at_least(0))
 
 
 @table(
@@ -362,17 +397,19 @@ class Sensing:
     "mass and inertia together (the same shape, another density; auvjax.mismatch.perturb)."
 )
 class Mismatch:
-    mass_scale: float = number(1.0, "plant mass and inertia factor (weight W with the mass)")
-    volume_scale: float = number(1.0, "plant displaced volume (and buoyancy B) factor")
-    added_mass_scale: float = number(1.0, "plant added-mass factor")
-    damping_scale: float = number(1.0, "plant damping factor (linear and quadratic)")
-    r_g_offset: tuple = vector((0.0, 0.0, 0.0), "plant CG offset [x, y, z], m")
-    mass_std: float = number(0.0, "log-normal spread of the mass factor")
-    volume_std: float = number(0.0, "log-normal spread of the volume factor")
-    r_g_std: float = number(0.0, "std of the CG offset per axis, m")
-    added_mass_std: float = number(0.0, "log-normal spread of the added-mass factor")
-    damping_std: float = number(0.0, "log-normal spread of the damping factor")
-    seed: int = integer(0, "seed of the parameter draw")
+    mass_scale: float = number(
+        1.0, "plant mass and inertia factor (weight W with the mass)", positive
+    )
+    volume_scale: float = number(1.0, "plant displaced volume (and buoyancy B) factor", positive)
+    added_mass_scale: float = number(1.0, "plant added-mass factor", positive)
+    damping_scale: float = number(1.0, "plant damping factor (linear and quadratic)", positive)
+    r_g_offset: tuple = vector((0.0, 0.0, 0.0), "plant CG offset [x, y, z], m", length(3), finite)
+    mass_std: float = number(0.0, "log-normal spread of the mass factor", nonneg)
+    volume_std: float = number(0.0, "log-normal spread of the volume factor", nonneg)
+    r_g_std: float = number(0.0, "std of the CG offset per axis, m", nonneg)
+    added_mass_std: float = number(0.0, "log-normal spread of the added-mass factor", nonneg)
+    damping_std: float = number(0.0, "log-normal spread of the damping factor", nonneg)
+    seed: int = integer(0, "seed of the parameter draw", at_least(0))
 
 
 for _name, _cls, _apply in (
@@ -472,13 +509,14 @@ def builtin(name: str) -> Config:
 
 
 def apply_overrides(cfg: Mapping[str, Any], overrides: Iterable[str]) -> Config:
-    """``cfg`` with every ``--set`` string (``section.key=value``, ``section.table.key=value``)
-    merged in order."""
-    cfg = schema.merge(cfg, {})
+    """``cfg`` with the ``--set`` strings (``section.key=value``, ``section.table.key=value``)
+    merged in, all at once (a later one wins over an earlier one of the same key), so that only
+    the config they make together is checked."""
+    data: dict[str, Any] = {}
     for text_ in overrides:
         path, value = schema.parse_override(text_)
-        cfg = schema.merge(cfg, schema.nested(path, value), "--set")
-    return cfg
+        data = schema.deep_merge(data, schema.nested(path, value))
+    return schema.merge(cfg, data, "--set")
 
 
 def load_config(
@@ -496,12 +534,17 @@ def load_config(
     return apply_overrides(cfg, overrides)
 
 
-def config_from_args(args: Any, base: Mapping[str, Any] | None = None) -> Config:
-    """The config of a command: ``base`` (or the defaults), ``--config FILE``, then ``--set``.
+def config_from_args(
+    args: Any, base: Mapping[str, Any] | None = None, over: Mapping[str, Any] | None = None
+) -> Config:
+    """The config of a command: ``base`` (or the defaults), ``--config FILE``, ``over`` (a
+    command's own layer over the file, e.g. a preset), then ``--set``.
 
     args: the command's parsed arguments (``args.config``, a path or None; ``args.overrides``,
     the ``--set`` strings)."""
     cfg = load_config(base)
     if getattr(args, "config", None):
         cfg = schema.merge(cfg, read_toml(args.config), args.config)
+    if over:
+        cfg = schema.merge(cfg, over, "--preset")
     return apply_overrides(cfg, getattr(args, "overrides", ()) or ())

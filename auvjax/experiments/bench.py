@@ -20,8 +20,9 @@ of repeated runs in one process, after a separate first call.
 - memory: XLA's own account of the compiled program (arguments + outputs + temporaries - aliased,
   summed over devices): what the program needs at its peak, independent of other processes.
   The process's peak resident set (``ru_maxrss``) is reported as well.
-- NumPy baseline: ``auvjax.reference.simulate_batch`` (float64, vectorised over the batch) on the
-  same model, N = 1024, a shorter horizon (its cost per step is constant).
+
+The plain-NumPy baseline on the same model is ``benchmarks/numpy_baseline.py`` (the NumPy
+reference is the tests' oracle and lives with them).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import batch, config, reference, sharding
+from auvjax import batch, config, sharding
 from auvjax.controller import PAPER_TARGET
 from auvjax.io import results
 from auvjax.layout import sum_rows
@@ -59,8 +60,6 @@ TORQUE_WEIGHT = 1e-6
 START = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
 POSE_SPREAD = np.array([1.0, 1.0, 1.0, 0.2, 0.2, 0.2])
 SEED = 0
-NUMPY_N = 1024
-NUMPY_STEPS = 100
 GAIN_NAMES = ("k_d", "k_v", "alpha", "lam", "delta")
 #: ``--quick`` keeps N = 1024 and both dtypes of the forward rollout (float64 only to give its
 #: headline key), the gradient in float32.
@@ -214,20 +213,6 @@ def compile_only(fn: Callable, args: tuple, n_devices: int) -> tuple[float, int 
     return time.perf_counter() - t0, _mem_bytes(compiled, n_devices)
 
 
-def numpy_baseline(n: int = NUMPY_N, n_steps: int = NUMPY_STEPS, repeats: int = 3) -> float:
-    """Vehicle-steps per second of the plain-NumPy reference on the same model (float64)."""
-    p, c = reference.odin_params(), reference.paper_controller()
-    eta0 = start_poses(n)
-    zf0 = -np.asarray(c["k_filt"]) * (eta0 - np.asarray(c["eta_d"]))
-    x0 = np.concatenate([eta0, np.zeros_like(eta0), zf0], axis=1)
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        reference.simulate_batch(p, c, x0, DT, n_steps, store=False)
-        runs.append(time.perf_counter() - t0)
-    return n * n_steps / statistics.median(runs)
-
-
 def run_bench(
     quick: bool = False,
     *,
@@ -238,7 +223,6 @@ def run_bench(
     grad_mem_n: int = GRAD_MEM_N,
     segment: int = SEGMENT,
     repeats: int | None = None,
-    numpy_steps: int = NUMPY_STEPS,
     grad_modes: tuple[str, ...] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> dict:
@@ -346,16 +330,6 @@ def run_bench(
     for name, val in zip(GAIN_NAMES, grads[faster], strict=True):
         res[f"grad_dcost_dlog_{name}"] = float(val)
 
-    res["numpy_baseline_vsps"] = numpy_baseline(n_steps=numpy_steps)
-    ref_key = f"forward_vsps_f32_n{GRAD_N}" if f"forward_vsps_f32_n{GRAD_N}" in res else None
-    if ref_key is None:
-        ref_key = max((k for k in res if k.startswith("forward_vsps_")), key=lambda k: res[k])
-    res["numpy_baseline_ratio"] = res[ref_key] / res["numpy_baseline_vsps"]
-    res["numpy_baseline_ratio_of"] = ref_key
-    log(
-        f"NumPy reference: {res['numpy_baseline_vsps'] / 1e6:.3f} M vehicle-steps/s; "
-        f"{ref_key} is {res['numpy_baseline_ratio']:.1f}x that"
-    )
     rss = results.peak_rss_mb()
     res["peak_rss_gb"] = None if rss is None else rss / 1024.0
     return res
@@ -401,11 +375,13 @@ def format_table(res: dict) -> str:
                 f"{res[f'grad_{mode}_peak_mem_gb_{tag}']:.3f} | "
                 f"{res[f'grad_{mode}_peak_mem_gb_{tag_m}']:.3f} |"
             )
-    lines += [
-        "",
-        f"NumPy reference (float64): {res['numpy_baseline_vsps'] / 1e6:.3f} M vehicle-steps/s; "
-        f"{res['numpy_baseline_ratio_of']} = {res['numpy_baseline_ratio']:.1f}x",
-    ]
+    if "numpy_baseline_vsps" in res:  # runs stored before the NumPy leg moved to benchmarks/
+        lines += [
+            "",
+            f"NumPy reference (float64): {res['numpy_baseline_vsps'] / 1e6:.3f} M "
+            f"vehicle-steps/s; {res['numpy_baseline_ratio_of']} = "
+            f"{res['numpy_baseline_ratio']:.1f}x",
+        ]
     return "\n".join(lines)
 
 

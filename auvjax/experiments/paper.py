@@ -45,7 +45,9 @@ def simulate(cfg: config.Config, dtype, save_every: int | None = None) -> dict[s
             f"decimate: {save_every} must be a positive divisor of the number of steps {steps}"
         )
     sim = config.sim_of(cfg, save_every=save_every)
-    traj, summ = batch.rollout_jit(system, x0, cfg.sim.dt, steps, sim=sim, monitors=monitor_spec(cfg, dtype))
+    traj, summ = batch.rollout_jit(
+        system, x0, cfg.sim.dt, steps, sim=sim, monitors=monitor_spec(cfg, dtype)
+    )
     traj = trajectory_arrays(traj)
     return {"trajectory": traj, "summary": summarize(traj, summ, cfg, dtype), "system": system}
 
@@ -138,7 +140,9 @@ def settings_of(cfg: config.Config, dtype) -> dict[str, Any]:
     }
 
 
-def run(cfg: config.Config, dtype, out: str | Path, compare: bool = False, figures: bool = True) -> dict:
+def run(
+    cfg: config.Config, dtype, out: str | Path, compare: bool = False, figures: bool = True
+) -> dict:
     """The paper scenario of ``cfg`` (``compare``: and the other law of :data:`COMPARE_LAWS`);
     writes ``trajectory.npz`` (the other law's as ``trajectory_<law>.npz``), ``summary.json`` and
     (``figures``) the figures into ``out``. Returns ``law -> summary`` of each run, in order."""

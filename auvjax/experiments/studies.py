@@ -81,7 +81,9 @@ def _study_sensing(cfg: config.Config):
     """The study's ``[sensing]``: each key the config leaves at its default takes the value of
     :data:`STUDY_SENSING` (so ``--set sensing.period=10`` changes the rate and keeps the noise)."""
     default = type(cfg.sensing)()
-    changed = {k: v for k, v in STUDY_SENSING.items() if getattr(cfg.sensing, k) == getattr(default, k)}
+    changed = {
+        k: v for k, v in STUDY_SENSING.items() if getattr(cfg.sensing, k) == getattr(default, k)
+    }
     return dataclasses.replace(cfg.sensing, **changed)
 
 

@@ -296,12 +296,8 @@ def montecarlo_figures(res: dict[str, np.ndarray], cfg, max_paths: int = 100) ->
     if len(eta):
         _band(axs[0], t, pos, "C0", "|p - p_d|", "position_error")
         _band(axs[1], t, ang, "C1", "max |angle error|", "angle_error")
-    axs[0].axhline(
-        cfg.settle.pos_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance"
-    )
-    axs[1].axhline(
-        cfg.settle.ang_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance"
-    )
+    axs[0].axhline(cfg.settle.pos_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance")
+    axs[1].axhline(cfg.settle.ang_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance")
     for a, ylabel in zip(axs, ("position error (m)", "angle error (rad)"), strict=True):
         a.set_yscale("log")
         _finish(fig, a, "", "time (s)", ylabel)
@@ -349,9 +345,7 @@ def montecarlo_figures(res: dict[str, np.ndarray], cfg, max_paths: int = 100) ->
     return figs
 
 
-def worst_members_figure(
-    res: dict[str, np.ndarray], eta0: np.ndarray, cfg, worst: dict[str, Any]
-):
+def worst_members_figure(res: dict[str, np.ndarray], eta0: np.ndarray, cfg, worst: dict[str, Any]):
     """Why the worst members of a batch are worst: each member's settling time against its start
     distance with the worst ones ringed (left), and the position error of each worst member
     against the batch's median and 5-95 % band (right, log axis, the tolerance dotted).
@@ -386,9 +380,7 @@ def worst_members_figure(
             label=f"member {i}" + ("" if np.isfinite(ts[i]) else " (not settled)"),
         )
         _line(ax1, t, pos[i], str(i), "position_error", color=color, label=f"member {i}")
-    ax1.axhline(
-        cfg.settle.pos_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance"
-    )
+    ax1.axhline(cfg.settle.pos_tol, color="k", linestyle=":", linewidth=0.8, label="tolerance")
     ax1.set_yscale("log")
     _finish(
         fig, ax0, "settling time against start distance", "start distance (m)", "settling time (s)"
@@ -401,9 +393,7 @@ def worst_members_figure(
 SMALL_MULTIPLE_COLUMNS = 4
 
 
-def paths_small_multiples(
-    runs: dict[str, dict[str, np.ndarray]], cfg, n: int = 8, title: str = ""
-):
+def paths_small_multiples(runs: dict[str, dict[str, np.ndarray]], cfg, n: int = 8, title: str = ""):
     """One panel per start: the path from above (north-east) of every run from that start, the
     target sphere's outline, and each run's settling time in the panel's title.
 

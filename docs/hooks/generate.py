@@ -55,6 +55,7 @@ EXPLORER_RESULTS = RESULTS / "explorer"
 NOTEBOOK_RESULTS = RESULTS / "notebooks"
 
 CONFIG_TABLE = "<!-- generated: config-table -->"
+RENAMED_TABLE = "<!-- generated: renamed-keys -->"
 EXPLORER_UPDATE = "<!-- generated: explorer-update -->"
 NOTEBOOK_TIMES = "<!-- generated: notebook-times -->"
 BENCH_RUN = "<!-- generated: bench-run -->"
@@ -75,31 +76,65 @@ def config_sections() -> dict:
 
 
 def config_table() -> str:
-    """One HTML table per section: key, default (as TOML), kind, the key's comment."""
-    from auvjax import config
+    """One HTML table per section and nested table: key, default (as TOML), kind, the key's
+    doc, all read from the section's dataclass (``auvjax.config.schema.keys``); then the keys
+    of earlier versions with their places now."""
+    from auvjax.config import schema
 
     out = []
     for name, sec in config_sections().items():
-        out.append(f"### `[{name}]` {{#section-{name}}}\n")
-        out.append(html.escape(sec.doc) + "\n")
-        rows = [
-            "<table>",
-            "<thead><tr><th>key</th><th>default</th><th>kind</th><th>meaning</th></tr></thead>",
-            "<tbody>",
-        ]
-        for key, value in sec.defaults.items():
-            default = config._toml_value(value)
-            doc = sec.key_docs.get(key, "")
-            rows.append(
-                f'<tr id="{html.escape(name)}.{html.escape(key)}">'
-                f"<td><code>{html.escape(key)}</code></td>"
-                f"<td><code>{html.escape(default)}</code></td>"
-                f"<td>{html.escape(sec.kinds[key])}</td>"
-                f"<td>{html.escape(doc)}</td></tr>"
-            )
-        rows += ["</tbody>", "</table>", ""]
-        out.append("\n".join(rows))
+        for path, cls in schema.tables_of(sec.cls):
+            full = f"{name}.{path}" if path else name
+            out.append(f"### `[{full}]` {{#section-{full.replace('.', '-')}}}\n")
+            out.append(html.escape(cls.__config_doc__) + "\n")
+            rows = [
+                "<table>",
+                "<thead><tr><th>key</th><th>default</th><th>kind</th><th>meaning</th></tr>"
+                "</thead>",
+                "<tbody>",
+            ]
+            own = [k for k in schema.keys(cls) if "." not in k.path]
+            for key in own:
+                default = schema._toml_value(schema.to_table(cls())[key.path])
+                rows.append(
+                    f'<tr id="{html.escape(full)}.{html.escape(key.path)}">'
+                    f"<td><code>{html.escape(key.path)}</code></td>"
+                    f"<td><code>{html.escape(default)}</code></td>"
+                    f"<td>{html.escape(key.kind)}</td>"
+                    f"<td>{html.escape(key.doc)}</td></tr>"
+                )
+            rows += ["</tbody>", "</table>", ""]
+            out.append("\n".join(rows))
     return "\n".join(out)
+
+
+def renamed_table() -> str:
+    """The keys of earlier versions (each table's ``Rename`` list): old key, its place now."""
+    from auvjax.config import schema
+
+    rows = [
+        "<table>",
+        "<thead><tr><th>earlier key</th><th>now</th></tr></thead>",
+        "<tbody>",
+    ]
+    for name, sec in config_sections().items():
+        for path, cls in schema.tables_of(sec.cls):
+            full = f"{name}.{path}" if path else name
+            for r in cls.__config_renamed__:
+                now = f"<code>{html.escape(full)}.{html.escape(r.new)}</code>" if r.new else ""
+                if r.convert is not None:
+                    now += " (the value converted)"
+                if r.also is not None:
+                    now += " (and what the old value implied)"
+                if r.note:
+                    now += html.escape(("; " if now else "") + r.note)
+                rows.append(
+                    f'<tr id="renamed-{html.escape(full)}.{html.escape(r.old)}">'
+                    f"<td><code>{html.escape(full)}.{html.escape(r.old)}</code></td>"
+                    f"<td>{now}</td></tr>"
+                )
+    rows += ["</tbody>", "</table>", ""]
+    return "\n".join(rows)
 
 
 # ---- bench --------------------------------------------------------------------------------------
@@ -416,6 +451,8 @@ def on_page_markdown(markdown, page, config, files):
     markdown = _figures(markdown, page)
     if CONFIG_TABLE in markdown:
         markdown = markdown.replace(CONFIG_TABLE, config_table())
+    if RENAMED_TABLE in markdown:
+        markdown = markdown.replace(RENAMED_TABLE, renamed_table())
     if EXPLORER_UPDATE in markdown:
         markdown = markdown.replace(
             EXPLORER_UPDATE, explorer_update(*newest_bench(EXPLORER_RESULTS))

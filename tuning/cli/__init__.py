@@ -18,8 +18,8 @@ def load_config(args: argparse.Namespace) -> scenario.Config:
     tconfig.register()
     preset = getattr(args, "preset", None) or "default"
     if preset not in tconfig.PRESETS:
-        raise ValueError(f"--preset: unknown preset {preset!r} (known: {', '.join(tconfig.PRESETS)})")
-    cfg = scenario.config_from_args(args, base=tconfig.START_PRESETS.get(preset))
+        raise ValueError(
+            f"--preset: unknown preset {preset!r} (known: {', '.join(tconfig.PRESETS)})"
+        )
     over = {**tconfig.SCENARIO_PRESETS.get(preset, {}), "tuning": tconfig.PRESETS[preset]}
-    cfg = scenario.merge(cfg, over, f"--preset {preset}")
-    return scenario.apply_overrides(cfg, getattr(args, "overrides", ()) or ())
+    return scenario.config_from_args(args, base=tconfig.START_PRESETS.get(preset), over=over)

@@ -81,8 +81,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--search-plant",
         action="store_true",
-        help="search the plant too: mass, added mass, damping and volume within "
-        "[tuning.perturb]",
+        help="search the plant too: mass, added mass, damping and volume within [tuning.perturb]",
     )
     p.add_argument(
         "--resume", action="store_true", help="continue each method's search from DIR/<method>/"

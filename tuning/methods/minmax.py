@@ -87,7 +87,9 @@ def objective_weights(
         z = jnp.where(ok, c / (temperature * scale), -jnp.inf)
         w = jax.nn.softmax(z)
     else:
-        raise ValueError(f"tuning.minmax.objective: expected one of {OBJECTIVES}, got {objective!r}")
+        raise ValueError(
+            f"tuning.minmax.objective: expected one of {OBJECTIVES}, got {objective!r}"
+        )
     w = jnp.where(n_ok > 0, w, 1.0 / n_pool)
     if n_fresh == 0:
         return w
@@ -251,8 +253,12 @@ def build(problem: Problem, settings: Tuning, theta0: dict | None = None) -> Pla
         if (i - mm.warmup) % mm.every == 0:
             state, rollouts = _refresh(state, ascent, ascend, wp, mm)
         z_pool = jnp.concatenate([worst.project(sp, worst.from_unit(sp, state.u)), state.kept])
-        th, opt_state, c, costs = step_pool(state.theta, state.opt, jnp.concatenate([z_pool, fresh]))
-        state = state._replace(theta=th, opt=opt_state, kept_cost=costs[mm.pool : mm.pool + mm.keep])
+        th, opt_state, c, costs = step_pool(
+            state.theta, state.opt, jnp.concatenate([z_pool, fresh])
+        )
+        state = state._replace(
+            theta=th, opt=opt_state, kept_cost=costs[mm.pool : mm.pool + mm.keep]
+        )
         return state, _info(state, c, rollouts + mm.pool + mm.keep + batch)
 
     evaluate = problem.programs.evaluate
@@ -260,7 +266,10 @@ def build(problem: Problem, settings: Tuning, theta0: dict | None = None) -> Pla
 
     def heldout(x) -> dict:
         costs = np.asarray(jax.device_get(evaluate(unravel(jnp.asarray(x)), ho_eta, None).cost))
-        return {"heldout_cost": float(np.mean(costs)), "heldout_objective": heldout_objective(costs, mm)}
+        return {
+            "heldout_cost": float(np.mean(costs)),
+            "heldout_objective": heldout_objective(costs, mm),
+        }
 
     theta_like = {k: np.asarray(v) for k, v in theta.items()}
 

@@ -115,9 +115,7 @@ class _Members:
         self.ho = place(self.split(ho, ho[0].shape[0]), self.where)
         n_ho = self.ho[0][0].shape[0]  # poses of one part
         dtype = problem.dtype
-        self.heldout_members = self.jit(
-            lambda x: members.broadcast(unravel(x.astype(dtype)), n_ho)
-        )
+        self.heldout_members = self.jit(lambda x: members.broadcast(unravel(x.astype(dtype)), n_ho))
         self.candidates = self.jit(self.candidates_of)
 
     def jit(self, fn):
@@ -235,7 +233,10 @@ def _random(m: _Members, x0, sigma: float, seed: int):
         draws = start + sigma * rng.standard_normal((m.lam - 1, start.size))
         xs = np.concatenate([best[None], draws])
         fs = m.fitness(m.costs(m.candidates(place(xs, m.where), *m.train(g))))
-        return xs[int(np.argmin(fs))], {"rollouts": m.lam * m.batch, "train_cost": float(np.min(fs))}
+        return xs[int(np.argmin(fs))], {
+            "rollouts": m.lam * m.batch,
+            "train_cost": float(np.min(fs)),
+        }
 
     return lambda: start.copy(), step, lambda best: best
 

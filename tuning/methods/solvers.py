@@ -286,6 +286,72 @@ def from_box(x: np.ndarray, dz: np.ndarray) -> np.ndarray:
     return out.astype(np.asarray(x).dtype)
 
 
+def _lm_propose(state: LMState, fresh: bool) -> tuple[LMState, np.ndarray]:
+    """The state with its next step; and the trial point. A fresh batch (or the first
+    iteration) relinearises at x without moving."""
+    gz, hz = to_box(state.x, state.grad, state.gn)
+    dz = box_step(state.x, gz, hz, state.mu)
+    if fresh or not np.isfinite(state.cost) or not np.all(np.isfinite(dz)):
+        dz = np.zeros_like(dz)
+    # the quadratic model's decrease at its minimum dz: -(g dz + dz H dz / 2)
+    predicted = np.asarray(-(gz @ dz + 0.5 * dz @ (hz @ dz)), np.float64)
+    state = state._replace(step=dz, predicted=predicted)
+    return state, from_box(state.x, state.scale * dz)
+
+
+def _lm_damping(state: LMState, fresh: bool, accept: bool, gain) -> tuple:
+    """(mu, nu, scale) after an iteration: Nielsen's rule, and the stretch of the next step."""
+    f64 = np.float64
+    if fresh:
+        return state.mu, f64(2.0), state.scale
+    if not accept:
+        return state.mu * state.nu, 2.0 * state.nu, f64(1.0)
+    shrink = max(1.0 / LM_DOWN, 1.0 - (2.0 * np.clip(gain, 0.0, 1.0) - 1.0) ** 3)
+    # a step that gained more than the model's minimum promised: the model is short-sighted
+    # along this direction (Gauss-Newton overrates the curvature), so stretch the next one
+    if gain >= 1.0:
+        scale = min(LM_STRETCH * state.scale, LM_STRETCH_MAX)
+    elif gain < 0.25:
+        scale = max(state.scale / LM_STRETCH, 1.0)
+    else:
+        scale = state.scale
+    return state.mu * shrink, f64(2.0), scale
+
+
+@np.errstate(all="ignore")  # a first or diverged batch's costs are inf; results are checked
+def _lm_update(state: LMState, lin, fresh, fresh_next):
+    f64 = np.float64
+    lin = members.Linearisation(*(np.asarray(a) for a in lin))
+    fresh = bool(fresh) or not np.isfinite(state.cost)
+    trial = from_box(state.x, state.scale * state.step)
+    cost, grad, gn = f64(lin.cost), lin.grad.astype(f64), lin.gn.astype(f64)
+    ok = bool(np.isfinite(cost) and np.all(np.isfinite(grad)))
+    gain = f64((state.cost - cost) / max(float(state.predicted), np.finfo(f64).tiny))
+    accept = fresh or (ok and cost < state.cost)
+    mu, nu, scale = _lm_damping(state, fresh, accept, gain)
+    new = state._replace(
+        mu=np.asarray(np.clip(mu, LM_MU_MIN, LM_MU_MAX), f64),
+        nu=np.asarray(min(nu, LM_MU_MAX), f64),
+        scale=np.asarray(scale, f64),
+    )
+    if accept:
+        new = new._replace(x=trial, cost=np.asarray(cost, f64), grad=grad, gn=gn)
+    info = dict(
+        train_cost=new.cost,
+        grad_norm=f64(np.linalg.norm(lin.grad)),
+        skipped=not np.all(np.isfinite(lin.grad)),
+        train_diverged=int(np.sum(lin.diverged)),
+        evaluations=1,
+        mu=new.mu,
+        accepted=accept,
+        scale=new.scale,
+        trial_cost=cost,
+        gain=gain,
+    )
+    new, point = _lm_propose(new, bool(fresh_next))
+    return new, info, point
+
+
 def lm(mu0: float) -> Solver:
     """Levenberg-Marquardt on the residual form (see the module docstring), stepping in the box
     coordinates of the unknowns (:func:`box_step`), with Nielsen's update of the damping
@@ -315,66 +381,7 @@ def lm(mu0: float) -> Solver:
             np.zeros((), f64),
         )
 
-    def propose(state, fresh):
-        """The state with its next step; and the trial point. A fresh batch (or the first
-        iteration) relinearises at x without moving."""
-        gz, hz = to_box(state.x, state.grad, state.gn)
-        dz = box_step(state.x, gz, hz, state.mu)
-        if fresh or not np.isfinite(state.cost) or not np.all(np.isfinite(dz)):
-            dz = np.zeros_like(dz)
-        # the quadratic model's decrease at its minimum dz: -(g dz + dz H dz / 2)
-        predicted = np.asarray(-(gz @ dz + 0.5 * dz @ (hz @ dz)), f64)
-        state = state._replace(step=dz, predicted=predicted)
-        return state, from_box(state.x, state.scale * dz)
-
-    @np.errstate(all="ignore")  # a first or diverged batch's costs are inf; results are checked
-    def update(state, lin, fresh, fresh_next):
-        lin = members.Linearisation(*(np.asarray(a) for a in lin))
-        fresh = bool(fresh) or not np.isfinite(state.cost)
-        trial = from_box(state.x, state.scale * state.step)
-        cost, grad, gn = f64(lin.cost), lin.grad.astype(f64), lin.gn.astype(f64)
-        ok = bool(np.isfinite(cost) and np.all(np.isfinite(grad)))
-        gain = f64((state.cost - cost) / max(float(state.predicted), np.finfo(f64).tiny))
-        accept = fresh or (ok and cost < state.cost)
-        if fresh:
-            mu, nu, scale = state.mu, f64(2.0), state.scale
-        elif accept:
-            shrink = max(1.0 / LM_DOWN, 1.0 - (2.0 * np.clip(gain, 0.0, 1.0) - 1.0) ** 3)
-            mu, nu = state.mu * shrink, f64(2.0)
-            # a step that gained more than the model's minimum promised: the model is
-            # short-sighted along this direction (Gauss-Newton overrates the curvature), so
-            # stretch the next one
-            if gain >= 1.0:
-                scale = min(LM_STRETCH * state.scale, LM_STRETCH_MAX)
-            elif gain < 0.25:
-                scale = max(state.scale / LM_STRETCH, 1.0)
-            else:
-                scale = state.scale
-        else:
-            mu, nu, scale = state.mu * state.nu, 2.0 * state.nu, f64(1.0)
-        new = state._replace(
-            mu=np.asarray(np.clip(mu, LM_MU_MIN, LM_MU_MAX), f64),
-            nu=np.asarray(min(nu, LM_MU_MAX), f64),
-            scale=np.asarray(scale, f64),
-        )
-        if accept:
-            new = new._replace(x=trial, cost=np.asarray(cost, f64), grad=grad, gn=gn)
-        info = dict(
-            train_cost=new.cost,
-            grad_norm=f64(np.linalg.norm(lin.grad)),
-            skipped=not np.all(np.isfinite(lin.grad)),
-            train_diverged=int(np.sum(lin.diverged)),
-            evaluations=1,
-            mu=new.mu,
-            accepted=accept,
-            scale=new.scale,
-            trial_cost=cost,
-            gain=gain,
-        )
-        new, point = propose(new, bool(fresh_next))
-        return new, info, point
-
-    return Solver("lm", init, update, lambda s: s.x, residual_form=True, host=True)
+    return Solver("lm", init, _lm_update, lambda s: s.x, residual_form=True, host=True)
 
 
 def make(name: str, problem, unravel, settings) -> Solver:

@@ -3,8 +3,9 @@
 Written only from the equations of the model as the documentation states it (docs/model.md)
 and of the paper
 "Region Reaching Controller for Autonomous Underwater Vehicle without Velocity Measurement"; it
-imports nothing from the rest of ``auvjax`` and nothing from JAX, so that it can serve as an
-independent check of the JAX implementation and as a NumPy throughput baseline.
+imports nothing from ``auvjax`` and nothing from JAX, so that it can serve as an independent
+check of the JAX implementation (the tests' oracle, so it lives with them, not in the package)
+and as the NumPy throughput baseline of ``benchmarks/numpy_baseline.py``.
 
 Everything is float64 and SI (m, rad, kg, N, N m, s).
 

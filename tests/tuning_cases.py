@@ -1,0 +1,123 @@
+"""The tuning tests' small problems and one run of each method on them, shared by the tests and
+by the subprocess that ``test_resume.py`` kills (``python tests/tuning_cases.py METHOD DIR N``
+runs METHOD into DIR and holds, never to finish, at the N-th write of ``checkpoint.json``)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+
+import tuning  # noqa: E402
+from auvjax import make_system, odin, paper_controller  # noqa: E402
+from tuning import cost, params, run, worst  # noqa: E402
+
+#: The small problem of the tuning tests: 20 steps, two training and two held-out poses.
+SMALL = {
+    "cost.t_final": 1.0,
+    "cost.dt": 0.05,
+    "cost.segment": 5,
+    "batch": 2,
+    "heldout": 2,
+    "iterations": 6,
+    "eval_every": 2,
+    "refresh_every": 3,
+    "patience": 10,
+}
+#: Every method of ``tuning.optimizer`` (and variants of the gradient methods' stages): the
+#: ``[tuning]`` keys that select it.
+METHODS = {
+    "lm": {"optimizer": "lm"},
+    "lbfgs": {"optimizer": "lbfgs"},
+    "adam": {"optimizer": "adam"},
+    "adam-fresh-poses": {"optimizer": "adam", "refresh_every": 1},
+    "lm-multi-fidelity": {
+        "optimizer": "lm",
+        "coarse.iterations": 3,
+        "coarse.dt": 0.1,
+        "coarse.t_final": 1.0,
+    },
+    "minmax": {
+        "optimizer": "minmax",
+        "minmax.every": 2,
+        "minmax.pool": 2,
+        "minmax.steps": 1,
+        "minmax.keep": 1,
+        "minmax.warmup": 1,
+    },
+    "cmaes": {"optimizer": "cmaes", "baseline.batch": 1},
+    "pycma": {"optimizer": "pycma", "baseline.batch": 1},
+    "random": {"optimizer": "random", "baseline.batch": 1},
+}
+#: The worst-case searches (``auvjax worst --methods``'s names), as the cases call them.
+WORST = {"worst-gradient": "gradient", "worst-random": "random", "worst-cmaes": "cmaes"}
+WORST["worst-pycma"] = "pycma"
+#: A worst-case search's budget and cases per call (four calls of two cases).
+WORST_BUDGET, WORST_BATCH = 8, 2
+
+
+def system(dtype=jnp.float64):
+    return make_system(odin(dtype), paper_controller("passive", "printed", dtype=dtype))
+
+
+def problem(dtype=jnp.float64, **over):
+    settings = tuning.settings({**SMALL, **over})
+    cs = cost.settings_of(settings.cost)
+    return tuning.make_problem(system(dtype), params.space_of(settings), cs), settings
+
+
+def worst_problem(dtype=jnp.float64):
+    pr, settings = problem(dtype)
+    space = worst.make_space(pr.system.ctrl.eta_d.tolist(), (1.0, 8.0), 0.3)
+    return worst.make_problem(pr.system, pr.cs, "cost", space)
+
+
+def run_method(name: str, out=None, resume: bool = False, callback=None, **over):
+    """The run of ``name`` (a key of METHODS or WORST) into ``out``: a ``tuning.run.Tuned`` or,
+    for a worst-case search, a ``tuning.run.Found``."""
+    if name in METHODS:
+        pr, settings = problem(**{**METHODS[name], **over})
+        return run.tune(pr, settings, out, resume=resume, progress=False, callback=callback)
+    return run.search_worst(
+        worst_problem(),
+        WORST[name],
+        WORST_BUDGET,
+        batch=WORST_BATCH,
+        starts=WORST_BATCH,
+        progress=False,
+        out=out,
+        resume=resume,
+        callback=callback,
+    )
+
+
+def _hold_at(n: int) -> None:
+    """Sit for good at the ``n``-th rename of ``checkpoint.json`` into place: the checkpoint's
+    npz is on disk and its readable copy is not (a SIGKILL then lands between the two)."""
+    import os
+    import time
+
+    from auvjax.io import results
+
+    real, seen = os.replace, []
+
+    def replace(src, dst):
+        if Path(dst).name == "checkpoint.json":
+            seen.append(1)
+            if len(seen) == n:
+                (Path(dst).parent / "held").touch()  # the announcement the test waits for
+                time.sleep(600)
+        real(src, dst)
+
+    results.os.replace = replace
+
+
+if __name__ == "__main__":
+    method, folder, hold = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
+    _hold_at(hold)
+    run_method(method, folder)
