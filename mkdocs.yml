@@ -85,6 +85,7 @@ nav:
           - auvjax.integrators: api/integrators.md
           - auvjax.rollouts: api/rollouts.md
           - auvjax.batch: api/batch.md
+          - auvjax.sampling: api/sampling.md
           - auvjax.sharding: api/sharding.md
           - auvjax.layout: api/layout.md
       - auvjax.analysis:
@@ -107,15 +108,26 @@ nav:
           - auvjax.experiments.bench: api/experiments/bench.md
           - auvjax.experiments.explorer: api/experiments/explorer.md
       - tuning:
+          - tuning (the curated API): api/tuning/index.md
           - tuning.config: api/tuning/config.md
           - tuning.params: api/tuning/params.md
-          - tuning.sampling: api/tuning/sampling.md
           - tuning.cost: api/tuning/cost.md
-          - tuning.optimize: api/tuning/optimize.md
-          - tuning.baseline: api/tuning/baseline.md
-          - tuning.report: api/tuning/report.md
-          - tuning.minmax: api/tuning/minmax.md
-          - tuning.run: api/tuning/run.md
-          - tuning.cli: api/tuning/cli.md
+          - tuning.sampling: api/tuning/sampling.md
+          - tuning.members: api/tuning/members.md
+          - tuning.problem: api/tuning/problem.md
           - tuning.worst: api/tuning/worst.md
-          - tuning.worst_cli: api/tuning/worst_cli.md
+          - tuning.methods: api/tuning/methods.md
+          - tuning.methods.base: api/tuning/methods_base.md
+          - tuning.methods.gradient: api/tuning/methods_gradient.md
+          - tuning.methods.solvers: api/tuning/methods_solvers.md
+          - tuning.methods.search: api/tuning/methods_search.md
+          - tuning.methods.minmax: api/tuning/methods_minmax.md
+          - tuning.methods.worst: api/tuning/methods_worst.md
+          - tuning.loop: api/tuning/loop.md
+          - tuning.checkpoint: api/tuning/checkpoint.md
+          - tuning.run: api/tuning/run.md
+          - tuning.report: api/tuning/report.md
+          - tuning.figures: api/tuning/figures.md
+          - tuning.cli: api/tuning/cli.md
+          - tuning.cli.tune: api/tuning/cli_tune.md
+          - tuning.cli.worst: api/tuning/cli_worst.md

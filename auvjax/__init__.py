@@ -7,8 +7,9 @@ The curated API: a vehicle (:func:`odin`, :func:`preset`, :func:`make_vehicle`),
 (:mod:`auvjax.sampling`). The core modules, one per stage of the model, are importable as
 ``auvjax.<stage>``: ``vehicle``, ``kinematics``, ``dynamics``, ``regions``, ``controller``,
 ``lyapunov``, ``actuators``, ``sensing``, ``currents``, ``mismatch``, ``closed_loop``,
-``integrators``, ``rollouts``, ``batch``, ``sampling``, ``sharding``. Above them sit ``analysis``, ``config``,
-``io``, ``experiments`` and ``cli``, which import this core and never the reverse.
+``integrators``, ``rollouts``, ``batch``, ``sampling``, ``sharding``. Above them sit
+``analysis``, ``config``, ``io``, ``experiments`` and ``cli``, which import this core and never
+the reverse.
 """
 
 from importlib import metadata as _metadata

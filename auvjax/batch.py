@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from auvjax import integrators, sharding
 from auvjax.closed_loop import State, System, initial_state
 from auvjax.kinematics import check_pose
-from auvjax.rollouts import Sim, rollout
+from auvjax.rollouts import DEFAULT_SIM, Sim, rollout
 
 
 def initial_states(system: System, eta0: jax.Array, nu0: jax.Array | None = None) -> State:
@@ -52,7 +52,7 @@ def rollout_batch(
     dt,
     n_steps: int,
     *,
-    sim: Sim = Sim(),
+    sim: Sim = DEFAULT_SIM,
     store: bool = True,
     monitors: tuple | Callable = (),
     batched_system: bool = False,

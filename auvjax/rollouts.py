@@ -120,6 +120,10 @@ class Sim:
         return self.checkpoint if self.for_gradient is None else bool(self.for_gradient)
 
 
+#: The default :class:`Sim`: RK4, every step stored, no checkpointing.
+DEFAULT_SIM = Sim()
+
+
 class Summary(NamedTuple):
     """Per-rollout results that need no stored trajectory.
 
@@ -180,7 +184,7 @@ def rollout(
     dt: float,
     n_steps: int,
     *,
-    sim: Sim = Sim(),
+    sim: Sim = DEFAULT_SIM,
     store: bool = True,
     monitors: tuple[Monitor, ...] | Callable[[System], tuple[Monitor, ...]] = (),
 ) -> tuple[Sample | None, Summary]:

@@ -13,7 +13,7 @@ estimate at the target pose moved over the second half against the same run with
     python benchmarks/compensation_checks.py noise [--sigma 0 0.02] [--leakage full] \
         [--json benchmarks/results/compensation-noise.json] [--set controller.gamma=[2000,50,50,50]]
 
-``--sigma`` runs the check at each leakage rate (``controller.sigma``, 1/s) with
+``--sigma`` runs the check at each leakage rate (``controller.leak_rate``, 1/s) with
 ``controller.leakage`` from ``--leakage``; besides the four parameters it reports the estimate at
 the target along the unexcited direction n (``compensation.unexcited_direction``), success and the
 final position error of the noisy and the noise-free run (the latter is the price of leakage).
@@ -53,7 +53,7 @@ def beta_sweep(betas, sets, n=256):
         dtype = config.dtype_of(cfg)
         system = config.build_system(cfg, dtype)
         eta_d = np.asarray(cfg.target.eta_d)
-        eta0 = draw_poses(n, 0, eta_d, cfg.poses.radius, cfg.poses.angle)
+        eta0 = draw_poses(n, 0, eta_d, cfg.poses.distance, cfg.poses.angle, cfg.poses.kind)
         x0 = batch.initial_states(system, jnp.asarray(eta0))
         mons = config.settling_monitors(cfg, dtype)
         _, summ = batch.rollout_batch(
@@ -69,7 +69,7 @@ def _noise_stats(cfg, sets, n):
     dtype = config.dtype_of(cfg)
     system = config.build_system(cfg, dtype)
     eta_d = np.asarray(cfg.target.eta_d)
-    eta0 = jnp.asarray(draw_poses(n, 0, eta_d, 10.0, 0.5), dtype)
+    eta0 = jnp.asarray(draw_poses(n, 0, eta_d, (0.0, 10.0), 0.5), dtype)
     nominal = system.model
     mm = mismatch.Mismatch(
         mass_std=0.1, volume_std=0.1, r_g_std=0.005, added_mass_std=0.1, damping_std=0.1
@@ -156,9 +156,9 @@ def _noise_stats(cfg, sets, n):
     c = cfg.controller
     return dict(
         sets=sets,
-        sigma=float(c["sigma"]),
-        leakage=c["leakage"],
-        gamma=list(c["gamma"]),
+        sigma=float(c.leak_rate),
+        leakage=c.leakage,
+        gamma=list(c.gamma),
         inside_box=inside,
         diverged=noisy["diverged"],
         success=noisy["success"],
@@ -215,7 +215,7 @@ def noise_run(sets, sigmas=(0.0,), leakage="unexcited", out=None, n=16):
     runs = []
     cfg = None
     for sigma in sigmas:
-        extra = [f"controller.sigma={sigma}", *sets]
+        extra = [f"controller.leak_rate={sigma}", *sets]
         cfg = config.load_config(None, base + extra)
         runs.append(_noise_stats(cfg, extra, n))
         _print_noise(runs[-1])

@@ -44,7 +44,7 @@ def _load() -> list[float]:
 
 
 def _problem(objective="cost", overrides=(), preset=None, x64=False):
-    from tuning import worst_cli
+    from tuning.cli import worst as worst_cli
 
     args = argparse.Namespace(
         config=None,
@@ -63,15 +63,17 @@ def _problem(objective="cost", overrides=(), preset=None, x64=False):
 def acceptance(seeds=(0, 1, 2), budget=256, batch=8, starts=16, objective="cost") -> None:
     """Every method at the same budget on the paper's gains and pose set, per seed."""
     from auvjax.io.results import run_metadata, write_json
-    from tuning import worst
+    from tuning import report, run
 
     cfg, dtype, problem = _problem(objective)
     runs = []
     load0 = _load()
     for seed in seeds:
         for m in METHODS:
-            res = worst.search(problem, m, budget, batch, seed, progress=False, starts=starts)
-            entry = worst.method_entry(problem, res)
+            res = run.search_worst(
+                problem, m, budget, batch=batch, seed=seed, progress=False, starts=starts
+            )
+            entry = report.worst_entry(problem, res)
             entry.update(seed=seed, method=m, load=_load())
             runs.append(entry)
             print(
@@ -110,7 +112,7 @@ def _meta_line(meta: dict, load=None) -> str:
 
 def _acceptance_block(data: dict) -> str:
     from auvjax.io.results import save_figure
-    from tuning import worst
+    from tuning import figures
 
     runs = data["runs"]
     seeds = data["seeds"]
@@ -135,7 +137,7 @@ def _acceptance_block(data: dict) -> str:
     curves = {m: [r["curve"] for r in runs if r["method"] == m] for m in METHODS}
     FIGURES.mkdir(parents=True, exist_ok=True)
     save_figure(
-        worst.curve_figure(curves, data["objective"], "worst tuning cost found, 3 seeds"),
+        figures.worst_figure(curves, data["objective"], "worst tuning cost found, 3 seeds"),
         FIGURES / "worst-case-curves.png",
     )
     best = max(runs, key=lambda r: r["worst_cost"])
@@ -219,14 +221,12 @@ def _rows_of(wp, z, systems: dict) -> dict:
     from tuning import worst
 
     ev = jax.jit(lambda zz, s: worst.values(wp, zz, system=s))
-    t_final, dt = wp.cs.n_steps * wp.cs.dt, wp.cs.dt
     f_lim = float(np.max(np.abs(np.asarray(wp.system.actuator.thrusters.f_max))))
     out = {}
     for name, closed in systems.items():
         v = jax.device_get(ev(z, closed))
-        settled = (~v.diverged) & (v.settle_time < t_final - 0.5 * dt)
-        entered = np.where(v.settle_time < 0, 0.0, v.settle_time + dt)
-        settle = np.where(settled, entered, np.inf)[~np.asarray(v.diverged, bool)]
+        settled = (~v.diverged) & np.isfinite(v.settle_time)
+        settle = np.where(settled, v.settle_time, np.inf)[~np.asarray(v.diverged, bool)]
 
         def pct(q, settle=settle):
             s = statistics.percentile(settle, q)
@@ -253,38 +253,37 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0, overrides=(), out=VEHICLE_J
     import jax
     import numpy as np
 
+    import tuning
     from auvjax import config as scenario
     from auvjax.io.results import run_metadata, write_json
-    from tuning import cli as tune_cli, optimize, params, run as run_mod, sampling, worst
+    from tuning import params, report, run as run_mod, worst
+    from tuning.cli import load_config
 
     args = argparse.Namespace(config=None, overrides=list(overrides), x64=False, preset="vehicle")
-    cfg, tsec = tune_cli.load_settings(args)
+    cfg = load_config(args)
     dtype = scenario.dtype_of(cfg)
-    setup = run_mod.problem_from_config(cfg, tsec, dtype)
-    system, space, problem, rs = setup
-    cs = problem.cs
+    problem, settings = tuning.from_config(cfg, dtype)
+    system, space, cs = problem.system, problem.space, problem.cs
     load0 = _load()
     # taken before the run: the commit that ran, whatever the tree holds when it ends
-    meta = run_metadata(cfg, rs.seed, dtype)
-    res = run_mod.tune_setup(setup, tsec, progress=False)
+    meta = run_metadata(cfg, settings.seed, dtype)
+    res = run_mod.tune(problem, settings, progress=False)
     print(f"tuned: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
     print(params.as_config(space, res.best_theta, system), flush=True)
     # the paper's gains under the same conditions, the preset's starting gains, the tuned ones
     paper = scenario.load_config()
     paper_vals = {
-        n: paper["regions" if n in params.REGION_INDEX else "controller"][n] for n in space.names
+        n: getattr(paper["regions" if n in params.REGION_INDEX else "controller"], n)
+        for n in space.names
     }
     thetas = {
         "paper": params.encode(space, paper_vals, dtype),
-        "start": optimize.initial_theta(problem),
+        "start": tuning.initial_theta(problem),
         "tuned": res.best_theta,
     }
     systems = {k: params.apply(space, th, system) for k, th in thetas.items()}
     wsp = worst.make_space(
-        cfg.target.eta_d,
-        tsec["pose_distance"],
-        tsec["pose_angle"],
-        plant=sampling.perturbation_from_config(tsec),
+        cfg.target.eta_d, settings.poses.distance, settings.poses.angle, plant=settings.perturb
     )
     wp = worst.make_problem(system, cs, "cost", wsp, noise_seed=1000 + seed)
     # held out: a draw of its own (another seed than the tuning's streams)
@@ -294,8 +293,8 @@ def vehicle(heldout=32, budget=48, starts=8, seed=0, overrides=(), out=VEHICLE_J
     adversarial = {}
     for name, closed in systems.items():
         wpg = dataclasses.replace(wp, system=closed)
-        r = worst.search(wpg, "gradient", budget, seed=seed, progress=False, starts=starts)
-        e = worst.method_entry(wpg, r)
+        r = run_mod.search_worst(wpg, "gradient", budget, seed=seed, progress=False, starts=starts)
+        e = report.worst_entry(wpg, r)
         row = _rows_of(wpg, jax.numpy.asarray(r.z)[None], {name: closed})[name]
         adversarial[name] = dict(
             worst_cost=e["worst_cost"],
@@ -398,56 +397,60 @@ def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
     the held-out average cost."""
     import numpy as np
 
+    import tuning
     from auvjax import config as scenario
-    from auvjax.io.results import run_metadata, write_json
-    from tuning import cli as tune_cli, optimize, params, report, run as run_mod, worst
+    from auvjax.io.results import run_metadata, to_jsonable, write_json
+    from tuning import params, report, run as run_mod, worst
+    from tuning.cli import load_config
 
-    runs = {"nominal": None, "robust": "robust", "minmax": "minmax"}
+    runs = {"nominal": "nominal", "robust": "robust", "minmax": "minmax"}
     load0 = _load()
-    meta, out, settings = None, {}, {}
+    meta, out, mm_settings = None, {}, {}
     for name, preset in runs.items():
-        args = argparse.Namespace(
-            config=None,
-            overrides=[f"tuning.iterations={iterations}"],
-            x64=False,
-            preset=preset,
-        )
-        cfg, tsec = tune_cli.load_settings(args)
+        sets = [f"tuning.iterations={iterations}"]
+        if preset == "nominal":  # the tuning without the plant spread (its default has it)
+            preset, sets = None, [*sets, "tuning.robust=false"]
+        args = argparse.Namespace(config=None, overrides=sets, x64=False, preset=preset)
+        cfg = load_config(args)
         dtype = scenario.dtype_of(cfg)
-        meta = meta or run_metadata(cfg, tsec["seed"], dtype)
+        problem, settings = tuning.from_config(cfg, dtype)
+        meta = meta or run_metadata(cfg, settings.seed, dtype)
         if name == "minmax":
-            settings = {
-                k: tsec[k]
-                for k in sorted(tsec)
-                if k.startswith("minmax_") or k in ("learning_rate", "w_divergence", "batch")
+            mm_settings = {
+                "minmax": to_jsonable(settings.minmax),
+                "adam.learning_rate": settings.adam.learning_rate,
+                "cost.w_divergence": settings.cost.w_divergence,
+                "batch": settings.batch,
             }
-        (system, space, problem, rs), res = run_mod.tune_config(cfg, tsec, dtype, progress=False)
+        res = run_mod.tune(problem, settings, progress=False)
         out[name] = dict(
-            gains=params.as_config(space, res.best_theta, system),
+            gains=params.as_config(problem.space, res.best_theta, problem.system),
             iterations=res.iterations,
             rollouts=res.rollouts,
             tune_wall_s=res.wall_s,
             theta=res.best_theta,
             cfg_problem=problem,
-            rs=rs,
+            rs=settings,
         )
         print(f"{name}: {res.iterations} iterations, {res.wall_s:.0f} s", flush=True)
     rows = {}
     base = out["nominal"]
     problem, rs = base["cfg_problem"], base["rs"]
-    out = {"paper": dict(theta=optimize.initial_theta(problem), gains=None), **out}
-    eta_ho, _ = optimize.heldout_draw(problem, rs, perturbed=False)
+    out = {"paper": dict(theta=tuning.initial_theta(problem), gains=None), **out}
+    eta_ho, _ = tuning.heldout_draw(problem, rs, perturbed=False)
     for name, r in out.items():
         avg = report.evaluate(problem, r["theta"], eta_ho)
         sys_ = params.apply(problem.space, r["theta"], problem.system)
         space = worst.make_space(
-            np.asarray(problem.system.ctrl.eta_d), rs.pose_distance, rs.pose_angle
+            np.asarray(problem.system.ctrl.eta_d), rs.poses.distance, rs.poses.angle
         )
         wp = worst.make_problem(sys_, problem.cs, "cost", space)
         found = []
         for seed in seeds:
-            w = worst.search(wp, "gradient", budget, seed=seed, progress=False, starts=starts)
-            e = worst.method_entry(wp, w)
+            w = run_mod.search_worst(
+                wp, "gradient", budget, seed=seed, progress=False, starts=starts
+            )
+            e = report.worst_entry(wp, w)
             found.append(
                 dict(
                     seed=seed,
@@ -477,7 +480,7 @@ def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
             starts=starts,
             seeds=list(seeds),
             heldout_n=int(eta_ho.shape[0]),
-            minmax_settings=settings,
+            minmax_settings=mm_settings,
             rows=rows,
             load_start=load0,
             load_end=_load(),

@@ -80,9 +80,10 @@ def test_batch_over_systems_equals_loop():
 
 def test_no_recompile_for_new_poses_or_gains():
     system = A.make_system(A.odin(), A.paper_controller())
-    run = lambda s, e: A.rollout_batch(
-        s, A.initial_states(s, e), DT, N_STEPS, sim=A.Sim(save_every=SAVE)
-    )  # noqa: E731
+
+    def run(s, e):
+        return A.rollout_batch(s, A.initial_states(s, e), DT, N_STEPS, sim=A.Sim(save_every=SAVE))
+
     jax.block_until_ready(run(system, _poses(4, seed=2)))
     before = A.rollout_batch._cache_size()
     new_gains = A.make_gains(k_d=250.0, alpha=0.7)

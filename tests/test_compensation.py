@@ -305,7 +305,7 @@ def test_gradient_in_gamma_forward_reverse_differences():
     np.testing.assert_allclose(rev, cd, rtol=1e-5, atol=1e-9 * np.max(np.abs(cd)))
 
 
-# ---- leakage (controller.leak_rate) ----------------------------------------------------------------
+# ---- leakage (controller.leak_rate) ------------------------------------------------------------
 
 
 def test_sigma_zero_is_the_law_without_leakage_bit_for_bit():

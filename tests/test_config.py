@@ -372,6 +372,7 @@ OLD_AT_NEW_PLACE = {
     "tuning.bounds.k_d": [5.0, 500.0],
     "tuning.minmax.every": 3,
     "tuning.optimizer": "minmax",
+    "tuning.robust": False,
     "tuning.minmax.pool": 8,
     "tuning.adam.learning_rate": 0.3,
     "tuning.baseline.method": "cmaes",
@@ -396,7 +397,7 @@ def test_a_config_of_the_previous_version_loads_each_old_key_with_a_note(tmp_pat
     assert all(n.startswith("auvjax: note: ") and str(path) in n for n in notes)
     assert (
         f"auvjax: note: tuning.minmax_every ({path}) is now tuning.minmax.every and "
-        'tuning.optimizer = "minmax"'
+        'tuning.optimizer = "minmax" and tuning.robust = false'
     ) in notes
     assert f"auvjax: note: poses.radius ({path}) is now poses.distance = [0.0, 4.0]" in notes
     # a ball of radius 4 as before: the same poses

@@ -334,6 +334,7 @@ def test_sigkill_during_a_chunk_write_then_resume(tmp_path, uninterrupted_consol
 
 #: A real `auvjax tune` run, small: six iterations of the smoke preset.
 TUNE_ARGS = ["tune", "--preset", "smoke", "--set", "tuning.iterations=6", "--no-progress"]
+TUNE_ARGS += ["--set", "tuning.eval_every=2"]  # checkpoints at 2, 4, 6
 #: The tuning tests' cases (problems and one run of each method), also run as a script.
 CASES = Path(__file__).with_name("tuning_cases.py")
 #: History keys that hold timings (they differ between runs).
@@ -356,7 +357,7 @@ def _untimed(history):
     return [{k: v for k, v in h.items() if k not in TIMINGS} for h in history]
 
 
-def _same_results(a, b):
+def _same_run(a, b):
     """Two runs' results equal bit for bit: points, history, budget."""
     for field in a._fields:
         x, y = getattr(a, field), getattr(b, field)
@@ -392,7 +393,7 @@ def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_pat
     assert readable["iteration"] < record["iteration"]  # the kill fell between the two files
     assert record["iteration"] < full.history[-1]["iteration"]  # and before the end
     resumed = tuning_cases.run_method(name, cut, resume=True)
-    _same_results(full, resumed)
+    _same_run(full, resumed)
     (ra, xa), (rb, xb) = _checkpoint(tmp_path / "full"), _checkpoint(cut)
     assert sorted(xa) == sorted(xb) and xa
     for k in xa:
@@ -412,7 +413,7 @@ def test_sigkill_between_the_tuning_checkpoint_files_then_resume_the_command(tmp
     _console(*TUNE_ARGS, "--out", str(full))
     cut = tmp_path / "cut"
     proc = subprocess.Popen(
-        [sys.executable, "-c", HOLD_CHECKPOINT_JSON, "3", *TUNE_ARGS, "--out", str(cut)],
+        [sys.executable, "-c", HOLD_CHECKPOINT_JSON, "2", *TUNE_ARGS, "--out", str(cut)],
         stderr=subprocess.PIPE,
     )
     _kill_when(proc, cut / "held")

@@ -34,20 +34,25 @@ SCRIPT = textwrap.dedent(
     system = A.make_system(A.odin(), A.paper_controller())
     rng = np.random.default_rng(0)
     eta0 = np.concatenate([rng.uniform(0, 12, (n, 3)), rng.uniform(-0.5, 0.5, (n, 3))], axis=1)
-    traj, summ = A.rollout_batch(system, A.initial_states(system, eta0), {dt}, {steps}, shard=True, sim=A.Sim(save_every={save}))
+    sim = A.Sim(save_every={save})
+    traj, summ = A.rollout_batch(
+        system, A.initial_states(system, eta0), {dt}, {steps}, shard=True, sim=sim)
     x0 = A.initial_states(system, eta0)
     # gradients with respect to gains shared by every member (their cotangent is summed over
     # the devices), Euler steps to keep the compile short
     from auvjax.experiments import bench
     def cost(log_gains):
-        _, s = A.rollout_batch(bench.with_gains(system, log_gains), x0, {dt}, {steps}, store=False, monitors=(bench.COST_MONITOR,), shard=True, sim=A.Sim(method="euler", save_every={save}, checkpoint=True))
+        euler = A.Sim(method="euler", save_every={save}, checkpoint=True)
+        _, s = A.rollout_batch(bench.with_gains(system, log_gains), x0, {dt}, {steps},
+                               store=False, monitors=(bench.COST_MONITOR,), shard=True, sim=euler)
         return jax.numpy.mean(s.monitors[0])
     p0 = bench.paper_log_gains(system)
     g_rev, g_fwd = jax.grad(cost)(p0), jax.jacfwd(cost)(p0)
     # one system per member (the vmapped path), members with different gains
     systems = A.batch.stack_systems(
         [bench.with_gains(system, p0 + 0.05 * k) for k in range(n)])
-    _, summ_b = A.rollout_batch(systems, x0, {dt}, {steps}, store=False, batched_system=True, shard=True, sim=A.Sim(method="euler"))
+    _, summ_b = A.rollout_batch(systems, x0, {dt}, {steps}, store=False, batched_system=True,
+                                shard=True, sim=A.Sim(method="euler"))
     np.savez(out, eta=traj.eta, tau=traj.tau, v=traj.v, final=summ.final.eta,
              diverged=summ.diverged, v_inc=summ.v_max_increase, g_rev=g_rev, g_fwd=g_fwd,
              final_b=summ_b.final.eta)
@@ -57,7 +62,7 @@ SCRIPT = textwrap.dedent(
     except ValueError as e:
         rejects = "multiple" in str(e)
     # the same batch kept on one device, in the same process: the split changes nothing
-    traj_u, summ_u = A.rollout_batch(system, x0, {dt}, {steps}, shard=False, sim=A.Sim(save_every={save}))
+    traj_u, summ_u = A.rollout_batch(system, x0, {dt}, {steps}, shard=False, sim=sim)
     unsplit = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
                   for a, b in ((traj.eta, traj_u.eta), (summ.final.eta, summ_u.final.eta)))
     # shard_batch puts the leading axis across the devices, rows in order

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import tuning_cases
 
 import tuning
 from auvjax import config as scenario, make_system, odin, paper_controller
@@ -15,7 +16,6 @@ from auvjax.cli import main
 from auvjax.closed_loop import initial_state
 from auvjax.dynamics import restoring
 from auvjax.rollouts import rollout
-import tuning_cases
 from tuning import config as tconfig, cost, params, report, run, sampling
 
 #: float64 agreement of the monitor's integrals with trapezoid sums over the stored trajectory

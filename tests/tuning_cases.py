@@ -17,8 +17,10 @@ import tuning  # noqa: E402
 from auvjax import make_system, odin, paper_controller  # noqa: E402
 from tuning import cost, params, run, worst  # noqa: E402
 
-#: The small problem of the tuning tests: 20 steps, two training and two held-out poses.
+#: The small problem of the tuning tests: 20 steps, two training and two held-out poses, on the
+#: nominal plant (the default tunes over perturbed plants: the case "lm-robust").
 SMALL = {
+    "robust": False,
     "cost.t_final": 1.0,
     "cost.dt": 0.05,
     "cost.segment": 5,
@@ -33,6 +35,7 @@ SMALL = {
 #: ``[tuning]`` keys that select it.
 METHODS = {
     "lm": {"optimizer": "lm"},
+    "lm-robust": {"optimizer": "lm", "robust": True},
     "lbfgs": {"optimizer": "lbfgs"},
     "adam": {"optimizer": "adam"},
     "adam-fresh-poses": {"optimizer": "adam", "refresh_every": 1},

@@ -16,11 +16,10 @@ the methods, each one value of one shape (``methods``); the one driver and its c
 commands (``cli``).
 """
 
-from tuning import config as _config
+from tuning import config as _config, params as _params
 from tuning.config import PRESETS as PRESETS, Tuning as Tuning, settings as settings
-from tuning.methods import build as plan
-from tuning import params as _params
 from tuning.figures import before_after_figure as before_after_figure, curve_figure as curve_figure
+from tuning.methods import build as plan
 from tuning.problem import (
     Problem as Problem,
     from_config as from_config,

@@ -278,7 +278,8 @@ class Minmax:
 
 
 def _was_minmax(every: Any) -> dict:
-    return {"optimizer": "minmax"} if isinstance(every, int) and every > 0 else {}
+    # a min-max run was nominal (it refused robust tuning)
+    return {"optimizer": "minmax", "robust": False} if isinstance(every, int) and every > 0 else {}
 
 
 #: Keys of the flat ``[tuning]`` of earlier versions and their places now.
@@ -381,8 +382,9 @@ class Tuning:
         64, "held-out poses (one fixed, separate draw); all reports use them", at_least(1)
     )
     robust: bool = flag(
-        False,
-        "train over perturbed plants ([tuning.perturb]; the controller's model stays nominal)",
+        True,
+        "train and judge over perturbed plants ([tuning.perturb]; the controller's model stays "
+        "nominal; false: the nominal plant only)",
     )
     grad_mode: str = text(
         "forward",
@@ -438,7 +440,8 @@ class Tuning:
             if self.minmax.warmup >= self.iterations:
                 raise Invalid(
                     "minmax.warmup",
-                    f"must be below tuning.iterations = {self.iterations}, got {self.minmax.warmup}",
+                    f"must be below tuning.iterations = {self.iterations}, got "
+                    f"{self.minmax.warmup}",
                 )
 
 
@@ -459,17 +462,16 @@ def settings(data: Mapping[str, Any] | None = None, /, **kw: Any) -> Tuning:
 #: Named sets of ``[tuning]`` keys for ``--preset`` (dotted keys; a --set still wins).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
+    # a first try of the default problem: a fifth of its iterations over half its poses, the
+    # full horizon, so that both gain sets settle and every figure has its bars
     "smoke": {
-        "cost.t_final": 4.0,
-        "cost.dt": 0.05,
-        "cost.segment": 10,
-        "iterations": 4,
-        "batch": 4,
-        "heldout": 4,
-        "eval_every": 2,
+        "iterations": 20,
+        "batch": 8,
+        "heldout": 16,
         "baseline.batch": 2,
         "baseline.rollouts": 0,
     },
+    "nominal": {"robust": False},
     # the race of docs/tuning-race.md: held-out every step on both sides, CMA-ES at 3200 rollouts
     "compare": {
         "baseline.method": "cmaes",
@@ -486,6 +488,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Adam's step 0.5 (0.2 measured worse on the held-out worst case)
     "minmax": {
         "optimizer": "minmax",
+        "robust": False,
         "grad_mode": "forward",
         "iterations": 40,
         "batch": 16,

@@ -8,7 +8,7 @@ every registered section's ``apply`` hook runs in registration order.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
 import jax

@@ -89,8 +89,7 @@ def config_table() -> str:
             out.append(html.escape(cls.__config_doc__) + "\n")
             rows = [
                 "<table>",
-                "<thead><tr><th>key</th><th>default</th><th>kind</th><th>meaning</th></tr>"
-                "</thead>",
+                "<thead><tr><th>key</th><th>default</th><th>kind</th><th>meaning</th></tr></thead>",
                 "<tbody>",
             ]
             own = [k for k in schema.keys(cls) if "." not in k.path]

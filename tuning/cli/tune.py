@@ -1,7 +1,7 @@
 """``auvjax tune``: tune the controller's gains on the scenario config.
 
-Registered through the entry-point group ``auvjax.commands`` (``tune = "tuning.cli.tune:register"``),
-so ``auvjax`` never imports ``tuning``. Writes into ``--out DIR``:
+Registered through the entry-point group ``auvjax.commands`` (``tune =
+"tuning.cli.tune:register"``), so ``auvjax`` never imports ``tuning``. Writes into ``--out DIR``:
 
 * ``gains.json`` / ``gains.toml``: the tuned values under the config's own keys
   (``[controller] k_d, k_v, lam, delta, alpha, k_filt``; ``[regions] k1, k2``); pass the TOML back
@@ -46,8 +46,9 @@ def register(subparsers) -> None:
         "--preset",
         choices=tuple(tconfig.PRESETS),
         default=None,
-        help="named [tuning] settings (smoke: a tiny run for a first try; compare: with the "
-        "CMA-ES baseline; robust: over perturbed vehicles; minmax: against an adversarial "
+        help="named [tuning] settings (smoke: a short run of the default problem for a first "
+        "try; compare: with the CMA-ES baseline; nominal: on the nominal plant alone (the "
+        "default tunes over perturbed plants, as robust does); minmax: against an adversarial "
         "pool of starts; vehicle: thrusters, noisy 50 Hz sensing and perturbed vehicles, from "
         "per-axis starting gains that a --config file's gains replace; docs/worst-case.md); "
         "--set still wins",
