@@ -5,8 +5,9 @@ The searched case is a flat vector ``z`` (d,): the initial pose ``eta0`` (6,) (a
 0), then, when searched, the NED current (3,) m/s, then the plant factors (4,) of mass and
 inertia, added mass, damping and volume (``tuning.sampling.FACTORS``, ``[tuning.perturb]``'s
 spreads: each factor in ``[1 - x, 1 + x]``, the controller's model stays nominal). The set
-(:class:`SearchSpace`) is the tuning's pose set (position offset from the target at a distance in ``[lo, hi]`` m, each Euler
-angle within ``+- angle`` rad of the target's), a box of currents and the box of factors;
+(:class:`SearchSpace`) is the tuning's pose set (position offset from the target at a distance
+in ``[lo, hi]`` m, each Euler angle within ``+- angle`` rad of the target's), a box of currents
+and the box of factors;
 :func:`project` maps any ``z`` back into it (radially for the position, clipping for the rest).
 
 Objectives of one rollout (:data:`OBJECTIVES`; all of them are computed by monitors in one scan):
