@@ -445,19 +445,48 @@ def test_minmax_objective_weights_the_pools_worst_members():
 
 
 def test_minmax_scores_its_gains_by_its_objective_on_the_heldout_set():
-    """A min-max run picks its gains by the held-out objective (the mean of the costliest
-    quarter blended with the mean), not by the mean, and reports both."""
-    costs = np.array([1.0, 2.0, 3.0, 10.0])
+    """A min-max run picks its gains by the held-out objective: the held-out pool's worst part
+    (cvar: the mean of its costliest quarter; softmax: its smooth maximum) at weight
+    1 - w_average and the random held-out starts' mean at w_average; mean: the mean of both."""
+    pool, rest = np.array([1.0, 2.0, 3.0, 10.0]), np.array([2.0, 6.0])
     mm = tuning.Tuning().minmax
     assert (mm.objective, mm.q, mm.w_average) == ("cvar", 0.25, 0.35)
-    assert minmax.heldout_objective(costs, mm) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
-    assert minmax.heldout_objective(costs, dataclasses.replace(mm, objective="mean")) == 4.0
+    assert minmax.heldout_objective(pool, rest, mm) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
+    mean = dataclasses.replace(mm, objective="mean")
+    assert minmax.heldout_objective(pool, rest, mean) == pytest.approx(24.0 / 6.0)
+    half = dataclasses.replace(mm, q=0.5)
+    assert minmax.heldout_objective(pool, rest, half) == pytest.approx(0.65 * 6.5 + 0.35 * 4.0)
     soft = dataclasses.replace(mm, objective="softmax")
     # t = 0.05 * 4 = 0.2: the smooth maximum is the maximum to rounding; t = 4: log-sum-exp
-    assert minmax.heldout_objective(costs, soft) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
-    lse = 4.0 * np.log(np.sum(np.exp(costs / 4.0)))
+    assert minmax.heldout_objective(pool, rest, soft) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
+    lse = 4.0 * np.log(np.sum(np.exp(pool / 4.0)))
     warm = dataclasses.replace(soft, temperature=1.0)
-    assert minmax.heldout_objective(costs, warm) == pytest.approx(0.65 * lse + 0.35 * 4.0)
+    assert minmax.heldout_objective(pool, rest, warm) == pytest.approx(0.65 * lse + 0.35 * 4.0)
+
+
+def test_minmax_heldout_pool_is_a_function_of_the_gains_and_ascends():
+    """The held-out pool starts from its own draw every time (the same costs for the same
+    gains, twice), not the training pool's, and its ascent raises the pool's worst cost above
+    that of its starts."""
+    pr = _penalty_problem(1000.0, jnp.float32)
+    settings = tuning.settings(
+        {"minmax": {"pool": 4, "steps": 3, "lr": 0.2}, "poses": {"distance": [1.0, 8.0]}}
+    )
+    wp = minmax.pool_problem(pr, settings)
+    ascent, ascend = minmax.pool_ascent(pr, wp, settings.minmax.lr)
+    costs = minmax.heldout_pool(pr, settings, wp, ascend, ascent)
+    theta = tuning.initial_theta(pr)
+    first, second = costs(theta), costs(theta)
+    np.testing.assert_array_equal(first, second)
+    # the training pool's start (minmax.build's init), ascended as the held-out pool is
+    sp, key = wp.space, jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
+    u = worst.to_unit(sp, worst.draw(sp, key, 4, pr.dtype))
+    state, start = ascent.init(u), None
+    for _ in range(settings.minmax.steps + 1):
+        u, state, obj, _ = ascend(u, state, theta)
+        start = np.asarray(obj) if start is None else start
+    assert not np.allclose(np.asarray(obj), first)
+    assert first.shape == (4,) and np.max(first) > np.max(start)
 
 
 def test_vehicle_preset_starting_gains_yield_to_a_config_and_set(tmp_path):

@@ -20,10 +20,13 @@ pool has left still counts; the first ``warmup`` steps are nominal ones, on the 
 alone. The cost is the problem's: the ``minmax`` preset adds the smooth divergence penalty
 (``tuning.cost.w_divergence``), which the gradient sees before a member diverges.
 
-The gains are scored on the nominal held-out poses by the same objective (:func:`heldout_objective`:
-the objective's worst part over the held-out costs, with the weight ``w_average`` on their mean),
-which picks the best gains and stops the run early as for every method; the history records the
-held-out mean cost beside it. Measured against nominal and robust tuning: docs/worst-case.md.
+The gains are scored on held-out data by the same objective (:func:`heldout_objective`): a
+held-out pool (:func:`heldout_pool`: a draw of its own, ascended ``steps`` steps against the
+gains being scored) in the pool's place and the nominal held-out poses in the fresh batch's.
+The score picks the best gains and stops the run early as for every method; the history
+records the held-out mean cost and the held-out pool's worst beside it. A score blind to the
+worst case (the objective over the random held-out poses alone) picked gains whose worst case
+a fresh search found far above the last gains': docs/worst-case.md.
 """
 
 from __future__ import annotations
@@ -154,22 +157,44 @@ def pool_ascent(problem: Problem, wp: worst.Problem, lr: float):
     return ascent, ascend
 
 
-def heldout_objective(costs: np.ndarray, mm) -> float:
-    """The gains' objective on the held-out costs (N,) (host, float64): their mean (objective
-    mean), else ``1 - w_average`` times their worst part (cvar: the mean of the costliest
-    ``ceil(q N)``; softmax: the smooth maximum ``t log sum exp(cost / t)``, t the temperature
-    times their mean) plus
-    ``w_average`` times their mean."""
-    c = np.sort(np.asarray(costs, np.float64))[::-1]
-    mean = float(np.mean(c))
+def heldout_objective(pool_costs: np.ndarray, costs: np.ndarray, mm) -> float:
+    """The gains' objective on held-out data (host, float64), as :func:`objective_weights`
+    weighs a gains step: ``pool_costs`` the held-out pool's costs after its ascent, ``costs``
+    the random held-out starts'. mean: the mean over both together; cvar: ``1 - w_average``
+    times the mean of the pool's costliest ``ceil(q n)`` plus ``w_average`` times the random
+    starts' mean; softmax: the pool's smooth maximum ``t log sum exp(cost / t)`` (t: the
+    temperature times the pool's mean) in place of the CVaR."""
+    pool = np.sort(np.asarray(pool_costs, np.float64))[::-1]
+    rest = np.asarray(costs, np.float64)
     if mm.objective == "mean":
-        return mean
+        return float(np.mean(np.concatenate([pool, rest])))
     if mm.objective == "cvar":
-        worst_part = float(np.mean(c[: max(1, int(np.ceil(mm.q * c.size - 1e-9)))]))
+        worst_part = float(np.mean(pool[: max(1, int(np.ceil(mm.q * pool.size - 1e-9)))]))
     else:
-        t = mm.temperature * mean
-        worst_part = float(t * np.log(np.sum(np.exp((c - c[0]) / t))) + c[0])
-    return (1.0 - mm.w_average) * worst_part + mm.w_average * mean
+        t = mm.temperature * float(np.mean(pool))
+        worst_part = float(t * np.log(np.sum(np.exp((pool - pool[0]) / t))) + pool[0])
+    return (1.0 - mm.w_average) * worst_part + mm.w_average * float(np.mean(rest))
+
+
+def heldout_pool(problem: Problem, settings: Tuning, wp: worst.Problem, ascend, ascent):
+    """``theta -> costs (pool,)`` of the held-out pool: ``pool`` starts of a draw of their own
+    (neither the training pool's nor a training batch's), ascended ``steps`` steps against
+    ``theta`` from the same start every time (a fresh Adam state), so that the score is a
+    function of the gains alone; the costs at the ascent's end (``steps + 1`` calls of the
+    ascent's program, each a gradient and a check of each member)."""
+    mm, sp = settings.minmax, wp.space
+    key = jax.random.fold_in(jax.random.PRNGKey(settings.seed), 8)
+    u0 = worst.to_unit(sp, worst.draw(sp, key, mm.pool, problem.dtype))
+
+    def costs(theta) -> np.ndarray:
+        u, state = u0, ascent.init(u0)
+        for _ in range(mm.steps):
+            u, state, _, _ = ascend(u, state, theta)
+        # one more call of the ascent's program gives the costs where it ended (a program of
+        # their own would be one more compile)
+        return np.asarray(jax.device_get(ascend(u, state, theta)[2]))
+
+    return costs
 
 
 class State(NamedTuple):
@@ -263,12 +288,16 @@ def build(problem: Problem, settings: Tuning, theta0: dict | None = None) -> Pla
 
     evaluate = problem.programs.evaluate
     ho_eta, _ = heldout_draw(problem, settings, perturbed=False)
+    pool_costs = heldout_pool(problem, settings, wp, ascend, ascent)
 
     def heldout(x) -> dict:
-        costs = np.asarray(jax.device_get(evaluate(unravel(jnp.asarray(x)), ho_eta, None).cost))
+        th = unravel(jnp.asarray(x))
+        costs = np.asarray(jax.device_get(evaluate(th, ho_eta, None).cost))
+        pool = pool_costs(th)
         return {
             "heldout_cost": float(np.mean(costs)),
-            "heldout_objective": heldout_objective(costs, mm),
+            "heldout_pool_worst": float(np.max(pool)),
+            "heldout_objective": heldout_objective(pool, costs, mm),
         }
 
     theta_like = {k: np.asarray(v) for k, v in theta.items()}
