@@ -11,7 +11,8 @@ steps beyond the V check's tolerance::
 estimate at the target pose moved over the second half against the same run without noise::
 
     python benchmarks/compensation_checks.py noise [--sigma 0 0.02] [--leakage full] \
-        [--json benchmarks/results/compensation-noise.json] [--set controller.gamma=[2000,50,50,50]]
+        [--json benchmarks/results/compensation_checks/compensation-noise.json] \
+        [--set controller.gamma=[2000,50,50,50]]
 
 ``--sigma`` runs the check at each leakage rate (``controller.leak_rate``, 1/s) with
 ``controller.leakage`` from ``--leakage``; besides the four parameters it reports the estimate at

@@ -16,7 +16,8 @@ and ``update`` again with a batch of :data:`BIG_BATCH` starts.
 Writes the medians and spreads with the run's metadata (date, commit, JAX version, CPU, device
 count) and the load average of the machine as JSON::
 
-    python benchmarks/explorer_update.py --out benchmarks/results/explorer/DATE-MACHINE.json
+    python benchmarks/explorer_update.py \
+        --out benchmarks/results/explorer_update/DATE-MACHINE-NDEV.json
 """
 
 from __future__ import annotations

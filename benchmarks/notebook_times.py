@@ -7,7 +7,8 @@ values the parameter cells' comments give). Writes the seconds per notebook and 
 run's metadata (date, commit, JAX version, CPU, device count) and the machine's load average as
 JSON::
 
-    python benchmarks/notebook_times.py --out benchmarks/results/notebooks/DATE-MACHINE.json
+    python benchmarks/notebook_times.py \
+        --out benchmarks/results/notebook_times/DATE-MACHINE-NDEV.json
 
 ``--only NAME`` and ``--size small|full`` restrict the runs (``--merge`` keeps the other entries
 of an existing ``--out`` file).

@@ -4,13 +4,13 @@ N = 1024, 100 steps (its cost per step is constant), as vehicle-steps per second
 a few runs; beside it, in the same process, the JAX forward rollout of ``auvjax bench`` at
 N = 1024 in float32, and their ratio.
 
-    python benchmarks/numpy_baseline.py            # prints, writes results/numpy/<date>-<host>.json
+    python benchmarks/numpy_baseline.py   # writes results/numpy_baseline/<date>-<machine>-1dev.json
 """
 
 from __future__ import annotations
 
 import json
-import platform
+import re
 import statistics
 import sys
 import time
@@ -27,7 +27,7 @@ from auvjax.experiments import bench  # noqa: E402
 from auvjax.io.results import run_metadata  # noqa: E402
 
 N, STEPS, REPEATS = 1024, 100, 3
-OUT = ROOT / "benchmarks" / "results" / "numpy"
+OUT = ROOT / "benchmarks" / "results" / "numpy_baseline"
 
 
 def numpy_vsps(n: int = N, n_steps: int = STEPS, repeats: int = REPEATS) -> float:
@@ -44,6 +44,14 @@ def numpy_vsps(n: int = N, n_steps: int = STEPS, repeats: int = REPEATS) -> floa
     return n * n_steps / statistics.median(runs)
 
 
+def machine(meta: dict) -> str:
+    """The machine word of a result file's name (benchmarks/README.md): the processor's family
+    or the accelerator's kind, lowercase ("epyc", "xeon", "h100")."""
+    text = meta.get("device_kind") or meta.get("cpu") or "host"
+    skip = {"intel", "r", "tm", "amd", "nvidia", "processor", "cpu"}
+    return next((w for w in re.findall(r"[a-z0-9]+", text.lower()) if w not in skip), "host")
+
+
 def main() -> None:
     jax_res = bench.run_bench(True, sizes=(N,), dtypes=("float32",))
     rec = {
@@ -58,7 +66,7 @@ def main() -> None:
     )
     OUT.mkdir(parents=True, exist_ok=True)
     day = rec["metadata"]["created_utc"][:10]
-    path = OUT / f"{day}-{platform.node() or 'host'}.json"
+    path = OUT / f"{day}-{machine(rec['metadata'])}-1dev.json"
     path.write_text(json.dumps(rec, indent=1) + "\n")
     print(f"wrote {path}")
 

@@ -8,8 +8,9 @@ repeat is what the page reports, as the median over repeats::
 
     python benchmarks/realistic_timing.py --repeats 3      # writes the JSON below
 
-Results: ``benchmarks/results/realistic-timing.json`` (one record per run, with the load average
-before it and the run's metadata); the page ``docs/realistic-performance.md`` quotes them.
+Results: ``benchmarks/results/realistic_timing/realistic-timing.json`` (one record per run, with
+the load average before it and the run's metadata); the page ``docs/realistic-performance.md``
+quotes them.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "benchmarks" / "results" / "realistic-timing.json"
+OUT = ROOT / "benchmarks" / "results" / "realistic_timing" / "realistic-timing.json"
 
 THRUSTERS = ['actuators.thrusters="odin"', 'actuators.saturation="clip"']
 SENSING = ["sensing.position_std=0.02", "sensing.attitude_std=0.005", "sensing.period=2"]

@@ -4,7 +4,9 @@ success (settled in the ``[settle]`` tolerance and not diverged) of the paper's 
 gains on the nominal and on the perturbed held-out plants, the gains on a bound, the wall time.
 Also ``--preset smoke``, the docs' first try.
 
-    python benchmarks/tuning_defaults.py [--seeds 0 1 2]   # writes results/tuning/tuning-defaults.json
+    python benchmarks/tuning_defaults.py [--seeds 0 1 2]
+
+writes ``benchmarks/results/tuning_defaults/tuning-defaults.json``.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OUT = ROOT / "benchmarks" / "results" / "tuning" / "tuning-defaults.json"
+OUT = ROOT / "benchmarks" / "results" / "tuning_defaults" / "tuning-defaults.json"
 RUNS = {"default": [], "nominal": ["--preset", "nominal"], "smoke": ["--preset", "smoke"]}
 
 
@@ -29,7 +31,9 @@ def one(name: str, seed: int) -> dict:
         argv = [sys.executable, "-m", "auvjax.cli", "tune", *RUNS[name], "--no-progress"]
         argv += ["--set", f"tuning.seed={seed}", "--out", d]
         t0 = time.perf_counter()
-        subprocess.run(argv, check=True, capture_output=True, env={**os.environ, "MPLBACKEND": "Agg"})
+        subprocess.run(
+            argv, check=True, capture_output=True, env={**os.environ, "MPLBACKEND": "Agg"}
+        )
         wall = time.perf_counter() - t0
         res = json.loads((Path(d) / "tune.json").read_text())
     success = {

@@ -2,13 +2,14 @@
 
     python benchmarks/worst_case.py acceptance   # 3 seeds x 3 methods at 256 rollouts
     python benchmarks/worst_case.py minmax       # nominal, robust and min-max gains
+    python benchmarks/worst_case.py minmax --tuning-seed 1   # the same at another seed
     python benchmarks/worst_case.py vehicle      # the vehicle preset: paper, start, tuned
     python benchmarks/worst_case.py page         # the page's tables and figures from the JSON
 
-Each measurement writes one JSON file under ``benchmarks/results/`` (``worst-case*.json``, with
-the run metadata: date, commit, JAX version, CPU, device count, load averages); ``page`` fills
-the generated blocks of ``docs/worst-case.md`` and draws ``docs/figures/worst-case-*.png`` from
-those files alone.
+Each measurement writes one JSON file under ``benchmarks/results/worst_case/``
+(``worst-case*.json``, with the run metadata: date, commit, JAX version, CPU, device count, load
+averages); ``page`` fills the generated blocks of ``docs/worst-case.md`` and draws
+``docs/figures/worst-case-*.png`` from those files alone.
 """
 
 from __future__ import annotations
@@ -23,9 +24,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-RESULTS = ROOT / "benchmarks" / "results"
+RESULTS = ROOT / "benchmarks" / "results" / "worst_case"
 ACCEPT_JSON = RESULTS / "worst-case.json"
 MINMAX_JSON = RESULTS / "worst-case-minmax.json"
+#: The same comparison at other tuning seeds (``minmax --tuning-seed N``), one file each.
+MINMAX_SEED_JSON = "worst-case-minmax-seed-{}.json"
 VEHICLE_JSON = RESULTS / "worst-case-vehicle.json"
 PAGE = ROOT / "docs" / "worst-case.md"
 FIGURES = ROOT / "docs" / "figures"
@@ -177,7 +180,10 @@ def page() -> None:
     if ACCEPT_JSON.is_file():
         text = _fill(text, "acceptance", _acceptance_block(json.loads(ACCEPT_JSON.read_text())))
     if MINMAX_JSON.is_file():
-        text = _fill(text, "minmax", _minmax_block(json.loads(MINMAX_JSON.read_text())))
+        others = [
+            json.loads(p.read_text()) for p in sorted(RESULTS.glob(MINMAX_SEED_JSON.format("*")))
+        ]
+        text = _fill(text, "minmax", _minmax_block(json.loads(MINMAX_JSON.read_text()), others))
     if VEHICLE_JSON.is_file():
         text = _fill(text, "vehicle", _vehicle_block(json.loads(VEHICLE_JSON.read_text())))
     PAGE.write_text(text)
@@ -190,6 +196,9 @@ def main(argv=None) -> int:
     p.add_argument("--budget", type=int, default=256)
     p.add_argument("--set", dest="overrides", action="append", default=[], help="vehicle: --set")
     p.add_argument("--json", type=Path, default=None, help="vehicle: the JSON file to write")
+    p.add_argument(
+        "--tuning-seed", type=int, default=0, help="minmax: the tunings' seed (0: the page's)"
+    )
     a = p.parse_args(argv)
     _setup()
     t = time.perf_counter()
@@ -198,7 +207,7 @@ def main(argv=None) -> int:
     elif a.what == "vehicle":
         vehicle(overrides=a.overrides, out=a.json or VEHICLE_JSON)
     elif a.what == "minmax":
-        minmax()
+        minmax(tuning_seed=a.tuning_seed)
     else:
         page()
     print(f"{a.what}: {time.perf_counter() - t:.0f} s")
@@ -390,9 +399,9 @@ def _vehicle_block(data: dict) -> str:
     )
 
 
-def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
+def minmax(iterations=40, budget=384, starts=24, seeds=(10,), tuning_seed=0) -> None:
     """Nominal, robust and min-max gains (each at most ``iterations`` steps from the paper's
-    gains; nominal and robust tuning stop early at their patience): the
+    gains; each run stops early at its patience): the
     worst case a fresh gradient search (other seeds, a larger budget) finds against each, and
     the held-out average cost."""
     import numpy as np
@@ -407,7 +416,7 @@ def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
     load0 = _load()
     meta, out, mm_settings = None, {}, {}
     for name, preset in runs.items():
-        sets = [f"tuning.iterations={iterations}"]
+        sets = [f"tuning.iterations={iterations}", f"tuning.seed={tuning_seed}"]
         if preset == "nominal":  # the tuning without the plant spread (its default has it)
             preset, sets = None, [*sets, "tuning.robust=false"]
         args = argparse.Namespace(config=None, overrides=sets, x64=False, preset=preset)
@@ -471,9 +480,11 @@ def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
             searches=found,
         )
         print(name, json.dumps({k: rows[name][k] for k in ("average_cost", "heldout_worst")}))
+    out_path = MINMAX_JSON if tuning_seed == 0 else RESULTS / MINMAX_SEED_JSON.format(tuning_seed)
     write_json(
-        MINMAX_JSON,
+        out_path,
         dict(
+            tuning_seed=tuning_seed,
             metadata=meta,
             iterations=iterations,
             budget=budget,
@@ -488,7 +499,16 @@ def minmax(iterations=40, budget=384, starts=24, seeds=(10,)) -> None:
     )
 
 
-def _minmax_block(data: dict) -> str:
+def _dotted(table: dict, prefix: str = ""):
+    """(dotted key, value) of a nested dict, the way --set names them."""
+    for k, v in table.items():
+        if isinstance(v, dict):
+            yield from _dotted(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def _minmax_block(data: dict, others: list[dict] = ()) -> str:
     rows = [
         "| gains | held-out worst cost | average cost | success (average set) | tuning rollouts |",
         "|---|---|---|---|---|",
@@ -498,13 +518,11 @@ def _minmax_block(data: dict) -> str:
             f"| {name} | {r['heldout_worst']:.4f} | {r['average_cost']:.4f} | "
             f"{r['success_rate']:.3f} | {r['rollouts'] if r['rollouts'] is not None else '-'} |"
         )
-    nom, mm = data["rows"]["nominal"], data["rows"]["minmax"]
-    d_worst = (mm["heldout_worst"] - nom["heldout_worst"]) / nom["heldout_worst"]
-    d_avg = (mm["average_cost"] - nom["average_cost"]) / nom["average_cost"]
+    d_worst, d_avg = _minmax_change(data)
     return "\n".join(
         [
             f"Each set of gains tuned for at most {data['iterations']} iterations from the "
-            "paper's (nominal and robust tuning stop early at their patience); the "
+            "paper's (each run stops early at its patience); the "
             f"held-out worst case is the highest cost a fresh gradient search finds against "
             f"each (seeds {', '.join(map(str, data['seeds']))}, {data['budget']} rollouts, "
             f"{data['starts']} starts; the tuning used other seeds), the average cost that of "
@@ -517,12 +535,39 @@ def _minmax_block(data: dict) -> str:
             f"average case {100 * d_avg:+.1f} %."
             + (
                 " The min-max run's settings (`tuning.*`, the `minmax` preset): "
-                + ", ".join(f"`{k}` {v}" for k, v in data["minmax_settings"].items())
+                + ", ".join(f"`{k}` {v}" for k, v in _dotted(data["minmax_settings"]))
                 + "."
                 if data.get("minmax_settings")
                 else ""
             ),
+            *([""] + [_other_seeds(others)] if others else []),
         ]
+    )
+
+
+def _minmax_change(data: dict) -> tuple[float, float]:
+    """Min-max against nominal gains: the relative change of the held-out worst and average."""
+    nom, mm = data["rows"]["nominal"], data["rows"]["minmax"]
+    d_worst = (mm["heldout_worst"] - nom["heldout_worst"]) / nom["heldout_worst"]
+    return d_worst, (mm["average_cost"] - nom["average_cost"]) / nom["average_cost"]
+
+
+def _other_seeds(others: list[dict]) -> str:
+    cells = []
+    for o in others:
+        nom, mm = o["rows"]["nominal"], o["rows"]["minmax"]
+        d_worst, d_avg = _minmax_change(o)
+        cells.append(
+            f"tuning seed {o['tuning_seed']}: held-out worst {mm['heldout_worst']:.4f} against "
+            f"the nominal gains' {nom['heldout_worst']:.4f} ({100 * d_worst:+.1f} %), average "
+            f"{mm['average_cost']:.4f} against {nom['average_cost']:.4f} ({100 * d_avg:+.1f} %)"
+        )
+    meta = others[0]["metadata"]
+    return (
+        "At other tuning seeds (`python benchmarks/worst_case.py minmax --tuning-seed N`, the "
+        "same held-out search, the average set that seed's held-out draw; "
+        f"{meta['created_utc'][:10]}, commit "
+        f"`{(meta.get('git_commit') or '?')[:7]}`): " + "; ".join(cells) + "."
     )
 
 

@@ -363,3 +363,56 @@ def test_the_driver_names_no_method():
         elif isinstance(node, ast.Attribute):
             said.add(node.attr)
     assert not names & said, names & said
+
+
+#: The naming rule of benchmarks/README.md: a run file, or a measurement file rewritten whole.
+RUN_FILE = re.compile(r"(\d{4}-\d{2}-\d{2})-([a-z0-9]+)-(\d+)dev\.json")
+MEASUREMENT_FILE = re.compile(r"[a-z][a-z0-9]*(?:-[a-z0-9]+)*\.json")
+
+
+def _result_problems(results: Path, producers: set[str]) -> list[str]:
+    import json
+
+    bad = []
+    for path in sorted(p for p in results.rglob("*") if p.is_file()):
+        rel = path.relative_to(results)
+        if len(rel.parts) != 2 or rel.parts[0] not in producers:
+            bad.append(f"{rel}: not in a folder named after its producer")
+            continue
+        run = RUN_FILE.fullmatch(rel.name)
+        if run is None:
+            if not MEASUREMENT_FILE.fullmatch(rel.name):
+                bad.append(f"{rel}: neither a run file nor a measurement file")
+            continue
+        meta = json.loads(path.read_text()).get("metadata", {})
+        day, devices = run.group(1), int(run.group(3))
+        if not str(meta.get("created_utc", "")).startswith(day):
+            bad.append(f"{rel}: its date is not its metadata.created_utc's")
+        if meta.get("device_count") != devices:
+            bad.append(f"{rel}: {devices} devices, its metadata says {meta.get('device_count')}")
+    return bad
+
+
+def test_benchmark_results_follow_the_naming_rule(tmp_path):
+    """Every stored result follows benchmarks/README.md's rule, and the rule can fail: a file
+    at the top, an odd name and a run file whose date or device count its metadata contradicts
+    are each caught."""
+    bench = ROOT / "benchmarks"
+    producers = {p.stem for p in bench.glob("*.py")} | {"bench"}
+    assert _result_problems(bench / "results", producers) == []
+    (tmp_path / "bench").mkdir()
+    (tmp_path / "loose.json").write_text("{}")
+    (tmp_path / "bench" / "Odd_Name.json").write_text("{}")
+    meta = '{"metadata": {"created_utc": "2026-01-02T00:00:00", "device_count": 1}}'
+    (tmp_path / "bench" / "2026-01-03-epyc-2dev.json").write_text(meta)
+    assert len(_result_problems(tmp_path, producers)) == 4
+
+
+def test_benchmarks_readme_lists_every_script_and_folder():
+    """The README's table names each script of benchmarks/ and each folder of results/."""
+    bench = ROOT / "benchmarks"
+    text = (bench / "README.md").read_text()
+    for script in sorted(bench.glob("*.py")):
+        assert f"| `{script.name}` |" in text, script.name
+    for folder in sorted(p for p in (bench / "results").iterdir() if p.is_dir()):
+        assert f"`{folder.name}/" in text, folder.name

@@ -42,8 +42,8 @@ def test_readme_is_a_front_page():
 
 
 def _newest_bench() -> dict:
-    # the dated bench runs (the other result files beside them have pages of their own)
-    dated = sorted((ROOT / "benchmarks/results").glob("[0-9][0-9][0-9][0-9]-*.json"))
+    # the dated runs of auvjax bench (benchmarks/README.md: one folder per producer)
+    dated = sorted((ROOT / "benchmarks/results/bench").glob("[0-9][0-9][0-9][0-9]-*.json"))
     runs = [json.loads(p.read_text()) for p in dated]
     assert runs, "no stored bench run"
     return max(runs, key=lambda r: r["metadata"]["created_utc"])

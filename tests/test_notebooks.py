@@ -18,7 +18,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 NOTEBOOK_DIR = Path(__file__).resolve().parent.parent / "notebooks"
-TIMES_DIR = NOTEBOOK_DIR.parent / "benchmarks" / "results" / "notebooks"
+TIMES_DIR = NOTEBOOK_DIR.parent / "benchmarks" / "results" / "notebook_times"
 EXPECTED = (
     "01_paper_reproduction.ipynb",
     "02_monte_carlo.ipynb",

@@ -10,8 +10,8 @@
   (``auvjax.experiments.bench.format_table``) and the goals against its numbers.
 - ``<!-- generated: explorer-update -->`` and ``<!-- generated: notebook-times -->`` (notebooks
   page): the newest stored run of ``benchmarks/explorer_update.py`` (in
-  ``benchmarks/results/explorer/``) and of ``benchmarks/notebook_times.py`` (in
-  ``benchmarks/results/notebooks/``), with where and when each was measured.
+  ``benchmarks/results/explorer_update/``) and of ``benchmarks/notebook_times.py`` (in
+  ``benchmarks/results/notebook_times/``), with where and when each was measured.
 - Figures: the pages link the PNGs where they live, under ``notebooks/figures/`` (so the Markdown
   renders on a code host too); the site gets a copy of each under ``figures/`` and the links are
   rewritten to it.
@@ -51,8 +51,9 @@ RESULTS = ROOT / "benchmarks" / "results"
 if str(ROOT) not in sys.path:  # the checkout's code, also when the package is installed elsewhere
     sys.path.insert(0, str(ROOT))
 
-EXPLORER_RESULTS = RESULTS / "explorer"
-NOTEBOOK_RESULTS = RESULTS / "notebooks"
+BENCH_RESULTS = RESULTS / "bench"
+EXPLORER_RESULTS = RESULTS / "explorer_update"
+NOTEBOOK_RESULTS = RESULTS / "notebook_times"
 
 CONFIG_TABLE = "<!-- generated: config-table -->"
 RENAMED_TABLE = "<!-- generated: renamed-keys -->"
@@ -139,11 +140,10 @@ def renamed_table() -> str:
 # ---- bench --------------------------------------------------------------------------------------
 
 
-def newest_bench(folder: Path = RESULTS) -> tuple[Path, dict]:
+def newest_bench(folder: Path = BENCH_RESULTS) -> tuple[Path, dict]:
     """The stored run in ``folder`` with the latest ``metadata.created_utc`` (file name breaks
-    ties). A stored run is named by its date (``YYYY-MM-DD-<host>-<devices>dev.json``) and holds
-    one JSON object with its ``metadata``; the other result files kept beside them (the tuning
-    race, the realistic timings, ...) have pages of their own."""
+    ties). A stored run is named by its date (``YYYY-MM-DD-<machine>-<devices>dev.json``, the
+    naming rule of ``benchmarks/README.md``) and holds one JSON object with its ``metadata``."""
     runs = []
     for path in sorted(folder.glob("[0-9][0-9][0-9][0-9]-[0-9][0-9]-[0-9][0-9]-*.json")):
         res = json.loads(path.read_text())

@@ -298,7 +298,7 @@ def _front(problem, settings, layout):
     return jax.tree.map(lambda *a: np.stack(a), *chunks)
 
 
-def _stages(problem, settings, unravel, layout) -> list[Stage]:
+def stages(problem, settings, unravel, layout) -> list[Stage]:
     """The stages of a run: the coarse one first when multi-fidelity, then the full one (whose
     stacks hold the held-out chunks in front when the held-out set is shared)."""
     make = _one_program_stage if settings.optimizer == "lbfgs" else _lin_stage
@@ -372,7 +372,7 @@ def build(problem: Problem, settings: Tuning, theta0: dict | None = None) -> Pla
     theta = initial_theta(problem) if theta0 is None else theta0
     x0, unravel = ravel_pytree(theta)
     layout = layout_of(settings, x0.shape[0])
-    draws = _Draws(_stages(problem, settings, unravel, layout))
+    draws = _Draws(stages(problem, settings, unravel, layout))
     first = draws.stages[0]
 
     def entry(st: Stage, k: int):
