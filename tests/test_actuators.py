@@ -70,7 +70,7 @@ def test_enabled_then_disabled_config_is_bit_identical():
     on = {
         "actuators": {"saturation": "clip", "tau_max": 200.0, "thrusters": "odin", "lag": True},
         "sensing": {"position_std": 0.05, "period": 5},
-        "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+        "current": {"velocity": [0.3, 0.1, 0.0], "drift_std": [0.05, 0.05, 0.0]},
         "mismatch": {"mass_scale": 1.1},
         "sim": {"dtype": "float64"},
     }

@@ -104,12 +104,12 @@ REALISTIC = {
     "sensing-difference-current": {
         "controller": {"law": "measured"},
         "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 3},
-        "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+        "current": {"velocity": [0.3, 0.1, 0.0], "drift_std": [0.05, 0.05, 0.0]},
     },
     "all": {
         "actuators": {"saturation": "tanh", "tau_max": 400.0, "thrusters": "odin", "lag": True},
         "sensing": {"position_std": 0.02, "attitude_std": 0.005, "period": 2},
-        "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+        "current": {"velocity": [0.3, 0.1, 0.0], "drift_std": [0.05, 0.05, 0.0]},
     },
 }
 #: Batch-last against one-vehicle rollouts of a realistic loop: the same operations but fused

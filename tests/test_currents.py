@@ -40,7 +40,7 @@ def test_zero_current_changes_nothing():
     for f in ("eta", "nu", "tau", "eps"):
         np.testing.assert_allclose(getattr(t_z, f), getattr(t_s, f), rtol=1e-12, atol=1e-10)
     assert config.build_system(config.load_config()).current is None
-    zero_section = {"current": {"velocity": [0.0, 0.0, 0.0], "sigma": [0.0, 0.0, 0.0]}}
+    zero_section = {"current": {"velocity": [0.0, 0.0, 0.0], "drift_std": [0.0, 0.0, 0.0]}}
     assert config.build_system(config.load_config(zero_section)).current is None
 
 
@@ -124,7 +124,7 @@ def test_rotation_force_is_added_mass_times_current_rate():
 
 
 def test_current_config():
-    cfg = config.load_config({"current": {"velocity": [0.2, 0.0, 0.0], "sigma": [0.0, 0.1, 0.0]}})
+    cfg = config.load_config({"current": {"velocity": [0.2, 0.0, 0.0], "drift_std": [0.0, 0.1, 0.0]}})
     system = config.build_system(cfg)
     np.testing.assert_allclose(system.current.mean, [0.2, 0.0, 0.0])
     with pytest.raises(ValueError, match="current.velocity"):

@@ -63,27 +63,38 @@ def _has_row(page: str, cells: list[str]) -> bool:
 @pytest.mark.slow
 @pytest.mark.xdist_group("site")
 def test_site_builds_with_every_config_key(site):
-    page = (site / "configuration" / "index.html").read_text()
-    before = set(config.sections())
-    from tuning import config as tuning_config
+    """Every table of every section (nested ones included) has its heading, and each of its
+    keys a row with the key, its default as ``config show`` writes it, its kind and its doc."""
+    import tomllib
 
-    try:
-        tuning_config.register()
-        sections = config.sections()
-    finally:
-        for name in set(config.sections()) - before:
-            del config._SECTIONS[name]
+    import tuning  # noqa: F401  (registers [tuning])
+    from auvjax.config import schema
+
+    page = (site / "configuration" / "index.html").read_text()
+    shown = tomllib.loads(schema.config_to_toml(config.defaults()))
+    sections = config.sections()
     assert "tuning" in sections and len(sections) > 10
+    n_rows = 0
     for name, sec in sections.items():
-        assert f'id="section-{name}"' in page, name
-        for key, value in sec.defaults.items():
-            row = re.search(rf'<tr id="{re.escape(name)}\.{re.escape(key)}">(.*?)</tr>', page)
-            assert row, f"{name}.{key} missing from the configuration page"
-            cells = row.group(1)
-            assert f"<code>{html.escape(key)}</code>" in cells
-            assert f"<code>{html.escape(config._toml_value(value))}</code>" in cells, key
-            assert f"<td>{sec.kinds[key]}</td>" in cells
-            assert html.escape(sec.key_docs.get(key, "")) in cells
+        for path, cls in schema.tables_of(sec.cls):
+            full = f"{name}.{path}" if path else name
+            assert f'id="section-{full.replace(".", "-")}"' in page, full
+            table = shown[name]
+            for part in path.split(".") if path else ():
+                table = table[part]
+            for key in (k for k in schema.keys(cls) if "." not in k.path):
+                row = re.search(
+                    rf'<tr id="{re.escape(full)}\.{re.escape(key.path)}">(.*?)</tr>', page
+                )
+                assert row, f"{full}.{key.path} missing from the configuration page"
+                cells = row.group(1)
+                assert f"<code>{html.escape(key.path)}</code>" in cells
+                default = schema._toml_value(table[key.path])
+                assert f"<code>{html.escape(default)}</code>" in cells, (full, key.path)
+                assert f"<td>{html.escape(key.kind)}</td>" in cells
+                assert html.escape(key.doc) in cells
+                n_rows += 1
+    assert n_rows == len(re.findall(r'<tr id="(?!renamed-)[a-z0-9_.]+">', page))
 
 
 @pytest.mark.slow
@@ -136,8 +147,8 @@ def _newest(folder: Path) -> dict:
 def test_site_notebooks_page_shows_the_stored_timings_and_every_notebook(site):
     page = (site / "notebooks" / "index.html").read_text()
     for folder, number in (
-        ("explorer", lambda r: f"{r['update']['median_s']:.3f} s"),
-        ("notebooks", lambda r: "notebook_times.py"),
+        ("explorer_update", lambda r: f"{r['update']['median_s']:.3f} s"),
+        ("notebook_times", lambda r: "notebook_times.py"),
     ):
         res = _newest(ROOT / "benchmarks" / "results" / folder)
         meta = res["metadata"]

@@ -58,7 +58,7 @@ def test_columns_broadcast_and_fence_identity():
 REALISTIC = {
     "actuators": {"saturation": "clip", "thrusters": "odin", "lag": True},
     "sensing": {"position_std": 0.05, "period": 2},
-    "current": {"velocity": [0.3, 0.1, 0.0], "sigma": [0.05, 0.05, 0.0]},
+    "current": {"velocity": [0.3, 0.1, 0.0], "drift_std": [0.05, 0.05, 0.0]},
 }
 SECTIONS = {
     "ideal": {},
