@@ -124,7 +124,8 @@ def test_rotation_force_is_added_mass_times_current_rate():
 
 
 def test_current_config():
-    cfg = config.load_config({"current": {"velocity": [0.2, 0.0, 0.0], "drift_std": [0.0, 0.1, 0.0]}})
+    section = {"velocity": [0.2, 0.0, 0.0], "drift_std": [0.0, 0.1, 0.0]}
+    cfg = config.load_config({"current": section})
     system = config.build_system(cfg)
     np.testing.assert_allclose(system.current.mean, [0.2, 0.0, 0.0])
     with pytest.raises(ValueError, match="current.velocity"):

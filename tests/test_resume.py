@@ -435,19 +435,11 @@ def test_sigkill_between_the_tuning_checkpoint_files_then_resume_the_command(tmp
 #: Runs the command with the rename of checkpoint.json held at its ``n``-th write: the process
 #: then sits after checkpoint.npz of that iteration reached the disk and before checkpoint.json
 #: did, so a SIGKILL lands between the two files.
-HOLD_CHECKPOINT_JSON = """
-import os, sys, time
-from pathlib import Path
-from auvjax.io import results
-real_replace, hold_at, seen = os.replace, int(sys.argv[1]), []
-def replace(src, dst):
-    if Path(dst).name == "checkpoint.json":
-        seen.append(1)
-        if len(seen) == hold_at:
-            (Path(dst).parent / "held").touch()  # the announcement the test waits for
-            time.sleep(600)
-    real_replace(src, dst)
-results.os.replace = replace
+HOLD_CHECKPOINT_JSON = f"""
+import sys
+sys.path.insert(0, {str(CASES.parent)!r})
+import holding
+holding.hold_at(int(sys.argv[1]))
 from auvjax.cli import main
 sys.argv = ["auvjax", *sys.argv[2:]]
 sys.exit(main())

@@ -99,28 +99,9 @@ def run_method(name: str, out=None, resume: bool = False, callback=None, **over)
     )
 
 
-def _hold_at(n: int) -> None:
-    """Sit for good at the ``n``-th rename of ``checkpoint.json`` into place: the checkpoint's
-    npz is on disk and its readable copy is not (a SIGKILL then lands between the two)."""
-    import os
-    import time
-
-    from auvjax.io import results
-
-    real, seen = os.replace, []
-
-    def replace(src, dst):
-        if Path(dst).name == "checkpoint.json":
-            seen.append(1)
-            if len(seen) == n:
-                (Path(dst).parent / "held").touch()  # the announcement the test waits for
-                time.sleep(600)
-        real(src, dst)
-
-    results.os.replace = replace
-
-
 if __name__ == "__main__":
     method, folder, hold = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
-    _hold_at(hold)
+    from holding import hold_at
+
+    hold_at(hold)
     run_method(method, folder)
