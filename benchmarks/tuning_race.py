@@ -230,7 +230,7 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
         times.append(time.perf_counter() - t)
     grad_s = float(np.median(times))
     hist = res.history[1:]
-    syncs = [h for h in hist if h["heldout_cost"] is not None]
+    syncs = [h for h in hist if h.get("heldout_cost") is not None]
     per_it = []
     for a, b in zip(syncs, syncs[1:], strict=False):
         per_it.append((b["wall_s"] - a["wall_s"]) / (b["iteration"] - a["iteration"]))
