@@ -243,6 +243,7 @@ def iteration_benchmark(out: Path, repeats: int = 20) -> dict:
     meta.pop("config", None)
     rec = dict(
         optimizer=rs.optimizer,
+        robust=rs.robust,
         eval_every=rs.eval_every,
         batch=rs.batch,
         unknowns=space.size,
@@ -534,7 +535,9 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
             f"{im['device_count']} {im['device']} devices; load average "
             f"{it['load_before'][0] if it['load_before'] else '?'} at the start.",
             "",
-            f"Default method ({it['optimizer']}, {it['unknowns']} unknowns, batch {it['batch']}, "
+            f"Default method ({it['optimizer']}, {it['unknowns']} unknowns, batch {it['batch']}"
+            + (", each pose with a perturbed plant" if it.get("robust") else "")
+            + ", "
             f"held-out every {it['eval_every']} iterations): the batch gradient alone (the "
             f"linearisation program) takes {it['gradient_s']:.3f} s; one training iteration of "
             f"the loop after compilation {it['iteration_s']:.3f} s, {it['ratio']:.2f}x the "
