@@ -140,24 +140,20 @@ def search_worst(
     method: str,
     budget: int,
     *,
-    batch: int = 8,
-    seed: int = 0,
-    learning_rate: float = 0.2,
-    sigma: float = 0.5,
-    starts: int = 16,
     progress: bool = True,
     out: str | Path | None = None,
     resume: bool = False,
     callback=None,
     patience: int | None = None,
+    **options,
 ) -> Found:
     """The worst case of ``problem`` that ``method`` finds spending ``budget`` rollouts
-    (``tuning.methods.worst``); ``out``, ``resume``, ``callback``: the driver's checkpoints
-    and exact resume; ``patience``: stop after that many calls that found nothing worse (None:
-    never)."""
-    plan, n_calls = worst_methods.build(
-        problem, method, budget, batch, seed, learning_rate, sigma, starts
-    )
+    (``tuning.methods.worst``); ``options``: the fields of ``tuning.methods.worst.Options``
+    (batch, seed, learning_rate, sigma, starts; their defaults there); ``out``, ``resume``,
+    ``callback``: the driver's checkpoints and exact resume; ``patience``: stop after that many
+    calls that found nothing worse (None: never)."""
+    opts = worst_methods.Options(**options)
+    plan, n_calls = worst_methods.build(problem, method, budget, opts)
     res = loop.run(
         plan.method,
         plan.evaluator,

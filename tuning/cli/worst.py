@@ -55,7 +55,8 @@ def register(subparsers) -> None:
         help=f"what is maximised: {' | '.join(worst.OBJECTIVES)} (default cost)",
     )
     p.add_argument("--budget", type=int, default=256, help="rollouts per method (default 256)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the starts and draws")
+    opts = worst_methods.DEFAULT_OPTIONS
+    p.add_argument("--seed", type=int, default=opts.seed, help="seed of the starts and draws")
     p.add_argument(
         "--methods",
         default="gradient,random,cmaes",
@@ -63,13 +64,17 @@ def register(subparsers) -> None:
         "gradient,random,cmaes)",
     )
     p.add_argument(
-        "--batch", type=int, default=8, help="cases per call of random search and CMA-ES"
+        "--batch", type=int, default=opts.batch, help="cases per call of random search and CMA-ES"
     )
     p.add_argument(
-        "--starts", type=int, default=16, help="cases the gradient ascent moves together"
+        "--starts", type=int, default=opts.starts, help="cases the gradient ascent moves together"
     )
-    p.add_argument("--learning-rate", type=float, default=0.2, help="Adam's step, unit coordinates")
-    p.add_argument("--sigma", type=float, default=0.5, help="CMA-ES initial step, unit coords")
+    p.add_argument(
+        "--learning-rate", type=float, default=opts.learning_rate, help="Adam's step, unit coords"
+    )
+    p.add_argument(
+        "--sigma", type=float, default=opts.sigma, help="CMA-ES initial step, unit coords"
+    )
     p.add_argument(
         "--current-lo",
         type=float,

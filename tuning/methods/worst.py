@@ -59,6 +59,22 @@ def _kept(case: Case, z, v: worst.Values, obj) -> tuple[Case, float]:
     return case, float(obj[i])
 
 
+class Options(NamedTuple):
+    """A search's options, with their defaults (``auvjax worst``'s too): cases per call of
+    random search and CMA-ES (``batch``), the seed of the starts and draws, Adam's step and
+    CMA-ES's initial spread in unit coordinates, the cases the gradient ascent moves together."""
+
+    batch: int = 8
+    seed: int = 0
+    learning_rate: float = 0.2
+    sigma: float = 0.5
+    starts: int = 16
+
+
+#: The default options.
+DEFAULT_OPTIONS = Options()
+
+
 class _Run(NamedTuple):
     """One search's settings: the key of its draws (the seed's, folded with the method), the
     integer seed, cases per call, calls, Adam's step and CMA-ES's initial spread."""
@@ -184,21 +200,16 @@ def calls(method: str, budget: int, batch: int, starts: int) -> tuple[int, int]:
 
 
 def build(
-    problem: worst.Problem,
-    method: str,
-    budget: int,
-    batch: int = 8,
-    seed: int = 0,
-    learning_rate: float = 0.2,
-    sigma: float = 0.5,
-    starts: int = 16,
+    problem: worst.Problem, method: str, budget: int, options: Options = DEFAULT_OPTIONS
 ) -> tuple[Plan, int]:
     """(the :class:`~tuning.methods.base.Plan` of the search ``method``, its number of calls)
-    spending ``budget`` rollouts (see the module docstring; ``seed`` picks the starts and
-    draws). The evaluator's score is ``worst``, the worst objective so far (higher is worse)."""
-    batch, n_calls = calls(method, budget, batch, starts)
+    spending ``budget`` rollouts (see the module docstring; ``options.seed`` picks the starts
+    and draws). The evaluator's score is ``worst``, the worst objective so far (higher is
+    worse)."""
+    seed = options.seed
+    batch, n_calls = calls(method, budget, options.batch, options.starts)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), METHODS.index(method))
-    run = _Run(key, seed, batch, n_calls, learning_rate, sigma)
+    run = _Run(key, seed, batch, n_calls, options.learning_rate, options.sigma)
     init_search, search_step = _SEARCHES[method](problem, run)
     first = _first_case(problem.space.dim, problem.dtype)
 
