@@ -241,78 +241,72 @@ def mismatch_study(
     With ``montecarlo.verify.enabled`` each (mode, level)'s members are verified
     (:func:`~auvjax.experiments.montecarlo.verify_members`), each re-run with its own plant (and
     noise key); a rise of V flags nothing here (Theorem 1 is for the model that is the plant)."""
-    eta_d = np.asarray(cfg.target.eta_d, float)
     eta0 = montecarlo.poses_of(cfg, n, cfg.montecarlo.seed)
-    monitors = _monitors(cfg, dtype)
-    steps = config.n_steps(cfg)
-    save_every = save_every or steps
-    fixed = config.mismatch_of(cfg.mismatch)
+    save_every = save_every or config.n_steps(cfg)
     own = cfg.controller.compensation
     out: dict[str, Any] = {"levels": list(levels), "modes": {}, "compensation": own}
     out["members"] = {}
     for mode in mismatch_modes(cfg):
         mode_cfg = config.merge(cfg, {"controller": {"compensation": mode}}, "mismatch study")
-        nominal = config.build_system(mode_cfg, dtype)
-        keys = None
-        if nominal.sensor is not None or nominal.current is not None:
-            keys = sensing.member_keys(cfg.sensing.seed, n)
-        r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
-        per_level, members = [], []
-        for level in levels:
-            mm = dataclasses.replace(
-                fixed,
-                mass_std=level,
-                volume_std=level,
-                added_mass_std=level,
-                damping_std=level,
-                r_g_std=level * r_g,
-            )
-            key = jax.random.PRNGKey(cfg.mismatch.seed)
-            plants = mismatch.sample_plants(nominal.model, mm, key, n)
-            systems = mismatch.batched_systems(nominal, plants)
-            x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
-            if keys is not None:
-                x0 = closed_loop.with_keys(x0, keys)
-            traj, summ = batch.rollout_batch(
-                systems,
-                x0,
-                cfg.sim.dt,
-                steps,
-                sim=config.sim_of(cfg, save_every=save_every),
-                store=False,
-                monitors=monitors,
-                batched_system=True,
-            )
-            res = montecarlo.result_arrays(traj, summ)
-            res = _verified(
-                systems,
-                eta0,
-                res,
-                mode_cfg,
-                dtype,
-                keys=keys,
-                batched_system=True,
-                save_every=save_every,
-            )
-            stats = _stats(res, eta_d)
-            stats["level"] = level
-            stats["net_buoyancy_N"] = percentiles(
-                np.abs(np.asarray(plants.buoyancy - plants.weight, float))
-            )
-            if mode == "adaptive":
-                comp = nominal.ctrl.comp
-                _, lo, hi = compensation.box(comp, nominal.model)
-                theta = np.asarray(jax.vmap(compensation.theta_of)(plants))
-                inside = np.all((theta > np.asarray(lo)) & (theta < np.asarray(hi)), axis=1)
-                inc = np.asarray(res["v_max_increase"], float)[inside]
-                stats["inside_box"] = int(inside.sum())
-                stats["w_max_increase"] = float(inc.max()) if inc.size else None
-            per_level.append(stats)
-            members.append(res)
-        out["modes"][mode] = per_level
-        out["members"][mode] = members
+        runs = [_mismatch_level(mode_cfg, dtype, eta0, level, save_every) for level in levels]
+        out["modes"][mode] = [stats for stats, _ in runs]
+        out["members"][mode] = [res for _, res in runs]
     out["results"] = out["modes"][own]
     return out
+
+
+def _mismatch_level(mode_cfg: config.Config, dtype, eta0, level: float, save_every: int):
+    """(stats, member arrays) of one compensation mode at one spread ``level``: the plants of
+    ``[mismatch]``'s fixed part times log-normal spreads of std ``level`` (the CG offset's
+    ``level`` times |r_G|), from the same key at every level and mode."""
+    n = eta0.shape[0]
+    nominal = config.build_system(mode_cfg, dtype)
+    keys = None
+    if nominal.sensor is not None or nominal.current is not None:
+        keys = sensing.member_keys(mode_cfg.sensing.seed, n)
+    r_g = float(np.linalg.norm(np.asarray(nominal.model.r_g)))
+    mm = dataclasses.replace(
+        config.mismatch_of(mode_cfg.mismatch),
+        mass_std=level,
+        volume_std=level,
+        added_mass_std=level,
+        damping_std=level,
+        r_g_std=level * r_g,
+    )
+    plants = mismatch.sample_plants(
+        nominal.model, mm, jax.random.PRNGKey(mode_cfg.mismatch.seed), n
+    )
+    systems = mismatch.batched_systems(nominal, plants)
+    x0 = batch.initial_states(nominal, jnp.asarray(eta0, dtype))
+    if keys is not None:
+        x0 = closed_loop.with_keys(x0, keys)
+    traj, summ = batch.rollout_batch(
+        systems,
+        x0,
+        mode_cfg.sim.dt,
+        config.n_steps(mode_cfg),
+        sim=config.sim_of(mode_cfg, save_every=save_every),
+        store=False,
+        monitors=_monitors(mode_cfg, dtype),
+        batched_system=True,
+    )
+    res = montecarlo.result_arrays(traj, summ)
+    res = _verified(
+        systems, eta0, res, mode_cfg, dtype, keys=keys, batched_system=True, save_every=save_every
+    )
+    stats = _stats(res, np.asarray(mode_cfg.target.eta_d, float))
+    stats["level"] = level
+    stats["net_buoyancy_N"] = percentiles(
+        np.abs(np.asarray(plants.buoyancy - plants.weight, float))
+    )
+    if nominal.ctrl.comp is not None and nominal.ctrl.comp.mode == "adaptive":
+        _, lo, hi = compensation.box(nominal.ctrl.comp, nominal.model)
+        theta = np.asarray(jax.vmap(compensation.theta_of)(plants))
+        inside = np.all((theta > np.asarray(lo)) & (theta < np.asarray(hi)), axis=1)
+        inc = np.asarray(res["v_max_increase"], float)[inside]
+        stats["inside_box"] = int(inside.sum())
+        stats["w_max_increase"] = float(inc.max()) if inc.size else None
+    return stats, res
 
 
 def mismatch_table(res: dict[str, Any]) -> str:
