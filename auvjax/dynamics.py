@@ -31,8 +31,9 @@ def cross(a, b) -> list:
 
 
 def matvec(a: jax.Array, x) -> list:
-    """A x for a small dense A, written out as scalar multiply-adds (list of components)."""
-    n, k = a.shape
+    """A x for a small dense A (n, k), or one A per member (n, k, *batch), written out as
+    scalar multiply-adds (list of components)."""
+    n, k = a.shape[:2]
     x = rows(x)
     return [sum(a[i, j] * x[j] for j in range(1, k)) + a[i, 0] * x[0] for i in range(n)]
 

@@ -35,7 +35,7 @@ PACKAGES = ("auvjax", "tuning")
 FLOORS = ("core", "analysis", "config", "io", "experiments", "cli", "tuning")
 #: The floors of ``tuning``, bottom up, each with its modules (a sub-package: every module in it).
 TUNING_FLOORS = {
-    "settings": ("tuning.config",),
+    "settings": ("tuning.config", "tuning.identify.config"),
     "problem": (
         "tuning.params",
         "tuning.cost",
@@ -43,11 +43,22 @@ TUNING_FLOORS = {
         "tuning.members",
         "tuning.problem",
         "tuning.worst",
+        "tuning.identify.model",
+        "tuning.identify.problem",
+        "tuning.identify.equation_error",
+        "tuning.identify.design",
     ),
     "methods": ("tuning.methods",),
     "loop": ("tuning.loop", "tuning.checkpoint"),
-    "runs": ("tuning.run", "tuning.report", "tuning.figures"),
-    "api": ("tuning",),
+    "runs": (
+        "tuning.run",
+        "tuning.report",
+        "tuning.figures",
+        "tuning.identify.run",
+        "tuning.identify.report",
+        "tuning.identify.figures",
+    ),
+    "api": ("tuning", "tuning.identify"),
     "cli": ("tuning.cli",),
 }
 #: Outside packages a floor may import only from the given floor up (by name, not by module).

@@ -7,7 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from auvjax import cli, dynamics, vehicle
+from auvjax import actuators, cli, dynamics, vehicle
 from auvjax.io import presets as vehicles_cli
 
 #: The ODIN table of docs/model.md prints 6-7 significant digits.
@@ -174,3 +174,194 @@ def test_vehicles_list_and_errors(capsys):
     err = capsys.readouterr().err
     assert err.startswith("auvjax: error: vehicles: unknown preset 'nosuch'")
     assert len(err.strip().splitlines()) == 1
+
+
+# --- BlueROV2 Heavy (von Benzon et al. 2022) ---
+
+#: The BlueROV2 Heavy files print the published numbers as they are; derived values (thrust in N,
+#: the lag time constant) are stored with 8-9 significant digits.
+BLUEROV_FILE_RTOL = 1e-8
+#: Tab. A1 rotates the first thruster by angles rounded to two decimals; the file stores the exact
+#: mirror positions, within 0.005 rad times the 0.25 m arm of J3(rounded angle) r_1 (0.82 mm seen).
+ANGLE_ROUNDING_ATOL = 1.25e-3
+KGF = 9.80665  # N per kgf
+
+
+@pytest.fixture(scope="module")
+def bluerov_source():
+    path = vehicle.PRESET_DIR / "bluerov2_heavy.toml"
+    return tomllib.loads(path.read_text())
+
+
+@pytest.fixture(scope="module")
+def bluerov_thruster_file():
+    path = actuators.THRUSTER_DIR / "bluerov2_heavy.toml"
+    return tomllib.loads(path.read_text())
+
+
+def test_bluerov2_vehicle_table_agrees_with_its_source_table(bluerov_source):
+    """The [vehicle] table is rebuilt from the raw numbers of its [source] table (Tab. A1 as
+    printed, magnitudes): every published value exactly; the three linear-damping entries that
+    Tab. A1 gives as zero are the named assumption values instead, and the zeros stay recorded."""
+    s = bluerov_source["source"]
+    assumed = s["linear_damping_assumptions"]
+    v = vehicle.preset("bluerov2_heavy")
+    np.testing.assert_allclose(float(v.mass), s["m"], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(float(v.volume), s["V"], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(float(v.rho), s["rho"], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(float(v.gravity), s["g"], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(np.asarray(v.r_g), [s["x_g"], s["y_g"], s["z_g"]])
+    np.testing.assert_allclose(np.asarray(v.r_b), [s["x_b"], s["y_b"], s["z_b"]], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(
+        np.asarray(v.i_g), np.diag([s["Ix"], s["Iy"], s["Iz"]]), rtol=EXACT_RTOL
+    )
+    keys = ("X_udot", "Y_vdot", "Z_wdot", "K_pdot", "M_qdot", "N_rdot")
+    np.testing.assert_allclose(np.asarray(v.m_a), np.diag([s[k] for k in keys]), rtol=EXACT_RTOL)
+    d_quad = [s[k] for k in ("X_uu", "Y_vv", "Z_ww", "K_pp", "M_qq", "N_rr")]
+    np.testing.assert_allclose(np.asarray(v.d_quad), d_quad, rtol=EXACT_RTOL)
+    # d_lin: published where Tab. A1 gives a value, the named assumption where it gives 0
+    assert [s["Y_v"], s["K_p"], s["N_r"]] == [0.0, 0.0, 0.0]
+    d_lin = [
+        s["X_u"],
+        assumed["Y_v_wu2018"],
+        s["Z_w"],
+        assumed["K_p_wu2018"],
+        s["M_q"],
+        assumed["N_r_wu2018"],
+    ]
+    np.testing.assert_allclose(np.asarray(v.d_lin), d_lin, rtol=EXACT_RTOL)
+
+
+#: Values transcribed by hand from von Benzon et al. (2022), Tab. A1 (magnitudes, as printed), and
+#: the assumed linear damping of Wu (2018): the preset must carry them (typed here, not read from
+#: the preset's own file). SI units.
+VON_BENZON = {
+    "g": (9.82, "m/s^2"),
+    "rho": (1000.0, "fresh water, kg/m^3"),
+    "m": (13.5, "experimental, kg"),
+    "V": (0.0134, "experimental, m^3"),
+    "I": ((0.26, 0.23, 0.37), "CAD, about the CG, kg m^2"),
+    "r_b": ((0.0, 0.0, -0.01), "CAD, CB 1 cm above the CG, m"),
+    "M_A": ((6.36, 7.12, 18.68, 0.189, 0.135, 0.222), "Eidsvik's method, kg and kg m^2"),
+    "D_lin": ((13.7, 0.0, 33.0, 0.0, 0.8, 0.0), "experimental, N s/m and N m s/rad"),
+    "D_quad": ((141.0, 217.0, 190.0, 1.19, 0.47, 1.5), "experimental"),
+}
+WU2018_LINEAR = {1: 6.22, 3: 0.07, 5: 0.07}  # sway, roll, yaw: -Y_v, -K_p, -N_r (assumption)
+
+
+def test_bluerov2_matches_von_benzon_table():
+    """The BlueROV2 Heavy preset against numbers typed from Tab. A1: mass, volume, water, gravity,
+    CG at the origin, CB, inertia, added mass, drag; M = M_RB + M_A positive definite with the
+    published diagonal."""
+    p = {k: val for k, (val, _) in VON_BENZON.items()}
+    v = vehicle.preset("bluerov2_heavy")
+    for field, key in (("mass", "m"), ("volume", "V"), ("rho", "rho"), ("gravity", "g")):
+        np.testing.assert_allclose(float(getattr(v, field)), p[key], rtol=EXACT_RTOL)
+    np.testing.assert_array_equal(np.asarray(v.r_g), [0.0, 0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(v.r_b), p["r_b"], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(np.asarray(v.i_g), np.diag(p["I"]), rtol=EXACT_RTOL)
+    np.testing.assert_allclose(np.asarray(v.m_a), np.diag(p["M_A"]), rtol=EXACT_RTOL)
+    np.testing.assert_allclose(np.asarray(v.d_quad), p["D_quad"], rtol=EXACT_RTOL)
+    d_lin = np.asarray(v.d_lin)
+    published = [i for i in range(6) if i not in WU2018_LINEAR]
+    np.testing.assert_allclose(d_lin[published], np.asarray(p["D_lin"])[published], rtol=EXACT_RTOL)
+    np.testing.assert_allclose(
+        d_lin[list(WU2018_LINEAR)], list(WU2018_LINEAR.values()), rtol=EXACT_RTOL
+    )
+    m = np.asarray(dynamics.mass_matrix(v))
+    expected = np.diag([p["m"]] * 3 + list(p["I"])) + np.diag(p["M_A"])
+    np.testing.assert_allclose(m, expected, rtol=EXACT_RTOL)
+    assert np.linalg.eigvalsh(m).min() > 0.0
+
+
+def test_bluerov2_weight_exceeds_buoyancy_as_published():
+    """W - B = m g - rho g V = 13.5 * 9.82 - 1000 * 9.82 * 0.0134 = +0.982 N (Tab. A1): the
+    vehicle is slightly heavy and sinks (the simulator file's 0.0135 m^3 would make it neutral)."""
+    p = {k: val for k, (val, _) in VON_BENZON.items()}
+    v = vehicle.preset("bluerov2_heavy")
+    expected = p["m"] * p["g"] - p["rho"] * p["g"] * p["V"]
+    assert expected == pytest.approx(0.982, rel=1e-12)
+    w_minus_b = float(v.weight) - float(v.buoyancy)
+    assert w_minus_b > 0.0
+    np.testing.assert_allclose(w_minus_b, expected, rtol=EXACT_RTOL)
+    # g(eta) at rest is -(W - B) in heave, so M nu' = -g(eta) pushes the vehicle down (+z); the
+    # CB straight above the CG gives no moment
+    g0 = np.asarray(dynamics.restoring(v, np.zeros(6)))
+    np.testing.assert_allclose(g0, [0, 0, -expected, 0, 0, 0], atol=1e-12)
+
+
+def _rot_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_bluerov2_thruster_layout_rebuilds_from_table_a1(bluerov_thruster_file):
+    """Positions r_i = J3(a_i) r_1 and directions d_i = sign * J3(b_i) e_1 (Tab. A1, with its
+    misprinted b_3 = 3pi/4 read as 3pi/2), limits from the T200's 16 V figures, lag from Eq. (19);
+    the allocation matrix has rank 6 and unit force columns."""
+    s = bluerov_thruster_file["source"]
+    table = bluerov_thruster_file["thrusters"]
+    thr = actuators.load_thrusters("bluerov2_heavy")
+    b = np.asarray(thr.b)
+    assert b.shape == (6, 8)
+    assert np.linalg.matrix_rank(b) == 6
+    np.testing.assert_allclose(np.linalg.norm(b[:3], axis=0), np.ones(8), rtol=1e-12)
+    r = np.asarray(table["positions"])
+    rotated = [_rot_z(a) @ s["r_horizontal"] for a in s["alpha"]]
+    rotated += [_rot_z(a) @ s["r_vertical"] for a in s["gamma"]]
+    np.testing.assert_allclose(r, rotated, atol=ANGLE_ROUNDING_ATOL)
+    # exact mirror images of T1 and T5
+    mirror = np.array([[1, 1, 1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]])
+    np.testing.assert_allclose(r[:4], mirror * s["r_horizontal"], rtol=1e-12)
+    np.testing.assert_allclose(r[4:], mirror * s["r_vertical"], rtol=1e-12)
+    assert s["beta"][2] == pytest.approx(1.5 * np.pi) and s["beta_3_printed"] == pytest.approx(
+        0.75 * np.pi
+    )
+    e = [_rot_z(a) @ s["e_horizontal"] for a in s["beta"]] + [np.asarray(s["e_vertical"])] * 4
+    d = s["sign"] * np.asarray(e)
+    np.testing.assert_allclose(b[:3].T, d, atol=1e-8)
+    np.testing.assert_allclose(b[3:].T, np.cross(r, d), atol=1e-8)
+    np.testing.assert_allclose(
+        np.asarray(thr.f_max), s["T200_forward_16V_kgf"] * s["kgf"], rtol=BLUEROV_FILE_RTOL
+    )
+    np.testing.assert_allclose(
+        np.asarray(thr.f_min), -s["T200_reverse_16V_kgf"] * s["kgf"], rtol=BLUEROV_FILE_RTOL
+    )
+    (b1, b0), (_, _, a1, a0) = s["K_num"], s["K_den"]
+    np.testing.assert_allclose(np.asarray(thr.t_lag), a1 / a0 - b1 / b0, rtol=BLUEROV_FILE_RTOL)
+
+
+#: ArduSub's SUB_FRAME_VECTORED_6DOF motor factors (AP_Motors6DOF.cpp), typed by hand: for T1..T4
+#: (forward, lateral, yaw), for T5..T8 (throttle, roll, pitch); throttle > 0 ascends (-z).
+ARDUSUB_HORIZONTAL = [(-1, 1, 1), (-1, -1, -1), (1, 1, -1), (1, -1, 1)]
+ARDUSUB_VERTICAL = [(-1, 1, -1), (-1, -1, -1), (-1, 1, 1), (-1, -1, 1)]
+
+
+def test_bluerov2_thrust_directions_follow_ardusub_factors():
+    """Positive thrust is each T200's forward thrust: the signs of the allocation matrix match
+    ArduSub's Vectored_6DOF factors, which follow the direction each thruster's front points."""
+    b = np.asarray(actuators.load_thrusters("bluerov2_heavy").b)
+    for i, (fwd, lat, yaw) in enumerate(ARDUSUB_HORIZONTAL):
+        np.testing.assert_array_equal(np.sign(b[[0, 1, 5], i]), [fwd, lat, yaw])
+    for i, (thr, roll, pitch) in enumerate(ARDUSUB_VERTICAL):
+        np.testing.assert_array_equal(np.sign(b[[2, 3, 4], 4 + i]), [-thr, roll, pitch])
+
+
+def test_bluerov2_pure_surge_from_horizontal_thrusters():
+    """Equal thrust magnitude on T1..T4, front pair reversed, rear pair forward: pure surge
+    2 sqrt(2) f with no sway, heave, roll or yaw; the only other component is the pitch moment of
+    a force 8.5 cm below the CG, z_h X. The verticals give pure heave."""
+    thr = actuators.load_thrusters("bluerov2_heavy")
+    b = np.asarray(thr.b)
+    f = 10.0
+    tau = b @ (f * np.array([-1.0, -1.0, 1.0, 1.0, 0, 0, 0, 0]))
+    np.testing.assert_allclose(tau[0], 2 * np.sqrt(2) * f, rtol=1e-12)
+    np.testing.assert_allclose(tau[[1, 2, 3, 5]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(tau[4], 0.085 * tau[0], rtol=1e-12)
+    heave = b @ (f * np.array([0, 0, 0, 0, 1.0, 1.0, 1.0, 1.0]))
+    np.testing.assert_allclose(heave, [0, 0, 4 * f, 0, 0, 0], atol=1e-12)
+    # a pure surge command is met exactly, the verticals cancelling that pitch moment
+    cmd = np.array([50.0, 0, 0, 0, 0, 0])
+    alloc = np.asarray(actuators.allocate(thr, cmd))
+    np.testing.assert_allclose(b @ alloc, cmd, atol=1e-9)
+    assert np.all(alloc <= np.asarray(thr.f_max)) and np.all(alloc >= np.asarray(thr.f_min))

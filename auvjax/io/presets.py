@@ -26,6 +26,8 @@ ODIN_HEADER = """\
 
 
 def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
     if isinstance(v, str):
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple)):
@@ -64,6 +66,53 @@ def describe(name: str) -> str:
         table = tomllib.loads(preset_toml(name)).get("vehicle", {})
         desc = table.get("description", "").split(". ")[0]
     return (
-        f"{name:10s} m = {float(v.mass):7.2f} kg, W = {float(v.weight):8.2f} N, "
+        f"{name:14s} m = {float(v.mass):7.2f} kg, W = {float(v.weight):8.2f} N, "
         f"B = {float(v.buoyancy):8.2f} N  {desc}"
     )
+
+
+def vehicle_spec(v: vehicle.Vehicle) -> dict[str, Any]:
+    """The ``[vehicle]`` table of ``v`` as plain numbers (what :func:`vehicle.make_vehicle`
+    takes): every key of the vehicle-file format, matrices as lists of rows."""
+
+    def plain(a):
+        return [float(x) for x in a] if a.ndim == 1 else [[float(x) for x in r] for r in a]
+
+    return dict(
+        name=v.name,
+        mass=float(v.mass),
+        r_g=plain(v.r_g),
+        r_b=plain(v.r_b),
+        inertia=plain(v.i_g),
+        added_mass=plain(v.m_a),
+        d_lin=plain(v.d_lin),
+        d_quad=plain(v.d_quad),
+        volume=float(v.volume),
+        rho=float(v.rho),
+        gravity=float(v.gravity),
+    )
+
+
+def vehicle_toml(
+    v: vehicle.Vehicle, header: str = "", description: str = "", source: dict | None = None
+) -> str:
+    """A vehicle file (docs/vehicles.md) for ``v``: ``header`` as comment lines, the
+    ``[vehicle]`` table, and ``source`` as the ``[source]`` table (plain values, and dicts as
+    its sub-tables ``[source.NAME]``), which loading ignores."""
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    spec = vehicle_spec(v)
+    if description:
+        spec["description"] = description
+    lines += ["", "[vehicle]"] + [f"{k} = {_value(x)}" for k, x in spec.items()]
+    source = dict(source or {})
+    tables = {k: x for k, x in source.items() if isinstance(x, dict)}
+    lines += ["", "[source]"]
+    lines += [f"{_key(k)} = {_value(x)}" for k, x in source.items() if k not in tables]
+    for name, table in tables.items():
+        lines += ["", f"[source.{_key(name)}]"]
+        lines += [f"{_key(k)} = {_value(x)}" for k, x in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() else _value(k)

@@ -94,6 +94,11 @@ def write_json(path: str | Path, obj: Any) -> Path:
     return _atomic_write_bytes(path, text.encode())
 
 
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8), atomically. Returns the path."""
+    return _atomic_write_bytes(path, text.encode())
+
+
 def write_npz(path: str | Path, **arrays: Any) -> Path:
     """Write arrays to a compressed ``.npz`` file, atomically. Returns the path.
 

@@ -1,0 +1,115 @@
+"""The baseline a user tries first: equation-error least squares on the regressor form.
+
+Velocities and accelerations come from the logged poses by differentiation: a local polynomial
+of degree ``DEGREE`` fitted over a window of ``window_s`` seconds about each sample
+(Savitzky-Golay; at the ends the first and last windows' polynomials), ``eta' -> nu =
+J(eta)^-1 eta'`` and ``nu'`` differentiated again the same way. The model's force is linear in
+every parameter group of ``tuning.identify.model`` (added mass in ``M nu'`` and ``C_A(nu) nu``,
+drag, the restoring ``Y(eta) theta``, inertia, thrust gains), so with
+
+    e_k(v) = M(v) nu'_k + C(v, nu_k) nu_k + D(v, nu_k) nu_k + g(v, eta_k) - tau_k(v)
+
+the fit is one linear least squares, ``min_v sum_k |W e_k(v)|^2`` with each axis divided by
+the spread of its logged force (``W``); its columns are ``de/dv`` (exact: ``e`` is affine in v).
+The values are then placed inside the model's boxes, so that the result is a vehicle.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from auvjax import dynamics, kinematics
+from tuning.identify import model as mdl
+
+#: Degree of the local polynomial of the differentiator.
+DEGREE = 3
+#: Window of the differentiator, s (about a quarter of the fastest time constant of a small
+#: ROV; shorter passes the pose noise into the accelerations).
+WINDOW_S = 0.4
+
+
+def _weights(offsets: np.ndarray, h: float, degree: int) -> np.ndarray:
+    """Rows: the value, first and second derivative at 0 of the least-squares polynomial
+    through samples at ``offsets`` (in samples), per unit spacing ``h`` s."""
+    v = np.vander(offsets.astype(np.float64), degree + 1, increasing=True)
+    pinv = np.linalg.pinv(v)
+    return np.stack([pinv[0], pinv[1] / h, 2.0 * pinv[2] / h**2])
+
+
+def differentiate(t: np.ndarray, y: np.ndarray, window_s: float = WINDOW_S) -> tuple:
+    """(smoothed y, y', y'') of samples ``y`` (n, c) at times ``t`` (n,), float64; the median
+    spacing sets the window (a non-uniform log is differentiated as if uniform at it)."""
+    n = t.shape[0]
+    h = float(np.median(np.diff(t)))
+    half = max(DEGREE // 2 + 1, int(round(window_s / h / 2)))
+    half = min(half, (n - 1) // 2)
+    if 2 * half + 1 <= DEGREE:
+        raise ValueError(f"too few samples ({n}) to differentiate")
+    out = np.zeros((3,) + y.shape)
+    centre = _weights(np.arange(-half, half + 1), h, DEGREE)
+    for k in range(n):
+        a = min(max(k - half, 0), n - 2 * half - 1)
+        w = centre if a == k - half else _weights(np.arange(a, a + 2 * half + 1) - k, h, DEGREE)
+        out[:, k] = w @ y[a : a + 2 * half + 1]
+    return out[0], out[1], out[2]
+
+
+def body_velocity(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
+    """nu = J(eta)^-1 eta' (n, 6), float64."""
+    jac = jax.vmap(kinematics.jacobian)(
+        jnp.asarray(eta, jnp.float64 if eta.dtype == np.float64 else None)
+    )
+    return np.linalg.solve(np.asarray(jac, np.float64), eta_dot[..., None])[..., 0]
+
+
+def velocities(log, window_s: float = WINDOW_S) -> tuple[np.ndarray, np.ndarray]:
+    """(nu, nu') (n, 6) each of a log (``auvjax.io.logs.Log``) from its poses."""
+    _, eta_dot, _ = differentiate(log.t, log.eta, window_s)
+    nu = body_velocity(log.eta, eta_dot)
+    nu_s, nu_dot, _ = differentiate(log.t, nu, window_s)
+    return nu_s, nu_dot
+
+
+def _residual(model: mdl.Model, allocation, v, eta, nu, nu_dot, force):
+    """e(v) of one sample (6,): the model's force minus the logged one."""
+    veh = mdl.apply(model, v)
+    m = dynamics.mass_matrix(veh)
+    c = jnp.stack(dynamics.coriolis_force(dynamics.rigid_body_mass(veh), nu)) + jnp.stack(
+        dynamics.coriolis_force(veh.m_a, nu)
+    )
+    tau = force
+    if allocation is not None:
+        tau = (force * mdl.thrust_gains(model, v)) @ jnp.asarray(allocation, v.dtype).T
+    return m @ nu_dot + c + dynamics.damping_force(veh, nu) + dynamics.restoring(veh, eta) - tau
+
+
+def fit(model: mdl.Model, logs, forces, allocation=None, window_s: float = WINDOW_S) -> dict:
+    """The equation-error estimate over ``logs`` and their ``forces`` ((n, F) each).
+
+    Returns ``values`` (P,) placed inside the boxes, ``raw`` (P,) the least-squares solution
+    itself (it may be negative or out of its box: printed, never simulated), and
+    ``outside`` the names of the parameters that were moved into their box."""
+    rows = [[], [], [], []]
+    for log, f in zip(logs, forces, strict=True):
+        nu, nu_dot = velocities(log, window_s)
+        for part, a in zip(rows, (log.eta, nu, nu_dot, f), strict=True):
+            part.append(np.asarray(a, np.float64))
+    eta, nu, nu_dot, force = (jnp.asarray(np.concatenate(p)) for p in rows)
+    v0 = jnp.asarray(mdl.start(model), eta.dtype)
+    e = lambda v, *s: _residual(model, allocation, v, *s)  # noqa: E731
+    e0 = jax.vmap(lambda *s: e(v0, *s))(eta, nu, nu_dot, force)
+    jac = jax.vmap(lambda *s: jax.jacfwd(e)(v0, *s))(eta, nu, nu_dot, force)
+    tau = force if allocation is None else force @ np.asarray(allocation).T
+    scale = np.maximum(np.std(np.asarray(tau), axis=0), 1e-9)
+    a = (np.asarray(jac) / scale[None, :, None]).reshape(-1, model.size)
+    b = (np.asarray(e0) / scale[None, :]).reshape(-1)
+    col = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
+    dv = np.linalg.lstsq(a / col, -b, rcond=None)[0] / col
+    raw = np.asarray(v0, np.float64) + dv
+    lo = np.array([p.lo for p in model.params])
+    hi = np.array([p.hi for p in model.params])
+    inside = np.clip(raw, lo + 1e-6 * (hi - lo), hi - 1e-6 * (hi - lo))
+    outside = [p.name for p, r, c in zip(model.params, raw, inside, strict=True) if r != c]
+    return dict(values=inside, raw=raw, outside=outside)
