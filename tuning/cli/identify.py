@@ -23,7 +23,6 @@ import argparse
 import time
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from auvjax import __version__, actuators, config as scenario
@@ -37,7 +36,6 @@ from tuning.identify import (
     equation_error,
     figures,
     model as mdl,
-    problem as prob,
     report,
     run as runs,
 )
@@ -105,8 +103,9 @@ def run(args: argparse.Namespace) -> int:
         )
     fitted, fit_s = runs.timed(runs.fit, problem, out / "fit", not args.no_progress)
     warning = runs.undetermined_warning(problem.model, fitted)
-    held_fit = runs.holdout_errors(problem, fitted.values, held)
-    held_base = runs.holdout_errors(problem, baseline["values"], held) if baseline else []
+    sets = [fitted.values] + ([baseline["values"]] if baseline else [])
+    held_fit, *rest = runs.holdout_errors(problem, sets, held)
+    held_base = rest[0] if rest else []
     summary = dict(
         metadata=run_metadata(cfg, None, dtype),
         logs=[str(p) for p in args.logs],
@@ -128,9 +127,7 @@ def run(args: argparse.Namespace) -> int:
             holdout_errors=[{k: v for k, v in h.items() if k != "eta"} for h in held_base],
             wall_s=baseline_s,
         ),
-        wall_s=dict(
-            fit=fit_s, compile=fitted.result.compile_s, total=time.perf_counter() - t_start
-        ),
+        wall_s=dict(fit=fit_s, compile=fitted.compile_s, total=time.perf_counter() - t_start),
     )
     when = summary["metadata"].get("time_utc", "")
     write_text(
@@ -157,8 +154,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _figures(problem, fitted, logs, held, held_fit, summary, out: Path) -> None:
-    v = jnp.asarray(fitted.values, problem.s0.dtype)
-    eta, _ = prob.simulated(problem, v, fitted.s)
+    eta = runs.simulated_poses(problem, fitted)
     segs = problem.segs
     t_list, res_list = [], []
     for j, log in enumerate(logs):

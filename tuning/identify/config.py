@@ -94,7 +94,7 @@ class Identify:
         distinct,
     )
     segment_s: float = number(4.0, "length of each shooting segment, s", positive)
-    substeps: int = integer(2, "RK4 steps per log interval", at_least(1))
+    substeps: int = integer(1, "RK4 steps per log interval", at_least(1))
     inner: int = integer(
         2, "Gauss-Newton steps on the segments' initial states per iteration", at_least(1)
     )
@@ -121,9 +121,12 @@ class Identify:
         length(6),
         positive,
     )
-    iterations: int = integer(40, "Levenberg-Marquardt iterations at most", at_least(1))
+    iterations: int = integer(100, "Levenberg-Marquardt iterations at most", at_least(1))
     patience: int = integer(
-        3, "stop after this many iterations without relative gain min_delta", at_least(1)
+        10,
+        "stop after this many iterations without relative gain min_delta (a rejected step "
+        "counts: the damping grows over a few)",
+        at_least(1),
     )
     min_delta: float = number(
         1e-6, "relative gain of the fit cost that counts as progress", positive

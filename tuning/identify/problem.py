@@ -273,9 +273,8 @@ def states_after(s, lin: Linearised, dx) -> np.ndarray:
     return np.asarray(s) + np.asarray(lin.ds0) + np.einsum("sip,p->si", lin.ds_dx, dx)
 
 
-def simulated(problem: Problem, v, s) -> tuple[np.ndarray, np.ndarray]:
+def simulated(problem: Problem, v, s, segs: Segments) -> tuple[jax.Array, jax.Array]:
     """Every segment's simulated (eta, nu), (S, L + 1, 6) each, with ``v`` (P,) from ``s``
     (S, 12)."""
-    segs = device_segments(problem.segs, v.dtype)
-    eta, nu = simulate_segments(problem, v, jnp.asarray(s, v.dtype).T, segs)
-    return np.moveaxis(np.asarray(eta), -1, 0), np.moveaxis(np.asarray(nu), -1, 0)
+    eta, nu = simulate_segments(problem, v, s.T, segs)
+    return jnp.moveaxis(eta, -1, 0), jnp.moveaxis(nu, -1, 0)

@@ -79,7 +79,9 @@ class Fit(NamedTuple):
     """values: (P,) the fitted parameters.  se: (P,) their standard errors (inf: not
     determined at all).  corr: (P, P) correlations.  determined: (P,) bool.  at_bound: (P,)
     bool.  s: (S, 12) the segments' states.  cost: the fit cost.  result: the driver's
-    :class:`~tuning.loop.Result`.  sigma: the weighted residuals' standard deviation."""
+    :class:`~tuning.loop.Result`.  sigma: the weighted residuals' standard deviation.
+    compile_s: seconds of each program's compilation.  programs: the fit's compiled
+    :class:`~tuning.methods.identify.Programs`."""
 
     values: np.ndarray
     se: np.ndarray
@@ -90,13 +92,13 @@ class Fit(NamedTuple):
     cost: float
     result: Any
     sigma: float
+    compile_s: dict
+    programs: Any
 
 
-def _statistics(problem: prob.Problem, x: np.ndarray, s: np.ndarray) -> tuple:
+def _statistics(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> tuple:
     """(se, corr, sigma) at the fit ``x`` from its Gauss-Newton matrix (module docstring)."""
-    lin = jax.device_get(
-        method.program(problem)(x, s, prob.device_segments(problem.segs, s.dtype), s, s)
-    )
+    lin = jax.device_get(progs.linearise(x, s, prob.device_segments(problem.segs, s.dtype), s, s))
     n, p = problem.n_res, problem.model.size
     dof = max(n - p - prob.N_STATE * problem.segs.eta.shape[0], 1)
     rss = float(np.sum(lin.costs))
@@ -132,7 +134,8 @@ def _dvdx(model: mdl.Model, x: np.ndarray) -> np.ndarray:
 
 def fit(problem: prob.Problem, out=None, progress: bool = True, x0=None) -> Fit:
     """Fit ``problem`` (the driver's checkpoints and history in ``out``, if given)."""
-    plan = method.build(problem, x0)
+    progs, compile_s = method.compiled(method.programs(problem), problem)
+    plan = method.build(problem, x0, progs)
     st = problem.settings
     settings = loop.Settings(st.iterations, 1, st.patience, st.min_delta)
     result = loop.run(
@@ -146,26 +149,26 @@ def fit(problem: prob.Problem, out=None, progress: bool = True, x0=None) -> Fit:
     )
     best = result.best
     x = np.asarray(best["x"])
-    s = polish(problem, x, np.asarray(best["s"]))
+    s = polish(problem, progs, x, np.asarray(best["s"]))
     values = np.asarray(mdl.values(problem.model, jnp.asarray(x)), np.float64)
-    se, corr, sigma = _statistics(problem, x, s)
+    se, corr, sigma = _statistics(problem, progs, x, s)
     z = 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
     at_bound = (z < AT_BOUND) | (z > 1.0 - AT_BOUND)
     scale = mdl.scales(problem.model, values)
     determined = (se <= st.determined * scale) & ~at_bound
-    return Fit(values, se, corr, determined, at_bound, s, float(best["cost"]), result, sigma)
+    cost = float(best["cost"])
+    return Fit(values, se, corr, determined, at_bound, s, cost, result, sigma, compile_s, progs)
 
 
-def polish(problem: prob.Problem, x: np.ndarray, s: np.ndarray) -> np.ndarray:
+def polish(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> np.ndarray:
     """The segments' states after ``inner`` more Gauss-Newton steps at the fit ``x``: a step
     of the fit moves them by a linear prediction only, so the last ones may not have settled."""
     dtype = s.dtype
     segs = prob.device_segments(problem.segs, dtype)
     v = mdl.values(problem.model, jnp.asarray(x))
-    step = method.state_program(problem)
     s = jnp.asarray(s)
     for _ in range(problem.settings.inner):
-        s = step(v, s, segs, jnp.asarray(problem.s0, dtype))
+        s = progs.state_step(v, s, segs, jnp.asarray(problem.s0, dtype))
     return np.asarray(s)
 
 
@@ -180,67 +183,80 @@ def undetermined_warning(model: mdl.Model, fitted: Fit) -> str | None:
     )
 
 
-def initial_state(problem: prob.Problem, v, log, allocation=None) -> np.ndarray:
-    """The state (12,) at a log's first sample that best explains its first
-    ``holdout_init_s`` seconds with the parameters ``v``: pose and velocity from its first
-    sample and smoothed differences, then the segments' Gauss-Newton steps."""
-    st = problem.settings
-    dt = float(np.median(np.diff(log.t)))
-    L = prob.segment_length(dt, st.holdout_init_s)
-    short = log._replace(
-        t=log.t[: L + 1],
-        eta=log.eta[: L + 1],
-        tau=None if log.tau is None else log.tau[: L + 1],
-        thrust=None if log.thrust is None else log.thrust[: L + 1],
-        nu=None if log.nu is None else log.nu[: L + 1],
+def _window(log, seconds: float):
+    """The first ``seconds`` of ``log`` (at least 2 intervals)."""
+    n = prob.segment_length(float(np.median(np.diff(log.t))), seconds) + 1
+    cut = lambda a: None if a is None else a[:n]  # noqa: E731
+    return log._replace(
+        t=log.t[:n], eta=log.eta[:n], tau=cut(log.tau), thrust=cut(log.thrust), nu=cut(log.nu)
     )
-    guess = equation_error.velocities(short)[0]
-    segs = prob.cut([short], [force_of(short, problem.allocation)], [guess], L)
-    one = problem._replace(segs=segs, velocities=short.nu is not None)
-    dtype = problem.s0.dtype
-    s = jnp.asarray(np.concatenate([segs.eta[:, 0], segs.nu[:, 0]], axis=1), dtype)
-    v = jnp.asarray(v, dtype)
-    dsegs = prob.device_segments(segs, dtype)
-    guess = s
-    step = jax.jit(lambda s: prob.state_step(one, v, s, dsegs, guess))
-    for _ in range(HOLDOUT_STEPS):
-        s = step(s)
-    return np.asarray(s[0])
 
 
-def holdout_errors(problem: prob.Problem, v, logs) -> list[dict]:
-    """Each held-out log simulated open-loop from its fitted first state over its whole
-    length with parameters ``v``: RMS position error (m, over the 3 axes) and attitude error
-    (rad, over the 3 angles), and the simulated poses."""
+def holdout_errors(problem: prob.Problem, values: list, logs) -> list[list[dict]]:
+    """Each held-out log simulated open-loop over its whole length, for each parameter set of
+    ``values`` ((P,) each): its state at the first sample fitted to the first
+    ``holdout_init_s`` seconds (pose and velocity from the log and smoothed differences, then
+    Gauss-Newton steps with the parameters); the RMS position error (m, over the 3 axes) and
+    attitude error (rad, over the 3 angles), and the simulated poses. One list per parameter
+    set, one entry per log."""
     dtype = problem.s0.dtype
-    veh = mdl.apply(problem.model, jnp.asarray(v, dtype))
-    out = []
+    out = [[] for _ in values]
+    sim = jax.jit(open_loop.simulate, static_argnums=5)
+    steps = {}
     for log in logs:
-        s = initial_state(problem, v, log)
+        short = _window(log, problem.settings.holdout_init_s)
+        guess = equation_error.velocities(short)[0]
+        L = short.t.shape[0] - 1
+        segs = prob.cut([short], [force_of(short, problem.allocation)], [guess], L)
+        one = problem._replace(segs=segs, velocities=short.nu is not None)
+        s0 = jnp.asarray(np.concatenate([segs.eta[:, 0], segs.nu[:, 0]], axis=1), dtype)
+        dsegs = prob.device_segments(segs, dtype)
+        if L not in steps:  # one program per window length, for every log and parameter set
+            steps[L] = jax.jit(lambda v, s, dsegs, g, one=one: prob.state_step(one, v, s, dsegs, g))
         f = jnp.asarray(force_of(log, problem.allocation), dtype)
-        if problem.allocation is not None:
-            gains = mdl.thrust_gains(problem.model, jnp.asarray(v, dtype))
-            f = (f * gains) @ jnp.asarray(problem.allocation, dtype).T
-        eta, _ = jax.jit(open_loop.simulate, static_argnums=5)(
-            veh, s[:6], s[6:], f[:-1], jnp.asarray(np.diff(log.t), dtype), problem.settings.substeps
-        )
-        err = np.asarray(eta, np.float64) - log.eta
-        out.append(
-            dict(
-                log=str(log.path),
-                duration_s=float(log.t[-1] - log.t[0]),
-                position_rms=float(np.sqrt(np.mean(err[:, :3] ** 2))),
-                attitude_rms=float(np.sqrt(np.mean(err[:, 3:] ** 2))),
-                eta=np.asarray(eta, np.float64),
+        for k, vk in enumerate(values):
+            v = jnp.asarray(vk, dtype)
+            s = s0
+            for _ in range(HOLDOUT_STEPS):
+                s = steps[L](v, s, dsegs, s0)
+            s = s[0]
+            tau = f
+            if problem.allocation is not None:
+                gains = mdl.thrust_gains(problem.model, v)
+                tau = (f * gains) @ jnp.asarray(problem.allocation, dtype).T
+            veh = mdl.apply(problem.model, v)
+            eta, _ = sim(
+                veh,
+                s[:6],
+                s[6:],
+                tau[:-1],
+                jnp.asarray(np.diff(log.t), dtype),
+                problem.settings.substeps,
             )
-        )
+            err = np.asarray(eta, np.float64) - log.eta
+            out[k].append(
+                dict(
+                    log=str(log.path),
+                    duration_s=float(log.t[-1] - log.t[0]),
+                    position_rms=float(np.sqrt(np.mean(err[:, :3] ** 2))),
+                    attitude_rms=float(np.sqrt(np.mean(err[:, 3:] ** 2))),
+                    eta=np.asarray(eta, np.float64),
+                )
+            )
     return out
+
+
+def simulated_poses(problem: prob.Problem, fitted: Fit) -> np.ndarray:
+    """Every segment's simulated poses (S, L + 1, 6) at the fit."""
+    dtype = problem.s0.dtype
+    segs = prob.device_segments(problem.segs, dtype)
+    v = jnp.asarray(fitted.values, dtype)
+    return np.asarray(fitted.programs.simulate(v, jnp.asarray(fitted.s, dtype), segs)[0])
 
 
 def residual_rms(problem: prob.Problem, fitted: Fit) -> list[dict]:
     """Per training log: the RMS position and attitude residual of the fit (m, rad)."""
-    v = jnp.asarray(fitted.values, problem.s0.dtype)
-    eta, _ = prob.simulated(problem, v, jnp.asarray(fitted.s))
+    eta = simulated_poses(problem, fitted)
     segs = problem.segs
     err = (np.asarray(eta, np.float64) - segs.eta) * np.sqrt(segs.w)[..., None]
     out = []

@@ -11,6 +11,7 @@ with an accepted step only, so a step is a pure function of the state, as the dr
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
@@ -36,55 +37,89 @@ class FitState(NamedTuple):
     fresh: bool
 
 
-def program(problem: prob.Problem):
-    """The jitted linearisation ``(x, s, segs, s_pred, s_guess) -> Linearised`` of
-    ``problem`` (the segments' states: the accepted ones, or per segment the predicted ones or
-    the first guesses where they fit better)."""
-    return jax.jit(
-        lambda x, s, segs, s_pred, s_guess: prob.linearise(problem, x, s, segs, (s_pred, s_guess))
+class Programs(NamedTuple):
+    """The fit's programs: ``linearise(x, s, segs, s_pred, s_guess) -> Linearised`` (the
+    segments' states: the accepted ones, or per segment the predicted ones or the first
+    guesses where they fit better), ``state_step(v, s, segs, s_guess) -> s`` and
+    ``simulate(v, s, segs) -> (eta, nu)`` (every segment, for the report). Jitted, or compiled
+    ahead of time (:func:`compiled`)."""
+
+    linearise: Any
+    state_step: Any
+    simulate: Any
+
+
+def programs(problem: prob.Problem) -> Programs:
+    """The jitted :class:`Programs` of ``problem``."""
+    return Programs(
+        jax.jit(
+            lambda x, s, segs, s_pred, s_guess: prob.linearise(
+                problem, x, s, segs, (s_pred, s_guess)
+            )
+        ),
+        jax.jit(lambda v, s, segs, s_guess: prob.state_step(problem, v, s, segs, s_guess)),
+        jax.jit(lambda v, s, segs: prob.simulated(problem, v, s, segs)),
     )
 
 
-def state_program(problem: prob.Problem):
-    """The jitted Gauss-Newton step of the segments' states ``(v, s, segs, s_guess) -> s``."""
-    return jax.jit(lambda v, s, segs, s_guess: prob.state_step(problem, v, s, segs, s_guess))
+def compiled(progs: Programs, problem: prob.Problem) -> tuple[Programs, dict[str, float]]:
+    """``progs`` compiled ahead of time for ``problem``'s shapes, all at once (each on a
+    thread: XLA compiles a program on one core), and the seconds each took."""
+    dtype = problem.s0.dtype
+    segs = prob.device_segments(problem.segs, dtype)
+    s = jax.numpy.asarray(problem.s0, dtype)
+    x = jax.numpy.zeros(problem.model.size, dtype)
+
+    def timed(fn, *args):
+        t0 = time.perf_counter()
+        out = fn.lower(*args).compile()
+        return out, time.perf_counter() - t0
+
+    v = mdl.values(problem.model, x)
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        jobs = dict(
+            linearise=pool.submit(timed, progs.linearise, x, s, segs, s, s),
+            state_step=pool.submit(timed, progs.state_step, v, s, segs, s),
+            simulate=pool.submit(timed, progs.simulate, v, s, segs),
+        )
+        done = {k: job.result() for k, job in jobs.items()}
+    return Programs(*(done[k][0] for k in Programs._fields)), {k: d[1] for k, d in done.items()}
 
 
-def build(problem: prob.Problem, x0=None) -> Plan:
+def build(problem: prob.Problem, x0=None, progs: Programs | None = None) -> Plan:
     """The :class:`~tuning.methods.base.Plan` of the fit of ``problem`` from ``x0`` (P,)
-    unconstrained (default: the model's start)."""
+    unconstrained (default: the model's start); ``progs``: its :class:`Programs` (made here
+    if not given; ``prepare`` compiles them ahead of time)."""
     settings = problem.settings
     dtype = problem.s0.dtype
     solver = solvers.lm(settings.damping)
-    lin_fn = program(problem)
+    slot = [programs(problem) if progs is None else progs]
     segs = prob.device_segments(problem.segs, dtype)
     x0 = mdl.unconstrained(problem.model, mdl.start(problem.model)) if x0 is None else x0
     x0 = np.asarray(x0, dtype)
-    n_seg = problem.segs.eta.shape[0]
-
-    p = x0.shape[0]
-
-    state_fn = state_program(problem)
+    n_seg, p = problem.segs.eta.shape[0], x0.shape[0]
     guess = jax.numpy.asarray(problem.s0, dtype)
 
     def init():
-        # the segments' states first fitted to the starting parameters
-        v0 = mdl.values(problem.model, jax.numpy.asarray(x0))
-        s0 = jax.numpy.asarray(problem.s0, dtype)
-        for _ in range(settings.inner):
-            s0 = state_fn(v0, s0, segs, guess)
-        s0 = np.asarray(s0)
+        s0 = np.asarray(problem.s0, dtype)
         zeros = np.zeros(s0.shape, dtype), np.zeros(s0.shape + (p,), dtype)
         return FitState(solver.init(x0), x0.copy(), s0, *zeros, True)
 
     def trial_states(state):
+        if state.fresh:
+            # the first step fits the segments' states to the starting parameters first
+            v0 = mdl.values(problem.model, jax.numpy.asarray(x0))
+            s = jax.numpy.asarray(state.s)
+            for _ in range(settings.inner):
+                s = slot[0].state_step(v0, s, segs, guess)
+            return np.asarray(s)
         dx = np.asarray(state.point, np.float64) - np.asarray(state.lm.x, np.float64)
         lin = prob.Linearised(*([None] * 6), state.ds0, state.ds_dx, state.s)
         return prob.states_after(state.s, lin, dx).astype(dtype)
 
     def step(state, k):
         s_pred = trial_states(state)
-        out = jax.device_get(lin_fn(state.point, state.s, segs, s_pred, guess))
+        out = jax.device_get(slot[0].linearise(state.point, state.s, segs, s_pred, guess))
         lin = members.Linearisation(*out[:6])
         lm, info, point = solver.update(state.lm, lin, state.fresh, False)
         new = state._replace(lm=lm, point=np.asarray(point, dtype), fresh=False)
@@ -96,9 +131,10 @@ def build(problem: prob.Problem, x0=None) -> Plan:
         return dict(x=state.lm.x, cost=np.asarray(state.lm.cost), s=state.s)
 
     def prepare(state, k):
-        t0 = time.perf_counter()
-        lin_fn.lower(state.point, state.s, segs, state.s, guess).compile()
-        return {"linearise": time.perf_counter() - t0}
+        if not isinstance(slot[0].linearise, jax.stages.Compiled):
+            slot[0], seconds = compiled(slot[0], problem)
+            return seconds
+        return {}
 
     evaluator = Evaluator(lambda p: {"fit_cost": float(p["cost"])}, key="fit_cost")
     describe = lambda p: {}  # noqa: E731
