@@ -46,7 +46,14 @@ from auvjax.config.build import build_controller  # noqa: E402
 from auvjax.io import logs as logio  # noqa: E402
 from auvjax.io.presets import vehicle_toml  # noqa: E402
 from auvjax.io.results import run_metadata, write_json, write_text  # noqa: E402
-from tuning.identify import config as iconfig, design, model as mdl, problem as prob, run as runs  # noqa: E402  # noqa: E402
+from tuning.identify import (  # noqa: E402  # noqa: E402
+    config as iconfig,
+    design,
+    equation_error,
+    model as mdl,
+    problem as prob,
+    run as runs,
+)
 from tuning.methods import identify as imethod  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +67,9 @@ HOLDOUT_S = 20.0
 CLOSED_GAINS = dict(
     k_d=[30.0, 30.0, 30.0, 3.0, 3.0, 3.0], k_v=[40.0, 40.0, 40.0, 4.0, 4.0, 4.0], k1=1.8, k2=0.94
 )
-STAGES = ("design", "fit", "closed", "cmaes", "tuning")
+STAGES = ("design", "fit", "window", "closed", "cmaes", "tuning")
+#: Smoothing windows of the equation-error baseline's sweep, s.
+WINDOWS = (0.4, 0.8, 1.2, 1.6, 2.0)
 
 
 def _env():
@@ -176,6 +185,25 @@ def stage_fit(work: Path, model, values) -> dict:
     )
 
 
+def stage_window(work: Path, model) -> dict:
+    """The equation-error baseline at each smoothing window of :data:`WINDOWS`: its held-out
+    error (20 s, against the noise-free truth) on the designed logs."""
+    jax.config.update("jax_enable_x64", False)
+    logs = logio.read_logs([work / f"run_{k}.csv" for k in range(1, 6)])
+    base = vmod.preset(PRESET, jnp.float32)
+    problem = runs.make_problem(base, logs, iconfig.Identify(), None, jnp.float32)
+    forces = [runs.force_of(log, None) for log in logs]
+    truth_eta = np.load(work / "truth_eta.npy")[5]
+    out = []
+    for w in WINDOWS:
+        b = equation_error.fit(problem.model, logs, forces, None, w)
+        out.append(
+            dict(window_s=w, outside_box=b["outside"])
+            | _holdout_vs_truth(model, b["values"], work, 6, truth_eta)
+        )
+    return dict(windows=out, metadata=run_metadata(None, None, jnp.float32))
+
+
 def closed_loop_logs(work: Path, truth, seed: int, n_runs: int = 5, duration_s: float = 60.0):
     """Logs of the truth under the region controller at 50 Hz (the controller believes the
     preset): the digital filter by Euler, the force held over each sample."""
@@ -231,10 +259,13 @@ def stage_cmaes(work: Path, budget_s: float | None, seed: int) -> dict:
     logs = logio.read_logs([work / f"run_{k}.csv" for k in range(1, 6)])
     base = vmod.preset(PRESET, jnp.float32)
     problem = runs.make_problem(base, logs, iconfig.Identify(), None, jnp.float32)
-    fit_hist = json.loads((work / "fit" / "fit" / "history.json").read_text())["history"]
-    budget = budget_s or fit_hist[-1]["wall_s"]
+    fit_hist = json.loads((work / "fit" / "fit" / "history.json").read_text())["iterations"]
+    summary = json.loads((work / "fit" / "identify.json").read_text())
+    # the fit's curve from the start of its compilation (its programs compile at once)
+    compile_s = max(summary["wall_s"]["compile"].values())
+    budget = budget_s or (fit_hist[-1]["wall_s"] + compile_s)
     segs = prob.device_segments(problem.segs, jnp.float32)
-    step = imethod.state_program(problem)
+    step = imethod.programs(problem).state_step
     costs = jax.jit(lambda v, s: prob.segment_costs(problem, v, s, segs))
     guess = jnp.asarray(problem.s0)
 
@@ -248,7 +279,7 @@ def stage_cmaes(work: Path, budget_s: float | None, seed: int) -> dict:
 
     x0 = mdl.unconstrained(problem.model, mdl.start(problem.model))
     es = cma.CMAEvolutionStrategy(x0, 0.5, {"seed": seed + 1, "verbose": -9})
-    t0, curve, evals = time.perf_counter(), [], 0
+    t0, curve, evals = time.perf_counter(), [], 0  # from before the first compile
     best = cost(x0)
     curve.append((time.perf_counter() - t0, evals, best))
     while time.perf_counter() - t0 < budget:
@@ -258,7 +289,11 @@ def stage_cmaes(work: Path, budget_s: float | None, seed: int) -> dict:
         evals += len(xs)
         best = min(best, min(fs))
         curve.append((time.perf_counter() - t0, evals, best))
-    lm = [(h["wall_s"], h.get("fit_cost")) for h in fit_hist if h.get("fit_cost") is not None]
+    lm = [
+        (h["wall_s"] + compile_s, h.get("fit_cost"))
+        for h in fit_hist
+        if h.get("fit_cost") is not None
+    ]
     return dict(
         budget_s=budget,
         cmaes_curve=curve,
@@ -270,33 +305,53 @@ def stage_cmaes(work: Path, budget_s: float | None, seed: int) -> dict:
     )
 
 
-def stage_tuning(work: Path, truth, seed: int, iterations: int) -> dict:
-    write_text(work / "truth.toml", vehicle_toml(truth, "truth vehicle of the acceptance runs"))
-    out = {}
-    for name, vfile in (
-        ("identified", work / "fit" / "vehicle.toml"),
-        ("true", work / "truth.toml"),
-    ):
-        d = work / f"tune_{name}"
-        argv = [sys.executable, "-m", "auvjax.cli", "tune", "--preset", "nominal", "--no-progress"]
-        argv += ["--set", f'vehicle.file="{vfile}"', "--set", f"tuning.iterations={iterations}"]
-        argv += ["--set", f"tuning.seed={seed}", "--out", str(d)]
-        wall = _cold(argv)
-        out[name] = dict(wall_s=wall, tune=json.loads((d / "tune.json").read_text()))
-    # the identified gains on the true vehicle: a one-iteration run's starting point
-    d = work / "tune_check"
+#: The tuning scenario of the BlueROV2: the closed loop's gains as the start, the region gains
+#: and the gain bounds scaled to the vehicle (the defaults are the 125 kg ODIN's).
+TUNING_SCENARIO = """
+[controller]
+k_d = 30.0
+k_v = 40.0
+[regions]
+k1 = 1.8
+k2 = 0.94
+[tuning.bounds]
+k_d = [1.0, 300.0]
+k_v = [1.0, 300.0]
+"""
+
+
+def _tune(work: Path, name: str, vfile: Path, seed: int, iterations: int, extra=()) -> dict:
+    d = work / f"tune_{name}"
     argv = [sys.executable, "-m", "auvjax.cli", "tune", "--preset", "nominal", "--no-progress"]
-    argv += ["--config", str(work / "tune_identified" / "gains.toml")]
-    argv += ["--set", f'vehicle.file="{work / "truth.toml"}"', "--set", "tuning.iterations=1"]
-    argv += ["--set", f"tuning.seed={seed}", "--out", str(d)]
-    _cold(argv)
-    check = json.loads((d / "tune.json").read_text())
+    argv += ["--config", str(work / "tuning_scenario.toml")]
+    argv += ["--set", f'vehicle.file="{vfile}"', "--set", f"tuning.iterations={iterations}"]
+    argv += ["--set", f"tuning.seed={seed}", *extra, "--out", str(d)]
+    wall = _cold(argv)
+    return dict(wall_s=wall, tune=json.loads((d / "tune.json").read_text()))
+
+
+def stage_tuning(work: Path, truth, seed: int, iterations: int) -> dict:
+    """Gains tuned on the identified and on the true vehicle (nominal plant); the identified
+    gains evaluated on the true vehicle (a one-step run's starting row, same held-out poses)."""
+    write_text(work / "truth.toml", vehicle_toml(truth, "truth vehicle of the acceptance runs"))
+    write_text(work / "tuning_scenario.toml", TUNING_SCENARIO)
+    ident = _tune(work, "identified", work / "fit" / "vehicle.toml", seed, iterations)
+    true = _tune(work, "true", work / "truth.toml", seed, iterations)
+    sets = [f"controller.{k}={v}" for k, v in ident["tune"]["gains"]["controller"].items()] + [
+        f"regions.{k}={v}" for k, v in ident["tune"]["gains"].get("regions", {}).items()
+    ]
+    extra = [a for kv in sets for a in ("--set", kv)]
+    check = _tune(work, "check", work / "truth.toml", seed, 1, extra)
+    on_true = true["tune"]["tables"]["heldout_nominal"]["tuned"]
+    identified_on_true = check["tune"]["tables"]["heldout_nominal"]["start"]
     return dict(
-        identified_gains=out["identified"]["tune"]["gains"],
-        true_gains=out["true"]["tune"]["gains"],
-        tables_true=out["true"]["tune"]["tables"],
-        tables_check=check["tables"],
-        wall_s={k: v["wall_s"] for k, v in out.items()},
+        identified_gains=ident["tune"]["gains"],
+        true_gains=true["tune"]["gains"],
+        true_tuned_on_true=on_true,
+        identified_tuned_on_true=identified_on_true,
+        relative_cost_difference=identified_on_true["cost"] / on_true["cost"] - 1.0,
+        wall_s={"identified": ident["wall_s"], "true": true["wall_s"]},
+        scenario=TUNING_SCENARIO,
     )
 
 
@@ -320,6 +375,8 @@ def main(argv=None) -> int:
             rec["design"] = stage_design(work, truth, a.seed)
         elif stage == "fit":
             rec["fit"] = stage_fit(work, model, values)
+        elif stage == "window":
+            rec["window"] = stage_window(work, model)
         elif stage == "closed":
             rec["closed"] = stage_closed(work, truth, model, values, a.seed)
         elif stage == "cmaes":

@@ -265,9 +265,10 @@ def test_python_defaults_equal_config_show_field_by_field(capsys):
         assert set(printed) == set(python), name
         for key, value in python.items():
             assert printed[key] == value, f"{name}.{key}: {printed[key]!r} != {value!r}"
-            field_default = {k.path: k.default for k in schema.keys(sec.cls)}[key]
+            field = {k.path: k for k in schema.keys(sec.cls)}[key]
+            field_default = field.default
             as_table = list(field_default) if isinstance(field_default, tuple) else field_default
-            if key in ("params", "per_axis"):
+            if field.kind == "names":  # written as one string of names
                 as_table = " ".join(field_default)
             assert as_table == value, f"{name}.{key}"
     # the objects a Python caller builds are the objects the command line builds

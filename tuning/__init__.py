@@ -19,6 +19,7 @@ commands (``cli``).
 from tuning import config as _config, params as _params
 from tuning.config import PRESETS as PRESETS, Tuning as Tuning, settings as settings
 from tuning.figures import before_after_figure as before_after_figure, curve_figure as curve_figure
+from tuning.identify import config as _identify_config
 from tuning.methods import build as plan
 from tuning.problem import (
     Problem as Problem,
@@ -37,6 +38,7 @@ from tuning.run import (
 )
 
 _config.register()
+_identify_config.register()
 
 
 def gains(problem: Problem, theta) -> dict[str, dict]:

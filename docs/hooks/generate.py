@@ -68,11 +68,14 @@ BENCH_GOALS = "<!-- generated: bench-goals -->"
 
 
 def config_sections() -> dict:
-    """Every config section: the built-in ones in written order, then ``[tuning]``."""
+    """Every config section: the built-in ones in written order, then ``[tuning]`` and
+    ``[identify]``."""
     import tuning.config
+    import tuning.identify.config
     from auvjax import config
 
     tuning.config.register()
+    tuning.identify.config.register()
     return config.sections()
 
 

@@ -99,7 +99,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_baseline:
         forces = [runs.force_of(log, problem.allocation) for log in logs]
         baseline, baseline_s = runs.timed(
-            equation_error.fit, problem.model, logs, forces, problem.allocation
+            equation_error.fit,
+            problem.model,
+            logs,
+            forces,
+            problem.allocation,
+            settings.smooth_s,
         )
     fitted, fit_s = runs.timed(runs.fit, problem, out / "fit", not args.no_progress)
     warning = runs.undetermined_warning(problem.model, fitted)

@@ -109,6 +109,11 @@ class Identify:
         "of W x 1 m for the moments (N m), or (range - 1) x |start| where larger",
         positive,
     )
+    smooth_s: float = number(
+        1.2,
+        "window of the equation-error baseline's smoothed differentiation of the logged poses, s",
+        positive,
+    )
     position_std: float = number(
         0.02, "noise of the logged positions, m (weights residuals)", positive
     )

@@ -25,9 +25,13 @@ from tuning.identify import model as mdl
 
 #: Degree of the local polynomial of the differentiator.
 DEGREE = 3
-#: Window of the differentiator, s (about a quarter of the fastest time constant of a small
-#: ROV; shorter passes the pose noise into the accelerations).
-WINDOW_S = 0.4
+#: Window of the differentiator, s (``identify.smooth_s`` by default; docs/identify.md has the
+#: baseline's error against it: shorter passes the pose noise into the accelerations, longer
+#: smooths the motion away).
+WINDOW_S = 1.2
+#: Window of the segments' first velocity guesses, s: short, so that a transient (a closed
+#: loop's first seconds) keeps its speed; Gauss-Newton refines the guess.
+GUESS_WINDOW_S = 0.4
 
 
 def _weights(offsets: np.ndarray, h: float, degree: int) -> np.ndarray:
@@ -57,11 +61,9 @@ def differentiate(t: np.ndarray, y: np.ndarray, window_s: float = WINDOW_S) -> t
 
 
 def body_velocity(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
-    """nu = J(eta)^-1 eta' (n, 6), float64."""
-    jac = jax.vmap(kinematics.jacobian)(
-        jnp.asarray(eta, jnp.float64 if eta.dtype == np.float64 else None)
-    )
-    return np.linalg.solve(np.asarray(jac, np.float64), eta_dot[..., None])[..., 0]
+    """nu = J(eta)^-1 eta' (n, 6), float64 (J in the float JAX has: x64 or not)."""
+    jac = np.asarray(jax.vmap(kinematics.jacobian)(jnp.asarray(eta)), np.float64)
+    return np.linalg.solve(jac, eta_dot[..., None])[..., 0]
 
 
 def velocities(log, window_s: float = WINDOW_S) -> tuple[np.ndarray, np.ndarray]:

@@ -64,7 +64,7 @@ def make_problem(
                 f"identify.segment_s = {settings.segment_s:g} s ({L + 1} samples)"
             )
     forces = [force_of(log, alloc) for log in logs]
-    guesses = [equation_error.velocities(log)[0] for log in logs]
+    guesses = [equation_error.velocities(log, equation_error.GUESS_WINDOW_S)[0] for log in logs]
     segs = prob.cut(logs, forces, guesses, L)
     s0 = np.concatenate([segs.eta[:, 0], segs.nu[:, 0]], axis=1).astype(dtype)
     velocities = any(log.nu is not None for log in logs)
@@ -205,7 +205,7 @@ def holdout_errors(problem: prob.Problem, values: list, logs) -> list[list[dict]
     steps = {}
     for log in logs:
         short = _window(log, problem.settings.holdout_init_s)
-        guess = equation_error.velocities(short)[0]
+        guess = equation_error.velocities(short, equation_error.GUESS_WINDOW_S)[0]
         L = short.t.shape[0] - 1
         segs = prob.cut([short], [force_of(short, problem.allocation)], [guess], L)
         one = problem._replace(segs=segs, velocities=short.nu is not None)
