@@ -107,7 +107,8 @@ def run(args: argparse.Namespace) -> int:
             settings.smooth_s,
         )
     fitted, fit_s = runs.timed(runs.fit, problem, out / "fit", not args.no_progress)
-    warning = runs.undetermined_warning(problem.model, fitted)
+    warnings = [runs.convergence_warning(problem, fitted)]
+    warnings.append(runs.undetermined_warning(problem.model, fitted))
     sets = [fitted.values] + ([baseline["values"]] if baseline else [])
     held_fit, *rest = runs.holdout_errors(problem, sets, held)
     held_base = rest[0] if rest else []
@@ -121,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         ],
         strongest_correlations=report.strongest_correlations(problem.model, fitted.corr),
         sigma=fitted.sigma,
+        converged=runs.converged(problem, fitted),
         fit_cost=fitted.cost,
         iterations=fitted.result.iterations,
         residual_rms=runs.residual_rms(problem, fitted),
@@ -152,8 +154,9 @@ def run(args: argparse.Namespace) -> int:
             f"  equation error: position RMS {h['position_rms']:.4f} m, "
             f"attitude RMS {h['attitude_rms']:.4f} rad"
         )
-    if warning:
-        print(warning)
+    for w in warnings:
+        if w:
+            print(w)
     print(f"wrote {out}/vehicle.toml and {out}/identify.json ({fit_s:.1f} s fit)")
     return 0
 

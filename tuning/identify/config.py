@@ -142,6 +142,12 @@ class Identify:
         "a parameter is determined when its standard error is at most this share of its scale",
         _fraction,
     )
+    max_sigma: float = number(
+        2.0,
+        "the fit has converged when its weighted residuals' standard deviation is at most this "
+        "(1: the logged noise); otherwise nothing is reported as determined",
+        positive,
+    )
     holdout_init_s: float = number(
         1.0, "a held-out log's initial state is fitted on its first seconds", positive
     )

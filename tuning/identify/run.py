@@ -155,7 +155,8 @@ def fit(problem: prob.Problem, out=None, progress: bool = True, x0=None) -> Fit:
     z = 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
     at_bound = (z < AT_BOUND) | (z > 1.0 - AT_BOUND)
     scale = mdl.scales(problem.model, values)
-    determined = (se <= st.determined * scale) & ~at_bound
+    # a fit that does not reach the logs' noise has not found the model: nothing is determined
+    determined = (se <= st.determined * scale) & ~at_bound & (sigma <= st.max_sigma)
     cost = float(best["cost"])
     return Fit(values, se, corr, determined, at_bound, s, cost, result, sigma, compile_s, progs)
 
@@ -172,6 +173,23 @@ def polish(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> np.nda
     return np.asarray(s)
 
 
+def converged(problem: prob.Problem, fitted: Fit) -> bool:
+    """Whether the fit reached the logs' noise (``sigma <= identify.max_sigma``)."""
+    return fitted.sigma <= problem.settings.max_sigma
+
+
+def convergence_warning(problem: prob.Problem, fitted: Fit) -> str | None:
+    """One line when the fit did not reach the logs' noise, or None."""
+    if converged(problem, fitted):
+        return None
+    return (
+        f"warning: the fit's residuals are {fitted.sigma:.3g} times the logged noise "
+        f"(identify.max_sigma = {problem.settings.max_sigma:g}): the model does not explain the "
+        "logs (a wrong noise level, a term the model lacks) or the fit stopped in a local "
+        "minimum; no parameter is reported as determined"
+    )
+
+
 def undetermined_warning(model: mdl.Model, fitted: Fit) -> str | None:
     """One line naming the parameters the logs do not determine, or None."""
     bad = [p.name for p, ok in zip(model.params, fitted.determined, strict=True) if not ok]
@@ -179,7 +197,8 @@ def undetermined_warning(model: mdl.Model, fitted: Fit) -> str | None:
         return None
     return (
         f"warning: the logs do not determine {', '.join(bad)} (standard error above "
-        "identify.determined of the value, or on its bound); their values are not to be trusted"
+        "identify.determined of the value, on its bound, or the fit not converged); their "
+        "values are not to be trusted"
     )
 
 
