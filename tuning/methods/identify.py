@@ -27,7 +27,9 @@ class FitState(NamedTuple):
     """lm: :class:`~tuning.methods.solvers.LMState`.  point: (P,) where the next step
     linearises.  s: (S, 12) the segments' states at ``lm.x``.  ds0, ds_dx: how they follow a
     step from ``lm.x`` (:class:`~tuning.identify.problem.Linearised`).  fresh: the next step
-    is the first (it linearises at the start without comparing)."""
+    fits the segments' states at ``lm.x`` first, then linearises there without comparing (the
+    first step, and a repair after :data:`REPAIR_AFTER` rejected steps).  rejected: steps
+    rejected in a row."""
 
     lm: Any
     point: np.ndarray
@@ -35,6 +37,14 @@ class FitState(NamedTuple):
     ds0: np.ndarray
     ds_dx: np.ndarray
     fresh: bool
+    rejected: int = 0
+
+
+#: Rejected steps in a row after which the segments' states are fitted again at the accepted
+#: parameters and the fit relinearises there: the reduced model assumes every segment's state
+#: at its optimum, and a segment whose Gauss-Newton prediction did not hold leaves the model
+#: promising a decrease that no step of the parameters alone delivers.
+REPAIR_AFTER = 2
 
 
 class Programs(NamedTuple):
@@ -107,8 +117,8 @@ def build(problem: prob.Problem, x0=None, progs: Programs | None = None) -> Plan
 
     def trial_states(state):
         if state.fresh:
-            # the first step fits the segments' states to the starting parameters first
-            v0 = mdl.values(problem.model, jax.numpy.asarray(x0))
+            # the segments' states fitted to the parameters where the step linearises
+            v0 = mdl.values(problem.model, jax.numpy.asarray(state.point))
             s = jax.numpy.asarray(state.s)
             for _ in range(settings.inner):
                 s = slot[0].state_step(v0, s, segs, guess)
@@ -121,11 +131,17 @@ def build(problem: prob.Problem, x0=None, progs: Programs | None = None) -> Plan
         s_pred = trial_states(state)
         out = jax.device_get(slot[0].linearise(state.point, state.s, segs, s_pred, guess))
         lin = members.Linearisation(*out[:6])
-        lm, info, point = solver.update(state.lm, lin, state.fresh, False)
-        new = state._replace(lm=lm, point=np.asarray(point, dtype), fresh=False)
+        # the LM's own acceptance rule, known before its update: whether to repair next
+        ok = bool(np.isfinite(lin.cost)) and float(lin.cost) < float(state.lm.cost)
+        rejected = 0 if (state.fresh or ok) else state.rejected + 1
+        repair = rejected >= REPAIR_AFTER
+        lm, info, point = solver.update(state.lm, lin, state.fresh, repair)
+        new = state._replace(
+            lm=lm, point=np.asarray(point, dtype), fresh=repair, rejected=0 if repair else rejected
+        )
         if info["accepted"]:
             new = new._replace(s=out.s, ds0=np.asarray(out.ds0), ds_dx=np.asarray(out.ds_dx))
-        return new, dict(info, rollouts=n_seg)
+        return new, dict(info, rollouts=n_seg, repair=repair)
 
     def point(state):
         return dict(x=state.lm.x, cost=np.asarray(state.lm.cost), s=state.s)
