@@ -54,6 +54,8 @@ nav:
   - The tuning race: tuning-race.md
   - Worst case: worst-case.md
   - Adding a vehicle: vehicles.md
+  - Identify your vehicle: identify.md
+  - Log format: log-format.md
   - Notebooks:
       - notebooks.md
       - 01 Paper reproduction: notebooks/01_paper_reproduction.ipynb
@@ -61,6 +63,7 @@ nav:
       - 03 Gain tuning: notebooks/03_gain_tuning.ipynb
       - 04 Sensing and disturbances: notebooks/04_sensing_and_disturbances.ipynb
       - 05 Gain explorer: notebooks/05_gain_explorer.ipynb
+      - 06 Identify your vehicle: notebooks/06_identify_your_vehicle.ipynb
   - Performance: performance.md
   - Scaling out: scaling.md
   - Design:

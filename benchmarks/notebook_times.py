@@ -51,6 +51,15 @@ FULL = {
         "TUNE_HELDOUT": "64",
         "TUNE_HORIZON": "25.0",
     },
+    "06_identify_your_vehicle": {
+        "N_LOGS": "5",
+        "DURATION_S": "60.0",
+        "DESIGN": "True",
+        "TUNE_ITERATIONS": "20",
+        "TUNE_HORIZON": "25.0",
+        "MC_N": "1000",
+        "MC_T_FINAL": "60.0",
+    },
 }
 
 
@@ -102,6 +111,11 @@ def run_notebook(name: str, size: str) -> float:
         return time.perf_counter() - t0
 
 
+def _measured(meta: dict) -> dict:
+    """Where and when a run measured an entry: its date, CPU and commit."""
+    return {k: meta.get(k) for k in ("created_utc", "cpu", "git_commit")}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", action="append", default=None, help="notebook name (stem)")
@@ -114,6 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     res = {"notebooks": {}}
     if args.merge and args.out is not None and args.out.exists():
         res = json.loads(args.out.read_text())
+        # a kept entry says which run measured it (the file's metadata becomes this run's)
+        for entry in res["notebooks"].values():
+            for r in entry.values():
+                r.setdefault("measured", _measured(res.get("metadata", {})))
     # what was measured: the checkout as the runs start
     res["metadata"] = results.run_metadata(None, None, None)
     for name in names:
@@ -126,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                 "load_average_before": list(load),
                 "load_average_after": list(os.getloadavg()),
                 "parameters": FULL[name] if size == "full" else "as stored",
+                "measured": _measured(res["metadata"]),
             }
             print(f"{name} {size}: {took:.1f} s (load {load[0]:.2f})", flush=True)
     res["cores"] = len(os.sched_getaffinity(0))

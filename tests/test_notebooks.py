@@ -25,6 +25,7 @@ EXPECTED = (
     "03_gain_tuning.ipynb",
     "04_sensing_and_disturbances.ipynb",
     "05_gain_explorer.ipynb",
+    "06_identify_your_vehicle.ipynb",
 )
 NOTEBOOKS = sorted(p.name for p in NOTEBOOK_DIR.glob("*.ipynb"))
 KERNEL = "python3"

@@ -324,14 +324,20 @@ def notebook_times(path: Path, res: dict) -> str:
         f"{_count(meta.get('device_count') or 1, 'device', 'devices')}, {res['cores']} cores. "
         "Each run: a fresh kernel with an empty compilation cache, one notebook at a time.",
         "",
-        "| notebook | small (as stored) | load | full size | load |",
-        "|---|---:|---:|---:|---:|",
+        "| notebook | small (as stored) | load | full size | load | measured |",
+        "|---|---:|---:|---:|---:|---|",
     ]
     for name, sizes in sorted(res["notebooks"].items()):
         cells = [f"[`{name}`](notebooks/{name}.ipynb)"]
         for size in ("small", "full"):
             r = sizes.get(size)
             cells += [_duration(r["seconds"]), _load(r)] if r else ["not measured", ""]
+        # an entry kept from an earlier run by a merge names that run
+        m = next((r.get("measured") for r in sizes.values() if r.get("measured")), None) or {}
+        when = (m.get("created_utc") or meta.get("created_utc") or "")[:10]
+        cpu = m.get("cpu") or meta.get("cpu") or ""
+        commit = (m.get("git_commit") or meta.get("git_commit") or "")[:7]
+        cells.append(f"{when}, {cpu}, {commit}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
