@@ -11,6 +11,17 @@ import pytest
 from auvjax import dynamics, integrators, kinematics, vehicle
 
 ORDER_TOL = 0.3
+#: The energy test's steps in units of the vehicle's fastest time constant 1 / lam (lam: the
+#: largest |eigenvalue| of d nu' / d nu at the start, the rate of the torque-free motion), over
+#: HORIZON / lam seconds: every preset is integrated at the same dimensionless step lam dt, so
+#: that one bound holds for the slow ODIN and REMUS and the fast BlueROV2 alike.
+STEPS = (0.16, 0.08, 0.04)
+HORIZON = 20.0
+#: RK4 on the oscillator y' = i lam y keeps |R(i h)|^2 = 1 - h^6 / 72 + O(h^8) per step
+#: (h = lam dt), so after HORIZON / h steps the relative energy error is HORIZON h^5 / 72. The
+#: rigid body's rates change along its torque-free motion (lam is their value at the start):
+#: measured 0.26 (ODIN) to 2.5 (BlueROV2) times that; the bound allows this factor.
+ENERGY_FACTOR = 10.0
 
 
 @pytest.fixture(scope="module", params=vehicle.preset_names())
@@ -47,7 +58,11 @@ def _neutral_undamped(veh):
     )
 
 
-def _energy_error(veh, dt, t_final=20.0):
+#: The energy test's initial velocity, m/s and rad/s.
+NU0 = jnp.array([0.6, -0.3, 0.2, 0.5, -0.4, 0.7])
+
+
+def _energy_error(veh, dt, t_final):
     m = dynamics.mass_matrix(veh)
     terms = dynamics.inertia_terms(veh)
 
@@ -55,7 +70,7 @@ def _energy_error(veh, dt, t_final=20.0):
         eta, nu = x
         return kinematics.eta_dot(eta, nu), dynamics.nu_dot(veh, eta, nu, jnp.zeros(6), terms=terms)
 
-    x0 = (jnp.zeros(6), jnp.array([0.6, -0.3, 0.2, 0.5, -0.4, 0.7]))
+    x0 = (jnp.zeros(6), NU0)
     n = round(t_final / dt)
     xf, _ = jax.lax.scan(lambda x, _: (integrators.rk4(f, x, dt), None), x0, length=n)
     ke = lambda nu: 0.5 * nu @ m @ nu  # noqa: E731
@@ -63,12 +78,22 @@ def _energy_error(veh, dt, t_final=20.0):
     return abs(float(ke(xf[1]) - ke(x0[1]))) / float(ke(x0[1]))
 
 
+def _fastest_rate(veh, nu0) -> float:
+    """The largest |eigenvalue| of d nu' / d nu at ``nu0`` (no force, level pose), 1/s."""
+    terms = dynamics.inertia_terms(veh)
+    zero = jnp.zeros(6)
+    jac = jax.jacfwd(lambda nu: dynamics.nu_dot(veh, zero, nu, zero, terms=terms))(nu0)
+    return float(np.abs(np.linalg.eigvals(np.asarray(jac))).max())
+
+
 def test_kinetic_energy_conserved_with_fourth_order_error(veh):
     neutral = _neutral_undamped(veh)
-    dts = [0.08, 0.04, 0.02]
-    errs = [_energy_error(neutral, dt) for dt in dts]
-    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
-    assert errs[-1] < 1e-7
-    # At least fourth order. Measured: ~5.0 for both presets (the energy error's dt^4 drift term
-    # averages out over the torque-free motion), so the bound is one-sided.
+    lam = _fastest_rate(neutral, NU0)
+    errs = np.array([_energy_error(neutral, h / lam, HORIZON / lam) for h in STEPS])
+    bound = ENERGY_FACTOR * HORIZON * np.array(STEPS) ** 5 / 72.0
+    assert np.all(errs <= bound), (lam, errs, bound)
+    orders = np.log2(errs[:-1] / errs[1:])
+    # At least fourth order. Measured: ~5.0 for every preset (the energy error's dt^4 drift
+    # term averages out over the torque-free motion, as on the oscillator), so the bound is
+    # one-sided.
     assert np.all(orders > 4.0 - ORDER_TOL), (errs, orders)

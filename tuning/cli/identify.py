@@ -123,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         strongest_correlations=report.strongest_correlations(problem.model, fitted.corr),
         sigma=fitted.sigma,
         converged=runs.converged(problem, fitted),
+        excess=fitted.excess,
         fit_cost=fitted.cost,
         iterations=fitted.result.iterations,
         residual_rms=runs.residual_rms(problem, fitted),

@@ -142,10 +142,11 @@ class Identify:
         "a parameter is determined when its standard error is at most this share of its scale",
         _fraction,
     )
-    max_sigma: float = number(
-        2.0,
-        "the fit has converged when its weighted residuals' standard deviation is at most this "
-        "(1: the logged noise); otherwise nothing is reported as determined",
+    max_excess: float = number(
+        1.05,
+        "the fit has converged when its residuals are at most this many times the logs' noise "
+        "as the logs alone show it (a local cubic's residual); otherwise nothing is reported "
+        "as determined",
         positive,
     )
     holdout_init_s: float = number(

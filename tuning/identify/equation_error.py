@@ -9,6 +9,8 @@ drag, the restoring ``Y(eta) theta``, inertia, thrust gains), so with
 
     e_k(v) = M(v) nu'_k + C(v, nu_k) nu_k + D(v, nu_k) nu_k + g(v, eta_k) - tau_k(v)
 
+(``tau_k`` the mean of the forces held before and after the sample, :func:`held_mean`)
+
 the fit is one linear least squares, ``min_v sum_k |W e_k(v)|^2`` with each axis divided by
 the spread of its logged force (``W``); its columns are ``de/dv`` (exact: ``e`` is affine in v).
 The values are then placed inside the model's boxes, so that the result is a vehicle.
@@ -60,6 +62,29 @@ def differentiate(t: np.ndarray, y: np.ndarray, window_s: float = WINDOW_S) -> t
     return out[0], out[1], out[2]
 
 
+#: Window of :func:`noise_std`'s local cubic, s: short, so that the motion is a cubic across it.
+NOISE_WINDOW_S = 0.2
+
+
+def noise_std(logs, window_s: float = NOISE_WINDOW_S) -> np.ndarray:
+    """The logged poses' noise (6,), m and rad, estimated from the logs alone: the residual
+    of each sample from the local cubic through its neighbours (interior samples), whose
+    variance is ``sigma^2 (1 - w0)`` for a least-squares smoother with centre weight ``w0``."""
+    sq, n = np.zeros(6), 0
+    for log in logs:
+        h = float(np.median(np.diff(log.t)))
+        half = max(DEGREE // 2 + 1, int(round(window_s / h / 2)))
+        w = _weights(np.arange(-half, half + 1), h, DEGREE)[0]
+        k = log.eta.shape[0] - 2 * half
+        if k <= 0:
+            continue
+        smooth = sum(w[j] * log.eta[j : j + k] for j in range(2 * half + 1))
+        res = log.eta[half : half + k] - smooth
+        sq += np.sum(res**2, axis=0) / (1.0 - w[half])
+        n += k
+    return np.sqrt(sq / max(n, 1))
+
+
 def body_velocity(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
     """nu = J(eta)^-1 eta' (n, 6), float64 (J in the float JAX has: x64 or not)."""
     jac = np.asarray(jax.vmap(kinematics.jacobian)(jnp.asarray(eta)), np.float64)
@@ -72,6 +97,15 @@ def velocities(log, window_s: float = WINDOW_S) -> tuple[np.ndarray, np.ndarray]
     nu = body_velocity(log.eta, eta_dot)
     nu_s, nu_dot, _ = differentiate(log.t, nu, window_s)
     return nu_s, nu_dot
+
+
+def held_mean(force) -> np.ndarray:
+    """The force a two-sided derivative at each sample sees: a log's force is held over the
+    interval after its sample (``auvjax.open_loop``), so the acceleration at ``t_k`` is the
+    mean of those under ``f_k-1`` and ``f_k``; the model is affine in the force, hence the
+    mean force ``(f_k-1 + f_k) / 2`` (``f_0`` at the first sample)."""
+    f = np.asarray(force, np.float64)
+    return np.concatenate([f[:1], 0.5 * (f[:-1] + f[1:])])
 
 
 def _residual(model: mdl.Model, allocation, v, eta, nu, nu_dot, force):
@@ -96,14 +130,14 @@ def fit(model: mdl.Model, logs, forces, allocation=None, window_s: float = WINDO
     rows = [[], [], [], []]
     for log, f in zip(logs, forces, strict=True):
         nu, nu_dot = velocities(log, window_s)
-        for part, a in zip(rows, (log.eta, nu, nu_dot, f), strict=True):
+        for part, a in zip(rows, (log.eta, nu, nu_dot, held_mean(f)), strict=True):
             part.append(np.asarray(a, np.float64))
     eta, nu, nu_dot, force = (jnp.asarray(np.concatenate(p)) for p in rows)
     v0 = jnp.asarray(mdl.start(model), eta.dtype)
     e = lambda v, *s: _residual(model, allocation, v, *s)  # noqa: E731
     e0 = jax.vmap(lambda *s: e(v0, *s))(eta, nu, nu_dot, force)
     jac = jax.vmap(lambda *s: jax.jacfwd(e)(v0, *s))(eta, nu, nu_dot, force)
-    tau = force if allocation is None else force @ np.asarray(allocation).T
+    tau = force if allocation is None else force @ np.asarray(allocation).T  # (jnp array)
     scale = np.maximum(np.std(np.asarray(tau), axis=0), 1e-9)
     a = (np.asarray(jac) / scale[None, :, None]).reshape(-1, model.size)
     b = (np.asarray(e0) / scale[None, :]).reshape(-1)

@@ -207,8 +207,9 @@ def apply(model: Model, v: jax.Array) -> Vehicle:
         elif p.group == "restoring":
             theta = theta.at[p.index].set(v[k])
     if theta is not None:
-        w = np.asarray(veh.mass, np.float64) * np.asarray(veh.gravity, np.float64)
-        rho_g = np.asarray(veh.rho, np.float64) * np.asarray(veh.gravity, np.float64)
+        # in the vehicle's dtype: a float64 scalar would make a float32 vehicle mixed
+        w = jnp.asarray(np.asarray(veh.mass, np.float64) * np.asarray(veh.gravity), dtype)
+        rho_g = jnp.asarray(np.asarray(veh.rho, np.float64) * np.asarray(veh.gravity), dtype)
         b = w - theta[0]
         r_g = jnp.asarray(veh.r_g, dtype).reshape((3,) + (1,) * len(batch))
         out.update(volume=b / rho_g, r_b=(r_g * w - theta[1:]) / b)

@@ -81,7 +81,8 @@ class Fit(NamedTuple):
     bool.  s: (S, 12) the segments' states.  cost: the fit cost.  result: the driver's
     :class:`~tuning.loop.Result`.  sigma: the weighted residuals' standard deviation.
     compile_s: seconds of each program's compilation.  programs: the fit's compiled
-    :class:`~tuning.methods.identify.Programs`."""
+    :class:`~tuning.methods.identify.Programs`.  excess: ``sigma`` over the noise the logs show
+    alone (:func:`expected_sigma`): about 1 at the minimum of a model that explains them."""
 
     values: np.ndarray
     se: np.ndarray
@@ -94,6 +95,7 @@ class Fit(NamedTuple):
     sigma: float
     compile_s: dict
     programs: Any
+    excess: float = float("nan")
 
 
 def _statistics(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> tuple:
@@ -155,10 +157,14 @@ def fit(problem: prob.Problem, out=None, progress: bool = True, x0=None) -> Fit:
     z = 1.0 / (1.0 + np.exp(-np.asarray(x, np.float64)))
     at_bound = (z < AT_BOUND) | (z > 1.0 - AT_BOUND)
     scale = mdl.scales(problem.model, values)
-    # a fit that does not reach the logs' noise has not found the model: nothing is determined
-    determined = (se <= st.determined * scale) & ~at_bound & (sigma <= st.max_sigma)
+    excess = sigma / expected_sigma(problem)
+    # a fit whose residuals stay above the logs' own noise has not found the model (a local
+    # minimum, a missing term): its standard errors describe nothing, nothing is determined
+    determined = (se <= st.determined * scale) & ~at_bound & (excess <= st.max_excess)
     cost = float(best["cost"])
-    return Fit(values, se, corr, determined, at_bound, s, cost, result, sigma, compile_s, progs)
+    return Fit(
+        values, se, corr, determined, at_bound, s, cost, result, sigma, compile_s, progs, excess
+    )
 
 
 def polish(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -173,20 +179,48 @@ def polish(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> np.nda
     return np.asarray(s)
 
 
+def expected_sigma(problem: prob.Problem) -> float:
+    """The weighted residuals' standard deviation a model that explains the logs would leave:
+    the logs' own noise (``equation_error.noise_std``, from the training logs of ``problem``)
+    in the units of ``position_std`` and ``attitude_std``."""
+    st = problem.settings
+    segs = problem.segs
+    logs = _segment_logs(problem)
+    noise = equation_error.noise_std(logs)
+    std = np.array([st.position_std] * 3 + [st.attitude_std] * 3)
+    return float(np.sqrt(np.mean((noise / std) ** 2))) if segs.eta.size else float("nan")
+
+
+def _segment_logs(problem: prob.Problem) -> list:
+    """The training logs' poses and times back from the segments (padding dropped)."""
+    segs, out = problem.segs, []
+    for j in range(len(problem.names)):
+        idx = np.flatnonzero(segs.log == j)
+        eta = [
+            segs.eta[i, : int(np.sum(segs.w[i])) - (1 if k < len(idx) - 1 else 0)]
+            for k, i in enumerate(idx)
+        ]
+        dt = [segs.dt[i][segs.dt[i] > 0] for i in idx]
+        t = np.concatenate([[0.0], np.cumsum(np.concatenate(dt))])
+        out.append(logio.Log(problem.names[j], t, np.concatenate(eta), None, None, None))
+    return out
+
+
 def converged(problem: prob.Problem, fitted: Fit) -> bool:
-    """Whether the fit reached the logs' noise (``sigma <= identify.max_sigma``)."""
-    return fitted.sigma <= problem.settings.max_sigma
+    """Whether the fit's residuals come down to the logs' own noise
+    (``excess <= identify.max_excess``)."""
+    return bool(fitted.excess <= problem.settings.max_excess)
 
 
 def convergence_warning(problem: prob.Problem, fitted: Fit) -> str | None:
-    """One line when the fit did not reach the logs' noise, or None."""
+    """One line when the fit did not come down to the logs' noise, or None."""
     if converged(problem, fitted):
         return None
     return (
-        f"warning: the fit's residuals are {fitted.sigma:.3g} times the logged noise "
-        f"(identify.max_sigma = {problem.settings.max_sigma:g}): the model does not explain the "
-        "logs (a wrong noise level, a term the model lacks) or the fit stopped in a local "
-        "minimum; no parameter is reported as determined"
+        f"warning: the fit's residuals are {fitted.excess:.3g} times the noise the logs show "
+        f"alone (identify.max_excess = {problem.settings.max_excess:g}): the fit stopped in a "
+        "local minimum or the model lacks a term the logs need; no parameter is reported as "
+        "determined"
     )
 
 
