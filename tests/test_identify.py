@@ -1024,3 +1024,30 @@ def test_interrupted_fit_resumes_to_the_uninterrupted_result(fitted, tmp_path, c
                 np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
         else:
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=field)
+
+
+#: The noise estimate from n residuals: its relative standard deviation is 1 / sqrt(2 n);
+#: allowed 4 of them.
+NOISE_SDS = 4.0
+
+
+def test_noise_std_recovers_the_logged_noise_from_the_logs_alone():
+    """A smooth run (sines well inside a cubic over the estimator's window) plus known noise
+    per channel: each channel's estimate within NOISE_SDS standard deviations."""
+    rng = np.random.default_rng(5)
+    t = np.arange(3001) / 50.0
+    clean = np.stack([np.sin(0.3 * (i + 1) * t + i) * (i + 1) for i in range(6)], axis=1)
+    std = np.array([0.02, 0.01, 0.03, 0.005, 0.002, 0.008])
+    log = logio.Log("n.csv", t, clean + rng.standard_normal(clean.shape) * std, None, None, None)
+    est = equation_error.noise_std([log])
+    n = t.size - 2 * 5
+    np.testing.assert_allclose(est, std, rtol=NOISE_SDS / np.sqrt(2 * n))
+
+
+@pytest.mark.xdist_group("identify-fit")
+def test_the_fit_reaches_the_noise_the_logs_show(fitted):
+    """At the minimum of a model that explains the logs the residuals are the logs' own noise:
+    excess about 1, and the fit reports itself converged."""
+    problem, fit = fitted
+    assert 0.9 < fit.excess <= problem.settings.max_excess, fit.excess
+    assert ident.run.converged(problem, fit)
