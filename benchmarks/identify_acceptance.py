@@ -177,6 +177,8 @@ def stage_fit(work: Path, model, values) -> dict:
         fit_wall_s=summary["wall_s"],
         iterations=summary["iterations"],
         sigma=summary["sigma"],
+        excess=summary["excess"],
+        converged=summary["converged"],
         parameters=_errors(model, values, summary),
         undetermined=summary["undetermined"],
         holdout_fit=_holdout_vs_truth(model, fit_values, work, 6, truth_eta),
@@ -245,6 +247,9 @@ def stage_closed(work: Path, truth, model, values, seed: int) -> dict:
     return dict(
         wall_s=wall,
         sigma=summary["sigma"],
+        excess=summary["excess"],
+        converged=summary["converged"],
+        iterations=summary["iterations"],
         parameters=_errors(model, values, summary),
         undetermined=summary["undetermined"],
         metadata=summary["metadata"] | {"config": None},
