@@ -878,10 +878,12 @@ def test_identify_command_writes_the_fitted_vehicle_and_its_report(
         assert (out / name).stat().st_size > 0, name
 
 
-@pytest.mark.slow  # the design's criterion compiles for half a minute
+@pytest.mark.slow
 def test_identify_design_writes_a_plan_within_the_limits(tmp_path, capsys):
+    """The starting plan, scored (iterations 0: its gradient compiles for half a minute; the
+    Adam steps run in benchmarks/identify_acceptance.py)."""
     out = tmp_path / "plan"
-    sets = ["iterations=1", "duration_s=6", "logs=1"]
+    sets = ["iterations=0", "duration_s=6", "logs=1"]
     argv = [
         "identify",
         "--design",
@@ -915,7 +917,7 @@ def test_identify_design_writes_a_plan_within_the_limits(tmp_path, capsys):
     assert np.all(np.abs(tau[data[:, 0] > d.quiet_s + d.knot_s]).max(0) > 0.05 * limit)
     plan = json.loads((out / "plan.json").read_text())
     np.testing.assert_allclose(plan["limits"], limit, rtol=1e-9)
-    assert len(plan["criterion"]) == 2 and all(np.isfinite(plan["criterion"]))
+    assert len(plan["criterion"]) == 1 and all(np.isfinite(plan["criterion"]))
     with pytest.raises(ValueError, match="plan_1.csv.*'x'.*missing"):
         logio.read_log(out / "plan_1.csv")  # a plan has no poses
 

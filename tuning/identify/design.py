@@ -158,9 +158,15 @@ def optimise(
     alloc = None if allocation is None else jnp.asarray(allocation, dtype)
     x = jnp.asarray(mdl.unconstrained(model, mdl.start(model)), dtype)
     umax = jnp.asarray(u_max, dtype)
-    value_and_grad = jax.jit(
-        jax.value_and_grad(lambda z: _criterion(model, z, t_design, design, umax, alloc, std, x))
-    )
+    fn = lambda z: _criterion(model, z, t_design, design, umax, alloc, std, x)  # noqa: E731
+    t = times(design)
+    if design.iterations == 0:  # the starting plan, scored: no gradient to compile
+        value = float(jax.jit(fn)(z))
+        if progress is not None:
+            progress(0, value)
+        inputs = jax.vmap(lambda zr: schedule(zr, jnp.asarray(t, dtype), design, umax))(z)
+        return t, np.asarray(inputs, np.float64), [value]
+    value_and_grad = jax.jit(jax.value_and_grad(fn))
     opt = optax.adam(design.learning_rate)
     state = opt.init(z)
     history, last, shrink = [], None, 1.0
@@ -180,6 +186,5 @@ def optimise(
             break
         updates, state = opt.update(grad, state, z)
         z = optax.apply_updates(z, jax.tree.map(lambda u, f=shrink: f * u, updates))
-    t = times(design)
     inputs = jax.vmap(lambda zr: schedule(zr, jnp.asarray(t, dtype), design, umax))(z)
     return t, np.asarray(inputs, np.float64), history
