@@ -65,7 +65,8 @@ class Problem(NamedTuple):
     """model: :class:`~tuning.identify.model.Model`.  allocation: (6, k) thruster allocation
     matrix for thrust logs, or None.  segs: :class:`Segments`.  s0: (S, 12) the segments' first
     guesses.  settings: :class:`~tuning.identify.config.Identify`.  names: the logs' paths.
-    n_res: the number of weighted residuals.  velocities: whether any log has velocities."""
+    n_res: the number of weighted residuals.  velocities: whether any log has velocities.
+    logs: the training logs (``auvjax.io.logs.Log``)."""
 
     model: mdl.Model
     allocation: np.ndarray | None
@@ -75,6 +76,7 @@ class Problem(NamedTuple):
     names: tuple
     n_res: int
     velocities: bool
+    logs: tuple = ()
 
 
 def segment_length(dt: float, segment_s: float) -> int:

@@ -72,7 +72,7 @@ def make_problem(
         int(np.sum(segs.w * segs.has_nu[:, None])) * 6 if velocities else 0
     )
     names = tuple(str(log.path) for log in logs)
-    return prob.Problem(model, alloc, segs, s0, settings, names, n_res, velocities)
+    return prob.Problem(model, alloc, segs, s0, settings, names, n_res, velocities, tuple(logs))
 
 
 class Fit(NamedTuple):
@@ -123,15 +123,10 @@ def _statistics(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> t
 
 
 def _dvdx(model: mdl.Model, x: np.ndarray) -> np.ndarray:
-    """The diagonal of dv/dx (P,) at ``x``, float64."""
-    z = 1.0 / (1.0 + np.exp(-x))
-    dz = z * (1.0 - z)
-    lo = np.array([p.lo for p in model.params])
-    hi = np.array([p.hi for p in model.params])
-    is_log = np.array([p.kind == "log" for p in model.params])
-    ratio = np.where(is_log, hi / np.where(is_log, lo, 1.0), np.e)
-    v = np.where(is_log, lo * ratio**z, lo + (hi - lo) * z)
-    return np.where(is_log, v * np.log(ratio), hi - lo) * dz
+    """The diagonal of dv/dx (P,) at ``x`` (:func:`~tuning.identify.model.values` is
+    elementwise, so one tangent of ones gives it)."""
+    xj = jnp.asarray(x)
+    return np.asarray(jax.jvp(lambda y: mdl.values(model, y), (xj,), (jnp.ones_like(xj),))[1])
 
 
 def fit(problem: prob.Problem, out=None, progress: bool = True, x0=None) -> Fit:
@@ -184,26 +179,9 @@ def expected_sigma(problem: prob.Problem) -> float:
     the logs' own noise (``equation_error.noise_std``, from the training logs of ``problem``)
     in the units of ``position_std`` and ``attitude_std``."""
     st = problem.settings
-    segs = problem.segs
-    logs = _segment_logs(problem)
-    noise = equation_error.noise_std(logs)
+    noise = equation_error.noise_std(problem.logs)
     std = np.array([st.position_std] * 3 + [st.attitude_std] * 3)
-    return float(np.sqrt(np.mean((noise / std) ** 2))) if segs.eta.size else float("nan")
-
-
-def _segment_logs(problem: prob.Problem) -> list:
-    """The training logs' poses and times back from the segments (padding dropped)."""
-    segs, out = problem.segs, []
-    for j in range(len(problem.names)):
-        idx = np.flatnonzero(segs.log == j)
-        eta = [
-            segs.eta[i, : int(np.sum(segs.w[i])) - (1 if k < len(idx) - 1 else 0)]
-            for k, i in enumerate(idx)
-        ]
-        dt = [segs.dt[i][segs.dt[i] > 0] for i in idx]
-        t = np.concatenate([[0.0], np.cumsum(np.concatenate(dt))])
-        out.append(logio.Log(problem.names[j], t, np.concatenate(eta), None, None, None))
-    return out
+    return float(np.sqrt(np.mean((noise / std) ** 2)))
 
 
 def converged(problem: prob.Problem, fitted: Fit) -> bool:
