@@ -41,7 +41,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from auvjax import config as scenario, controller, open_loop, vehicle as vmod  # noqa: E402
+from auvjax import actuators, config as scenario, controller, open_loop, vehicle as vmod  # noqa: E402
 from auvjax.config.build import build_controller  # noqa: E402
 from auvjax.io import logs as logio  # noqa: E402
 from auvjax.io.presets import vehicle_toml  # noqa: E402
@@ -208,7 +208,10 @@ def stage_window(work: Path, model) -> dict:
 
 def closed_loop_logs(work: Path, truth, seed: int, n_runs: int = 5, duration_s: float = 60.0):
     """Logs of the truth under the region controller at 50 Hz (the controller believes the
-    preset): the digital filter by Euler, the force held over each sample."""
+    preset): the digital filter by Euler; the commanded force allocated to the eight T200
+    thrusters within their limits (``auvjax.actuators.allocate``), the applied ``B f`` held
+    over each sample and logged. Without the limits the commanded force reaches 2 kN on a
+    13.5 kg vehicle, which no user's log shows."""
     over = {"vehicle": {"preset": PRESET}, "controller": {}, "regions": {}}
     over["controller"].update({k: CLOSED_GAINS[k] for k in ("k_d", "k_v")})
     over["regions"].update({k: CLOSED_GAINS[k] for k in ("k1", "k2")})
@@ -221,7 +224,13 @@ def closed_loop_logs(work: Path, truth, seed: int, n_runs: int = 5, duration_s: 
     sim = jax.jit(
         lambda x, tau: open_loop.simulate(truth, x[0], x[1], tau[None], jnp.full(1, dt), 8)
     )
-    upd = jax.jit(lambda eta, zf: controller.update(ctrl, believed, eta, zf))
+    thr = actuators.load_thrusters(PRESET, jnp.float64)
+
+    def applied(eta, zf):
+        tau_cmd, zf_dot = controller.update(ctrl, believed, eta, zf)
+        return thr.b @ actuators.allocate(thr, tau_cmd), zf_dot
+
+    upd = jax.jit(applied)
     for k in range(n_runs):
         eta_d = np.asarray(cfg.target.eta_d)
         eta = eta_d + np.concatenate([rng.uniform(-6, 6, 3), rng.uniform(-0.4, 0.4, 3)])

@@ -504,10 +504,11 @@ def test_apply_keeps_a_float32_vehicle_float32_with_x64_on():
 #: minimum's convergence give an absolute floor, a share of the gradient's norm.
 FD_STEP = 1e-5
 FD_RTOL, FD_ATOL = 1e-5, 1e-7
-#: Gauss-Newton steps on the segments' states for the inner minimum (from a warm start).
-INNER_STEPS = 6
-#: linearise against NumPy: the same algebra, float64 rounding amplified by the segments'
-#: blocks' condition (both with the documented ridge, problem.SEGMENT_RIDGE).
+#: State steps for the inner minimum (from a warm start): problem.state_step takes the best
+#: of its damped steps, not always the Gauss-Newton one, so it converges linearly at first.
+INNER_STEPS = 14
+#: linearise (QR of each segment's state columns) against NumPy's least squares (SVD): float64
+#: rounding amplified by the segments' blocks' condition.
 SCHUR_RTOL = 1e-7
 
 
@@ -554,9 +555,9 @@ def test_gradient_is_the_derivative_of_the_cost_minimised_over_the_states(fitted
 def test_linearise_is_the_schur_complement_of_the_joint_jtj(fitted):
     """At the first-guess states (not optimal: the Schur term matters), from J = d r / d(s, x)
     (forward mode of problem.residuals, one column at a time), per segment i with A = Js_i,
-    B = Jx_i, r_i and H_ss = A^T A + ridge: cost = sum |r|^2 / n,
-    grad = 2/n sum (B^T r - B^T A H_ss^-1 A^T r), gn = 2/n sum (B^T B - B^T A H_ss^-1 A^T B),
-    ds0 = -H_ss^-1 A^T r, ds_dx = -H_ss^-1 A^T B."""
+    B = Jx_i, r_i and A^+ its least-squares pseudo-inverse (NumPy's lstsq): cost = sum |r|^2 / n,
+    grad = 2/n sum (B^T r - B^T A A^+ r), gn = 2/n sum (B^T B - B^T A A^+ B),
+    ds0 = -A^+ r, ds_dx = -A^+ B."""
     problem, fit = fitted
     model, segs = problem.model, prob.device_segments(problem.segs, jnp.float64)
     x = jnp.asarray(_test_point(problem, fit))
@@ -578,9 +579,7 @@ def test_linearise_is_the_schur_complement_of_the_joint_jtj(fitted):
         others = np.delete(js[:, i], i, axis=1)
         np.testing.assert_array_equal(others, 0.0)  # a segment's residuals: its own state only
         a, b, ri = js[:, i, i], jx[:, i], r[:, i]
-        hss = a.T @ a
-        hss += prob.SEGMENT_RIDGE * np.max(np.diag(hss)) * np.eye(prob.N_STATE)
-        corr = np.linalg.solve(hss, np.column_stack([a.T @ b, a.T @ ri]))
+        corr = np.linalg.lstsq(a, np.column_stack([b, ri]), rcond=None)[0]
         h += b.T @ b - (a.T @ b).T @ corr[:, :-1]
         g += b.T @ ri - (a.T @ b).T @ corr[:, -1]
         np.testing.assert_allclose(lin.ds0[i], -corr[:, -1], rtol=SCHUR_RTOL, atol=1e-12)

@@ -17,7 +17,9 @@ whose predicted state fits worse than its last one (or than its first guess) kee
 instead (:func:`best_of`). The Gauss-Newton matrix of ``cost(v)`` is the Schur complement of
 the segments' blocks, ``H = sum_i (Jx^T Jx - Jx^T Js (Js^T Js)^-1 Js^T Jx)`` (the curvature
 left after each segment's state has taken what it can explain); its inverse, scaled by the
-residual variance, gives the standard errors.
+residual variance, gives the standard errors. Each segment's part is formed from its QR
+factors, ``H_i = Jx'^T Jx'`` with ``Jx' = (I - Q Q^T) Jx`` (:func:`_state_lstsq`), never from
+``Js^T Js``, whose condition float32 does not hold.
 
 Layout: every segment is a member of one batch, component axis first and the segments last
 (``auvjax.layout``); the forward-mode pass simulates each segment in ``12 + P`` copies, one per
@@ -36,8 +38,10 @@ from auvjax import open_loop
 from tuning.identify import model as mdl
 from tuning.identify.config import Identify
 
-#: Ridge of the segments' Gauss-Newton solves, relative to their largest diagonal entry.
-SEGMENT_RIDGE = 1e-9
+#: A segment's triangular pivot at most this share of its largest counts as zero (its state
+#: direction is not determined by the segment): far below float32's rounding of a
+#: well-posed segment, far above a direction the poses do not see at all.
+PIVOT_FLOOR = 1e-6
 #: Components of a segment's state: pose then velocity.
 N_STATE = 12
 
@@ -156,12 +160,23 @@ def residuals(problem: Problem, v, s, segs: Segments) -> jax.Array:
     return _weighted(problem, segs, eta, nu, v.dtype, True)
 
 
-def _solve_psd(a, b):
-    """``a^-1 b`` for symmetric positive semi-definite ``a`` (..., n, n), with a relative
-    ridge."""
-    d = jnp.diagonal(a, axis1=-2, axis2=-1)
-    ridge = SEGMENT_RIDGE * jnp.max(d, axis=-1)[..., None, None]
-    return jnp.linalg.solve(a + ridge * jnp.eye(a.shape[-1], dtype=a.dtype), b)
+def _state_lstsq(js, rhs):
+    """Per segment, the least-squares solution ``z`` of ``js z = rhs`` and the part of ``rhs``
+    it leaves, ``rhs - js z``: ``js`` (S, R, 12), ``rhs`` (S, R, M). By QR of the columns
+    scaled to unit norm, never by the normal equations: their condition is the square of the
+    state Jacobian's, which float32 does not hold on closed-loop logs (docs/identify.md,
+    "Numerics"). A column of zeros, or a triangular pivot below :data:`PIVOT_FLOOR` of the
+    largest, gets no share of the solution."""
+    norms = jnp.linalg.norm(js, axis=1)  # (S, 12)
+    norms = jnp.where(norms > 0, norms, 1.0)
+    q, tri = jnp.linalg.qr(js / norms[:, None, :])  # (S, R, 12), (S, 12, 12)
+    d = jnp.diagonal(tri, axis1=1, axis2=2)
+    weak = jnp.abs(d) <= PIVOT_FLOOR * jnp.max(jnp.abs(d), axis=1, keepdims=True)
+    tri = tri + jnp.eye(N_STATE, dtype=tri.dtype) * jnp.where(weak, 1.0 - d, 0.0)[:, None, :]
+    qt = jnp.where(weak[..., None], 0.0, jnp.einsum("srk,srm->skm", q, rhs))
+    left = rhs - jnp.einsum("srk,skm->srm", q, qt)
+    z = jax.scipy.linalg.solve_triangular(tri, qt, lower=False)
+    return z / norms[..., None], left
 
 
 def _pass(problem: Problem, v, dvdx, s, segs: Segments):
@@ -201,20 +216,46 @@ def best_of(problem: Problem, v, candidates, segs: Segments) -> jax.Array:
     return jnp.take_along_axis(stack, pick[None, :, None], axis=0)[0]
 
 
-#: The fractions of a segment's Gauss-Newton step that :func:`state_step` tries.
-STATE_STEPS = (1.0, 0.5, 0.25)
+#: The Levenberg damping of the segments' steps that :func:`state_step` tries, relative to the
+#: unit diagonal of each segment's column-scaled ``Js^T Js``: 0 is the Gauss-Newton step; the
+#: larger ones bend it towards the gradient and shorten it, which a segment far from its
+#: optimum over a fast manoeuvre needs (its Gauss-Newton step, or any half of it, overshoots).
+STATE_DAMPING = (0.0, 1e-3, 1e-2, 0.1, 1.0, 10.0)
+
+
+def _levenberg_steps(js, r, damping) -> list:
+    """Per segment, the steps ``-(Js^T Js + lam D)^-1 Js^T r`` (S, 12) for each ``lam`` of
+    ``damping`` (``D``: the diagonal of ``Js^T Js``), from the QR factors of the column-scaled
+    ``js`` (S, R, 12) and ``r`` (S, R): ``lam = 0`` by the triangular solve
+    (:func:`_state_lstsq`), the others from the 12 x 12 ``R^T R + lam I``, whose condition the
+    damping bounds."""
+    out = []
+    norms = jnp.linalg.norm(js, axis=1)
+    norms = jnp.where(norms > 0, norms, 1.0)
+    _, tri = jnp.linalg.qr(js / norms[:, None, :])
+    rhs = jnp.einsum("srk,sr->sk", js / norms[:, None, :], r)
+    rtr = jnp.einsum("sik,sil->skl", tri, tri)
+    eye = jnp.eye(N_STATE, dtype=js.dtype)
+    for lam in damping:
+        if lam == 0.0:
+            z = _state_lstsq(js, r[..., None])[0][..., 0]
+        else:
+            z = jnp.linalg.solve(rtr + lam * eye, rhs[..., None])[..., 0] / norms
+        out.append(-z)
+    return out
 
 
 def state_step(problem: Problem, v, s, segs: Segments, s_guess=None) -> jax.Array:
-    """The segments' states (S, 12) after one Gauss-Newton step with ``v`` (P,) fixed, each
-    segment's step cut short (:data:`STATE_STEPS`), or its state left, or its first guess
-    ``s_guess`` (S, 12) taken, whichever fits best."""
+    """The segments' states (S, 12) after one step with ``v`` (P,) fixed: per segment whichever
+    fits best of its state left, its Gauss-Newton step, the damped steps of
+    :data:`STATE_DAMPING` and its first guess ``s_guess`` (S, 12). The best, not the least
+    damped that lowers the cost (Levenberg's rule): on the closed-loop logs of
+    docs/identify.md that rule left the fast segments' states short of their optimum and the
+    fit above the noise (2.2 times), the best one brought it down to the noise."""
     r, jac = _pass(problem, v, None, s, segs)
-    a = jnp.einsum("rsd,rse->sde", jac, jac)
-    g = jnp.einsum("rsd,rs->sd", jac, r)
-    d = -_solve_psd(a, g[..., None])[..., 0]
+    steps = _levenberg_steps(jnp.moveaxis(jac, 0, 1), jnp.moveaxis(r, 0, 1), STATE_DAMPING)
     guess = () if s_guess is None else (s_guess,)
-    return best_of(problem, v, [s, *(s + f * d for f in STATE_STEPS), *guess], segs)
+    return best_of(problem, v, [s, *(s + d for d in steps), *guess], segs)
 
 
 class Linearised(NamedTuple):
@@ -254,13 +295,14 @@ def linearise(
     if candidates:
         s = best_of(problem, v, [s, *candidates], segs)
     r, jac = _pass(problem, v, dvdx, s, segs)
-    a = jnp.einsum("rsd,rse->sde", jac, jac)
-    g = jnp.einsum("rsd,rs->sd", jac, r)
     costs = jnp.sum(r * r, axis=0)
-    hss, hsx, hxx = a[:, :N_STATE, :N_STATE], a[:, :N_STATE, N_STATE:], a[:, N_STATE:, N_STATE:]
-    corr = _solve_psd(hss, jnp.concatenate([hsx, g[:, :N_STATE, None]], axis=2))
-    h = hxx - jnp.einsum("sip,siq->spq", hsx, corr[..., :-1])
-    gx = g[:, N_STATE:] - jnp.einsum("sip,si->sp", hsx, corr[..., -1])
+    jac, r_s = jnp.moveaxis(jac, 0, 1), jnp.moveaxis(r, 0, 1)  # (S, R, D), (S, R)
+    # the states' least squares of [Jx, r]: corr = Js^+ [Jx, r], and what is left of them
+    corr, left = _state_lstsq(
+        jac[..., :N_STATE], jnp.concatenate([jac[..., N_STATE:], r_s[..., None]], 2)
+    )
+    h = jnp.einsum("srp,srq->spq", left[..., :-1], left[..., :-1])
+    gx = jnp.einsum("srp,sr->sp", left[..., :-1], r_s)
     bad = ~(jnp.isfinite(costs) & jnp.all(jnp.isfinite(gx), axis=1))
     keep, n = ~bad, problem.n_res
     cost = jnp.where(jnp.any(bad), jnp.inf, jnp.sum(jnp.where(keep, costs, 0.0)) / n)

@@ -25,8 +25,10 @@ from tuning.identify import equation_error, model as mdl, problem as prob
 from tuning.identify.config import Identify
 from tuning.methods import identify as method
 
-#: Gauss-Newton steps on a held-out log's initial state.
-HOLDOUT_STEPS = 4
+#: State steps on a held-out log's initial state (``problem.state_step``, which takes the best
+#: of its damped steps and so converges linearly at first): on the acceptance's held-out run 4
+#: left it short (1.2 cm against the truth), 8 and 16 give the same 0.59 cm.
+HOLDOUT_STEPS = 8
 #: A parameter within this share of its box's width from an edge is reported on its bound.
 AT_BOUND = 1e-3
 
@@ -168,10 +170,8 @@ def polish(problem: prob.Problem, progs, x: np.ndarray, s: np.ndarray) -> np.nda
     dtype = s.dtype
     segs = prob.device_segments(problem.segs, dtype)
     v = mdl.values(problem.model, jnp.asarray(x))
-    s = jnp.asarray(s)
-    for _ in range(problem.settings.inner):
-        s = progs.state_step(v, s, segs, jnp.asarray(problem.s0, dtype))
-    return np.asarray(s)
+    guess = jnp.asarray(problem.s0, dtype)
+    return np.asarray(method.refit_states(progs, problem.settings.inner, v, s, segs, guess))
 
 
 def expected_sigma(problem: prob.Problem) -> float:

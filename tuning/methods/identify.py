@@ -47,6 +47,11 @@ class FitState(NamedTuple):
 REPAIR_AFTER = 2
 
 
+#: State steps at each trial point after the linear prediction (variable projection: the
+#: reduced gradient is the cost's only where every segment's state is at its optimum).
+TRIAL_STEPS = 1
+
+
 class Programs(NamedTuple):
     """The fit's programs: ``linearise(x, s, segs, s_pred, s_guess) -> Linearised`` (the
     segments' states: the accepted ones, or per segment the predicted ones or the first
@@ -96,6 +101,21 @@ def compiled(progs: Programs, problem: prob.Problem) -> tuple[Programs, dict[str
     return Programs(*(done[k][0] for k in Programs._fields)), {k: d[1] for k, d in done.items()}
 
 
+def refit_states(progs: Programs, steps: int, v, s, segs, guess):
+    """The segments' states after ``steps`` Gauss-Newton steps at parameters ``v`` from ``s``,
+    each segment taking instead the first ``guess`` after as many steps of its own where that
+    fits better. A segment's state problem is not convex: one that the parameters' path has
+    led into another basin (a wrong heading over a fast turn) stays there under steps from
+    where it is, and stalls the fit above the noise (docs/identify.md, "Closed-loop logs")."""
+    g = jax.numpy.asarray(guess)
+    for _ in range(steps):
+        g = progs.state_step(v, g, segs, guess)
+    s = jax.numpy.asarray(s)
+    for _ in range(steps):
+        s = progs.state_step(v, s, segs, g)
+    return s
+
+
 def build(problem: prob.Problem, x0=None, progs: Programs | None = None) -> Plan:
     """The :class:`~tuning.methods.base.Plan` of the fit of ``problem`` from ``x0`` (P,)
     unconstrained (default: the model's start); ``progs``: its :class:`Programs` (made here
@@ -117,15 +137,17 @@ def build(problem: prob.Problem, x0=None, progs: Programs | None = None) -> Plan
 
     def trial_states(state):
         if state.fresh:
-            # the segments' states fitted to the parameters where the step linearises
+            # the segments' states fitted to the parameters where the step linearises, from
+            # where they were and, per segment, from the first guess fitted there too
             v0 = mdl.values(problem.model, jax.numpy.asarray(state.point))
-            s = jax.numpy.asarray(state.s)
-            for _ in range(settings.inner):
-                s = slot[0].state_step(v0, s, segs, guess)
-            return np.asarray(s)
+            return np.asarray(refit_states(slot[0], settings.inner, v0, state.s, segs, guess))
         dx = np.asarray(state.point, np.float64) - np.asarray(state.lm.x, np.float64)
         lin = prob.Linearised(*([None] * 6), state.ds0, state.ds_dx, state.s)
-        return prob.states_after(state.s, lin, dx).astype(dtype)
+        s = jax.numpy.asarray(prob.states_after(state.s, lin, dx).astype(dtype))
+        v = mdl.values(problem.model, jax.numpy.asarray(state.point))
+        for _ in range(TRIAL_STEPS):
+            s = slot[0].state_step(v, s, segs, guess)
+        return np.asarray(s)
 
     def step(state, k):
         s_pred = trial_states(state)
