@@ -19,7 +19,7 @@ the segments' blocks, ``H = sum_i (Jx^T Jx - Jx^T Js (Js^T Js)^-1 Js^T Jx)`` (th
 left after each segment's state has taken what it can explain); its inverse, scaled by the
 residual variance, gives the standard errors. Each segment's part is formed from its QR
 factors, ``H_i = Jx'^T Jx'`` with ``Jx' = (I - Q Q^T) Jx`` (:func:`_state_lstsq`), never from
-``Js^T Js``, whose condition float32 does not hold.
+``Js^T Js``, whose condition is the square of ``Js``'s.
 
 Layout: every segment is a member of one batch, component axis first and the segments last
 (``auvjax.layout``); the forward-mode pass simulates each segment in ``12 + P`` copies, one per
@@ -38,9 +38,9 @@ from auvjax import open_loop
 from tuning.identify import model as mdl
 from tuning.identify.config import Identify
 
-#: A segment's triangular pivot at most this share of its largest counts as zero (its state
-#: direction is not determined by the segment): far below float32's rounding of a
-#: well-posed segment, far above a direction the poses do not see at all.
+#: A segment's triangular pivot at most this share of its largest counts as zero (a state
+#: direction the segment does not determine): eight times float32's unit rounding, below which
+#: a pivot of unit-norm columns is rounding, not information.
 PIVOT_FLOOR = 1e-6
 #: Components of a segment's state: pose then velocity.
 N_STATE = 12
@@ -163,10 +163,10 @@ def residuals(problem: Problem, v, s, segs: Segments) -> jax.Array:
 def _state_lstsq(js, rhs):
     """Per segment, the least-squares solution ``z`` of ``js z = rhs`` and the part of ``rhs``
     it leaves, ``rhs - js z``: ``js`` (S, R, 12), ``rhs`` (S, R, M). By QR of the columns
-    scaled to unit norm, never by the normal equations: their condition is the square of the
-    state Jacobian's, which float32 does not hold on closed-loop logs (docs/identify.md,
-    "Numerics"). A column of zeros, or a triangular pivot below :data:`PIVOT_FLOOR` of the
-    largest, gets no share of the solution."""
+    scaled to unit norm rather than by the normal equations, whose condition is the square of
+    the state Jacobian's (in float32 that leaves a few digits). A triangular pivot below
+    :data:`PIVOT_FLOOR` of the largest (a state direction the segment does not see) gets no
+    share of the solution."""
     norms = jnp.linalg.norm(js, axis=1)  # (S, 12)
     norms = jnp.where(norms > 0, norms, 1.0)
     q, tri = jnp.linalg.qr(js / norms[:, None, :])  # (S, R, 12), (S, 12, 12)
@@ -249,9 +249,9 @@ def state_step(problem: Problem, v, s, segs: Segments, s_guess=None) -> jax.Arra
     """The segments' states (S, 12) after one step with ``v`` (P,) fixed: per segment whichever
     fits best of its state left, its Gauss-Newton step, the damped steps of
     :data:`STATE_DAMPING` and its first guess ``s_guess`` (S, 12). The best, not the least
-    damped that lowers the cost (Levenberg's rule): on the closed-loop logs of
-    docs/identify.md that rule left the fast segments' states short of their optimum and the
-    fit above the noise (2.2 times), the best one brought it down to the noise."""
+    damped that lowers the cost (Levenberg's rule): on the closed-loop logs that rule left the
+    fast segments' states short of their optimum and the fit above the noise
+    (docs/identify.md#closed-loop-logs)."""
     r, jac = _pass(problem, v, None, s, segs)
     steps = _levenberg_steps(jnp.moveaxis(jac, 0, 1), jnp.moveaxis(r, 0, 1), STATE_DAMPING)
     guess = () if s_guess is None else (s_guess,)

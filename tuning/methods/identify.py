@@ -2,11 +2,13 @@
 (``tuning.methods.solvers.lm``) on the output-error cost of ``tuning.identify.problem``.
 
 The state is the LM state, the point of the next linearisation, and the segments' states at
-the accepted point (their warm start); a step linearises at the point (one program call:
-the segments' Gauss-Newton steps, then the Schur-complement curvature), and hands it to the
-LM update, which accepts or rejects it and proposes the next point. The segments' states move
-with an accepted step only, so a step is a pure function of the state, as the driver needs.
-"""
+the accepted point (their warm start). A step predicts the segments' states at the point
+(linearly from the last linearisation), takes one state step there (:data:`TRIAL_STEPS`:
+the Schur-reduced gradient is the cost's only where every state is at its optimum),
+linearises (one program call: the segments' Gauss-Newton steps, then the Schur-complement
+curvature), and hands it to the LM update, which accepts or rejects it and proposes the next
+point. The segments' states move with an accepted step only, so a step is a pure function of
+the state, as the driver needs (docs/identify.md#closed-loop-logs)."""
 
 from __future__ import annotations
 
@@ -106,7 +108,7 @@ def refit_states(progs: Programs, steps: int, v, s, segs, guess):
     each segment taking instead the first ``guess`` after as many steps of its own where that
     fits better. A segment's state problem is not convex: one that the parameters' path has
     led into another basin (a wrong heading over a fast turn) stays there under steps from
-    where it is, and stalls the fit above the noise (docs/identify.md, "Closed-loop logs")."""
+    where it is, and stalls the fit above the noise (docs/identify.md#closed-loop-logs)."""
     g = jax.numpy.asarray(guess)
     for _ in range(steps):
         g = progs.state_step(v, g, segs, guess)
