@@ -210,6 +210,7 @@ def _recompute_thrust(system, traj):
     return jax.vmap(jax.vmap(one))(traj.eta, traj.nu, traj.eps)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("saturation", ["clip", "tanh"])
 def test_limits_hold_every_step_every_member(odin_thrusters, saturation):
     tau_max = jnp.array([300.0, 300.0, 400.0, 60.0, 60.0, 120.0])
@@ -254,6 +255,7 @@ def test_thruster_lag_first_order(odin_thrusters):
     np.testing.assert_allclose(tau, odin_thrusters.b @ jnp.full(8, 150.0))
 
 
+@pytest.mark.slow
 def test_lag_rollout_and_gradient(odin_thrusters):
     """A lagged thruster loop rolls out under vmap and jit, and a closed-loop step is
     differentiable in the gains (finite, non-zero, equal to a central difference)."""

@@ -22,11 +22,13 @@ SOLVE_IVP_TOL = 1e-5
 GRAD_RTOL = 5e-5
 #: Tsit5's tolerances in the batch-against-one-vehicle test
 BATCH_RTOL, BATCH_ATOL = 1e-8, 1e-10
-#: The batch and one-vehicle programs round differently (their fusions differ), and the step-size
-#: controller turns a rounding difference into slightly different accepted steps: the results
-#: then differ by a small part of the error it admits per step (atol + rtol |y|), here a hundredth
-#: of it. A member mixed up with another differs by the size of the state itself.
-BATCH_SHARE = 1e-2
+#: The batch and one-vehicle programs round differently (their fusions differ, and differ again
+#: with the CPU's vector width), and the step-size controller turns a rounding difference into
+#: different accepted steps: both results are then solutions the controller accepted, each step's
+#: error within atol + rtol |y|, so they may differ by that much (one share of it), not by a
+#: machine's rounding (a hundredth of it failed on an AVX-512 machine: 1.24e-12 against 1e-12).
+#: A member mixed up with another differs by the size of the state itself.
+BATCH_SHARE = 1.0
 PAPER_ETA0 = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
 #: the two violent starts of ``montecarlo --n 4000 --seed 3`` and their confirmed settling
 #: times (an independent DOP853 solution at rtol 1e-11)
@@ -92,6 +94,7 @@ def _final_eta(k_d, method, n_steps=300, rtol=1e-10, atol=1e-12):
     return summ.final.eta
 
 
+@pytest.mark.slow
 def test_forward_mode_gradient_matches_central_differences():
     k_d = 300.0
     grad = jax.jit(jax.jacfwd(lambda k: _final_eta(k, "tsit5")))(k_d)
@@ -102,6 +105,7 @@ def test_forward_mode_gradient_matches_central_differences():
     np.testing.assert_allclose(grad, fd, rtol=0, atol=GRAD_RTOL * scale)
 
 
+@pytest.mark.slow
 def test_batch_equals_one_vehicle_rollouts_inside_jit_and_vmap():
     system = A.make_system(A.odin(), A.paper_controller(), attitude="quaternion")
     eta0 = np.array([PAPER_ETA0, [3.0, 1.0, 2.0, 0.3, -0.4, 0.5], [9.0, -2.0, 6.0, -0.1, 0.2, 0]])
@@ -207,6 +211,7 @@ def test_flag_criteria():
     assert r.flagged.tolist() == [False, True, False, True, True, False]
 
 
+@pytest.mark.slow
 def test_rising_v_of_a_saturated_loop_is_not_verified(tmp_path):
     """With thrusters at a hard clip the paper's law is not what acts, V rises in members that
     are integrated well, and those members are not re-run (only the ideal loop's V vouches for

@@ -63,6 +63,7 @@ def test_euler_extraction_is_exact_at_vertical_pitch():
     np.testing.assert_allclose(reference.rotation(eta), rot, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_paper_scenario_in_both_attitudes_agrees(tmp_path):
     runs = {}
     for attitude in ("euler", "quaternion"):

@@ -118,6 +118,7 @@ REALISTIC = {
 REALISTIC_RTOL, REALISTIC_ATOL = 1e-10, 1e-10
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(REALISTIC))
 def test_realistic_batch_last_equals_vmapped_single_rollouts(name):
     """rollout_batch rolls a realistic closed loop out batch-last (every leaf of the state

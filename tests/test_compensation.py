@@ -180,6 +180,7 @@ def _w_check(system, n, seed=0):
     return np.asarray(summ.v_max_increase), w0, np.asarray(summ.monitors[1].count), summ
 
 
+@pytest.mark.slow
 def test_w_never_increases_with_true_parameters_256_poses():
     """W = V + Q + beta (J^-1 s)^T M nu along 256 random poses (float64, RK4, dt = 0.01 s,
     60 s) never rises by more than the V check's tolerance (settle.v_rtol64 * max(W(0), 1) +
@@ -213,6 +214,7 @@ def test_w_never_increases_under_mismatch_inside_the_box():
 # ---- layouts and attitude -----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["adaptive", "integral"])
 def test_batch_last_vmapped_and_single_agree(mode):
     plant = mismatch.perturb(vehicle.odin(F64), 1.1, 0.97, jnp.asarray([0.0, 0.01, 0.0]))
@@ -272,6 +274,7 @@ def test_adaptive_learns_the_restoring_force_at_the_target():
 # ---- gradients with respect to Gamma ------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_gradient_in_gamma_forward_reverse_differences():
     """d cost / d Gamma of an adaptive rollout on a mismatched plant: reverse mode (through the
     checkpointed scan) = forward mode = central differences (float64). The rollout is the stage
@@ -478,6 +481,7 @@ def test_bad_values_exit_2_naming_the_key(override, key, tmp_path, capsys):
 # ---- Gamma in the tuning package ----------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_gamma_is_a_tuning_parameter():
     from tuning import params
 

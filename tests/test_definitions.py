@@ -6,6 +6,7 @@ import json
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import tuning
 from auvjax import cli, config as scenario
@@ -14,6 +15,7 @@ from tuning import cost, params, report
 T_FINAL, DT = 12.0, 0.01
 
 
+@pytest.mark.slow
 def test_tuning_report_and_monte_carlo_agree_on_the_same_members(tmp_path):
     sets = [f"sim.t_final={T_FINAL}", f"sim.dt={DT}", "settle.pos_tol=0.15", "settle.ang_tol=0.06"]
     args = ["montecarlo", "--n", "40", "--seed", "5", "--save-every", "10", "--x64", "--quiet"]

@@ -109,6 +109,7 @@ def test_the_rest_of_the_batch_is_unaffected(layout):
         assert int(summ.diverged_step[i]) == int(s_i.diverged_step)
 
 
+@pytest.mark.slow
 def test_a_nonfinite_state_is_caught_too():
     """A member whose next state is not finite (float32, an absurd initial surge speed: the
     quadratic drag overflows) is flagged at that step and frozen at its finite start, while the

@@ -553,6 +553,7 @@ def test_valid_paper_run_writes_finite_results(args, workdir):
     radius=_g(0.0, 20.0),
     angle=_g(0.0, 1.5),
 )
+@pytest.mark.slow
 def test_valid_montecarlo_run_writes_finite_results(seed, radius, angle, workdir):
     n = 3  # one batch shape: one compilation
     out = _fresh(workdir, "mc")

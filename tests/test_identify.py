@@ -314,6 +314,7 @@ def _ivp(p, t, tau, eta0, nu0) -> np.ndarray:
     return np.array(y)
 
 
+@pytest.mark.slow
 def test_open_loop_matches_solve_ivp_with_fourth_order_error():
     """The stage-loop form (``reverse=True``) against the reference at two steps, then the
     fit's form (fused, unrolled stages) against it: the same RK4, equal up to rounding."""
@@ -336,6 +337,7 @@ def test_open_loop_matches_solve_ivp_with_fourth_order_error():
         np.testing.assert_allclose(got, want, rtol=FORMS_RTOL, atol=FORMS_RTOL)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reverse", [False, True])
 def test_open_loop_batch_of_two_vehicles_equals_two_single_runs(reverse):
     """Two members that differ in every parameter group (the layout model.apply gives v of
@@ -527,6 +529,7 @@ def _inner_minimum(problem, progs, segs, x, s):
     return s
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("identify-fit")  # one worker builds the fit
 def test_gradient_is_the_derivative_of_the_cost_minimised_over_the_states(fitted):
     """At the segments' Gauss-Newton optimum s*(x), grad = d/dx min_s cost(x, s) (the Schur
@@ -551,6 +554,7 @@ def test_gradient_is_the_derivative_of_the_cost_minimised_over_the_states(fitted
     np.testing.assert_allclose(grad, fd, rtol=FD_RTOL, atol=FD_ATOL * np.linalg.norm(grad))
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("identify-fit")
 def test_linearise_is_the_schur_complement_of_the_joint_jtj(fitted):
     """At the first-guess states (not optimal: the Schur term matters), from J = d r / d(s, x)
@@ -694,6 +698,7 @@ def _baseline_log(truth, p, seed: int, fine: int):
     return logio.Log(f"eq{seed}.csv", t, eta, tau, None, None), nu, after, mean
 
 
+@pytest.mark.slow
 def test_equation_error_fit_is_exact_with_exact_derivatives(monkeypatch):
     """Logs whose force is held over each logged interval, with the exact velocities and the
     accelerations a two-sided derivative sees (the mean of those just before and just after
@@ -735,6 +740,7 @@ def test_equation_error_fit_recovers_within_the_differentiators_error():
 # ---- 5. the output-error fit ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("identify-fit")
 def test_fit_recovers_a_known_vehicle_with_consistent_standard_errors(synthetic, fitted):
     problem, fit = fitted
@@ -769,6 +775,7 @@ UNSEEN = tuple(f"{g}.{a}" for g in FACTORS for a in ("heave", "roll", "pitch")) 
 )
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("identify-fit")
 def test_parameters_planar_logs_cannot_see_are_reported_undetermined(reuse_programs):
     base = _base()
@@ -998,6 +1005,7 @@ def _run(problem, progs, out=None, resume=False, callback=None):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("identify-fit")
 @pytest.mark.parametrize("cut_at", [1, 7])
 def test_interrupted_fit_resumes_to_the_uninterrupted_result(fitted, tmp_path, cut_at):
@@ -1045,6 +1053,7 @@ def test_noise_std_recovers_the_logged_noise_from_the_logs_alone():
     np.testing.assert_allclose(est, std, rtol=NOISE_SDS / np.sqrt(2 * n))
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("identify-fit")
 def test_the_fit_reaches_the_noise_the_logs_show(fitted):
     """At the minimum of a model that explains the logs the residuals are the logs' own noise:

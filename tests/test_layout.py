@@ -85,6 +85,7 @@ def _program_text(kind, batched_system=False, system=None):
     "kind, batched_system, most",
     [("ideal", False, 4), ("sensing", True, 6), ("realistic", False, 6)],
 )
+@pytest.mark.slow
 def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, batched_system, most):
     """The compiled batch rollout evaluates the attitude sines and cosines once per
     right-hand-side evaluation: the batch-last ideal loop, the batch-last realistic loop
@@ -112,6 +113,7 @@ def _lapack_calls(hlo):
     return len(re.findall(r'custom_call_target="lapack_', hlo))
 
 
+@pytest.mark.slow
 def test_thruster_allocation_holds_no_solve():
     """The batch-last realistic rollout holds no more library (LAPACK) calls than the ideal one
     (whose only one inverts the constant mass matrix, once per rollout): the allocation reads

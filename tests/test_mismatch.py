@@ -78,6 +78,7 @@ def test_batched_systems_keep_nominal_model():
     np.testing.assert_array_equal(batch.plant.mass, plants.mass)
 
 
+@pytest.mark.slow
 def test_vmap_over_parameters_equals_loop():
     """rollout_batch(batched_system=True) over 3 perturbed plants equals 3 single rollouts."""
     system = _system()

@@ -221,6 +221,7 @@ def test_batch_of_256_equals_single_rollouts():
     np.testing.assert_allclose(res["eta_final"], xf[:, :6], atol=REFERENCE_ATOL)
 
 
+@pytest.mark.slow
 def test_montecarlo_command_writes_its_files(tmp_path, capsys):
     out = tmp_path / "mc"
     argv = ["montecarlo", "--n", "120", "--seed", "5", "--chunk", str(CHUNK), "--save-every",

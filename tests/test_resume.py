@@ -68,6 +68,7 @@ def uninterrupted(tmp_path_factory):
     return arrays, json.loads((out / "summary.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("resume-uninterrupted")  # one worker builds uninterrupted
 @pytest.mark.parametrize("cut_at", [1, 2, 3])
 def test_interrupt_then_resume_equals_uninterrupted(

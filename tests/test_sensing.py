@@ -73,6 +73,7 @@ def test_inverse_jacobian(seed):
     np.testing.assert_allclose(sensing.inverse_jacobian_apply(eta, eta_dot), nu, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_finite_difference_of_exact_motion():
     """Without noise, finite differences of a constant-rate pose give the body velocity."""
     sensor = sensing.make_sensor(period=5, velocity="difference")
@@ -88,6 +89,7 @@ def test_finite_difference_of_exact_motion():
     np.testing.assert_allclose(sensing.wrap_angle(jnp.array(2 * np.pi - 0.1)), -0.1, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_perfect_sensor_is_a_sampled_controller():
     """A noise-free sensor sampling every step holds the pose over each step, so the loop is the
     continuous one under sample-and-hold: the difference is first order in dt."""
@@ -106,6 +108,7 @@ def test_perfect_sensor_is_a_sampled_controller():
     assert diffs[0] / diffs[1] == pytest.approx(4.0, rel=0.25)
 
 
+@pytest.mark.slow
 def test_members_keep_their_noise_in_a_batch():
     """Member i's noisy rollout does not depend on the batch it runs in; different keys give
     different noise; and the rollout is jitted and vmapped."""

@@ -110,6 +110,7 @@ def _poses(cfg):
     return montecarlo.poses_of(cfg, N, cfg.montecarlo.seed)
 
 
+@pytest.mark.slow
 def test_mismatch_study_replaces_a_flagged_member_by_its_own_plants_rerun(mismatch_runs):
     off, on = mismatch_runs
     cfg = _cfg(MISMATCH_ROTATION)
@@ -148,6 +149,7 @@ def test_mismatch_study_replaces_a_flagged_member_by_its_own_plants_rerun(mismat
         )
 
 
+@pytest.mark.slow
 def test_mismatch_study_without_verification_is_the_plain_batch(mismatch_runs):
     off, _ = mismatch_runs
     cfg = _cfg(MISMATCH_ROTATION, False)
@@ -183,6 +185,7 @@ def test_mismatch_study_without_verification_is_the_plain_batch(mismatch_runs):
     assert flags.flagged.tolist() == [False, True, False]
 
 
+@pytest.mark.slow
 def test_mismatch_command_verifies_unless_no_verify(tmp_path, mismatch_runs):
     off, on = mismatch_runs
     # the fixture's settings: its compiled programs serve
@@ -224,6 +227,7 @@ def _filter_system(cfg):
     return dataclasses.replace(base, ctrl=ctrl, sensor=sensor), sec
 
 
+@pytest.mark.slow
 def test_sensing_study_reruns_a_flagged_member_with_its_own_noise(sensing_runs):
     off, on = sensing_runs
     cfg = _cfg(SENSING_ROTATION)
@@ -267,6 +271,7 @@ def test_sensing_study_reruns_a_flagged_member_with_its_own_noise(sensing_runs):
     _assert_stats_close(got["stats"], want)
 
 
+@pytest.mark.slow
 def test_sensing_study_without_verification_is_the_plain_batch(sensing_runs):
     off, on = sensing_runs
     cfg = _cfg(SENSING_ROTATION, False)

@@ -127,6 +127,7 @@ def _central_difference(g, x, h):
     return jnp.stack(cols, axis=1)
 
 
+@pytest.mark.slow
 def test_gradients_through_the_thruster_path_agree(odin):
     """d(tau, thrust') / d(tau_cmd, thrust) at a generic point with redistribution: forward
     mode = reverse mode = central differences, per component."""
@@ -150,6 +151,7 @@ def test_gradients_through_the_thruster_path_agree(odin):
     np.testing.assert_allclose(np.delete(d_tau_d_thrust, 2, 1), np.delete(odin.b, 2, 1))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("saturation", ["clip", "tanh"])
 def test_gradient_with_every_thruster_saturated_is_finite(odin, saturation):
     """Far beyond the thrusters' capability every thruster ends at a limit: the derivative of
@@ -189,6 +191,7 @@ def test_tanh_saturation_keeps_a_useful_gradient(odin):
     np.testing.assert_array_equal(jac, 0.0)
 
 
+@pytest.mark.slow
 def test_rollout_gradient_through_thrusters_agrees():
     """A short rollout with thrusters saturating (redistribution), tanh per-axis limits and
     lag: d(final pose) / d(K_d, K_v, alpha) by forward mode = reverse mode (checkpointed, the

@@ -74,6 +74,7 @@ def test_apply_sets_gains_and_region_k_per_axis():
     np.testing.assert_allclose(rebuilt.ctrl.regions[0].k, 20.0, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_cost_monitor_equals_trapezoid_sums_of_the_stored_trajectory():
     sec = _settings(**{"cost.t_final": 3.0, "cost.dt": 0.05, "cost.segment": 5})
     cs = cost.settings_of(sec.cost)
@@ -225,6 +226,7 @@ def test_same_seed_same_gains_and_other_seed_differs(adam_plan, tmp_path):
     assert a.best_score == a.best_heldout == min(h["heldout_cost"] for h in hist)
 
 
+@pytest.mark.slow
 def test_a_finished_run_continues_with_a_larger_budget_and_other_settings_are_refused(
     adam_plan, tmp_path
 ):
@@ -410,6 +412,7 @@ def test_heldout_figures_of_merit():
     assert len(md) == 3 and all(line.count("|") == len(report.COLUMNS) + 2 for line in md)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["cmaes", "pycma", "random"])
 def test_baseline_spends_the_budget_on_the_same_stream(monkeypatch, method):
     from tuning.methods import search
@@ -432,6 +435,7 @@ def test_baseline_spends_the_budget_on_the_same_stream(monkeypatch, method):
         run.baseline(pr, settings, lam - 1, "random", progress=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["cmaes", "random"])
 def test_baseline_in_parts_equals_one_program(monkeypatch, method):
     """On a CPU host with several devices the search evaluates its members in parts, calls of
@@ -457,6 +461,7 @@ def test_baseline_in_parts_equals_one_program(monkeypatch, method):
         np.testing.assert_allclose(b, a, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_an_adaptive_tuning_method_integrates_at_the_scenarios_tolerances():
     """``tuning.cost.method = "tsit5"`` takes ``sim.rtol`` and ``sim.atol``: the member cost and
     its residual form change with them (and agree with each other at both)."""

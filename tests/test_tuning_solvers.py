@@ -42,6 +42,7 @@ def _theta_off_paper(pr):
     return {k: v + 0.1 * (i + 1) for i, (k, v) in enumerate(theta.items())}
 
 
+@pytest.mark.slow
 def test_residual_form_and_gauss_newton_matrix_equal_finite_differences(small64):
     pr, _ = small64
     theta = _theta_off_paper(pr)
@@ -197,6 +198,7 @@ def test_lm_holds_an_unknown_on_its_bound():
     assert all(b_ <= a_ for a_, b_ in zip(costs, costs[1:], strict=False))
 
 
+@pytest.mark.slow
 def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles(caplog):
     # a problem of its own: no program compiled before
     pr, settings = tuning_cases.problem(jnp.float32, heldout_program="shared", iterations=6)
@@ -224,6 +226,7 @@ def test_linearisation_compiles_once_serves_the_heldout_set_and_no_draw_compiles
     assert all(h["heldout_cost"] is not None for h in res.history if h["iteration"] % 2 == 0)
 
 
+@pytest.mark.slow
 def test_history_records_compile_times_and_the_split_of_each_iteration(small, tmp_path):
     pr, settings = small
     res = run.tune(pr, settings, tmp_path, progress=False)
@@ -259,6 +262,7 @@ def test_race_table_reports_the_time_each_method_reached_each_baseline():
     assert len(text) == 4 and "to cmaes final, s" in text[0] and "12.0" in text[2]
 
 
+@pytest.mark.slow
 def test_linearisation_in_parts_tunes_as_one_call(monkeypatch):
     """The members split into two parts, each a call of one single-device program from a
     thread of its own (gradient.lin_parts, what a CPU host with two devices runs), give the run

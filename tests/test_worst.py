@@ -142,6 +142,7 @@ def test_projection_keeps_cases_in_the_set():
     assert np.isclose(np.linalg.norm(q[0, :3] - sp.eta_d[:3]), sp.distance[0])
 
 
+@pytest.mark.slow
 def test_projected_search_gradient_equals_forward_and_differences():
     """The gradient of the ascent's step, through the projection (the start lies outside the
     shell: the radial projection is active), at a generic point, for three objectives."""
@@ -157,6 +158,7 @@ def test_projected_search_gradient_equals_forward_and_differences():
         assert abs(r[:3] @ radial) < GRAD_RTOL * np.linalg.norm(r)
 
 
+@pytest.mark.slow
 def test_objective_gradients_through_the_thruster_path():
     """ODIN-like thrusters with lag behind the smooth per-axis limit, a searched current and
     plant (the vmap path): forward = reverse = central differences at a generic case."""
@@ -171,6 +173,7 @@ def test_objective_gradients_through_the_thruster_path():
     assert 0.0 < at_u[objectives.index("peak_thrust")] < 1.0
 
 
+@pytest.mark.slow
 def test_worst_case_resimulates_to_the_reported_value():
     pr = _problem("cost", dtype=jnp.float32)
     for method in ("gradient", "random"):
@@ -189,6 +192,7 @@ def test_worst_case_resimulates_to_the_reported_value():
             assert ys[-1] > ys[0]
 
 
+@pytest.mark.slow
 def test_worst_json(tmp_path, entry_points):
     out = tmp_path / "w"
     argv = ["worst", "--budget", "4", "--batch", "2", "--no-progress", "--out", str(out)]
@@ -228,6 +232,7 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, entry_points, extra, key):
     assert not (tmp_path / "o" / "worst.json").exists()
 
 
+@pytest.mark.slow
 def test_peak_thrust_is_the_least_norm_thrust_of_the_force():
     """The monitor's peak thrust equals max |B^+ tau| / f_max over the stored trajectory."""
     pr = _problem("peak_thrust", actuated=True, gains=dict(k_d=20.0))
@@ -239,6 +244,7 @@ def test_peak_thrust_is_the_least_norm_thrust_of_the_force():
     np.testing.assert_allclose(float(v.settle[0]), again["settle"], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_thrust_cost_monitor_equals_its_residuals():
     """Effort "thrust" (the vehicle preset's cost): the monitor's cost equals the sum of the
     squared residuals the Levenberg-Marquardt solver works on (float64), and it charges the
@@ -310,6 +316,7 @@ def _penalty_problem(w_divergence, dtype=jnp.float64):
     return tuning.make_problem(system, space, cost.settings_of(settings.cost, cfg.settle))
 
 
+@pytest.mark.slow
 def test_divergence_penalty_gradient_near_the_singularity():
     """The smooth divergence penalty (``tuning.cost.w_divergence``) near the Euler singularity: its
     gradient in the gains is finite and nonzero, and the cost's forward-mode gradient equals
@@ -353,6 +360,7 @@ def test_divergence_penalty_gradient_near_the_singularity():
     np.testing.assert_allclose(g_on, cd, rtol=0, atol=1e-5 * np.linalg.norm(g_on))
 
 
+@pytest.mark.slow
 def test_divergence_penalty_monitor_equals_residuals_and_stored_sum():
     """The penalty's monitor integral equals its residual row (the cost is the residuals' sum
     of squares) and the trapezoid sum over the stored trajectory (float64); the worst-case
@@ -374,6 +382,7 @@ def test_divergence_penalty_monitor_equals_residuals_and_stored_sum():
     np.testing.assert_allclose(float(v.cost[0]), again["cost"], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_pool_ascent_does_not_step_into_divergence():
     """A min-max pool member whose ascent step would end where the gains diverge keeps its
     start (and is reported held); a member elsewhere takes its step."""
@@ -395,6 +404,7 @@ def test_pool_ascent_does_not_step_into_divergence():
     assert np.all(np.isfinite(np.asarray(obj)))
 
 
+@pytest.mark.slow
 def test_minmax_objective_weights_the_pools_worst_members():
     """The min-max gains' step: cvar puts the pool's weight on its ceil(q n) costliest usable
     members, softmax in proportion to exp(cost / (T mean)), the fresh batch shares w_average,
@@ -464,6 +474,7 @@ def test_minmax_scores_its_gains_by_its_objective_on_the_heldout_set():
     assert minmax.heldout_objective(pool, rest, warm) == pytest.approx(0.65 * lse + 0.35 * 4.0)
 
 
+@pytest.mark.slow
 def test_minmax_heldout_pool_is_a_function_of_the_gains_and_ascends():
     """The held-out pool starts from its own draw every time (the same costs for the same
     gains, twice), not the training pool's, and its ascent raises the pool's worst cost above
