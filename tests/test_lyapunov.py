@@ -7,6 +7,8 @@ above both while being ten orders below the increases of a law that breaks the t
 "printed" law raises V by order 1 J, checked below so the bound is known to bite).
 """
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -17,6 +19,20 @@ from auvjax import lyapunov
 N_POSES = 256
 V_INCREASE_RTOL = 1e-9
 DT = 0.01
+
+
+#: Gains that are not 1 and differ per axis (alpha: one scalar), for the rate check: at its
+#: states (below) |Lambda eb| and |Delta eps| are mostly 0.3-2 on every axis, so that V' from the
+#: closed loop and from the formula only agree if the law uses every gain as V does.
+PER_AXIS_GAINS = dict(
+    k_d=[250.0, 320.0, 180.0, 60.0, 45.0, 75.0],
+    k_v=[380.0, 290.0, 440.0, 35.0, 55.0, 40.0],
+    lam=[0.22, 0.3, 0.27, 3.1, 2.4, 3.6],
+    delta=[0.4, 0.3, 0.5, 0.9, 1.2, 0.7],
+    k_filt=[0.35, 0.5, 0.25, 1.6, 0.8, 1.3],
+    alpha=0.83,
+)
+GAIN_SETS = {"paper": None, "per_axis": PER_AXIS_GAINS}
 
 
 def random_poses(target, n, seed):
@@ -45,20 +61,27 @@ def test_v_never_increases_under_passive_law(inner):
     assert np.all(np.diff(np.asarray(traj.v), axis=1) <= V_INCREASE_RTOL * v0[:, None])
 
 
+@pytest.mark.slow
 def test_printed_law_breaks_the_bound():
     traj, summary = _batch("printed", "printed", 10.0, n=32)
     v0 = np.asarray(traj.v[:, 0])
     assert np.any(np.asarray(summary.v_max_increase) > 1e3 * V_INCREASE_RTOL * v0)
 
 
-def test_rate_formula_matches_time_derivative():
-    """V' along the passive closed loop equals -nu^T D nu - alpha sum kv eps tanh(delta eps)."""
+@pytest.mark.parametrize("gains", GAIN_SETS.values(), ids=GAIN_SETS.keys())
+def test_rate_formula_matches_time_derivative(gains):
+    """V' along the passive closed loop equals -nu^T D nu - alpha sum kv eps tanh(delta eps), at
+    the paper's gains and at gains that differ per axis."""
     import jax
 
-    system = A.make_system(A.odin(), A.paper_controller("passive", "repulsive"))
+    def ctrl(law):
+        c = A.paper_controller(law, "repulsive")
+        return c if gains is None else dataclasses.replace(c, gains=A.make_gains(**gains))
+
+    system = A.make_system(A.odin(), ctrl("passive"))
     # the same V along the printed law's closed loop: its rate has no sign (negative control:
     # the equality above is a property of the passive law, not of V alone)
-    printed = A.make_system(A.odin(), A.paper_controller("printed", "repulsive"))
+    printed = A.make_system(A.odin(), ctrl("printed"))
     v = lambda s: lyapunov.lyapunov(system.plant, system.ctrl, s.eta, s.nu, s.zf)  # noqa: E731
     rng = np.random.default_rng(11)
     printed_rates = []

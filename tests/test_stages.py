@@ -4,6 +4,7 @@ Acceptance: J, M, C, D, g, nu' agree on >= 100 random states to 1e-12 relative; 
 reproduces the shared test vectors to 1e-9 relative.
 """
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -22,6 +23,37 @@ VECTOR_ATOL = 1e-9
 VECTORS = Path(__file__).resolve().parent / "data" / "odin_paper_vectors.json"
 
 
+#: Gains that are not 1 and differ per axis (alpha is one scalar in the package and in the paper),
+#: so that dropping any one of them from the controller, the filter or V changes the result. At
+#: the ``states`` below every |Lambda eb| and |Delta eps| has per-axis median 0.5-1.2: away from
+#: both the saturation and the linear part of tanh (checked by ``test_per_axis_gains_bite``).
+PER_AXIS_GAINS = dict(
+    k_d=[250.0, 320.0, 180.0, 60.0, 45.0, 75.0],
+    k_v=[380.0, 290.0, 440.0, 35.0, 55.0, 40.0],
+    lam=[0.11, 0.16, 0.13, 1.3, 0.8, 1.7],
+    delta=[0.35, 0.25, 0.4, 0.6, 0.45, 0.7],
+    k_filt=[0.3, 0.45, 0.2, 0.7, 1.4, 1.15],
+    alpha=0.83,
+    k_nu=[90.0, 120.0, 70.0, 15.0, 25.0, 10.0],
+)
+#: The paper's gains (Lambda = Delta = K_filt = 1, as ``paper_controller`` on both sides), and
+#: the table above, built on both sides from the same numbers.
+GAIN_SETS = {"paper": None, "per_axis": PER_AXIS_GAINS}
+
+
+def _controllers(gains, law, inner):
+    """(the package's controller, the reference's dict): the paper's, with ``gains`` (a table
+    like PER_AXIS_GAINS, or None: the paper's own) put in on both sides."""
+    ctrl = controller.paper_controller(law=law, inner=inner)
+    c = reference.paper_controller()
+    if gains is None:
+        return ctrl, c
+    ctrl = dataclasses.replace(ctrl, gains=controller.make_gains(**gains))
+    return ctrl, {**c, **{k: np.asarray(v, dtype=float) for k, v in gains.items()}}
+
+
+# Float64 rounding bound: each entry is a few dozen float64 operations (each within a few ulp,
+# 2.2e-16 relative) on terms no larger than about the vector's largest entry, hence ~1e-14 of it.
 def _close(actual, desired, rtol=STAGE_RTOL):
     desired = np.asarray(desired)
     scale = max(float(np.max(np.abs(desired))), 1.0)
@@ -122,19 +154,42 @@ def test_stage_matches_reference(pair, states, name, jax_fn, ref_fn):
         _close(got[i], ref_fn(p, eta[i], nu[i], tau[i]))
 
 
-@pytest.mark.parametrize("law", ["passive", "printed", "measured"])
-@pytest.mark.parametrize("inner", ["printed", "repulsive"])
-def test_controller_and_lyapunov_match_reference(pair, states, law, inner):
-    veh, p = pair
-    eta, nu, zf, _ = states
-    ctrl = controller.paper_controller(law=law, inner=inner)
-    c = reference.paper_controller()
+def test_per_axis_gains_bite(states):
+    """The table's gains are none of them 1, differ per axis, and put every tanh argument of the
+    reference comparison in its bent part (per-axis median of |Lambda eb|, |Delta eps| in
+    0.3-2), so that the comparison sees each gain."""
+    g = PER_AXIS_GAINS
+    for key, val in g.items():
+        val = np.atleast_1d(val)
+        assert np.all(val != 1.0) and len(set(val.tolist())) == val.size, key
+    eta, _, zf, _ = states
+    eb = eta - reference.paper_controller()["eta_d"]
+    eps = zf + np.asarray(g["k_filt"]) * eb
+    for arg in (np.asarray(g["lam"]) * eb, np.asarray(g["delta"]) * eps):
+        median = np.median(np.abs(arg), axis=0)
+        assert np.all((median > 0.3) & (median < 2.0)), median
+
+
+@jax.jit
+def _control_and_lyapunov(veh, ctrl, eta, nu, zf):
+    """(tau, zf', V) of the package over a batch of states (N, 6). The vehicle and controller are
+    arguments, not constants: the gain sets of one law and vehicle share one compilation."""
 
     def one(e, n, z):
         tau, zf_dot = controller.update(ctrl, veh, e, z, nu=n)
         return tau, zf_dot, lyapunov.lyapunov(veh, ctrl, e, n, z)
 
-    tau, zf_dot, v = jax.jit(jax.vmap(one))(eta, nu, zf)
+    return jax.vmap(one)(eta, nu, zf)
+
+
+@pytest.mark.parametrize("gains", GAIN_SETS.values(), ids=GAIN_SETS.keys())
+@pytest.mark.parametrize("law", ["passive", "printed", "measured"])
+@pytest.mark.parametrize("inner", ["printed", "repulsive"])
+def test_controller_and_lyapunov_match_reference(pair, states, law, inner, gains):
+    veh, p = pair
+    eta, nu, zf, _ = states
+    ctrl, c = _controllers(gains, law, inner)
+    tau, zf_dot, v = _control_and_lyapunov(veh, ctrl, eta, nu, zf)
     for i in range(N_STATES):
         ref_tau, ref_zf_dot = reference.control(p, c, eta[i], zf[i], law, inner, nu=nu[i])
         _close(tau[i], ref_tau)
