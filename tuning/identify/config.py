@@ -96,7 +96,10 @@ class Identify:
     segment_s: float = number(4.0, "length of each shooting segment, s", positive)
     substeps: int = integer(1, "RK4 steps per log interval", at_least(1))
     inner: int = integer(
-        2, "Gauss-Newton steps on the segments' initial states per iteration", at_least(1)
+        2,
+        "state steps on the segments' initial states at the first iteration and at each repair "
+        "(from where they are, and from the first guess); every trial point gets one",
+        at_least(1),
     )
     range: float = number(
         4.0,

@@ -26,8 +26,8 @@ from tuning.identify.config import Identify
 from tuning.methods import identify as method
 
 #: State steps on a held-out log's initial state (``problem.state_step``, which takes the best
-#: of its damped steps and so converges linearly at first): on the acceptance's held-out run 4
-#: left it short (1.2 cm against the truth), 8 and 16 give the same 0.59 cm.
+#: of its damped steps and so converges linearly at first): 4 left it short, 8 settle it
+#: (docs/identify.md#closed-loop-logs).
 HOLDOUT_STEPS = 8
 #: A parameter within this share of its box's width from an edge is reported on its bound.
 AT_BOUND = 1e-3
