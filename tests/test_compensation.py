@@ -35,6 +35,9 @@ jax.config.update("jax_enable_x64", True)
 
 F64 = jnp.float64
 CORE_RUN = Path(__file__).parent / "data" / "core_paper_2s.npz"
+#: Relative bound of the comparison with the stored run under a JAX other than the one that
+#: wrote it (a different compiler may round differently; a few thousand ulps of each dtype).
+RTOL_OTHER_JAX = {"f64": 1e-12, "f32": 1e-3}
 ADAPTIVE_RUN = Path(__file__).parent / "data" / "adaptive_2s.npz"
 TARGET = np.asarray(controller.PAPER_TARGET)
 
@@ -108,8 +111,10 @@ def test_anti_windup_stops_outward_integration_only():
 
 def test_none_is_the_paper_run_bit_for_bit():
     """compensation = "none" through the config equals the core path and the stored run of the
-    code before compensation existed, bit for bit (the stored run only where this JAX wrote it)."""
+    code before compensation existed: bit for bit where this JAX wrote the stored run, to a stated
+    rounding bound (:data:`RTOL_OTHER_JAX`) under another JAX, never skipped."""
     stored = np.load(CORE_RUN)
+    same_jax = str(stored["jax_version"]) == jax.__version__
     for (dtype, name), law in itertools.product(
         ((jnp.float64, "f64"), (jnp.float32, "f32")), controller.LAWS
     ):
@@ -127,8 +132,15 @@ def test_none_is_the_paper_run_bit_for_bit():
         for f in ("eta", "nu", "tau", "eps", "v"):
             a, b = (np.asarray(getattr(r, f)) for r in runs)
             np.testing.assert_array_equal(a, b, err_msg=f)
-            if str(stored["jax_version"]) == jax.__version__:
-                np.testing.assert_array_equal(a, stored[f"{law}_{name}_{f}"], err_msg=f)
+            ref = stored[f"{law}_{name}_{f}"]
+            if same_jax:
+                np.testing.assert_array_equal(a, ref, err_msg=f)
+            else:
+                # another JAX (XLA) may fuse and order the float ops differently: the same run
+                # to a few thousand ulps of its dtype over the 200 steps, relative to its scale
+                rtol = RTOL_OTHER_JAX[name]
+                scale = float(np.max(np.abs(ref)))
+                np.testing.assert_allclose(a, ref, rtol=rtol, atol=rtol * scale, err_msg=f)
 
 
 # ---- the estimates stay in their box; the integral inside its bound -----------------------------

@@ -35,6 +35,7 @@ from hypothesis import (  # noqa: E402
 )
 
 from auvjax import cli, config, vehicle  # noqa: E402
+from auvjax.experiments import paper  # noqa: E402
 from auvjax.kinematics import PITCH_LIMIT  # noqa: E402
 
 try:  # [tuning] is registered by `auvjax tune`'s module; register it here so the order of the
@@ -544,7 +545,25 @@ def test_valid_paper_run_writes_finite_results(args, workdir):
     _assert_finite_npz(out / "trajectory.npz")
     summary = _strict_json(out / "summary.json")
     assert summary["final_time_s"] == pytest.approx(0.5)
-    assert summary["settings"]["controller"]["law"] in config.LAW_NAMES
+    # the run used the values it was given: every --set is echoed in the written settings
+    # (law and inner region by name, gains as passed) and the trajectory starts at eta0
+    given = {}
+    for s in args[1::2]:
+        dotted, value = s.split("=", 1)
+        given[dotted] = tomllib.loads(f"v = {value}")["v"]
+        section, key = dotted.split(".")
+        assert summary["settings"][section][key] == given[dotted], (dotted, value)
+    # and the written trajectory is the rollout of those values: the config built here from
+    # the same --set strings, simulated by the library, gives the same trajectory (a run that
+    # drops or replaces the law or a gain differs here even where its summary echoes them)
+    sets = [*args[1::2], "sim.t_final=0.5", "sim.dt=0.05"]
+    cfg = config.apply_overrides(config.load_config(), sets)
+    ref = paper.simulate(cfg, config.dtype_of(cfg, False))["trajectory"]
+    with np.load(out / "trajectory.npz") as npz:
+        # stored in float32: the start to its rounding
+        np.testing.assert_allclose(npz["eta"][0], given["initial.eta0"], rtol=1e-6, atol=1e-6)
+        for name in ("eta", "nu", "tau"):
+            np.testing.assert_array_equal(npz[name], ref[name], err_msg=name)
 
 
 @settings(SETTINGS, max_examples=10)

@@ -106,7 +106,13 @@ def test_batch_rollout_computes_attitude_trig_once_per_stage(kind, batched_syste
     # one right-hand side in the RK4 stage loop (plus the measured pose's trig with a sensor,
     # constant within a step) + the evaluation at the end
     assert 1 <= n_round <= most, n_round
-    assert kinematics.trig(jnp.zeros(6)).entries()[3] == 1.0
+    # the fenced trig the program runs (a token: the polynomial ``sincos``) is the sine and
+    # cosine of the angles, to an ulp of the program's float32, at angles in three quadrants
+    eta = jnp.asarray([1.0, -2.0, 0.5, 0.3, -1.2, 2.9], jnp.float32)
+    got = jax.jit(lambda e, t: jnp.stack(kinematics.trig(e, t).entries()))(eta, jnp.float32(0))
+    a = np.asarray(eta[3:], np.float64)
+    ref = np.stack([f(x) for x in a for f in (np.sin, np.cos)])
+    np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=np.finfo(np.float32).eps)
 
 
 def _lapack_calls(hlo):

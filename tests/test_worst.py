@@ -18,7 +18,7 @@ import pytest
 import tuning
 from auvjax import cli, config as scenario
 from tuning import config as tconfig, cost, report, run, worst
-from tuning.methods import minmax
+from tuning.methods import minmax, worst as worst_methods
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Central-difference step in unit coordinates (1 unit = 8 m of position, 0.3 rad of angle) and
@@ -185,7 +185,19 @@ def test_worst_case_resimulates_to_the_reported_value():
         r = np.linalg.norm(np.asarray(e["eta0"][:3]) - np.asarray(pr.space.eta_d[:3]))
         assert pr.space.distance[0] - 1e-5 <= r <= pr.space.distance[1] + 1e-5
         ys = [c[1] for c in e["curve"]]
-        assert ys == sorted(ys) and ys[-1] == e["worst_cost"]
+        # the curve's last value is a fresh plain re-simulation of the reported case
+        assert abs(ys[-1] - e["resimulated"]) <= RESIM_RTOL * abs(e["resimulated"]), e
+        # each curve entry is the worst cost over the cases evaluated so far, recomputed by
+        # re-simulating them: the draws of the seed's key (random: call c from the key folded
+        # with c; gradient: its first call evaluates the starts, the later ones move)
+        key = jax.random.fold_in(jax.random.PRNGKey(0), worst_methods.METHODS.index(method))
+        calls = range(len(ys)) if method == "random" else range(1)
+        so_far = -np.inf
+        for c in calls:
+            k = jax.random.fold_in(key, c) if method == "random" else key
+            zs = np.asarray(worst.draw(pr.space, k, 4, pr.dtype))
+            so_far = max(so_far, *(worst.resimulate(pr, z)["cost"] for z in zs))
+            assert abs(ys[c] - so_far) <= RESIM_RTOL * abs(so_far), (method, c, ys, so_far)
         if method == "gradient":
             # the ascent climbs: one projected step from the starts finds a case worse than
             # every start
