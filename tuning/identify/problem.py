@@ -167,9 +167,20 @@ def _state_lstsq(js, rhs):
     the state Jacobian's (in float32 that leaves a few digits). A triangular pivot below
     :data:`PIVOT_FLOOR` of the largest (a state direction the segment does not see) gets no
     share of the solution."""
-    norms = jnp.linalg.norm(js, axis=1)  # (S, 12)
+    return _lstsq_from_qr(*_scaled_qr(js), rhs)
+
+
+def _scaled_qr(js):
+    """(norms (S, 12), Q (S, R, 12), R (S, 12, 12)): the QR factors of ``js`` (S, R, 12) with
+    its columns scaled to unit norm (a zero column left as it is)."""
+    norms = jnp.linalg.norm(js, axis=1)
     norms = jnp.where(norms > 0, norms, 1.0)
-    q, tri = jnp.linalg.qr(js / norms[:, None, :])  # (S, R, 12), (S, 12, 12)
+    q, tri = jnp.linalg.qr(js / norms[:, None, :])
+    return norms, q, tri
+
+
+def _lstsq_from_qr(norms, q, tri, rhs):
+    """:func:`_state_lstsq` from the factors of :func:`_scaled_qr`."""
     d = jnp.diagonal(tri, axis1=1, axis2=2)
     weak = jnp.abs(d) <= PIVOT_FLOOR * jnp.max(jnp.abs(d), axis=1, keepdims=True)
     tri = tri + jnp.eye(N_STATE, dtype=tri.dtype) * jnp.where(weak, 1.0 - d, 0.0)[:, None, :]
@@ -230,15 +241,13 @@ def _levenberg_steps(js, r, damping) -> list:
     (:func:`_state_lstsq`), the others from the 12 x 12 ``R^T R + lam I``, whose condition the
     damping bounds."""
     out = []
-    norms = jnp.linalg.norm(js, axis=1)
-    norms = jnp.where(norms > 0, norms, 1.0)
-    _, tri = jnp.linalg.qr(js / norms[:, None, :])
+    norms, q, tri = _scaled_qr(js)  # one factorisation for every damping
     rhs = jnp.einsum("srk,sr->sk", js / norms[:, None, :], r)
     rtr = jnp.einsum("sik,sil->skl", tri, tri)
     eye = jnp.eye(N_STATE, dtype=js.dtype)
     for lam in damping:
         if lam == 0.0:
-            z = _state_lstsq(js, r[..., None])[0][..., 0]
+            z = _lstsq_from_qr(norms, q, tri, r[..., None])[0][..., 0]
         else:
             z = jnp.linalg.solve(rtr + lam * eye, rhs[..., None])[..., 0] / norms
         out.append(-z)
