@@ -19,7 +19,8 @@ FIELDS = ("eta", "nu", "tau", "eps", "v")
 #: ~1e-14 when only the fusion of the arithmetic changes, float32 within ~1e-6; a real change of
 #: the model (a gain, a sign, a term) moves the fields by far more than these bounds.
 CORE_RTOL = {"f64": 1e-10, "f32": 2e-5}
-#: Rounding of B (B^+ tau) in float64 for forces of a few hundred N.
+#: Rounding of B (B^+ tau) in float64 for forces of a few hundred N: eps (2.2e-16) times
+#: |tau| ~ 3e2 and the pseudo-inverse's condition (cond(B) ~ 10): ~1e-12, 1e-9.
 ALLOC_ATOL = 1e-9
 PAPER_ETA0 = (1.5, 0.0, 1.0, 0.0, 0.0, 0.0)
 
@@ -87,6 +88,7 @@ def test_enabled_then_disabled_config_is_bit_identical():
     traj = _run(sys_off)
     ideal = _run(_paper_system("passive", jnp.float64))
     for f in FIELDS:
+        # bit-identical: the features off build the ideal loop's program, same inputs
         assert np.array_equal(np.asarray(getattr(traj, f)), np.asarray(getattr(ideal, f))), f
     # and the features on do change it (the comparison is not of a run with itself)
     on_traj = _run(sys_on)
@@ -102,9 +104,11 @@ def test_saturation_bounds_and_slope(kind):
     act = actuators.make_actuator(kind, tau_max)
     taus = jax.random.normal(jax.random.PRNGKey(0), (200, 6)) * 300.0
     out = jax.vmap(lambda t: actuators.saturate(act, t))(taus)
+    # a saturated value is tau_max to its rounding (a few ulp of tau_max tanh(...))
     assert np.all(np.abs(np.asarray(out)) <= tau_max * (1 + 1e-12))
     small = jnp.full(6, 1e-3)
     # both saturations are the identity to first order near zero
+    # (tanh: relative error (x / tau_max)^2 / 3 <= 1e-9 at x = 1e-3, tau_max >= 20)
     np.testing.assert_allclose(actuators.saturate(act, small), small, rtol=1e-6)
     if kind == "tanh":
         jac = jax.jacfwd(lambda t: actuators.saturate(act, t))(taus[0])
@@ -134,6 +138,7 @@ def test_allocation_matrix_columns():
     b = actuators.allocation_matrix(r, d)
     for i in range(2):
         di = d[i] / np.linalg.norm(d[i])
+        # the same float64 normalisation and cross product: a few ulp, inside rtol 1e-7
         np.testing.assert_allclose(b[:3, i], di)
         np.testing.assert_allclose(b[3:, i], np.cross(r[i], di))
 
@@ -141,6 +146,7 @@ def test_allocation_matrix_columns():
 def test_odin_layout_spans_six_axes(odin_thrusters):
     b = np.asarray(odin_thrusters.b)
     assert b.shape == (6, 8) and np.linalg.matrix_rank(b) == 6
+    # B B^+ = I to eps (2.2e-16) times cond(B) (~10) and the 8 terms of each product: 1e-12
     np.testing.assert_allclose(b @ np.asarray(odin_thrusters.b_pinv), np.eye(6), atol=1e-12)
 
 
@@ -159,6 +165,7 @@ def test_allocation_exact_within_limits(odin_thrusters, seed):
     f_pinv = odin_thrusters.b_pinv @ tau
     assert np.all(np.abs(np.asarray(f_pinv)) <= 150.0)  # the case under test
     f = actuators.allocate(odin_thrusters, tau)
+    # bit-identical: within the limits the allocation is the same B^+ tau
     np.testing.assert_array_equal(f, f_pinv)
     np.testing.assert_allclose(odin_thrusters.b @ f, tau, atol=ALLOC_ATOL)
 
@@ -172,6 +179,7 @@ def test_allocation_limits_and_redistribution(odin_thrusters, seed):
     assert np.all(f <= 150.0) and np.all(f >= -150.0)
     b = np.asarray(odin_thrusters.b)
     clipped = np.clip(np.asarray(odin_thrusters.b_pinv @ tau), -150.0, 150.0)
+    # slack for the float64 rounding of either residual, as ALLOC_ATOL
     assert np.linalg.norm(b @ f - tau) <= np.linalg.norm(b @ clipped - tau) + 1e-9
 
 
@@ -180,6 +188,7 @@ def test_redistribution_recovers_a_feasible_force(odin_thrusters):
     the redistributed answer still reproduces surge/sway/yaw exactly."""
     tau = jnp.array([50.0, -30.0, 700.0, 0.0, 0.0, 10.0])
     f = actuators.allocate(odin_thrusters, tau)
+    # clipped to the limit itself: exact up to allclose's 1e-7; B f as ALLOC_ATOL below
     np.testing.assert_allclose(f[4:], 150.0)
     got = np.asarray(odin_thrusters.b @ f)
     np.testing.assert_allclose(got[[0, 1, 3, 4, 5]], np.asarray(tau)[[0, 1, 3, 4, 5]], atol=1e-9)
@@ -222,9 +231,11 @@ def test_limits_hold_every_step_every_member(odin_thrusters, saturation):
     tau = np.asarray(traj.tau)
     f = np.asarray(_recompute_thrust(system, traj))
     assert np.all(np.abs(f) <= 150.0)
-    # the applied force is B f with those admissible thrusts
+    # the applied force is B f with those admissible thrusts (recomputed from the stored
+    # samples: zf = eps - K eb rounds to ~1e-16 |eps|, times the gains ~1e3: ~1e-12, 1e-6)
     np.testing.assert_allclose(np.einsum("ij,ntj->nti", odin_thrusters.b, f), tau, atol=1e-6)
     # the thrusters do saturate in this run (the test exercises the limits)
+    # the limit itself, to its rounding (approx's default rel 1e-6)
     assert np.max(np.abs(f)) == pytest.approx(150.0)
 
 
@@ -232,6 +243,7 @@ def test_per_axis_clip_holds_in_rollout():
     act = actuators.make_actuator("clip", 100.0)
     traj = _run(_paper_system(actuator=act), n_steps=100)
     tau = np.asarray(traj.tau)
+    # a clipped axis is 100 exactly (approx's default rel 1e-6 to spare)
     assert np.all(np.abs(tau) <= 100.0) and np.max(np.abs(tau)) == pytest.approx(100.0)
 
 
@@ -249,9 +261,12 @@ def test_thruster_lag_first_order(odin_thrusters):
         )
 
     f = euler_01s(jnp.zeros(8))
+    # Euler's global error: (1 - dt/T)^100 against e^-1 differs by e^-1 100 (dt/T)^2 / 2
+    # ~ 2e-3, 3e-3 of 1 - e^-1: rtol 5e-3
     np.testing.assert_allclose(f, f_cmd * (1 - np.exp(-0.1 / t_lag)), rtol=5e-3)
     # the applied force is always within the limits, even for an out-of-range lag state
     tau, _ = actuators.apply(act, tau_cmd, jnp.full(8, 400.0))
+    # the same float64 product B f: a few ulp, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(tau, odin_thrusters.b @ jnp.full(8, 150.0))
 
 
@@ -280,6 +295,8 @@ def test_lag_rollout_and_gradient(odin_thrusters):
     h = 1e-3
     fd = (cost(300.0 + h) - cost(300.0 - h)) / (2 * h)
     assert np.isfinite(g) and g != 0.0
+    # central differences at h = 1e-3 on K_d = 300 in float64: truncation (h / K_d)^2 ~ 1e-11,
+    # round-off eps K_d / h ~ 7e-11 relative: rtol 1e-5
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
 

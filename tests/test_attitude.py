@@ -15,11 +15,17 @@ from auvjax.experiments import montecarlo
 
 #: |quaternion run - Euler run| over the paper scenario, every pose component (both follow the
 #: same solution; they differ by RK4's truncation of two different state spaces)
+#: Each is within RK4's global error at dt = 0.01 of the solution, the SOLVE_IVP_TOL 2e-5 of
+#: test_closed_loop (seen 4.5e-7 apart, each 5.6e-6 from DOP853: docs/attitude.md).
 PAPER_ATTITUDE_TOL = 2e-5
 #: |quaternion RK4 at dt = 0.01 - at dt = 1e-4| of the final position from the violent starts, m
+#: RK4's global error at dt = 0.01 (that of 1e-4 is 1e8 smaller), large here: the violent
+#: starts spin at several rad/s through cos(theta) ~ 0.01 (seen 2.5e-6: docs/attitude.md).
 VIOLENT_DT_TOL = 1e-3
 #: How far from one |q| may drift (float64, renormalised after every step)
+#: (renormalised: a few ulp of 1, 1e-12)
 UNIT_TOL = 1e-12
+#: float64 kinematics: a few operations on unit-sized quantities, a few eps (2.2e-16): 1e-12
 KIN_TOL = 1e-12
 #: The two starts of the paper's pose ball (seed 3 of 4000) that pitch within 0.013 and
 #: 0.006 rad of vertical within the first 0.2 s.
@@ -41,6 +47,8 @@ def test_quaternion_kinematics_match_euler_forms(seed):
     np.testing.assert_allclose(jnp.linalg.norm(q), 1.0, atol=KIN_TOL)
     rot = kinematics.quat_rotation(q)
     np.testing.assert_allclose(rot, reference.rotation(eta), atol=KIN_TOL)
+    # asin/atan2 of entries within KIN_TOL-sized round-off, amplified by 1 / cos(theta) (up to
+    # ~14 at |theta| <= 1.5): 1e-10
     np.testing.assert_allclose(kinematics.euler_from_rotation(rot), angles, atol=1e-10)
     # d/dt of the Euler angles of q(t) equals T(eta) omega (paper eq. (2))
     q_dot = kinematics.quat_rate(q, jnp.asarray(omega))
@@ -50,6 +58,8 @@ def test_quaternion_kinematics_match_euler_forms(seed):
         return kinematics.euler_from_rotation(kinematics.quat_rotation(q + s * q_dot))
 
     rate = (angles_at(h) - angles_at(-h)) / (2 * h)
+    # central differences, h = 1e-6 in float64: truncation h^2 ~ 1e-12 plus round-off eps/h
+    # ~ 2e-10, both times 1 / cos(theta)^2 (~2e2 at |theta| <= 1.5)
     np.testing.assert_allclose(rate, reference.transfer(eta) @ omega, rtol=1e-6, atol=1e-7)
 
 
@@ -58,6 +68,8 @@ def test_euler_extraction_is_exact_at_vertical_pitch():
     angles = jnp.asarray([0.3, np.pi / 2, -0.4])
     rot = kinematics.quat_rotation(kinematics.quat_from_euler(angles))
     back = kinematics.euler_from_rotation(rot)
+    # at the gimbal lock asin's slope is infinite: an eps-sized entry error moves theta by
+    # sqrt(2 eps) ~ 2e-8: 1e-7
     np.testing.assert_allclose(back[1], np.pi / 2, atol=1e-7)
     eta = np.concatenate([np.zeros(3), np.asarray(back)])
     np.testing.assert_allclose(reference.rotation(eta), rot, atol=1e-7)
@@ -76,7 +88,8 @@ def test_paper_scenario_in_both_attitudes_agrees(tmp_path):
     assert quat["quat"].shape == (6001, 4)
     assert quat["eta"].shape == euler["eta"].shape == (6001, 6)
     np.testing.assert_allclose(quat["eta"], euler["eta"], rtol=0, atol=PAPER_ATTITUDE_TOL)
-    # the stored angles are those of the stored quaternion
+    # the stored angles are those of the stored quaternion (the same float64 conversion,
+    # recomputed: a few eps, as KIN_TOL)
     rot = kinematics.quat_rotation(jnp.asarray(quat["quat"].T))
     np.testing.assert_allclose(
         kinematics.euler_from_rotation(rot).T, quat["eta"][:, 3:], atol=1e-12

@@ -44,6 +44,8 @@ def test_batch_equals_loop_of_single_rollouts():
         for a, b in zip(
             jax.tree.leaves((traj, summ)), jax.tree.leaves((traj_b, sum_b)), strict=True
         ):
+            # the same operations, fused differently: float64 round-off ~1e-16 per step, times
+            # 200 steps and the stable loop's amplification (gains ~1e2): 1e-12
             np.testing.assert_allclose(np.asarray(b[i]), np.asarray(a), rtol=1e-12, atol=1e-12)
 
 
@@ -73,6 +75,7 @@ def test_batch_over_systems_equals_loop():
         _, summ = A.rollout(
             system, A.initial_state(system, eta0[i]), DT, N_STEPS, sim=A.Sim(save_every=SAVE)
         )
+        # as above: float64 round-off ~1e-16 per step, times 200 steps and the loop's gains
         np.testing.assert_allclose(
             np.asarray(sum_b.final.eta[i]), np.asarray(summ.final.eta), rtol=1e-12
         )
@@ -115,6 +118,9 @@ REALISTIC = {
 #: Batch-last against one-vehicle rollouts of a realistic loop: the same operations but fused
 #: differently (round-off, float64; the thrusters saturate, so differences in the last bits
 #: also pass through the allocation's active-set decisions).
+#: Round-off ~1e-16 per step, times 100 steps and the loop's amplification, times the
+#: saturated allocation's and the thruster lag's conditioning (~1e2 more than the ideal
+#: loop's 1e-12): 1e-10.
 REALISTIC_RTOL, REALISTIC_ATOL = 1e-10, 1e-10
 
 

@@ -38,7 +38,8 @@ def test_quick_json_has_the_required_keys(tmp_path):
     for key in REQUIRED[:-1]:
         assert isinstance(res[key], float) and math.isfinite(res[key]) and res[key] > 0, key
     assert res["devices"] == f"{res['device_count']} x {res['device_kind']}"
-    # vehicle-steps/s is consistent with the measured wall time
+    # vehicle-steps/s is consistent with the measured wall time: the same float64 quotient
+    # recomputed from the JSON's 17 digits, round-off ~1e-16 under approx's default rel 1e-6
     assert res["forward_vsps_f32_n1024"] == pytest.approx(
         1024 * SMALL["n_steps"] / res["forward_s_f32_n1024"]
     )
@@ -73,6 +74,8 @@ def test_cost_gradient_matches_a_finite_difference():
         v = jnp.asarray(v)
         _, d = jvp(p0, v)
         fd = (jvp(p0 + h * v, v)[0] - jvp(p0 - h * v, v)[0]) / (2 * h)
+        # central differences, h = 1e-6 on the log-gains in float64: truncation h^2 ~ 1e-12 plus
+        # round-off eps |cost| / h ~ 2e-10 of the cost; atol for a gain the cost barely feels
         np.testing.assert_allclose(float(d), float(fd), rtol=1e-5, atol=1e-9)
 
 

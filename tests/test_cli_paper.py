@@ -67,9 +67,12 @@ def test_trajectory_file(default_run):
     for key in ("eta", "nu", "tau", "eps"):
         assert data[key].shape == (N_ROWS, 6)
         assert data[key].dtype == np.float32  # the default
+    # float32 t up to 2 s: eps32 (1.2e-7) 2 / 0.01 ~ 2.4e-5 of a step; the end to approx's 1e-6
     np.testing.assert_allclose(np.diff(data["t"]), 0.01, rtol=1e-4)  # every integration step
     assert data["t"][-1] == pytest.approx(2.0)
+    # the float32 start: eps32 / 2 of it, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(data["eta"][0], ETA0)
+    # float32 zf + K eb with zf = -K eb: eps32 |K eb| ~ 1e-7 x 8 m
     np.testing.assert_allclose(data["eps"][0], 0.0, atol=1e-6)  # eps(0) = 0
     np.testing.assert_allclose(data["nu"][0], 0.0)
 
@@ -83,11 +86,13 @@ def test_summary_file(default_run):
     assert (st["dt"], st["t_final"], st["dtype"]) == (0.01, 2.0, "float32")
     data = np.load(out / "trajectory.npz")
     fe = s["final_error"]
+    # the float32 trajectory: eps32 (1.2e-7) of |eta| <= 8 m in each subtraction and maximum
     np.testing.assert_allclose([fe[a] for a in ("x", "y", "z", "phi", "theta", "psi")],
                                data["eta"][-1] - ETA_D, atol=1e-6)  # fmt: skip
     peak = [s["peak_abs_tau"][a] for a in ("surge", "sway", "heave", "roll", "pitch", "yaw")]
     np.testing.assert_allclose(peak, np.max(np.abs(data["tau"]), axis=0), rtol=1e-6)
     v = s["v_check"]
+    # float32 differences of V recomputed from the stored samples: eps32 |V| per difference
     assert v["largest_increase"] == pytest.approx(np.max(np.diff(data["V"])), rel=1e-5, abs=1e-7)
     # rtol * V(0) + 4 eps32 * (6 * 300 / 1 + 6 * 400 / 1): float32 rounding of the log-cosh terms
     eps32 = float(np.finfo(np.float32).eps)
@@ -142,6 +147,8 @@ def _check_lines(figs, trajectories):
                     x, y, z = line.get_data_3d()
                     np.testing.assert_array_equal(np.stack([x, y, z], 1), d["eta"][:, :3])
                     continue
+                # bit-identical: the stored t; the quantities are float32 (eps32 1.2e-7 of
+                # |eta| <= 8) recomputed in the plot's float64: 1e-6
                 np.testing.assert_array_equal(line.get_xdata(), d["t"], err_msg=f"{name} {gid}")
                 np.testing.assert_allclose(line.get_ydata(), QUANTITY[quantity](d), rtol=1e-6,
                                            atol=1e-6, err_msg=f"{name} {gid}")  # fmt: skip
@@ -178,6 +185,7 @@ def test_compare_overlays_both_laws(compare_run, default_run):
     s = json.loads((out / "summary.json").read_text())
     assert set(s["compare"]) == {"passive", "printed"}
     base = np.load(default_run[0] / "trajectory.npz")
+    # bit-identical: the same program on the same inputs
     np.testing.assert_array_equal(runs["passive"]["eta"], base["eta"])
     assert not np.allclose(runs["printed"]["tau"], base["tau"])
 
@@ -189,6 +197,7 @@ def test_decimate_keeps_every_step_in_the_statistics(tmp_path, default_run):
     data = np.load(tmp_path / "trajectory.npz")
     full = np.load(default_run[0] / "trajectory.npz")
     assert data["t"].shape == (21,) and data["t"][-1] == pytest.approx(2.0)
+    # bit-identical: the same steps, every tenth stored
     np.testing.assert_array_equal(data["eta"], full["eta"][::10])
     a = json.loads((tmp_path / "summary.json").read_text())
     b = json.loads((default_run[0] / "summary.json").read_text())
@@ -208,6 +217,7 @@ def test_x64(tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["settings"]["dtype"] == "float64"
     eps64 = float(np.finfo(np.float64).eps)
+    # the same float64 formula recomputed: a few ulp, inside approx's default rel 1e-6
     assert s["v_check"]["tolerance"] == pytest.approx(1e-9 * data["V"][0] + 4 * eps64 * 4200.0)
     assert s["v_check"]["largest_increase"] <= s["v_check"]["tolerance"]
 
@@ -266,6 +276,7 @@ def test_console_script(tmp_path, args, status, needle):
 
 def test_result_writers_are_atomic_and_refuse_nan(tmp_path):
     path = results.write_npz(tmp_path / "a.npz", x=np.arange(3.0))
+    # bit-identical: npz stores the array exactly
     np.testing.assert_array_equal(np.load(path)["x"], np.arange(3.0))
     with pytest.raises(ValueError, match="x: refusing to write non-finite"):
         results.write_npz(tmp_path / "b.npz", x=np.array([1.0, np.nan]))

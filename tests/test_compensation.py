@@ -70,13 +70,16 @@ def test_regressor_and_potential_match_the_restoring_force():
     for _ in range(8):
         eta = jnp.asarray(rng.normal(size=6) * [3, 3, 3, 0.6, 0.6, 2])
         g = dynamics.restoring(plant, eta)
+        # two float64 forms of g(eta) on forces of ~1e2 to 1e3 N: eps times those, ~1e-13
         np.testing.assert_allclose(compensation.restoring(theta, eta), g, rtol=0, atol=1e-12)
         z = jax.jacfwd(compensation.potential_basis)(eta)  # (4, 6) = Z^T
         s = jnp.asarray(rng.normal(size=6))
+        # Z^T s by hand against jacfwd's: a few float64 ops on O(1) terms, a few eps
         np.testing.assert_allclose(
             compensation.regressor_transpose_apply(eta, s), z @ s, rtol=0, atol=1e-13
         )
         # g(eta) = J^T grad P with grad P = Z theta: the potential force the update relies on
+        # as above, through J^T (1 / cos(theta) up to ~10 here): 1e-11
         np.testing.assert_allclose(kinematics.jacobian(eta).T @ (z.T @ theta), g, atol=1e-11)
 
 
@@ -91,9 +94,11 @@ def test_soft_clip_its_integral_and_inverse():
     inner = (x >= -1.0) & (x <= 11.0)
     np.testing.assert_array_equal(y[inner], x[inner])
     dh = jax.vmap(jax.grad(lambda t: lyapunov.soft_clip_integral(t, lo, hi)))(x)
+    # autodiff of the closed-form integral against the clip itself: a few float64 ulp of |y|
     np.testing.assert_allclose(dh, y, atol=1e-12)
     mid = x[(x > -10) & (x < 22)]  # beyond, tanh is too flat to invert to 1e-6
     back = lyapunov.soft_clip_inverse(compensation.soft_clip(mid, lo, hi), lo, hi)
+    # arctanh of tanh: eps over tanh's slope (1 - tanh^2 >= ~1e-10 within mid): 1e-6
     np.testing.assert_allclose(back, mid, rtol=1e-6, atol=1e-6)
 
 
@@ -201,6 +206,7 @@ def test_w_never_increases_with_true_parameters_256_poses():
     inc, w0, count, summ = _w_check(system, 256)
     assert not bool(np.any(summ.diverged))
     assert int(count.sum()) == 0
+    # the V check's own bound: RK4's local error and float64 rounding, ~1e-10 of W(0)
     assert np.all(inc <= 1e-9 * np.maximum(w0, 1.0))
     # the pose error decays: W is not merely bounded
     eb = np.asarray(summ.final.eta) - TARGET
@@ -252,6 +258,8 @@ def test_batch_last_vmapped_and_single_agree(mode):
         one = single(eta0[i])
         for f in ("eta", "nu", "tau", "v", "comp"):
             ref = np.asarray(getattr(one, f))
+            # the same float64 arithmetic fused differently: eps per step, times 400 steps and
+            # the loop's gains (K_d = 300), ~1e-11: 1e-9
             np.testing.assert_allclose(np.asarray(getattr(last, f))[i], ref, rtol=1e-9, atol=1e-9)
             np.testing.assert_allclose(np.asarray(getattr(vm, f))[i], ref, rtol=1e-9, atol=1e-9)
     quat = closed_loop.with_attitude(system, "quaternion")
@@ -259,6 +267,7 @@ def test_batch_last_vmapped_and_single_agree(mode):
         quat, batch.initial_states(quat, eta0), 0.01, 400, sim=Sim(save_every=40)
     )
     # the two attitudes integrate different coordinates: equal to the step's truncation error
+    # (RK4 at dt = 0.01 on each: O(dt^4) of the state, ~1e-6 with the adaptive law's growth)
     np.testing.assert_allclose(np.asarray(qt.eta), np.asarray(last.eta), atol=1e-4)
     np.testing.assert_allclose(np.asarray(qt.comp), np.asarray(last.comp), rtol=1e-5, atol=1e-4)
 
@@ -273,6 +282,9 @@ def test_adaptive_learns_the_restoring_force_at_the_target():
     x0 = closed_loop.initial_state(system, jnp.asarray(TARGET + [1.0, -1.0, 0.5, 0, 0, 0]))
     _, summ = rollouts.rollout(system, x0, 0.02, 15000, store=False)
     f = summ.final
+    # convergence is asymptotic (Barbalat), no rate is proven: at the heave integral time
+    # 1 / beta = 40 s, 300 s leave e^-7.5 ~ 6e-4 of the 1.5 m start and of the ~0.4 m offset
+    # that 123 N of extra weight makes at K_d = 300: ~1e-3 m
     assert np.linalg.norm(np.asarray(f.eta) - TARGET) < 2e-3
     comp = system.ctrl.comp
     th_app = compensation.applied(comp, system.model, compensation.estimate(comp, f.eta, f.comp))
@@ -316,7 +328,9 @@ def test_gradient_in_gamma_forward_reverse_differences():
     vals = np.asarray(jax.jit(jax.vmap(cost))(jnp.concatenate([g0 + steps, g0 - steps])))
     cd = (vals[:4] - vals[4:]) / (2 * h)
     assert np.all(np.abs(cd) > 0)
+    # one derivative summed in two orders over 150 steps: eps times the terms, 1e-8
     np.testing.assert_allclose(fwd, rev, rtol=1e-8)
+    # central differences, h = 1e-4 of gamma: truncation h^2 ~ 1e-8, round-off eps / h ~ 2e-12
     np.testing.assert_allclose(rev, cd, rtol=1e-5, atol=1e-9 * np.max(np.abs(cd)))
 
 
@@ -349,6 +363,8 @@ def test_sigma_zero_is_the_law_without_leakage_bit_for_bit():
             if str(stored["jax_version"]) == jax.__version__:
                 np.testing.assert_array_equal(a, stored[f"{name}_{f}"], err_msg=f)
             else:  # another JAX may round differently: the stored run as a loose guard
+                # rtol: float32 rounding, eps32 (1.2e-7) per step over 200 steps and the loop's
+                # gains, 1e-4; float64's (~1e-16 per step) sits far inside
                 np.testing.assert_allclose(a, stored[f"{name}_{f}"], rtol=1e-4, atol=1e-6)
     # the other leakage form at sigma = 0: the same rate bit for bit
     full = dataclasses.replace(system.ctrl.comp, leakage="full")
@@ -429,9 +445,11 @@ def test_leakage_rate_matches_an_independent_numpy_law(leakage):
             eta, chi, eta_d, gamma, 0.03, 0.0, [800, 50, 50, 50], leakage, w, b, r_g, r_b
         )
         assert np.max(np.abs(leak_part)) > 1e-3  # the leakage matters: 1e6 times the tolerance
+        # two float64 forms of the update: eps times the terms' size (gains ~1e2 to 1e3)
         np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-12, atol=1e-9)
     # the unexcited direction: no restoring force or moment at the target pose
     n = compensation.unexcited_direction(jnp.asarray(eta_d))
+    # a normalised float64 vector: a few ulp of 1; its restoring force a few eps of |n|
     np.testing.assert_allclose(np.linalg.norm(n), 1.0, rtol=1e-14)
     np.testing.assert_allclose(compensation.restoring(n, jnp.asarray(eta_d)), 0.0, atol=1e-14)
 
@@ -504,6 +522,7 @@ def test_gamma_is_a_tuning_parameter():
     np.testing.assert_array_equal(vals["gamma"], [2000.0, 200.0, 200.0, 200.0])
     theta = params.encode(space, vals, F64)
     tuned = params.apply(space, theta, system)
+    # exp(log(gamma)) in float64: a few ulp
     np.testing.assert_allclose(tuned.ctrl.comp.gamma, system.ctrl.comp.gamma, rtol=1e-12)
     assert params.as_config(space, theta, system)["controller"]["gamma"] == pytest.approx(
         [2000.0, 200.0, 200.0, 200.0]
@@ -534,6 +553,7 @@ def test_gamma_is_a_tuning_parameter():
         ref, _ = rollouts.rollout(
             one, closed_loop.initial_state(one, eta0[i]), 0.01, 200, sim=Sim(save_every=50)
         )
+        # batch-last against one rollout: eps per step, times 200 steps and the gains: 1e-9
         np.testing.assert_allclose(np.asarray(traj.eta)[..., i], ref.eta, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(np.asarray(traj.comp)[..., i], ref.comp, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="tuning.params: gamma"):

@@ -150,6 +150,7 @@ def test_numbers_accept_integers_and_gains_accept_vectors():
     cfg = config.load_config({"controller": {"k_d": 250, "k_v": [1, 2, 3, 4, 5, 6]}})
     assert cfg.controller.k_d == 250.0 and isinstance(cfg.controller.k_d, float)
     system = config.build_system(cfg, jnp.float64)
+    # bit-identical: integers and short decimals convert to float64 exactly, copied unchanged
     np.testing.assert_array_equal(system.ctrl.gains.k_d, np.full(6, 250.0))
     np.testing.assert_array_equal(system.ctrl.gains.k_v, np.arange(1.0, 7.0))
 
@@ -164,6 +165,7 @@ def test_build_system_matches_paper_controller():
         assert system.ctrl.law == ref.law
         assert [r.mode for r in system.ctrl.regions] == [r.mode for r in ref.regions]
         for a, b in zip(system.ctrl.regions, ref.regions, strict=True):
+            # bit-identical: the same constructor on the same float64 values
             np.testing.assert_array_equal(a.center, b.center)
             np.testing.assert_array_equal(a.radius, b.radius)
             np.testing.assert_array_equal(a.k, b.k)
@@ -420,5 +422,6 @@ def test_gains_toml_of_the_previous_version_loads(tmp_path):
         warnings.simplefilter("error")  # no key of it was renamed
         cfg = config.load_config(path)
     system = config.build_system(cfg, jnp.float64)
+    # bit-identical: binary-exact values (halves, quarters, integers) copied unchanged
     np.testing.assert_array_equal(system.ctrl.gains.k_d, [250.5, 260.0, 270.0, 20.0, 21.0, 22.0])
     assert float(system.ctrl.gains.k_v[0]) == 410.25 and float(system.ctrl.regions[0].k) == 17.5

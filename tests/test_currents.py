@@ -18,6 +18,7 @@ from auvjax import (
 from auvjax.rollouts import Sim
 
 #: Steady-state offset after 150 s vs the closed form (the slowest closed-loop mode has decayed).
+#: RK4 keeps the equilibrium exactly (f = 0 there); what is left is that mode's remainder.
 STEADY_ATOL = 1e-6
 TARGET = (8.0, 0.0, 5.0, 0.0, 0.0, 0.3)
 
@@ -38,6 +39,8 @@ def test_zero_current_changes_nothing():
     t_s, _ = rollout.rollout(still, closed_loop.initial_state(still, eta0), 0.01, 100)
     t_z, _ = rollout.rollout(zero, closed_loop.initial_state(zero, eta0), 0.01, 100)
     for f in ("eta", "nu", "tau", "eps"):
+        # the same float64 arithmetic fused differently: eps per step, times 100 steps and the
+        # loop's gains (~1e2; tau's K_d = 300 more): 1e-12 relative, 1e-10 absolute
         np.testing.assert_allclose(getattr(t_z, f), getattr(t_s, f), rtol=1e-12, atol=1e-10)
     assert config.build_system(config.load_config()).current is None
     zero_section = {"current": {"velocity": [0.0, 0.0, 0.0], "drift_std": [0.0, 0.0, 0.0]}}
@@ -81,9 +84,12 @@ def test_gauss_markov_statistics():
 
     _, vs = jax.lax.scan(body, cur.mean, jnp.arange(60000))
     vs = np.asarray(vs)[1000:]
+    # 59000 samples at dt / t_c = 0.02: N (1 - a) / (1 + a) ~ 590 independent ones; the mean
+    # to 5 standard errors (sigma / 24 ~ 0.004), the std to 5 (1 / sqrt(2 590) ~ 0.03)
     np.testing.assert_allclose(vs.mean(axis=0), cur.mean, atol=0.02)
     np.testing.assert_allclose(vs.std(axis=0), cur.sigma, rtol=0.15)
-    # first-order: autocorrelation exp(-lag / t_c) at one time constant
+    # first-order: autocorrelation exp(-lag / t_c) at one time constant (standard error
+    # ~ 1 / sqrt(590) ~ 0.04: 0.1)
     x = vs[:, 1] - vs[:, 1].mean()
     lag = int(5.0 / dt)
     rho = np.dot(x[:-lag], x[lag:]) / np.dot(x, x)
@@ -103,6 +109,7 @@ def test_body_velocity_is_rotated_ned_current(seed):
     eta = jax.random.uniform(jax.random.PRNGKey(seed), (6,), minval=-1.0, maxval=1.0)
     v = jnp.array([0.3, -0.2, 0.1])
     nu_c = currents.body_velocity(eta, v)
+    # R (R^T v) in float64: a few eps of |v| ~ 0.3
     np.testing.assert_allclose(kinematics.rotation(eta) @ nu_c[:3], v, atol=1e-14)
     np.testing.assert_array_equal(nu_c[3:], 0.0)
 
@@ -120,6 +127,8 @@ def test_rotation_force_is_added_mass_times_current_rate():
         - currents.body_velocity(eta - h * kinematics.eta_dot(eta, nu), v)
     ) / (2 * h)
     force = currents.rotation_force(m_a, nu, currents.body_velocity(eta, v))
+    # central differences, h = 1e-6 in float64: truncation h^2 ~ 1e-12 plus round-off eps/h
+    # ~ 2e-10, times |M_A| ~ 40: 1e-8
     np.testing.assert_allclose(force, m_a @ rate, atol=1e-8)
 
 
@@ -127,6 +136,7 @@ def test_current_config():
     section = {"velocity": [0.2, 0.0, 0.0], "drift_std": [0.0, 0.1, 0.0]}
     cfg = config.load_config({"current": section})
     system = config.build_system(cfg)
+    # the configured values, copied: exact up to allclose's default rtol 1e-7
     np.testing.assert_allclose(system.current.mean, [0.2, 0.0, 0.0])
     with pytest.raises(ValueError, match="current.velocity"):
         config.build_system(config.load_config({"current": {"velocity": [0.2, 0.0]}}))
@@ -152,6 +162,8 @@ def test_gradient_through_current_and_held_measurement():
     h = 1e-5
     fd = (loss(0.3 + h) - loss(0.3 - h)) / (2 * h)
     assert np.isfinite(g) and g != 0.0
+    # central differences, h = 1e-5 in float64: truncation h^2 ~ 1e-10 plus round-off eps/h
+    # ~ 2e-11 of the loss: 1e-6
     np.testing.assert_allclose(g, fd, rtol=1e-6)
 
 
@@ -196,6 +208,8 @@ def test_neutral_uncontrolled_vehicle_drifts_with_the_water():
     x0 = closed_loop.initial_state(system, eta0, nu0)
     n, dt = 500, 0.02
     traj, summ = rollout.rollout(system, x0, dt, n)
+    # B - W rounds to eps W (~3e-13 for ODIN's 1.2 kN); nu and eta then move by that force
+    # over M (~1e2 kg) for 10 s, and eta's sums of 500 steps round to eps |eta|: 1e-12, 1e-10
     assert float(np.max(np.abs(np.asarray(traj.tau)))) < 1e-12  # uncontrolled (B - W rounds)
     np.testing.assert_allclose(np.asarray(traj.nu), np.broadcast_to(nu0, traj.nu.shape), atol=1e-12)
     t = np.asarray(traj.t)[:, None]
@@ -236,6 +250,7 @@ def test_remus_steady_state_in_a_current(remus_params):
         return reference.jacobian(eta).T @ (k_d * np.tanh(lam * eb)) + hydro
 
     eb_expected = fsolve(residual, np.zeros(6), xtol=1e-14)
+    # fsolve at xtol 1e-14 on forces of ~1e2 to 1e3 N: the residual eps to 1e-14 times those
     assert np.max(np.abs(residual(eb_expected))) < 1e-10
     assert np.linalg.norm(eb_expected[:3]) < 1.0  # inside the spheres (no region force)
     assert np.max(np.abs(eb_expected[3:])) > 5e-4  # the Munk moment turns it: a visible offset
@@ -287,6 +302,7 @@ def test_gauss_markov_step_batch_last_and_constant_current():
     a = np.exp(-0.1 / 5.0)
     for i in range(5):
         one = step(cur, keys[i], k, dt, v[i])
+        # one AR(1) update, a few float64 operations: a few ulp (eps 2.2e-16)
         np.testing.assert_allclose(batch[:, i], one, rtol=1e-15, atol=1e-16)
         n = jax.random.normal(jax.random.fold_in(jax.random.fold_in(keys[i], k), 7), (3,))
         want = cur.mean + a * (v[i] - cur.mean) + cur.sigma * np.sqrt(1 - a * a) * n

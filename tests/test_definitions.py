@@ -40,6 +40,8 @@ def test_tuning_report_and_monte_carlo_agree_on_the_same_members(tmp_path):
     # member by member: the tuning's evaluation program (batch-last, the tuning's monitors)
     # gives the Monte Carlo's settling times (its batch program and monitors)
     r = problem.programs.evaluate(theta, jnp.asarray(eta0), None)
+    # settling times are sample instants k dt on both sides: the float64 round-off of k dt
+    # (~1e-15 at 12 s) unless round-off moves a crossing by a step (which 1e-9 would not pass)
     np.testing.assert_allclose(np.asarray(r.settle_time), settle_mc, rtol=0, atol=1e-9)
     assert np.array_equal(np.asarray(r.settled), np.isfinite(settle_mc))
     # the sample tells the percentile definitions apart (numpy's "higher" rank differs)
@@ -54,6 +56,7 @@ def test_tuning_report_and_monte_carlo_agree_on_the_same_members(tmp_path):
         tu = fig[f"settle_p{q}_s"]
         # summary.json writes a never-settled inf as null, the report as None
         assert (tu is None) == (mc is None), (q, tu, mc)
+        # percentiles pick sample instants k dt: float64 round-off of k dt (~1e-15 at 12 s)
         assert tu is None or abs(tu - mc) < 1e-9, (q, tu, mc)
     assert fig["success_rate"] == summary["settled_rate"]
     assert fig["diverged"] == 0

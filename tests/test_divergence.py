@@ -29,8 +29,11 @@ ETA0 = np.array(
 )
 #: States before the divergence: JAX and the reference differ by float64 rounding only, which the
 #: 1/cos(theta) terms of the kinematics amplify near the singular pitch (cos(theta) ~ 0.01).
+#: Both RK4 at the same dt: eps (2.2e-16) per step, times 300 steps and 1/cos(theta) ~ 1e2 per
+#: stage, compounded by the flow's growth towards the singularity: 1e-7.
 RTOL, ATOL = 1e-7, 1e-8
 #: A batch against one-vehicle rollouts of its members: the same arithmetic fused differently.
+#: eps per step, times 300 steps and the 1e2 of 1/cos(theta): 1e-9 (less growth: one program).
 ONE_RTOL, ONE_ATOL = 1e-9, 1e-10
 
 
@@ -78,6 +81,7 @@ def _rollout(layout):
 def test_diverged_member_frozen_at_its_last_good_state(layout, expected):
     ref_traj, steps = expected
     traj, summ = _rollout(layout)
+    # exact: the crossings lie 1e-4 clear of the limit, far beyond the RTOL round-off below
     np.testing.assert_array_equal(np.asarray(summ.diverged), steps >= 0)
     np.testing.assert_array_equal(np.asarray(summ.diverged_step), steps)
     eta = np.asarray(traj.eta)
@@ -91,6 +95,7 @@ def test_diverged_member_frozen_at_its_last_good_state(layout, expected):
         if k >= 0:
             # from the first bad step on, every sample repeats the last good state
             frozen = eta[i, k - 1]
+            # bit-identical: the frozen samples are copies of that state
             assert np.array_equal(eta[i, k:], np.broadcast_to(frozen, eta[i, k:].shape))
             assert np.array_equal(np.asarray(summ.final.eta)[i], frozen)
             assert abs(frozen[4]) < kinematics.PITCH_LIMIT
@@ -128,6 +133,9 @@ def test_a_nonfinite_state_is_caught_too():
     assert int(summ.diverged_step[1]) == 1
     eta, nu = np.asarray(traj.eta)[1], np.asarray(traj.nu)[1]
     assert np.all(np.isfinite(eta)) and np.all(np.isfinite(nu))
+    # bit-identical: the frozen member repeats its (float32) start
     assert np.array_equal(eta, np.broadcast_to(eta0[1].astype(np.float32), eta.shape))
     t_0, _ = A.rollout(system, A.initial_state(system, eta0[0]), DT, n_steps=20)
+    # float32 batch against one rollout: eps32 (1.2e-7) per step, times 20 steps and the
+    # metre-sized pose's rounding, 1e-6
     np.testing.assert_allclose(np.asarray(traj.eta)[0], t_0.eta, rtol=1e-6, atol=1e-6)

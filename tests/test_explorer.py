@@ -21,7 +21,11 @@ SAVE_EVERY = 10
 #: Float64 round-off between the explorer's batch program and the direct rollouts: the ideal
 #: loop, and with every toggle on (the thrust allocation's limits and the noisy, held pose fix
 #: amplify round-off).
+#: Ideal loop: round-off ~1e-16 of each RK4 step, times 500 steps (5 s at dt = 0.01) and the
+#: stable loop's amplification of a perturbation (its gains, K_d up to 900): 1e-9.
 TOL_IDEAL = 1e-9
+#: Toggled: the same, times the allocation's conditioning and the thrusters' lag and limits,
+#: which the ideal loop lacks (no derivation finer than these factors): 1e-6.
 TOL_TOGGLED = 1e-6
 #: The compile events of JAX: a traced jaxpr and a backend compilation.
 COMPILE_EVENTS = (
@@ -93,6 +97,7 @@ def _check_against_direct(ex: explorer.Exploration, tol: float = TOL_IDEAL) -> N
     dist = np.linalg.norm(ex.eta0_batch[:, :3] - eta_d[:3], axis=1)
     _close(lines["batch:settle"][0], dist[settled], tol)
     # a settling time is a sampled instant: round-off may move it by one step at most
+    # (dt = 0.01, plus the instant's own round-off): 0.011
     np.testing.assert_allclose(lines["batch:settle"][1], mc["settle_time"][settled], atol=0.011)
 
     want = single["summary"]

@@ -39,7 +39,9 @@ GRAD_FORMS = {
 #: against a running one), so they differ by a few ulp per step, ~N_STEPS * few * eps ~ 1e-13
 #: relative at most; the atol covers components that pass through zero (|eta| ~ 1 m).
 PRIMAL_RTOL, PRIMAL_ATOL = 1e-12, 1e-13
-#: Forward against reverse mode: the same derivative, summed in another order.
+#: Forward against reverse mode: the same derivative, summed in another order: eps times the
+#: terms summed (N_STEPS x 4 stages of Jacobian products with gains ~1e2 to 1e3, whose
+#: cancellation in a sensitivity of O(1) is what it amplifies): rtol 1e-9.
 MODE_RTOL, MODE_ATOL = 1e-9, 1e-13
 #: Central differences of the plain rollout, the five-point stencil with a relative step h of
 #: each gain: truncation ~ h^4 |f^(5)| p^4 / 30 (the three-point h^2 term was ~1e-5 relative

@@ -544,6 +544,7 @@ def test_valid_paper_run_writes_finite_results(args, workdir):
     assert "wrote" in stdout
     _assert_finite_npz(out / "trajectory.npz")
     summary = _strict_json(out / "summary.json")
+    # 10 steps of 0.05 in float64: round-off ~1e-16, far inside approx's default rel 1e-6
     assert summary["final_time_s"] == pytest.approx(0.5)
     # the run used the values it was given: every --set is echoed in the written settings
     # (law and inner region by name, gains as passed) and the trajectory starts at eta0
@@ -560,9 +561,10 @@ def test_valid_paper_run_writes_finite_results(args, workdir):
     cfg = config.apply_overrides(config.load_config(), sets)
     ref = paper.simulate(cfg, config.dtype_of(cfg, False))["trajectory"]
     with np.load(out / "trajectory.npz") as npz:
-        # stored in float32: the start to its rounding
+        # stored in float32: the start to its rounding (eps32 6e-8 of |eta0| <= 15: 1e-6)
         np.testing.assert_allclose(npz["eta"][0], given["initial.eta0"], rtol=1e-6, atol=1e-6)
         for name in ("eta", "nu", "tau"):
+            # bit-identical: the same rollout program, dtype and inputs as the command's
             np.testing.assert_array_equal(npz[name], ref[name], err_msg=name)
 
 

@@ -255,11 +255,14 @@ SPEC = dict(
 #: solve_ivp's tolerances: its error (~1e-10 of the state) is far below the RK4 errors compared.
 IVP_RTOL, IVP_ATOL = 1e-10, 1e-12
 #: RK4's global error shrinks 2^4 times when the step halves; allowed this far off in log2.
+#: (the next term, O(h^5) against O(h^4), moves log2 of the ratio by ~h omega / (2 ln 2): ~0.2
+#: at the mean step h = 0.08 s and the roll mode's omega = sqrt(20 N m / 1.8 kg m^2) = 3.4 /s)
 ORDER_TOL = 0.3
 #: Substeps per interval of the convergence check (steps 20 to 120 ms).
 SUBSTEPS = (1, 2)
 #: The two forms of the same RK4 steps, and batched against single runs: the same float64
-#: arithmetic in another order or layout (rounding only).
+#: arithmetic in another order or layout (rounding only: eps (2.2e-16) per step, times 50 to
+#: 60 steps of a damped plant, ~1e-14).
 FORMS_RTOL = 1e-12
 
 
@@ -327,6 +330,7 @@ def test_open_loop_matches_solve_ivp_with_fourth_order_error():
     for sub in SUBSTEPS:
         eta, nu = SIM(*args, sub, True)
         assert eta.shape == nu.shape == (t.size, 6)
+        # bit-identical: the first sample is the initial state itself
         np.testing.assert_array_equal(eta[0], eta0)
         errs.append(np.abs(np.column_stack([eta, nu]) - exact).max())
     order = np.log2(errs[0] / errs[1])
@@ -375,7 +379,8 @@ def test_open_loop_batch_of_two_vehicles_equals_two_single_runs(reverse):
 # ---- 2. the parametrisation ---------------------------------------------------------------------
 
 #: values(unconstrained(v)) and back: float64 rounding of the sigmoid, its logit and the log
-#: scale (the logit loses |x| e^|x| ulps near the edges; |x| <= 6 here).
+#: scale (the logit loses |x| e^|x| ulps near the edges; |x| <= 6 here: 6 e^6 ~ 2.4e3 ulps,
+#: 5e-13).
 ROUNDTRIP_RTOL = 1e-9
 ALL_GROUPS = (*GROUPS, "added_mass_offdiag", "inertia")
 
@@ -395,7 +400,7 @@ def test_values_and_unconstrained_invert_each_other():
     inside = lo + (hi - lo) * rng.uniform(0.01, 0.99, model.size)
     back = mdl.values(model, jnp.asarray(mdl.unconstrained(model, inside)))
     np.testing.assert_allclose(back, inside, rtol=ROUNDTRIP_RTOL)
-    # the start is the middle of every box: x = 0
+    # the start is the middle of every box: x = 0 (z = 1/2 to a few ulp, logit' = 4 there)
     np.testing.assert_allclose(mdl.unconstrained(model, mdl.start(model)), 0.0, atol=1e-9)
 
 
@@ -411,6 +416,8 @@ def test_values_stay_in_their_boxes_for_extreme_x(dtype, x):
     slack = 4 * float(jnp.finfo(dtype).eps) * np.maximum(np.abs(lo), np.abs(hi))
     assert np.all(v >= lo - slack) and np.all(v <= hi + slack), (v, lo, hi)
     edge = lo if x < 0 else hi
+    # at |x| >= 20 the sigmoid is e^-20 = 2e-9 from its edge (times log(hi / lo) ~ 3 for a log
+    # box), plus the edge's own rounding in float32: a few eps32 (1.2e-7) of |edge|
     assert np.all(np.abs(v - edge) <= 1e-6 * (hi - lo)), (v, edge)
     # and back inside, just
     xb = mdl.unconstrained(model, v)
@@ -445,11 +452,14 @@ def test_apply_sets_exactly_the_fitted_fields(groups):
         else:
             theta[p.index] = v[k]
     for f, a in want.items():
+        # bit-identical: the values are set, not computed
         np.testing.assert_array_equal(getattr(veh, f), a, err_msg=f)
     # the restoring parameters move the buoyancy and its centre: B = W - theta_0,
     # r_b = (W r_g - theta_1..3) / B; the weight and the CG stay
     w = SPEC["mass"] * SPEC["gravity"]
     b = w - theta[0]
+    # the same float64 formulas, ops in another order: a few ulp (r_b's times this draw's
+    # |W r_g| / |W r_g - theta|); theta read back from B, r_b loses eps W (~7e-14), atol 1e-12
     np.testing.assert_allclose(veh.volume, b / (SPEC["rho"] * SPEC["gravity"]), rtol=1e-14)
     np.testing.assert_allclose(veh.r_b, (w * np.array(SPEC["r_g"]) - theta[1:]) / b, rtol=1e-12)
     np.testing.assert_allclose(mdl.restoring_of(veh), theta, rtol=1e-12, atol=1e-12)
@@ -469,6 +479,7 @@ def test_apply_sets_exactly_the_fitted_fields(groups):
         for f in ("m_a", "d_lin", "d_quad", "i_g", "volume", "r_b"):
             a3, a1 = np.asarray(getattr(veh3, f)), np.asarray(getattr(one, f))
             a3 = a3[..., b] if a3.ndim == a1.ndim + 1 else a3
+            # the same elementwise float64 operations per column: at most an ulp or two
             np.testing.assert_allclose(a3, a1, rtol=1e-15, atol=0, err_msg=f)
 
 
@@ -504,13 +515,16 @@ def test_apply_keeps_a_float32_vehicle_float32_with_x64_on():
 #: Central differences in x: the truncation error (step^2 times the third derivative) is
 #: relative to each component; the cost's rounding (1e-16 of it) over the step and the inner
 #: minimum's convergence give an absolute floor, a share of the gradient's norm.
+#: (h^2 = 1e-10 times the third derivative over the first: 1e-5; eps |cost| / h ~ 2e-11 |cost|,
+#: and an inner minimum off by ds changes the cost by O(ds^2) only, stationary in s: 1e-7)
 FD_STEP = 1e-5
 FD_RTOL, FD_ATOL = 1e-5, 1e-7
 #: State steps for the inner minimum (from a warm start): problem.state_step takes the best
 #: of its damped steps, not always the Gauss-Newton one, so it converges linearly at first.
 INNER_STEPS = 14
 #: linearise (QR of each segment's state columns) against NumPy's least squares (SVD): float64
-#: rounding amplified by the segments' blocks' condition.
+#: rounding amplified by the segments' blocks' condition (least squares with a residual, as at
+#: these first-guess states: eps cond^2, 1e-7 for a column-scaled condition up to ~2e4).
 SCHUR_RTOL = 1e-7
 
 
@@ -590,6 +604,8 @@ def test_linearise_is_the_schur_complement_of_the_joint_jtj(fitted):
         np.testing.assert_allclose(
             lin.ds_dx[i], -corr[:, :-1], rtol=SCHUR_RTOL, atol=SCHUR_RTOL * np.abs(corr).max()
         )
+    # the same float64 residuals (same operations, another batch layout) squared and summed
+    # in another order, positive terms: at most n eps (n = 8 x 306 rows: 5e-13)
     np.testing.assert_allclose(lin.costs, np.sum(r**2, axis=0), rtol=1e-12)
     np.testing.assert_allclose(lin.cost, np.sum(r**2) / n, rtol=1e-12)
     g_ref, gn_ref = 2 * g / n, 2 * h / n
@@ -606,10 +622,12 @@ def test_linearise_is_the_schur_complement_of_the_joint_jtj(fitted):
 # ---- 4. the equation-error baseline -------------------------------------------------------------
 
 #: The differentiator fits a cubic: exact on cubics up to float64 rounding of its least
-#: squares (weights of size 1 / h^2 on values of size 1).
+#: squares (weights of size 1 / h^2 on values of size 1: eps sum |w| max |y|, ~6e-14 of the
+#: largest second derivative here, and the weights' own solve).
 POLY_RTOL = 1e-9
 #: The regression with exact derivatives: one linear least squares on exact data, float64
-#: rounding amplified by its (column-scaled) condition.
+#: rounding amplified by its (column-scaled) condition (no residual: eps cond, 1e-8 for a
+#: condition up to ~4e7).
 EXACT_RTOL = 1e-8
 #: The regression with the differentiator's own derivatives: each parameter's error (relative
 #: to its scale) at most this many times the differentiator's relative error on the
@@ -655,6 +673,7 @@ def test_differentiate_a_sine_within_the_cubics_remainder(omega, window_s):
         w = np.linalg.pinv(np.vander(tau, 4, increasing=True))[:3] * np.array([[1], [1], [2]])
         bound = omega**4 / 24 * np.abs(w) @ tau**4
         err = np.array([out[d][k, 0] - exact[d][k] for d in range(3)])
+        # slack for float64 rounding of the bound and of w @ y: eps |w| (~1e-12 at most)
         assert np.all(np.abs(err) <= bound * (1 + 1e-9) + 1e-12), (k, err, bound)
     assert np.abs(out[1][:, 0] - exact[1]).max() > 1e-3 * omega * (omega * window_s) ** 3
 
@@ -759,10 +778,12 @@ def test_fit_recovers_a_known_vehicle_with_consistent_standard_errors(synthetic,
     # the errors are what the standard errors say
     assert np.all(np.isfinite(fit.se)) and np.all(fit.se > 0)
     _consistent(fit.values, fit.se, fit.corr, v_true, "fit")
+    # C_ij / (se_i se_j) with se_i = sqrt(C_ii): 1 on the diagonal to a few ulp
     np.testing.assert_allclose(np.diag(fit.corr), 1.0, rtol=1e-9)
     assert np.all(np.abs(fit.corr) <= 1.0 + 1e-9)
     # and the fitted vehicle is the model's vehicle at those values
     veh = ident.fitted_vehicle(problem.model, fit.values)
+    # theta read back from B and r_b: eps W (~3e-14) lost to W - B's cancellation
     np.testing.assert_allclose(mdl.restoring_of(veh), fit.values[-4:], rtol=1e-12, atol=1e-12)
 
 
@@ -800,6 +821,8 @@ def test_parameters_planar_logs_cannot_see_are_reported_undetermined(reuse_progr
     assert named == [n for n in model.names if n in UNSEEN]  # in the model's order
     seen = np.array([n not in UNSEEN for n in model.names])
     rel = np.abs(fit.values - v_true)[seen] / mdl.scales(model, v_true)[seen]
+    # a determined parameter has se < identify.determined = 1 % of its scale, and the unseen
+    # ones do not move the residuals: Z_MAX = 4 se < 4 %
     assert np.all(rel < 0.05), dict(zip(np.array(model.names)[seen], rel, strict=True))
 
 
@@ -858,12 +881,15 @@ def test_identify_command_writes_the_fitted_vehicle_and_its_report(
     assert all(e["determined"] for e in entries) and report["undetermined"] == []
     err = np.abs(values - synthetic["v_true"]) / se
     assert np.all(err <= Z_MAX), dict(zip(model.names, err, strict=True))
+    # JSON keeps the float64 start to 17 digits: exact
     np.testing.assert_allclose([e["start"] for e in entries], mdl.start(model))
     baseline = report["equation_error"]
     assert isinstance(baseline["outside_box"], list) and len(baseline["holdout_errors"]) == 1
     # the vehicle file is the start with the fitted values in place
     veh = vmod.load_vehicle_toml(out / "vehicle.toml", jnp.float64)
     want = mdl.apply(model, jnp.asarray(values))
+    # vehicle.toml and identify.json write repr (17 digits): the same float64 fields, exact up
+    # to make_vehicle's own rounding; theta read back loses eps W (~3e-14) as above
     for f in ("m_a", "d_lin", "d_quad", "volume", "r_b", "mass", "r_g", "i_g", "rho", "gravity"):
         np.testing.assert_allclose(
             getattr(veh, f), getattr(want, f), rtol=1e-12, atol=1e-15, err_msg=f
@@ -877,6 +903,7 @@ def test_identify_command_writes_the_fitted_vehicle_and_its_report(
         assert lo * POSITION_STD <= r["position_rms"] <= hi * POSITION_STD, r
         assert lo * ATTITUDE_STD <= r["attitude_rms"] <= hi * ATTITUDE_STD, r
     (h,) = report["holdout_errors"]
+    # 200 intervals at 20 Hz, 200 / 20 in float64: exact to an ulp of 10 s
     assert h["log"] == held_path and h["duration_s"] == pytest.approx(LOG_S)
     assert POSITION_STD * lo <= h["position_rms"] <= HOLDOUT_FACTOR * POSITION_STD, h
     assert ATTITUDE_STD * lo <= h["attitude_rms"] <= HOLDOUT_FACTOR * ATTITUDE_STD, h
@@ -909,6 +936,8 @@ def test_identify_design_writes_a_plan_within_the_limits(tmp_path, capsys):
     data = np.array(rows[1:], float)
     d = iconfig.Design()
     assert data.shape == (round(6 * d.rate_hz) + 1, 7)
+    # k / rate_hz written with repr: steps of 0.02 s differenced from times <= 6 s, eps 6 / 0.02
+    # ~ 7e-14 relative
     np.testing.assert_allclose(np.diff(data[:, 0]), 1.0 / d.rate_hz, rtol=1e-9)
     # the limits: [identify.design] tau_max, the roll and pitch moments at most the preset's
     # restoring couple at design.MAX_TILT (z_G W - z_B B = 0.01 m x rho g V); the plan uses
@@ -918,10 +947,13 @@ def test_identify_design_writes_a_plan_within_the_limits(tmp_path, capsys):
     limit = np.array(d.tau_max)
     limit[3:5] = np.minimum(limit[3:5], couple)
     tau = data[:, 1:]
+    # |tanh| <= 1 and ramp <= 1: the limit up to a few ulp of the product (and of the couple's
+    # two float64 forms)
     assert np.all(np.abs(tau) <= d.fraction * limit * (1 + 1e-6)), np.abs(tau).max(0) / limit
     assert np.all(tau[data[:, 0] <= d.quiet_s] == 0.0)  # at rest first
     assert np.all(np.abs(tau[data[:, 0] > d.quiet_s + d.knot_s]).max(0) > 0.05 * limit)
     plan = json.loads((out / "plan.json").read_text())
+    # the couple as restoring_of's z_G W - z_B B against 0.01 B: rounding, a few eps (~1e-15)
     np.testing.assert_allclose(plan["limits"], limit, rtol=1e-9)
     assert len(plan["criterion"]) == 1 and all(np.isfinite(plan["criterion"]))
     with pytest.raises(ValueError, match="plan_1.csv.*'x'.*missing"):
@@ -1021,6 +1053,7 @@ def test_interrupted_fit_resumes_to_the_uninterrupted_result(fitted, tmp_path, c
         _run(problem, fit.programs, tmp_path, callback=interrupt)
     assert json.loads((tmp_path / "checkpoint.json").read_text())["iteration"] == cut_at
     resumed = _run(problem, fit.programs, tmp_path, resume=True)
+    # bit-identical: the same compiled programs, the state restored exactly from the checkpoint
     for field in full._fields:
         a, b = getattr(full, field), getattr(resumed, field)
         if field in ("wall_s", "compile_s"):

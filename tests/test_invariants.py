@@ -10,6 +10,8 @@ import pytest
 
 from auvjax import dynamics, integrators, kinematics, vehicle
 
+# The measured order differs from its limit by the next term of RK4's error expansion, O(h)
+# relative at h = lam dt = 0.04 to 0.16: 0.3.
 ORDER_TOL = 0.3
 #: The energy test's steps in units of the vehicle's fastest time constant 1 / lam (lam: the
 #: largest |eigenvalue| of d nu' / d nu at the start, the rate of the torque-free motion), over
@@ -37,12 +39,16 @@ def test_coriolis_does_no_work(veh):
         for inertia in (m, dynamics.rigid_body_mass(veh), veh.m_a):
             c = dynamics.coriolis(inertia, nu)
             scale = float(jnp.abs(c).max() * jnp.abs(nu).max() ** 2) + 1.0
+            # exactly 0 in exact arithmetic: float64 round-off eps (2.2e-16) times the terms'
+            # size |C| |nu|^2 and their count (36 products, and C's own products): 1e-13 scale
             assert abs(float(nu @ c @ nu)) <= 1e-13 * scale
+            # C + C^T cancels entries of size |C|: eps |C| per entry, with the same margin
             np.testing.assert_allclose(c + c.T, 0.0, atol=1e-12 * scale)
 
 
 def test_mass_matrix_symmetric_positive_definite(veh):
     m = np.asarray(dynamics.mass_matrix(veh))
+    # bit-identical: M is assembled symmetric, entry by entry from the same operands
     np.testing.assert_array_equal(m, m.T)
     assert np.linalg.eigvalsh(m).min() > 0
 
@@ -74,6 +80,8 @@ def _energy_error(veh, dt, t_final):
     n = round(t_final / dt)
     xf, _ = jax.lax.scan(lambda x, _: (integrators.rk4(f, x, dt), None), x0, length=n)
     ke = lambda nu: 0.5 * nu @ m @ nu  # noqa: E731
+    # W = B and r_B = r_G make g = 0: round-off of W - B with volume = mass / rho, eps W
+    # ~ 3e-13 for ODIN's ~1.2 kN (moments: times |r_G| < 1 m): 1e-12
     assert float(jnp.abs(dynamics.restoring(veh, xf[0])).max()) < 1e-12
     return abs(float(ke(xf[1]) - ke(x0[1]))) / float(ke(x0[1]))
 

@@ -13,6 +13,9 @@ import auvjax as A
 from auvjax import closed_loop, config, kinematics, layout
 
 #: Batched stage values equal one-vehicle values to this (same operations, float64).
+#: One right-hand side, fused differently: round-off eps (2.2e-16) times its condition (the
+#: mass matrix's solve and the gains' products, ~1e2 to 1e3): 1e-13; the atol 1e-10 is the
+#: same for components that cancel to ~0 against forces of ~1e3 N.
 BATCH_RTOL = 1e-13
 
 
@@ -49,6 +52,7 @@ def test_columns_broadcast_and_fence_identity():
     assert layout.columns(p, jnp.zeros((6, 5))).shape == (6, 1)
     x = jnp.linspace(-1.0, 1.0, 12).reshape(6, 2)
     out = jax.jit(lambda a: layout.fence(lambda: {"a": a, "b": 2 * a}, a))(x)
+    # bit-identical: the fence passes its values through, and 2 a is exact in binary
     np.testing.assert_array_equal(out["a"], x)
     np.testing.assert_array_equal(out["b"], 2 * x)
     assert layout.fence(lambda: x, None) is x

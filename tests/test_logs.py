@@ -21,8 +21,11 @@ from auvjax.io import logs
 N = 60
 #: float64 rounding of an angle wrapped on writing and unwrapped on reading, or taken through a
 #: quaternion and its rotation matrix, rad.
+#: eps (2.2e-16) times the 2 pi k added and removed (yaw up to ~8 rad) or the few operations
+#: of the rotation: ~1e-15, 1e-12.
 ANGLE_TOL = 1e-12
 #: Rounding of B f for thrusts of a few tens of N.
+#: eps times 8 products of |B| ~ 1 and |f| ~ 1e2 (std 30 N): ~1e-13, 1e-12.
 FORCE_TOL = 1e-12
 
 
@@ -109,6 +112,7 @@ def test_csv_keeps_full_precision(tmp_path):
     t, eta, tau, _, _ = _motion(4)
     eta[:, 0] = [0.1 + 0.2, 1 / 3, math.pi * 1e-7, 2.0**-40]
     log = logs.read_log(logs.write_log(tmp_path / "p.csv", t, eta, tau=tau))
+    # bit-identical: the shortest repr reads back to the same float64
     np.testing.assert_array_equal(log.eta[:, 0], eta[:, 0])
     assert "0.30000000000000004" in (tmp_path / "p.csv").read_text()
 
@@ -140,6 +144,7 @@ def test_spreadsheet_csv_reads(tmp_path):
     text = path.read_text().replace(",", " , ").replace("\n", "\r\n")
     path.write_bytes(b"\xef\xbb\xbf" + (text + "\r\n\r\n").encode())
     log = logs.read_log(path)
+    # bit-identical: the same digits, spaced and terminated differently
     np.testing.assert_array_equal(log.t, t)
     np.testing.assert_array_equal(log.tau, tau)
 
@@ -152,6 +157,7 @@ def test_force_of_a_thrust_log_through_the_odin_allocation(tmp_path):
     expected = np.array([b @ f for f in thrust])  # tau = B f, sample by sample
     np.testing.assert_allclose(logs.force(log, b), expected, rtol=0, atol=FORCE_TOL)
     tau_log = logs.read_log(logs.write_log(tmp_path / "t.npz", t, eta, tau=tau))
+    # bit-identical: a logged tau is returned as stored
     np.testing.assert_array_equal(logs.force(tau_log, None), tau)
     np.testing.assert_array_equal(logs.force(tau_log, b), tau)
 

@@ -94,6 +94,8 @@ def test_rate_formula_matches_time_derivative(gains):
         xdot, _ = A.closed_loop.rhs(system, x)
         _, vdot = jax.jvp(v, (x,), (xdot,))
         expected = lyapunov.lyapunov_rate(system.plant, system.ctrl, x.eta, x.nu, x.zf)
+        # two float64 forms of V' (jvp, closed form): eps times the cancelling terms (gains
+        # ~1e2 to 1e3 times O(1) errors, ~1e-13 of |V'|): rtol 1e-10, atol 1e-9 at V' ~ 0
         np.testing.assert_allclose(float(vdot), float(expected), rtol=1e-10, atol=1e-9)
         xdot_p, _ = A.closed_loop.rhs(printed, x)
         printed_rates.append(float(jax.jvp(v, (x,), (xdot_p,))[1]) - float(expected))

@@ -13,6 +13,8 @@ from auvjax import cli, closed_loop, config, controller, mismatch, rollouts as r
 from auvjax.batch import initial_states, rollout_batch
 
 TARGET = (8.0, 0.0, 5.0, 0.0, 0.0, 0.0)
+# RK4 keeps the equilibrium exactly (f = 0 there): what is left is the transient after 150 s,
+# decaying with the loop's slowest time constant, and the arctanh's round-off (~1e-15).
 STEADY_ATOL = 1e-6
 
 
@@ -28,6 +30,7 @@ def test_zero_spread_gives_the_nominal_plant():
     plants = mismatch.sample_plants(nominal, mismatch.Mismatch(), jax.random.PRNGKey(0), 4)
     for field in ("mass", "volume", "r_g", "m_a", "d_lin", "d_quad", "i_g"):
         a = np.asarray(getattr(plants, field))
+        # bit-identical: a zero spread multiplies by exp(0) = 1 and adds 0
         np.testing.assert_array_equal(a, np.broadcast_to(getattr(nominal, field), a.shape))
 
 
@@ -50,7 +53,8 @@ def test_sampled_plants_spread_and_stay_valid():
     for name, d in draws.items():
         assert d.std() == pytest.approx(stds[name.split("[")[0]], rel=5 / np.sqrt(2 * n)), name
         assert abs(d.mean()) < 5 * d.std() / np.sqrt(n), name
-    # one factor for all of M_A and one for both drag terms
+    # one factor for all of M_A and one for both drag terms: the ratio against exp(log(the
+    # ratio)), a few float64 ulp (eps 2.2e-16): 1e-12
     np.testing.assert_allclose(
         np.asarray(plants.m_a) / np.asarray(nominal.m_a + (nominal.m_a == 0)),
         np.exp(draws["added_mass_std"])[:, None, None] * (np.asarray(nominal.m_a) != 0),
@@ -74,6 +78,7 @@ def test_batched_systems_keep_nominal_model():
     mm = mismatch.Mismatch(mass_std=0.05, volume_std=0.05)
     plants = mismatch.sample_plants(system.model, mm, jax.random.PRNGKey(2), 3)
     batch = mismatch.batched_systems(system, plants)
+    # bit-identical: copies of the same values
     np.testing.assert_array_equal(batch.model.mass, np.full(3, float(system.model.mass)))
     np.testing.assert_array_equal(batch.plant.mass, plants.mass)
 
@@ -96,6 +101,8 @@ def test_vmap_over_parameters_equals_loop():
         plant_i = jax.tree.map(lambda a, i=i: a[i], plants)
         sys_i = dataclasses.replace(system, plant=plant_i)
         _, s_i = one(sys_i, closed_loop.initial_state(sys_i, eta0[i]), 0.01, 50, store=False)
+        # the same float64 arithmetic fused differently: eps per step, times 50 steps and the
+        # loop's gains (K_d = 300): ~1e-12, 1e-10 with the perturbed plants' conditioning
         np.testing.assert_allclose(summ.final.eta[i], s_i.final.eta, rtol=1e-10, atol=1e-12)
 
 
@@ -118,6 +125,7 @@ def test_weight_mismatch_steady_offset_by_hand():
 def test_mismatch_config_and_errors():
     cfg = config.load_config({"mismatch": {"mass_scale": 1.05, "r_g_offset": [0.0, 0.0, 0.01]}})
     system = config.build_system(cfg)
+    # one float64 product or sum each: a few ulp, inside approx's 1e-6 and allclose's 1e-7
     assert float(system.plant.mass) == pytest.approx(1.05 * 125.0)
     assert float(system.model.mass) == 125.0
     np.testing.assert_allclose(system.plant.r_g, [0, 0, 0.06])
@@ -150,6 +158,7 @@ def test_mismatch_command(tmp_path):
     assert [r["level"] for r in summary["results"]] == [0.0, 0.1]
     nominal = float(vehicle.odin().buoyancy - vehicle.odin().weight)
     zero, tenth = (r["net_buoyancy_N"] for r in summary["results"])
+    # zero spread: the nominal B - W (~45 N out of ~1.2 kN), round-off eps W / (B - W) ~ 1e-14
     assert zero["p50"] == pytest.approx(nominal, rel=1e-6) and zero["p90"] == zero["p50"]
     # the 0.1 level really perturbs its plants: at a 10 % log-normal spread of mass and volume
     # the net buoyancy of two plants moves by tens of newtons from the nominal 44.5 N and the

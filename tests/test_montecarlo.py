@@ -21,8 +21,11 @@ from auvjax.rollouts import Sample, Sim, rollout
 ETA_D = (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
 DT = 0.1
 #: float64 batch members against single rollouts: same arithmetic, only fusion may differ.
+#: eps (2.2e-16) per step, times 100 steps and the loop's gains (K_d = 300): ~1e-12, 1e-10.
 BATCH_RTOL = 1e-10
 #: JAX against the independent NumPy reference over a short horizon, float64.
+#: Both RK4 at dt = 0.01, so only round-off: eps times 100 steps and the loop's gains on the
+#: metre-sized pose, ~1e-12; 1e-9 with room for differently grouped formulas.
 REFERENCE_ATOL = 1e-9
 
 # Shapes shared by the batch test and the CLI test, so the vmapped rollout compiles once.
@@ -52,6 +55,7 @@ def test_settling_times_of_a_known_trajectory():
     t, err = _profile()
     mon = settle_monitor(ETA_D, 0.1, 0.05, 1.0, 1.0, "printed")
     st = fold(mon, _samples(t, err))
+    # sample instants of a float64 time grid: their round-off, ~1e-15, under approx's 1e-6
     assert float(st.ball) == pytest.approx(6.0)
     np.testing.assert_allclose(st.axes, [6.0, 0.0, 0.0, 2.0, 0.0, 0.0], atol=1e-12)
     assert float(st.region) == pytest.approx(3.0)  # |e| <= r1 from t = 3 on
@@ -97,6 +101,7 @@ def test_monitor_inside_a_rollout_matches_the_stored_trajectory():
     inside = (np.linalg.norm(eb[:, :3], axis=1) <= 0.5) & np.all(np.abs(eb[:, 3:]) <= 0.05, axis=1)
     last_out = np.flatnonzero(~inside)[-1]
     assert inside[-1] and last_out > 0
+    # the same sample instant (float64, approx's default rel 1e-6 to spare)
     assert settle["pose"] == pytest.approx(traj["t"][last_out + 1])
     for i, axis in enumerate(montecarlo.AXES):
         tol = 0.5 if i < 3 else 0.05
@@ -171,6 +176,7 @@ def test_statistics_of_a_synthetic_batch():
     assert stats["settled_rate"] == 0.5
     assert stats["target_set_rate"] == 0.5
     assert stats["settling_time_s"] == {"p50": 2.0, "p90": math.inf, "p99": math.inf}
+    # a float64 norm of the given errors: a few ulp under approx's default rel 1e-6
     assert stats["final_error"]["position_m"]["p50"] == pytest.approx(0.02)
     assert stats["final_error"]["position_m"]["p99"] == pytest.approx(0.3)
     assert stats["peak_abs_tau"]["surge"] == {"p50": 20.0, "p90": 30.0, "p99": 30.0}
@@ -209,6 +215,7 @@ def test_batch_of_256_equals_single_rollouts():
     )
     for i in range(256):
         traj, summ = single(initial_state(system, jnp.asarray(eta0[i])))
+        # tau and V carry the gains (~1e2 to 1e3) over the pose: atol 1e-9
         for key, arr in (("eta", traj.eta), ("nu", traj.nu), ("tau", traj.tau), ("V", traj.v)):
             np.testing.assert_allclose(res[key][i], arr, rtol=BATCH_RTOL, atol=1e-9, err_msg=key)
         np.testing.assert_allclose(res["peak_tau"][i], summ.peak_tau, rtol=BATCH_RTOL)
@@ -237,6 +244,7 @@ def test_montecarlo_command_writes_its_files(tmp_path, capsys):
     assert data["V"].shape == (n, t_len)
     assert data["diverged"].shape == (n,) and data["diverged"].dtype == bool
     np.testing.assert_array_equal(data["eta0"], montecarlo.draw_poses(n, 5, ETA_D))
+    # the float64 run starts at the drawn pose: exact up to allclose's default rtol 1e-7
     np.testing.assert_allclose(data["eta"][:, 0], data["eta0"])
     summary = json.loads((out / "summary.json").read_text())
     stats = summary["statistics"]

@@ -33,6 +33,7 @@ def test_paper_figures_plot_the_given_data(runs):
     try:
         assert set(figs) == set(plots.PAPER_FIGURES)
         for run, d in data.items():
+            # bit-identical: each line holds the run's arrays through the same NumPy expression
             lines = _lines(figs["fig06_y_error"])
             np.testing.assert_array_equal(
                 lines[f"{run}:e_y"].get_ydata(), d["eta"][:, 1] - ETA_D[1]
@@ -90,6 +91,7 @@ def test_montecarlo_figures_plot_percentiles_of_the_batch():
         eb = res["eta"][ok] - ETA_D
         med = np.median(np.linalg.norm(eb[..., :3], axis=-1), axis=0)
         lines = _lines(figs["mc_error_envelope"])
+        # the same float64 statistics recomputed: a few ulp at most, inside allclose's 1e-7
         np.testing.assert_allclose(lines["batch:position_error"].get_ydata(), med)
         ang = np.median(np.max(np.abs(eb[..., 3:]), axis=-1), axis=0)
         np.testing.assert_allclose(lines["batch:angle_error"].get_ydata(), ang)
@@ -140,10 +142,12 @@ def test_worst_members_rank_diverged_then_never_settled_then_latest():
     assert worst["indices"] == [4, 2, *latest[:2]]
     row = worst["rows"][2]
     assert row["index"] == latest[0] and row["slowest_axis"] == "psi"
+    # the same float64 norm recomputed: a few ulp, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(
         row["start_distance_m"], np.linalg.norm(eta0[latest[0], :3] - ETA_D[:3])
     )
     # the settling time was made proportional to the start distance: correlation one
+    # (exact in exact arithmetic; the float64 sums of the correlation round to ~1e-15)
     np.testing.assert_allclose(worst["batch"]["corr_settling_start_distance"], 1.0)
     assert abs(worst["batch"]["corr_settling_start_angle"]) < 1.0
 
@@ -155,6 +159,7 @@ def test_worst_members_figure_rings_the_worst_and_plots_their_errors():
     lines = _lines(fig)
     dist = np.linalg.norm(eta0[:, :3] - ETA_D[:3], axis=1)
     settled = np.isfinite(res["settle_time"]) & ~res["diverged"]
+    # the same float64 norms recomputed: a few ulp, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(lines["batch:settle"].get_xdata(), dist[settled])
     for i in worst["indices"]:
         np.testing.assert_allclose(lines[f"{i}:worst_settle"].get_xdata(), [dist[i]])
@@ -171,6 +176,7 @@ def test_small_multiples_draw_every_run_from_every_start():
     for label, res in (("paper", a), ("tuned", b)):
         for k in range(6):
             line = lines[f"{label}:{k}:path_xy"]
+            # bit-identical: the line holds the member's stored array
             np.testing.assert_array_equal(line.get_xdata(), res["eta"][k, :, 0])
             np.testing.assert_array_equal(line.get_ydata(), res["eta"][k, :, 1])
     assert f"paper {a['settle_time'][0]:.1f} s" in fig.axes[0].get_title()

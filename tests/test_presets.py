@@ -10,11 +10,15 @@ import pytest
 from auvjax import actuators, cli, dynamics, vehicle
 from auvjax.io import presets as vehicles_cli
 
-#: The ODIN table of docs/model.md prints 6-7 significant digits.
+#: The ODIN table of docs/model.md prints 6-7 significant digits (half a unit in the last
+#: printed digit: 3.9e-6 of 0.129534, 4e-7 of 1270.725; of the 5-digit 64.767 and 77.378,
+#: 7.7e-6 and 6.5e-6, which their values, 2.5e-6 and 4.1e-6 off, do not reach).
 TABLE_RTOL = 5e-6
-#: Numbers derived here from the same published inputs: rounding only.
+#: Numbers derived here from the same published inputs: rounding only (a few float64
+#: operations, a few eps (2.2e-16): ~1e-15).
 EXACT_RTOL = 1e-12
-#: The preset file stores its derived values with 6-8 significant digits.
+#: The preset file stores its derived values with 6-8 significant digits (mass, volume and
+#: inertia keep 8: half a unit in the last is at most 3e-8 of each; d_lin's 6: D_LIN_RTOL).
 FILE_RTOL = 2e-6
 #: d_lin is stored with 6 significant digits (1.57046 for 1.570455...).
 D_LIN_RTOL = 5e-6
@@ -26,8 +30,10 @@ def test_odin_matches_spec_table():
     np.testing.assert_allclose(float(v.volume), 0.129534, rtol=TABLE_RTOL)
     np.testing.assert_allclose(float(v.weight), 1226.25, rtol=TABLE_RTOL)
     np.testing.assert_allclose(float(v.buoyancy), 1270.725, rtol=TABLE_RTOL)
+    # the CG and CB and d_lin are the paper's numbers as given: exact (allclose's rtol 1e-7)
     np.testing.assert_allclose(np.asarray(v.r_g), [0, 0, 0.05])
     np.testing.assert_allclose(np.asarray(v.r_b), [0, 0, 0])
+    # the table prints 4.926, 4 digits: half a unit in the last is 1.0e-4 of it
     np.testing.assert_allclose(np.asarray(v.i_g), 4.926 * np.eye(3), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(v.m_a), np.diag([64.767] * 3 + [0] * 3), rtol=TABLE_RTOL)
     np.testing.assert_allclose(np.asarray(v.d_quad), [77.378] * 3 + [4.0] * 3, rtol=TABLE_RTOL)
@@ -48,6 +54,7 @@ def test_odin_matches_spec_formulas():
     # M_RB about the origin with r_G = [0, 0, z_g] (Fossen (2021) eq. 3.44)
     zg = 0.05
     m_rb = np.asarray(dynamics.rigid_body_mass(v))
+    # a float64 product or two: a few ulp, inside approx's default rel 1e-6
     assert m_rb[0, 4] == pytest.approx(m * zg) and m_rb[1, 3] == pytest.approx(-m * zg)
     assert m_rb[3, 3] == pytest.approx(0.4 * m * a**2 + m * zg**2)
 
@@ -68,6 +75,7 @@ def test_remus_vehicle_table_agrees_with_its_source_table(remus_source):
     np.testing.assert_allclose(float(v.mass), mass, rtol=FILE_RTOL)
     np.testing.assert_allclose(float(v.weight), s["W"], rtol=FILE_RTOL)
     np.testing.assert_allclose(float(v.buoyancy), s["B"], rtol=FILE_RTOL)
+    # copied from the file's numbers: exact (allclose's default rtol 1e-7)
     np.testing.assert_allclose(float(v.rho), s["rho"])
     np.testing.assert_allclose(np.asarray(v.r_g), [s["x_g"], s["y_g"], s["z_g"]])
     np.testing.assert_allclose(np.asarray(v.r_b), [s["x_b"], s["y_b"], s["z_b"]])
@@ -162,6 +170,7 @@ def test_vehicles_show_round_trips(name, tmp_path, capsys):
     path.write_text(text)
     loaded, original = vehicle.load_vehicle_toml(path), vehicle.preset(name)
     for field in ("mass", "r_g", "r_b", "i_g", "m_a", "d_lin", "d_quad", "volume", "rho"):
+        # the text writes repr (17 digits): the same float64 numbers, exact (1e-15: a few ulp)
         np.testing.assert_allclose(getattr(loaded, field), getattr(original, field), rtol=1e-15)
     assert text == vehicles_cli.preset_toml(name)
 
@@ -206,6 +215,7 @@ def test_bluerov2_vehicle_table_agrees_with_its_source_table(bluerov_source):
     s = bluerov_source["source"]
     assumed = s["linear_damping_assumptions"]
     v = vehicle.preset("bluerov2_heavy")
+    # copies of the printed numbers: exact up to EXACT_RTOL's rounding
     np.testing.assert_allclose(float(v.mass), s["m"], rtol=EXACT_RTOL)
     np.testing.assert_allclose(float(v.volume), s["V"], rtol=EXACT_RTOL)
     np.testing.assert_allclose(float(v.rho), s["rho"], rtol=EXACT_RTOL)
@@ -280,6 +290,7 @@ def test_bluerov2_weight_exceeds_buoyancy_as_published():
     p = {k: val for k, (val, _) in VON_BENZON.items()}
     v = vehicle.preset("bluerov2_heavy")
     expected = p["m"] * p["g"] - p["rho"] * p["g"] * p["V"]
+    # W - B cancels 132.6 N to 0.982 N: eps (2.2e-16) times 135, 3e-14 relative, in both
     assert expected == pytest.approx(0.982, rel=1e-12)
     w_minus_b = float(v.weight) - float(v.buoyancy)
     assert w_minus_b > 0.0
@@ -287,6 +298,7 @@ def test_bluerov2_weight_exceeds_buoyancy_as_published():
     # g(eta) at rest is -(W - B) in heave, so M nu' = -g(eta) pushes the vehicle down (+z); the
     # CB straight above the CG gives no moment
     g0 = np.asarray(dynamics.restoring(v, np.zeros(6)))
+    # terms of ~132 N and their moments: eps times those, ~3e-14
     np.testing.assert_allclose(g0, [0, 0, -expected, 0, 0, 0], atol=1e-12)
 
 
@@ -305,6 +317,7 @@ def test_bluerov2_thruster_layout_rebuilds_from_table_a1(bluerov_thruster_file):
     b = np.asarray(thr.b)
     assert b.shape == (6, 8)
     assert np.linalg.matrix_rank(b) == 6
+    # the directions are normalised when loaded: 1 to a few ulp
     np.testing.assert_allclose(np.linalg.norm(b[:3], axis=0), np.ones(8), rtol=1e-12)
     r = np.asarray(table["positions"])
     rotated = [_rot_z(a) @ s["r_horizontal"] for a in s["alpha"]]
@@ -312,13 +325,17 @@ def test_bluerov2_thruster_layout_rebuilds_from_table_a1(bluerov_thruster_file):
     np.testing.assert_allclose(r, rotated, atol=ANGLE_ROUNDING_ATOL)
     # exact mirror images of T1 and T5
     mirror = np.array([[1, 1, 1], [1, -1, 1], [-1, 1, 1], [-1, -1, 1]])
+    # sign flips of the same printed numbers: exact
     np.testing.assert_allclose(r[:4], mirror * s["r_horizontal"], rtol=1e-12)
     np.testing.assert_allclose(r[4:], mirror * s["r_vertical"], rtol=1e-12)
+    # the file's 16 digits of 3 pi / 2 and 3 pi / 4: a few ulp, inside approx's rel 1e-6
     assert s["beta"][2] == pytest.approx(1.5 * np.pi) and s["beta_3_printed"] == pytest.approx(
         0.75 * np.pi
     )
     e = [_rot_z(a) @ s["e_horizontal"] for a in s["beta"]] + [np.asarray(s["e_vertical"])] * 4
     d = s["sign"] * np.asarray(e)
+    # the files print 1 / sqrt(2) as 0.70710678 (1.2e-9 short), B's columns are normalised;
+    # the moments add the <= 0.25 m arm: 1e-8
     np.testing.assert_allclose(b[:3].T, d, atol=1e-8)
     np.testing.assert_allclose(b[3:].T, np.cross(r, d), atol=1e-8)
     np.testing.assert_allclose(
@@ -355,6 +372,7 @@ def test_bluerov2_pure_surge_from_horizontal_thrusters():
     b = np.asarray(thr.b)
     f = 10.0
     tau = b @ (f * np.array([-1.0, -1.0, 1.0, 1.0, 0, 0, 0, 0]))
+    # sums of four float64 products of normalised columns: a few eps of the ~30 N, ~2 N m terms
     np.testing.assert_allclose(tau[0], 2 * np.sqrt(2) * f, rtol=1e-12)
     np.testing.assert_allclose(tau[[1, 2, 3, 5]], 0.0, atol=1e-12)
     np.testing.assert_allclose(tau[4], 0.085 * tau[0], rtol=1e-12)
@@ -363,5 +381,6 @@ def test_bluerov2_pure_surge_from_horizontal_thrusters():
     # a pure surge command is met exactly, the verticals cancelling that pitch moment
     cmd = np.array([50.0, 0, 0, 0, 0, 0])
     alloc = np.asarray(actuators.allocate(thr, cmd))
+    # B B^+ cmd in float64: eps times |cmd| = 50 N and cond(B) (~10): ~1e-13
     np.testing.assert_allclose(b @ alloc, cmd, atol=1e-9)
     assert np.all(alloc <= np.asarray(thr.f_max)) and np.all(alloc >= np.asarray(thr.f_min))

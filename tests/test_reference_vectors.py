@@ -9,10 +9,15 @@ import pytest
 import reference as ref
 
 # docs/development.md: the vectors are float64 values from an independent implementation.
+# Two float64 implementations of each stage (17 digits stored): eps times the stage's
+# condition (M^-1 with cond(M) ~ 1e2, gains up to 400): ~1e-12, to 1e-9 with room for
+# formulas that group terms differently.
 RTOL = 1e-9
 # Entries that are analytically zero come out as ~1e-15 round-off in either implementation.
 ATOL = 1e-9
-# Batched and looped rollouts do the same float64 arithmetic in a different order.
+# Batched and looped rollouts do the same float64 arithmetic in a different order: eps
+# times the right-hand side's condition (~1e2) and 50 steps: 1e-12 of the value; the atol for
+# components near zero against forces ~1e3.
 BATCH_RTOL = 1e-12
 BATCH_ATOL = 1e-10
 

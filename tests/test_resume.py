@@ -99,6 +99,8 @@ def test_interrupt_then_resume_equals_uninterrupted(
         for k in z.files:
             if k == "metadata":
                 continue  # holds the creation time
+            # bit-identical: the same chunk programs on the same members, each chunk's results
+            # stored exactly, whether or not the run stopped between chunks
             assert np.array_equal(z[k], full[k]), k
     summary = json.loads((out / "summary.json").read_text())
     assert summary["statistics"] == full_summary["statistics"]
@@ -165,6 +167,7 @@ def test_sigint_in_a_real_process_then_resume(tmp_path):
     with np.load(cut / "montecarlo.npz") as a, np.load(full / "montecarlo.npz") as b:
         assert sorted(a.files) == sorted(b.files)
         for k in a.files:
+            # bit-identical: the same chunk programs on the same members, chunks stored exactly
             assert k == "metadata" or np.array_equal(a[k], b[k]), k
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (cut, full))
     assert sa["statistics"] == sb["statistics"]
@@ -268,6 +271,7 @@ def _same_results(a_dir, b_dir):
     with np.load(a_dir / "montecarlo.npz") as a, np.load(b_dir / "montecarlo.npz") as b:
         assert sorted(a.files) == sorted(b.files)
         for k in a.files:
+            # bit-identical: the same chunk programs on the same members, chunks stored exactly
             assert k == "metadata" or np.array_equal(a[k], b[k]), k
     sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a_dir, b_dir))
     assert sa["statistics"] == sb["statistics"]
@@ -360,6 +364,7 @@ def _untimed(history):
 
 def _same_run(a, b):
     """Two runs' results equal bit for bit: points, history, budget."""
+    # bit-identical: the same programs continue from the checkpoint's exact (stored) state
     for field in a._fields:
         x, y = getattr(a, field), getattr(b, field)
         if field in ("wall_s", "compile_s"):
@@ -398,6 +403,7 @@ def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_pat
     (ra, xa), (rb, xb) = _checkpoint(tmp_path / "full"), _checkpoint(cut)
     assert sorted(xa) == sorted(xb) and xa
     for k in xa:
+        # bit-identical: the same programs from the same stored state
         np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
     assert _untimed(ra.pop("history")) == _untimed(rb.pop("history")) and ra == rb
 
@@ -430,6 +436,7 @@ def test_sigkill_between_the_tuning_checkpoint_files_then_resume_the_command(tmp
     (_, xa), (_, xb) = _checkpoint(full), _checkpoint(cut)
     assert sorted(xa) == sorted(xb)
     for k in xa:
+        # bit-identical: the same programs from the same stored state
         np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
 
 

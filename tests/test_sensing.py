@@ -43,6 +43,7 @@ def test_noise_statistics():
     e, v = _samples(sensor, 3000, eta, nu)
     np.testing.assert_allclose(e.std(axis=0), [0.05] * 3 + [0.01] * 3, rtol=STD_RTOL)
     np.testing.assert_allclose(v.std(axis=0), [0.03] * 3 + [0.02] * 3, rtol=STD_RTOL)
+    # four standard errors of the mean, std / sqrt(n)
     np.testing.assert_allclose(e.mean(axis=0), eta, atol=4 * 0.05 / np.sqrt(3000))
     # pose and velocity noise are independent
     assert abs(np.corrcoef(e[:, 0], v[:, 0])[0, 1]) < 0.1
@@ -54,6 +55,7 @@ def test_zero_order_hold(period):
     eta = jnp.arange(6.0) * 0.1
     e, _ = _samples(sensor, 40, eta, jnp.zeros(6))
     changes = np.flatnonzero(np.any(np.diff(e, axis=0) != 0, axis=1)) + 1
+    # exact: step indices
     np.testing.assert_array_equal(changes, np.arange(period, 40, period))
 
 
@@ -70,6 +72,8 @@ def test_inverse_jacobian(seed):
     eta = jax.random.uniform(k1, (6,), minval=-1.0, maxval=1.0)
     nu = jax.random.normal(k2, (6,))
     eta_dot = kinematics.jacobian(eta) @ nu
+    # J^-1 (J nu) in float64: eps times cond(J) (1 / cos(theta) <= 2 at |theta| <= 1) and
+    # |nu| ~ 3: ~1e-15, 1e-12
     np.testing.assert_allclose(sensing.inverse_jacobian_apply(eta, eta_dot), nu, atol=1e-12)
 
 
@@ -84,8 +88,10 @@ def test_finite_difference_of_exact_motion():
         eta = k * dt * rate
         held = sensing.sample(sensor, jax.random.PRNGKey(0), k, dt, eta, jnp.zeros(6), *held)
     expected = sensing.inverse_jacobian_apply(held[0], rate)
+    # the difference of a linear motion is exact but for round-off: eps |eta| / (5 dt |rate|)
+    # ~ 1e-14
     np.testing.assert_allclose(held[1], expected, rtol=1e-9)
-    # angle differences wrap across +-pi
+    # angle differences wrap across +-pi (one subtraction of 2 pi: eps 2 pi ~ 1e-15)
     np.testing.assert_allclose(sensing.wrap_angle(jnp.array(2 * np.pi - 0.1)), -0.1, atol=1e-12)
 
 
@@ -105,6 +111,8 @@ def test_perfect_sensor_is_a_sampled_controller():
         _, s_p = rollout.rollout(perfect, x_p, 0.5 / n, n, store=False)
         diffs.append(float(jnp.max(jnp.abs(s_i.final.eta - s_p.final.eta))))
     assert 0 < diffs[1] < diffs[0] < 0.2
+    # first order: a quarter of dt gives a quarter of the gap, up to the next term, O(dt)
+    # relative at dt = 0.01: 0.25
     assert diffs[0] / diffs[1] == pytest.approx(4.0, rel=0.25)
 
 
@@ -121,6 +129,8 @@ def test_members_keep_their_noise_in_a_batch():
     assert not np.any(summ.diverged)
     x1 = closed_loop.with_keys(initial_states(system, eta0[1:2]), keys[1:2])
     traj1, _ = rollout_batch(system, x1, 0.01, 60)
+    # the same float64 arithmetic batched or alone: eps per step, times 60 steps and the
+    # loop's gains (~1e2): 1e-12; tau carries K_d ~ 300 more: atol 1e-9
     np.testing.assert_allclose(traj.eta[1], traj1.eta[0], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(traj.tau[1], traj1.tau[0], rtol=1e-12, atol=1e-9)
     x_same = closed_loop.with_keys(initial_states(system, eta0[:1]), keys[1:2])
@@ -154,7 +164,7 @@ def test_sensing_comparison_runs_from_one_command(tmp_path, capsys):
     data = np.load(out / "sensing.npz")
     assert data["filter_pos_error"].shape[0] == 2
     assert results.npz_metadata(out / "sensing.npz")["dtype"] == "float64"
-    # the same initial poses for the three runs: equal errors at t = 0
+    # the same initial poses for the three runs: equal errors at t = 0 (bit-identical)
     np.testing.assert_array_equal(
         data["filter_pos_error"][:, 0], data["finite_difference_pos_error"][:, 0]
     )
@@ -174,6 +184,7 @@ def test_sensing_config_section():
     )
     system = config.build_system(cfg)
     assert system.sensor.period == 4 and system.sensor.velocity == "difference"
+    # the configured 0.1, copied: exact up to allclose's default rtol 1e-7
     np.testing.assert_allclose(system.sensor.eta_std[:3], 0.1)
     with pytest.raises(ValueError, match="sensing.velocity"):
         config.build_system(config.load_config({"sensing": {"velocity": "gps"}}))
@@ -186,6 +197,7 @@ def test_default_keys_differ_per_pose():
     eta0 = jnp.array([PAPER_ETA0, [2.0, 0.0, 1.0, 0.0, 0.0, 0.0], PAPER_ETA0])
     keys = np.asarray(initial_states(system, eta0).held.key)
     assert not np.array_equal(keys[0], keys[1])
+    # bit-identical: keys derived from the same seed and pose
     np.testing.assert_array_equal(keys[0], keys[2])
     single = closed_loop.initial_state(system, jnp.asarray(PAPER_ETA0)).held.key
     np.testing.assert_array_equal(keys[0], single)

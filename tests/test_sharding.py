@@ -19,6 +19,8 @@ from auvjax import sharding
 
 DT, N_STEPS, SAVE = 0.02, 60, 20
 # Same float64 arithmetic per member; only the partitioning differs.
+# If the split program fuses differently: round-off ~1e-16 per step, times 60 steps and the
+# stable loop's amplification (gains ~1e2): 1e-12.
 RTOL, ATOL = 1e-12, 1e-12
 
 # Runs in a fresh interpreter so XLA_FLAGS is read before JAX initialises.
@@ -105,6 +107,7 @@ def test_one_and_four_host_devices_agree(tmp_path, n):
     # on 4 devices the batch really was split (the output lives on all of them), and the same
     # batch kept on one device in the same process agrees with it
     assert info4["out_devices"] == 4 and info4["unsplit_devices"] == 1
+    # the same bound: one program partitioned or not, round-off over 60 steps
     assert info4["unsplit_diff"] <= ATOL
     assert info4["shard_rows"] == [2, 2, 2, 2] and info4["shard_first"] == [0.0, 6.0, 12.0, 18.0]
     for key in one:
@@ -117,6 +120,8 @@ def test_one_and_four_host_devices_agree(tmp_path, n):
     # a real gradient, the same in both modes (a cotangent summed once per device, or not at
     # all, would differ by the device count)
     assert np.all(np.isfinite(one["g_rev"])) and np.max(np.abs(one["g_rev"])) > 1e-6
+    # one derivative summed in two orders: round-off eps times the terms summed (members x
+    # 60 steps x the loop's gains ~1e2 to 1e3) and their cancellation: rtol 1e-10
     np.testing.assert_allclose(one["g_fwd"], one["g_rev"], rtol=1e-10, atol=1e-12)
 
 
@@ -128,6 +133,7 @@ def test_padded_size(n, n_dev, expected):
 def test_pad_copies_last_member_and_trim_restores():
     tree = {"a": jnp.arange(6.0).reshape(3, 2), "b": jnp.arange(3), "c": None}
     padded = sharding.pad_batch(tree, 5)
+    # bit-identical: padding and trimming copy values
     assert padded["a"].shape == (5, 2) and padded["c"] is None
     np.testing.assert_array_equal(np.asarray(padded["a"][3:]), np.asarray([[4.0, 5.0]] * 2))
     np.testing.assert_array_equal(np.asarray(padded["b"]), [0, 1, 2, 2, 2])

@@ -17,7 +17,10 @@ import reference
 from auvjax import controller, dynamics, kinematics, lyapunov, regions, vehicle
 
 N_STATES = 128
+# the float64 bound of _close below (~1e-14), with a factor of 100 for the longer stages
 STAGE_RTOL = 1e-12
+# An independent float64 implementation, stored to 17 digits: eps times each stage's condition
+# (M^-1, cond(M) ~ 1e2; gains up to 400): ~1e-12, to 1e-9 for terms grouped differently.
 VECTOR_RTOL = 1e-9
 VECTOR_ATOL = 1e-9
 VECTORS = Path(__file__).resolve().parent / "data" / "odin_paper_vectors.json"
@@ -269,6 +272,7 @@ def test_log_cosh_is_accurate_to_a_few_ulp(dtype, ulps):
     err = np.abs(got - want) / np.maximum(np.abs(want), tiny)
     assert np.max(err) <= ulps * np.finfo(dtype).eps, (x[np.argmax(err)], np.max(err))
     slope = np.asarray(jax.jit(jax.vmap(jax.grad(lyapunov.log_cosh)))(jnp.asarray(x)))
+    # the derivative's few operations, a few ulp each, against tanh in float64: 16 ulp
     np.testing.assert_allclose(
         slope,
         np.tanh(x.astype(np.float64)),
@@ -282,6 +286,7 @@ def test_log_cosh_does_not_overflow_in_float32():
     got = lyapunov.log_cosh(x)
     assert got.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(got)))
+    # float32 against float64: a few ulp of float32 (eps32 1.2e-7): rtol 1e-6, atol 1e-7 at 0
     np.testing.assert_allclose(
         np.asarray(got),
         np.logaddexp(np.float64(x), -np.float64(x)) - np.log(2),
@@ -310,10 +315,12 @@ def test_sincos_is_accurate_to_a_few_ulp(dtype, limit, ulps):
     wide = np.longdouble if dtype == np.float64 else np.float64
     xw = x.astype(wide)
     eps = np.finfo(dtype).eps
+    # |sin|, |cos| <= 1: a few ulp of the dtype against the wider libm, absolute
     assert np.max(np.abs(s - np.sin(xw))) <= ulps * eps
     assert np.max(np.abs(c - np.cos(xw))) <= ulps * eps
     # derivative by autodiff: d sin = cos, d cos = -sin
     ds = jax.vmap(jax.grad(lambda a: kinematics.sincos(a)[0]))(jnp.asarray(x[:2000]))
+    # the derivative is the polynomial cosine: the same few ulp, with a factor of 2
     np.testing.assert_allclose(np.asarray(ds), np.cos(xw[:2000]), rtol=0, atol=4 * eps)
     bad = np.asarray(kinematics.sincos(jnp.asarray([np.nan, np.inf, -np.inf], dtype)))
     assert np.all(np.isnan(bad))

@@ -53,6 +53,8 @@ def test_subset_table_is_the_pseudo_inverse_of_the_free_columns(odin):
     for s in _free_sets(8, rng, 40):
         free = ((s >> np.arange(8)) & 1) == 0
         want = np.linalg.pinv(b * free, rcond=1e-10)
+        # the table's damping biases it by ~REL_DAMPING (1.5e-8) times the entries' size and the
+        # free set's conditioning (up to ~1e2): 1e-6
         np.testing.assert_allclose(table[:, :, s], want, atol=1e-6)
         assert np.all(table[~free, :, s] == 0.0)
 
@@ -84,6 +86,7 @@ def test_reachable_forces_are_reproduced(odin):
     beyond = np.max(np.abs(np.asarray(odin.b_pinv) @ tau), axis=0) > 150.0
     assert 0.3 < beyond.mean() < 0.9  # both cases are exercised
     err = np.max(np.abs(np.asarray(odin.b) @ f - tau), axis=0)
+    # B B^+ tau in float64: eps (2.2e-16) times |tau| ~ 1e3 and cond(B) ~ 10: ~1e-12, 1e-10
     assert np.all(err[~beyond] < 1e-10)
     assert np.all(err[beyond] < 1e3 * REL_DAMPING * np.max(np.abs(tau), axis=0)[beyond])
     assert np.all(np.abs(f) <= 150.0)
@@ -143,11 +146,13 @@ def test_gradients_through_the_thruster_path_agree(odin):
     rev = jax.jit(jax.jacrev(g))(x)
     fd = _central_difference(jax.jit(g), x, FD_STEP)
     assert np.all(np.isfinite(fwd)) and np.all(np.isfinite(rev))
+    # one Jacobian of a few matrix products, in two orders: a few eps times |B| |B^+|: 1e-12
     np.testing.assert_allclose(fwd, rev, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(fwd, fd, rtol=GRAD_RTOL, atol=GRAD_ATOL)
     # the clipped lag state of thruster 2 passes nothing to the force; the others do
     d_tau_d_thrust = np.asarray(fwd[:6, 6:])
     assert np.all(d_tau_d_thrust[:, 2] == 0.0)
+    # the slope of a linear map is B itself, to a few ulp (allclose's default rtol 1e-7)
     np.testing.assert_allclose(np.delete(d_tau_d_thrust, 2, 1), np.delete(odin.b, 2, 1))
 
 
@@ -162,11 +167,13 @@ def test_gradient_with_every_thruster_saturated_is_finite(odin, saturation):
     act, g = _path(odin, saturation, 1e5)
     tau_cmd = jnp.asarray([4e4, -3e4, 5e4, 2e4, -2e4, 3e4])
     f = np.asarray(actuators.commanded_thrust(act, tau_cmd))
+    # clipped to the limit: exact up to allclose's default rtol 1e-7
     np.testing.assert_allclose(np.abs(f), 150.0)  # the case under test
     x = jnp.concatenate([tau_cmd, jnp.full(8, 400.0)])
     for jac in (jax.jacfwd(g), jax.jacrev(g)):
         j = np.asarray(jax.jit(jac)(x))
         assert np.all(np.isfinite(j))
+        # exact zeros through the clips; the lag's -1 / t_lag to a few ulp (rtol 1e-7)
         np.testing.assert_array_equal(j[:6], 0.0)  # the force responds to nothing
         np.testing.assert_array_equal(j[6:, :6], 0.0)  # the thrust commands are pinned
         np.testing.assert_allclose(j[6:, 6:], -np.diag(1.0 / np.asarray(odin.t_lag)))
@@ -184,6 +191,7 @@ def test_tanh_saturation_keeps_a_useful_gradient(odin):
         tau_cmd = jnp.asarray(depth * tau_max * np.array([1, -1, 1, -1, 1, 1]))
         jac = np.asarray(jax.jacfwd(lambda t: actuators.apply(act, t)[0])(tau_cmd))
         slope = 1.0 / np.cosh(depth) ** 2
+        # tanh's slope in float64 through B B^+ (= I to eps cond(B) ~ 1e-15): 1e-12
         np.testing.assert_allclose(jac, np.diag(np.full(6, slope)), atol=1e-12)
         assert np.all(np.diag(jac) > 0)
     clip = actuators.make_actuator("clip", tau_max, odin)
@@ -233,6 +241,8 @@ def test_rollout_gradient_through_thrusters_agrees():
         axis=1,
     )
     assert np.all(np.isfinite(fwd)) and np.any(fwd != 0)
+    # one derivative summed in two orders over the rollout: eps times the steps and the
+    # gains' products (~1e2 to 1e3), ~1e-12: 1e-9
     np.testing.assert_allclose(rev, fwd, rtol=1e-9, atol=1e-14)
     np.testing.assert_allclose(fd, fwd, rtol=ROLLOUT_RTOL, atol=ROLLOUT_ATOL)
 
@@ -261,6 +271,8 @@ def test_float32_allocation_under_heavy_saturation(scale):
     f32 = f32_raw.astype(np.float64)
     lo32, hi32 = np.asarray(t32.f_min)[:, None], np.asarray(t32.f_max)[:, None]
     assert np.all(f32_raw <= hi32) and np.all(f32_raw >= lo32)
+    # on a limit to float32's rounding (eps32 1.2e-7, a few ulp): 1e-6; reproduced to the
+    # damping's bias REL_DAMPING (1.5e-8) of |tau| in float64: 1e-9
     at64 = np.isclose(np.abs(f64), f_max, rtol=1e-6)
     at32 = np.isclose(np.abs(f32), f_max, rtol=1e-6)
     assert at64.mean() > 0.3

@@ -19,8 +19,10 @@ from auvjax.rollouts import rollout
 from tuning import config as tconfig, cost, params, report, run, sampling
 
 #: float64 agreement of the monitor's integrals with trapezoid sums over the stored trajectory
+#: (the same 61 samples summed in two orders, positive terms: ~61 eps (2.2e-16) ~ 1e-14)
 COST_RTOL = 1e-10
-#: float64 round trip of the parametrisation
+#: float64 round trip of the parametrisation (a few ulp through log, logit and sigmoid, times
+#: log(hi / lo) <= 9.2 of the log scale: ~1e-14)
 ROUNDTRIP_RTOL = 1e-12
 
 
@@ -37,6 +39,7 @@ def test_parametrisation_stays_inside_bounds_and_inverts(name):
     lo, hi = getattr(tuning.Tuning().bounds, name)
     theta = jnp.asarray([-60.0, -5.0, 0.0, 5.0, 60.0], jnp.float64)
     v = np.asarray(params.to_value(theta, lo, hi))
+    # at |theta| = 60 the sigmoid is 0 or 1: lo and lo exp(log(hi / lo)) to a few ulp
     assert np.all(v >= lo * (1 - 1e-12)) and np.all(v <= hi * (1 + 1e-12)) and np.all(v > 0)
     assert np.all(np.diff(v) > 0)  # monotone, so the inverse exists
     mid = np.geomspace(lo, hi, 7)[1:-1]
@@ -70,6 +73,7 @@ def test_apply_sets_gains_and_region_k_per_axis():
     # the written keys load back through the scenario config and rebuild the same gains
     cfg = scenario.load_config(params.as_config(space, theta, system))
     rebuilt = scenario.build_system(cfg, jnp.float64)
+    # the config passes decode's float64 values on unchanged: the round trip above (~1e-14)
     np.testing.assert_allclose(rebuilt.ctrl.gains.k_d, vals["k_d"], rtol=1e-9)
     np.testing.assert_allclose(rebuilt.ctrl.regions[0].k, 20.0, rtol=1e-9)
 
@@ -94,6 +98,8 @@ def test_cost_monitor_equals_trapezoid_sums_of_the_stored_trajectory():
     pr = tuning.make_problem(system, params.space_of(sec), cs)
     res = cost.member(system, eta0, cs, pr.cost_mon, pr.settle_mon, checkpoint=False)
     T = cs.n_steps * cs.dt
+    # cost.member rolls out the reverse-mode form of the same RK4 steps: float64 rounding
+    # ~1e-16 per step, times 60 steps and the loop's amplification, doubled in the squares
     np.testing.assert_allclose(res.cost, 2 / T**2 * want_err + want_tq / T, rtol=1e-9)
     assert not bool(res.diverged)
 
@@ -109,6 +115,7 @@ def test_cost_vanishes_at_rest_on_target_and_divergence_is_penalised_finitely():
     eta_d = system.ctrl.eta_d
     eta0 = jnp.stack([eta_d, eta_d.at[4].set(1.565)])  # second: pitch past the singularity limit
     r = ev(theta, eta0, None)
+    # at rest tau - g is 0 or eps |g| (~1e-14 N) over torque_scale (1e3 N), squared: ~1e-34
     assert abs(float(r.cost[0])) < 1e-20 and bool(r.settled[0])
     assert bool(r.diverged[1]) and float(r.cost[1]) == cs.divergence_cost
     assert np.all(np.isfinite(np.asarray(r.cost)))
@@ -125,6 +132,7 @@ def test_pose_and_model_draws_are_seeded_and_separate():
     np.testing.assert_array_equal(a, b)
     assert not np.allclose(a, c)
     d = np.linalg.norm(np.asarray(a[:, :3] - eta_d[:3]), axis=1)
+    # the float64 norm of an offset scaled to its radius: a few ulp of 8 m
     assert d.min() >= 1.0 - 1e-12 and d.max() <= 8.0 + 1e-12
     assert np.abs(np.asarray(a[:, 3:] - eta_d[3:])).max() <= 0.3
 
@@ -158,6 +166,7 @@ def test_perturbed_vehicles_draw_every_spread_uniformly_and_independently():
     }
     for name, f in factors.items():
         x = SPREADS[name]
+        # the factor read back as a quotient of float64 fields: a few ulp of 1
         assert 1 - x - 1e-12 <= f.min() and f.max() <= 1 + x + 1e-12, name
         sd = x / np.sqrt(3.0)
         assert abs(f.mean() - 1.0) < 4 * sd / np.sqrt(n), name
@@ -166,12 +175,14 @@ def test_perturbed_vehicles_draw_every_spread_uniformly_and_independently():
         for field, base in scaled[name]:
             b = np.asarray(base)
             want = f.reshape((n,) + (1,) * b.ndim) * b
+            # one product on each side and the quotient f: a few ulp (eps 2.2e-16)
             np.testing.assert_allclose(np.asarray(field), want, rtol=1e-12, atol=0, err_msg=name)
     z = np.stack([(f - f.mean()) / f.std() for f in factors.values()])
     corr = z @ z.T / n
     off = corr[~np.eye(4, dtype=bool)]
     assert np.all(np.abs(off) < 4 / np.sqrt(n)), corr
     for field in ("r_g", "r_b", "rho"):
+        # bit-identical: copies of the nominal
         np.testing.assert_array_equal(
             np.asarray(getattr(v, field)),
             np.broadcast_to(np.asarray(getattr(nom, field)), np.shape(getattr(v, field))),
@@ -189,9 +200,11 @@ def test_the_one_perturbation_of_robust_tuning_and_the_mismatch_study_agree():
     mine = sampling.perturbed_plant(stacked, f)
     theirs = mismatch.perturb(nom, mass=1.02, volume=0.98, added_mass=0.9, damping=1.25)
     for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(theirs), strict=True):
+        # bit-identical: perturbed_plant calls mismatch.perturb with the same factors
         np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b))
     cfg = scenario.load_config(overrides=["mismatch.mass_scale=1.1"])
     plant = scenario.build_system(cfg, jnp.float64).plant
+    # one float64 product on each side: half an ulp each (1.1e-16), inside 1e-15
     np.testing.assert_allclose(np.asarray(plant.i_g), 1.1 * np.asarray(nom.i_g), rtol=1e-15)
     np.testing.assert_allclose(float(plant.mass), 1.1 * float(nom.mass), rtol=1e-15)
 
@@ -212,6 +225,7 @@ def test_same_seed_same_gains_and_other_seed_differs(adam_plan, tmp_path):
     pr, settings, plan = adam_plan
     a = run.tune(pr, settings, tmp_path / "a", progress=False, plan=plan)
     b = run.tune(pr, settings, tmp_path / "b", progress=False, plan=plan)
+    # bit-identical: the same compiled programs on the same seeded draws
     for k in a.best_theta:
         np.testing.assert_array_equal(a.best_theta[k], b.best_theta[k])
     assert a.history[-1]["values"] == b.history[-1]["values"]
@@ -264,6 +278,7 @@ def test_an_interrupted_run_resumes_in_process_to_the_same_gains(adam_plan, tmp_
     ck = json.loads((tmp_path / "checkpoint.json").read_text())
     assert ck["iteration"] == 2 and ck["metadata"] == meta
     resumed = run.tune(pr, settings, tmp_path, resume=True, progress=False, plan=plan)
+    # bit-identical: the checkpoint stores the state exactly, the draws are keyed by iteration
     for k in full.best_theta:
         np.testing.assert_array_equal(resumed.best_theta[k], full.best_theta[k])
         np.testing.assert_array_equal(resumed.last_theta[k], full.last_theta[k])
@@ -357,6 +372,7 @@ def test_tune_command_writes_loadable_gains_and_figures(tmp_path, capsys):
     assert set(gains["controller"]) == {"k_d", "k_v", "lam", "delta", "alpha"}
     cfg = scenario.load_config(out / "gains.toml")
     for k, v in gains["controller"].items():
+        # TOML and JSON both write repr (17 digits): the same float64, exact
         assert getattr(cfg.controller, k) == pytest.approx(v, rel=1e-12)
     summary = json.loads((out / "tune.json").read_text())
     rows = summary["tables"]["heldout_nominal"]
@@ -454,6 +470,9 @@ def test_baseline_in_parts_equals_one_program(monkeypatch, method):
         runs[parts] = run.baseline(pr, settings, 6 * lam, "cmaes", progress=False)
     one, two = runs[1], runs[2]
     assert len(one.history) == len(two.history) == 4
+    # the same float64 member costs from a program over fewer members (rounding ~1e-16 per
+    # step, times 20 steps and the gains: ~1e-12), the means summed in another order; the
+    # search ranks the same costs, so it draws and keeps the same gains: 1e-9
     for key in ("heldout_cost", "train_cost"):
         got = [h[key] for h in two.history[1:]]
         np.testing.assert_allclose(got, [h[key] for h in one.history[1:]], rtol=1e-9, err_msg=key)
@@ -483,7 +502,10 @@ def test_an_adaptive_tuning_method_integrates_at_the_scenarios_tolerances():
     loose = costs(1e-2, 1e-2)
     tight = costs(1e-10, 1e-12)
     assert cost.settings_of(sec.cost, None, Sim(rtol=1e-2, atol=1e-3)).atol == 1e-3
+    # Tsit5 at rtol 1e-2 errs by far more than 1e-6 of the cost: the tolerances take effect
     assert abs(loose[0] - tight[0]) > 1e-6 * tight[0], (loose, tight)
+    # the two forms take the same accepted steps (the controller sees the same error norms to
+    # rounding): float64 rounding of the states and of the 41 samples' sums, ~1e-13
     np.testing.assert_allclose(tight[1], tight[0], rtol=1e-10)
     np.testing.assert_allclose(loose[1], loose[0], rtol=1e-10)
 
@@ -498,6 +520,8 @@ def test_a_start_on_a_bound_begins_just_inside_and_one_outside_is_refused():
         theta = params.encode(space, {"lam": edge, "k_d": 300.0}, jnp.float64)
         v = float(params.decode(space, theta)["lam"])
         assert np.isfinite(float(theta["lam"])) and lo < v < hi
+        # EDGE (1e-6) of the log-range inside moves v by log(hi / lo) EDGE = 4.6e-6 (lam: hi / lo
+        # = 100), the float32 edge one ulp (1.2e-7) more
         np.testing.assert_allclose(v, edge, rtol=1e-4)
     with pytest.raises(ValueError, match="tuning.bounds.lam"):
         params.encode(space, {"lam": hi * 1.01, "k_d": 300.0}, jnp.float64)

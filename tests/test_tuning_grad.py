@@ -20,14 +20,18 @@ from auvjax import make_system, odin, paper_controller
 from tuning import cost, params
 
 #: reverse vs forward mode, relative to the gradient's norm: both are exact derivatives of the
-#: same float64 program and differ by rounding only
+#: same float64 program and differ by rounding only: eps (2.2e-16) times the terms summed over
+#: the rollout's steps and the loop's gains (~1e2 to 1e3), ~1e-12 of the norm: 1e-10
 MODE_RTOL = 1e-10
 #: either mode vs central finite differences, per component: the truncation error of the
 #: differences (FD_STEP^2 times the third derivative) is relative to the component; rounding of
 #: the cost (~1e-16 of it) over the step gives an absolute floor, FD_ATOL of the gradient's norm
+#: At FD_STEP = 1e-5: truncation h^2 ~ 1e-10 times the third derivative (1e-6 leaves four
+#: orders for its size), rounding eps |cost| / h ~ 2e-11 (1e-8 of the norm above it).
 FD_RTOL = 1e-6
 FD_ATOL = 1e-8
-#: absolute floor for gradients that vanish (the pose at rest on the target)
+#: absolute floor for gradients that vanish (the pose at rest on the target): 0 up to the
+#: round-off of a zero error times the gains, ~1e-16 x 1e3
 GRAD_ATOL = 1e-12
 #: central-difference step in the unconstrained parameters
 FD_STEP = 1e-5
@@ -108,6 +112,7 @@ def test_reverse_equals_forward_equals_finite_differences(problem, pose):
     assert rev.shape == (problem.space.size,)
     assert np.all(np.isfinite(rev)) and np.all(np.isfinite(fwd))
     assert not bool(res.diverged[0])
+    # the same float64 cost from the two modes' programs: round-off over the rollout, ~1e-14
     assert float(c_rev) == pytest.approx(float(c_fwd), rel=1e-12)
     scale = max(np.linalg.norm(fwd), GRAD_ATOL)
     np.testing.assert_allclose(rev, fwd, rtol=0, atol=MODE_RTOL * scale)
@@ -130,6 +135,7 @@ def test_diverged_member_contributes_zero_gradient_not_nan(problem, mode):
     assert bool(res.diverged[0])
     assert float(c) == problem.cs.divergence_cost
     flat = _flat(g, problem.space.names)
+    # exact: a diverged member's gradient is set to zero
     np.testing.assert_array_equal(flat, np.zeros_like(flat))  # finite: zero, not NaN
 
 
@@ -242,6 +248,7 @@ def test_realistic_problem_gradient():
     for e in eta0:
         tau0 = rollout_first_sample(ideal, closed_loop.initial_state(ideal, e))
         f0 = np.asarray(actuators.commanded_thrust(sys.actuator, jnp.asarray(tau0)[:, None]))
+        # a thrust on its limit thrust_max = 60 N: the limit itself, to a few ulp of rescaling
         assert np.isclose(np.abs(f0[:, 0]), 60.0, rtol=1e-12).sum() >= 4, f0
     _check_forward_against_differences(problem, theta, eta0, plants)
 

@@ -19,10 +19,13 @@ from tuning import checkpoint, members, run
 from tuning.methods import gradient, solvers
 
 #: residual-form derivatives vs central finite differences, relative to the largest entry
+#: (float64, FD_STEP = 1e-5: truncation h^2 ~ 1e-10 times the third derivative, rounding
+#: eps |r| / h ~ 2e-11; 1e-5 leaves room for the third derivative's size)
 FD_RTOL = 1e-5
 #: central-difference step in the unconstrained parameters
 FD_STEP = 1e-5
-#: the two forms of the cost and gradient agree to round-off (float64)
+#: the two forms of the cost and gradient agree to round-off (float64): eps times the terms
+#: summed (steps x members, gains ~1e2 to 1e3), ~1e-12: 1e-10
 FORM_RTOL = 1e-10
 
 
@@ -58,6 +61,8 @@ def test_residual_form_and_gauss_newton_matrix_equal_finite_differences(small64)
 
     # the cost is the sum of squared residuals, and both forms give the same gradient
     np.testing.assert_allclose(float(lin_r.cost), float(lin_m.cost), rtol=FORM_RTOL)
+    # the gradient as 2 J^T r against the reverse-mode one: round-off times the cancellation
+    # in J^T r (terms of |J| |r| summing to a smaller gradient): 1e-8
     np.testing.assert_allclose(lin_r.grad, lin_m.grad, rtol=1e-8, atol=1e-12)
 
     @jax.jit
@@ -79,6 +84,7 @@ def test_residual_form_and_gauss_newton_matrix_equal_finite_differences(small64)
     # the line search's value function differentiates to the same gradient (custom_vjp)
     f = solvers._value_fn(pr, unravel)
     g = jax.jit(jax.grad(f))(x, eta0, None)
+    # the custom_vjp returns the same float64 gradient, by another program: round-off, 1e-10
     np.testing.assert_allclose(g, lin_m.grad, rtol=1e-10, atol=1e-14)
 
 
@@ -89,6 +95,7 @@ def test_lm_direction_solves_the_damped_normal_equations():
     dx = np.asarray(solvers.lm_direction(jnp.asarray(grad), jnp.asarray(gn), jnp.asarray(mu)))
     d = np.diag(gn)
     lhs = (gn + np.diag(mu * d + solvers.LM_RIDGE * d.max())) @ dx
+    # a float64 solve: residual eps cond |grad| with cond <~ 1e3 for this 7 x 4 system, ~1e-13
     np.testing.assert_allclose(lhs, -grad, rtol=1e-5, atol=1e-6)
 
 
@@ -133,12 +140,15 @@ def test_lm_solves_a_least_squares_problem_in_its_box_and_rejects_bad_steps():
     z_star = np.array([0.3, 0.55, 0.8])
     lin_at = _box_linear_problem(z_star)
     sv, state, pt, costs = _run_lm(lin_at, 3, 6)
+    # Gauss-Newton through the sigmoid converges quadratically: after 6 iterations only the
+    # initial damping's 1e-6 bias (and the solve's round-off, ~1e-14) is left
     np.testing.assert_allclose(jax.nn.sigmoid(state.x), z_star, rtol=0, atol=1e-6)
     assert all(b <= a for a, b in zip(costs, costs[1:], strict=False))
     # a linearisation that claims a higher cost is rejected: x and cost stay, mu grows
     worse = lin_at(pt)._replace(cost=state.cost + 1.0)
     new, info, _ = sv.update(state, worse, jnp.asarray(False), jnp.asarray(False))
     assert not bool(info["accepted"]) and float(new.mu) > float(state.mu)
+    # bit-identical: a rejected step keeps x
     np.testing.assert_array_equal(new.x, state.x)
 
 
@@ -172,6 +182,7 @@ def test_checkpoint_keeps_a_host_solvers_state_numpy(tmp_path):
     _, (loaded, pt, n, f), best = checkpoint.load(tmp_path, carry, x)
     for new, old in zip(loaded, state, strict=True):
         assert isinstance(new, np.ndarray) and new.dtype == old.dtype, (new, old)
+        # bit-identical: the checkpoint stores the arrays exactly
         np.testing.assert_array_equal(new, old)
     assert isinstance(pt, jax.Array) and pt.dtype == jnp.float32
     assert (n, f) == (7, 0.25) and type(n) is int and type(f) is float
@@ -194,6 +205,8 @@ def test_lm_holds_an_unknown_on_its_bound():
     b = a @ z_star + 0.1 * q[:, 3]
     free = [0, 2]
     zf = np.linalg.lstsq(a[:, free], b - a[:, 1] * (1.0 - solvers.LM_BOX_EPS), rcond=None)[0]
+    # the bound unknown sits within 3 LM_BOX_EPS (3e-6) of 1, not at 1 - LM_BOX_EPS: the free
+    # ones move by that times the least-squares solve's gain (~1): 1e-5
     np.testing.assert_allclose(z[free], zf, rtol=0, atol=1e-5)
     assert all(b_ <= a_ for a_, b_ in zip(costs, costs[1:], strict=False))
 
@@ -231,6 +244,7 @@ def test_history_records_compile_times_and_the_split_of_each_iteration(small, tm
     pr, settings = small
     res = run.tune(pr, settings, tmp_path, progress=False)
     saved = json.loads((tmp_path / "history.json").read_text())
+    # JSON keeps float64 to 17 digits: equal up to approx's default rel 1e-6
     assert saved["compile_s"] == pytest.approx(res.compile_s)
     entries = saved["iterations"][1:]
     assert len(entries) == settings.iterations
@@ -274,6 +288,8 @@ def test_linearisation_in_parts_tunes_as_one_call(monkeypatch):
     one = run.tune(pr, settings, progress=False)
     monkeypatch.setattr(gradient, "lin_parts", lambda settings, n: 2)
     two = run.tune(pr, settings, progress=False)
+    # the float32 per-member values are the same programs' on the same members; only the mean
+    # of the parts' means rounds differently (float64 on the host, ~1e-16): 1e-9
     for a, b in zip(one.history, two.history, strict=True):
         for k in ("train_cost", "heldout_cost"):
             if a.get(k) is None:

@@ -23,9 +23,13 @@ from tuning.methods import minmax, worst as worst_methods
 ROOT = Path(__file__).resolve().parents[1]
 #: Central-difference step in unit coordinates (1 unit = 8 m of position, 0.3 rad of angle) and
 #: the tolerance relative to the gradient's norm: truncation ~ step^2, rounding ~ eps / step.
+#: (float64: h^2 ~ 1e-10 times the third derivative, eps / h ~ 2e-11: 1e-6)
 FD_STEP = 1e-5
 GRAD_RTOL = 1e-6
 #: The worst case simulated again (a different program form, float32): round-off only.
+#: eps32 (1.2e-7) per step, times the steps and the loop's gains: 1e-4.
+#: (SHORT: 40 steps; the search's float32 monitor sums 41 samples where the re-simulation sums
+#: in float64: a few 1e-6 of the cost, more where tau - g cancels, eps32 |tau| / |tau - g|.)
 RESIM_RTOL = 1e-4
 #: A short horizon keeps each compile and rollout to seconds.
 SHORT = {"cost.t_final": 2.0, "cost.dt": 0.05, "cost.segment": 10}
@@ -115,6 +119,8 @@ def _check(rev, fwd, cd):
     for r, f, c in zip(rev, fwd, cd, strict=True):
         scale = np.linalg.norm(r)
         assert scale > 0
+        # forward against reverse: one float64 derivative accumulated in two orders, rounding
+        # ~1e-16 times the steps' terms, far under GRAD_RTOL; differences: GRAD_RTOL above
         np.testing.assert_allclose(f, r, rtol=0, atol=GRAD_RTOL * scale)
         np.testing.assert_allclose(c, r, rtol=0, atol=GRAD_RTOL * scale)
 
@@ -127,18 +133,22 @@ def test_projection_keeps_cases_in_the_set():
     p = np.asarray(worst.project(sp, z))
     r = np.linalg.norm(p[:, :3] - np.asarray(sp.eta_d[:3]), axis=1)
     lo, hi = sp.box()
+    # float64 rounding of the rescaled offset's norm and of the clip: a few ulp of 8 m
     assert np.all(r >= sp.distance[0] - 1e-12) and np.all(r <= sp.distance[1] + 1e-12)
     assert np.all(p[:, 3:] >= lo[3:] - 1e-12) and np.all(p[:, 3:] <= hi[3:] + 1e-12)
     # the direction of the offset is kept, and the projection is the identity on the set
     off, off_p = np.asarray(z)[:, :3] - sp.eta_d[:3], p[:, :3] - sp.eta_d[:3]
     cos = np.sum(off * off_p, axis=1) / (np.linalg.norm(off, axis=1) * r)
+    # float64 cosines of parallel vectors: a few eps
     np.testing.assert_allclose(cos, 1.0, atol=1e-12)
     inside = worst.draw(sp, jax.random.PRNGKey(1), 50, jnp.float64)
+    # inside the scale is clip(r) / r = 1 to an ulp: a few ulp of the 8 m offsets
     np.testing.assert_allclose(np.asarray(worst.project(sp, inside)), inside, atol=1e-12)
     # a zero offset goes to the near edge of the shell, not to NaN
     at_target = jnp.asarray(np.r_[sp.eta_d, np.ones(sp.dim - 6)])[None]
     q = np.asarray(worst.project(sp, at_target))
     assert np.isfinite(q).all()
+    # p_d + [lo, 0, 0] less p_d: a few ulp of |p_d| ~ 9 m, inside isclose's default rtol 1e-5
     assert np.isclose(np.linalg.norm(q[0, :3] - sp.eta_d[:3]), sp.distance[0])
 
 
@@ -155,6 +165,8 @@ def test_projected_search_gradient_equals_forward_and_differences():
     # the radial component is projected away: no gradient along the offset outside the shell
     radial = np.asarray(u[:3]) / np.linalg.norm(u[:3])
     for r in rev:
+        # zero in exact arithmetic (the projection is constant along the ray): the float64
+        # reverse pass's rounding, ~1e-16 of the chain's terms, far under GRAD_RTOL
         assert abs(r[:3] @ radial) < GRAD_RTOL * np.linalg.norm(r)
 
 
@@ -166,6 +178,8 @@ def test_objective_gradients_through_the_thruster_path():
     pr = _problem("cost", actuated=True, current=True, plant=True, gains=dict(k_d=20.0))
     z = jnp.asarray([8.9, 0.7, 5.4, 0.31, 0.05, 0.27, 0.11, -0.07, 0.04, 1.01, 0.93, 1.12, 0.995])
     u = worst.to_unit(pr.space, z)
+    # an interior point: the projection's scale clip(r) / r = 1 and the clips leave z, to an
+    # ulp or two, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(worst.project(pr.space, z), z)  # an interior point
     rev, fwd, cd, at_u = _jacobians(pr, objectives, u)
     _check(rev, fwd, cd)
@@ -180,9 +194,11 @@ def test_worst_case_resimulates_to_the_reported_value():
         res = run.search_worst(pr, method, 8, batch=4, progress=False, starts=4)
         assert res.rollouts == 8 and len(res.curve) == 2
         e = report.worst_entry(pr, res)
+        # the search's float32 value against the float64 re-simulation: RESIM_RTOL
         assert e["rel_diff"] < RESIM_RTOL, e
         # the reported case lies in the set and its curve never decreases
         r = np.linalg.norm(np.asarray(e["eta0"][:3]) - np.asarray(pr.space.eta_d[:3]))
+        # the float32 projection: eps32 (1.2e-7) of positions up to ~17 m, ~2e-6 m
         assert pr.space.distance[0] - 1e-5 <= r <= pr.space.distance[1] + 1e-5
         ys = [c[1] for c in e["curve"]]
         # the curve's last value is a fresh plain re-simulation of the reported case
@@ -197,6 +213,7 @@ def test_worst_case_resimulates_to_the_reported_value():
             k = jax.random.fold_in(key, c) if method == "random" else key
             zs = np.asarray(worst.draw(pr.space, k, 4, pr.dtype))
             so_far = max(so_far, *(worst.resimulate(pr, z)["cost"] for z in zs))
+            # the search's float32 values against float64 re-simulations: RESIM_RTOL
             assert abs(ys[c] - so_far) <= RESIM_RTOL * abs(so_far), (method, c, ys, so_far)
         if method == "gradient":
             # the ascent climbs: one projected step from the starts finds a case worse than
@@ -251,6 +268,8 @@ def test_peak_thrust_is_the_least_norm_thrust_of_the_force():
     z = jnp.asarray([[8.9, 0.7, 5.4, 0.31, 0.05, 0.27]])
     v = worst.values(pr, z)
     again = worst.resimulate(pr, np.asarray(z[0]))
+    # float64: the monitors against NumPy on the stored trajectory of a separate rollout,
+    # rounding ~1e-16 per step times 40 steps and the loop's amplification: ~1e-13
     np.testing.assert_allclose(float(v.peak_thrust[0]), again["peak_thrust"], rtol=1e-10)
     np.testing.assert_allclose(float(v.cost[0]), again["cost"], rtol=1e-10)
     np.testing.assert_allclose(float(v.settle[0]), again["settle"], rtol=1e-10)
@@ -277,6 +296,8 @@ def test_thrust_cost_monitor_equals_its_residuals():
     res = members.results(pr, members.broadcast(theta, 2), eta0)
     r = members.residuals(pr, members.broadcast(theta, 2), eta0)
     assert r.r.shape[-1] == 6 + 2 * system.actuator.thrusters.n
+    # float64: the monitor's sum against the stored residuals' squares of a separate rollout,
+    # rounding ~1e-16 per step times 40 steps, the 41 x 22 positive terms: ~1e-13
     np.testing.assert_allclose(res.cost, np.sum(np.asarray(r.r) ** 2, axis=(1, 2)), rtol=1e-10)
     no_sat = tuning.make_problem(system, space, cs._replace(w_saturation=0.0))
     lower = members.results(no_sat, members.broadcast(theta, 2), eta0).cost
@@ -369,6 +390,9 @@ def test_divergence_penalty_gradient_near_the_singularity():
     g_on, g_pen = g[0], g[0] - g[1]
     assert np.all(np.isfinite(g_on)) and np.linalg.norm(g_pen) > 1e-3 * abs(pen)
     cd = (vals[:d, 0] - vals[d : 2 * d, 0]) / (2 * FD_STEP)
+    # central differences at FD_STEP: truncation h^2 = 1e-10 times the third derivative over
+    # the first, large where the penalty's 8th power steepens (1e-5 admits 1e5), rounding
+    # eps |cost| / h ~ 2e-11 |cost|
     np.testing.assert_allclose(g_on, cd, rtol=0, atol=1e-5 * np.linalg.norm(g_on))
 
 
@@ -385,10 +409,14 @@ def test_divergence_penalty_monitor_equals_residuals_and_stored_sum():
     res = jax.jit(lambda th, e: members.results(pr, members.broadcast(th, 2), e))(theta, eta0)
     r = jax.jit(lambda th, e: members.residuals(pr, members.broadcast(th, 2), e))(theta, eta0)
     assert r.r.shape[-1] == 13
+    # as for the thrust cost: float64 rounding of 40 steps and of the 41 x 13 positive terms,
+    # the penalty's (theta / theta_lim)^8 raising the pitch's relative rounding 8 times: ~1e-13
     np.testing.assert_allclose(res.cost, np.sum(np.asarray(r.r) ** 2, axis=(1, 2)), rtol=1e-10)
     sp = worst.make_space(np.asarray(pr.system.ctrl.eta_d), [1.0, 8.0], 0.3)
     wp = worst.make_problem(pr.system, pr.cs, "cost", sp)
     v = worst.values(wp, eta0)
+    # the same float64 cost from the worst-case program and from the stored trajectory
+    # (NumPy trapezoid sums): rounding as above
     np.testing.assert_allclose(v.cost, res.cost, rtol=1e-10)
     again = worst.resimulate(wp, np.asarray(eta0[0]))
     np.testing.assert_allclose(float(v.cost[0]), again["cost"], rtol=1e-10)
@@ -411,6 +439,7 @@ def test_pool_ascent_does_not_step_into_divergence():
     u_new, _, obj, held = ascend(u, ascent.init(u), theta)
     held = np.asarray(held)
     assert held.tolist() == [True, False], held
+    # bit-identical: a held member keeps its start
     np.testing.assert_array_equal(np.asarray(u_new[0]), np.asarray(u[0]))
     assert np.max(np.abs(np.asarray(u_new[1] - u[1]))) > 0.05
     assert np.all(np.isfinite(np.asarray(obj)))
@@ -429,11 +458,15 @@ def test_minmax_objective_weights_the_pools_worst_members():
     costs = jnp.asarray([1.0, 3.0, 2.0, 5.0, 0.5, 0.7])
     usable = jnp.asarray([True, True, True, False, True, True])  # member 3 diverged
     w = np.asarray(minmax.objective_weights(costs, usable, 4, "cvar", 0.5, w_average=0.2))
+    # float64 weights (x64): 0.8 / 2 and 0.2 / 2 to an ulp, far inside 1e-7
     np.testing.assert_allclose(w, [0.0, 0.4, 0.4, 0.0, 0.1, 0.1], atol=1e-7)
     w = np.asarray(minmax.objective_weights(costs, usable, 4, "softmax", 0.5, 0.1, 0.2))
     e = np.exp(np.asarray([1.0, 3.0, 2.0]) / (0.1 * 2.0))
+    # float64 softmax against NumPy's exp of the same quotients (arguments <= 15): ~15 eps
+    # relative, 3e-15, far inside rtol 1e-5 and, for the smallest weight (4e-5), atol 1e-7
     np.testing.assert_allclose(w, [*(0.8 * e / e.sum()), 0.0, 0.1, 0.1], rtol=1e-5, atol=1e-7)
     w = np.asarray(minmax.objective_weights(costs, usable, 4, "mean"))
+    # 1 / 6 in float64 on both sides: an ulp at most
     np.testing.assert_allclose(w, np.full(6, 1 / 6), rtol=1e-7)
 
     pr = _penalty_problem(0.0, jnp.float32)
@@ -451,6 +484,8 @@ def test_minmax_objective_weights_the_pools_worst_members():
     c_mean, g_mean, _ = pr.programs.gradient["forward"](theta, eta0, None)
     flat = np.asarray(ravel_pytree(g_mean)[0])
     w = minmax.objective_weights(c, ok, 3, "mean")
+    # float32, 40 steps: eps32 (1.2e-7) per step, ~5e-6 of each member's gradient, times the
+    # members' cancellation in the mean (1e-4 admits 20); the cost, positive terms: 1e-5
     np.testing.assert_allclose(np.asarray(w @ g), flat, rtol=1e-4, atol=1e-6 * np.abs(flat).max())
     np.testing.assert_allclose(float(w @ c), float(c_mean), rtol=1e-5)
     # cvar at q = 1/3 over a pool of 3: the step is the worst member's own gradient
@@ -461,6 +496,8 @@ def test_minmax_objective_weights_the_pools_worst_members():
     again = jnp.repeat(eta0[worst_b : worst_b + 1], 3, axis=0)
     _, g_one, _ = pr.programs.gradient["forward"](theta, again, None)
     one = np.asarray(ravel_pytree(g_one)[0])
+    # float32, as for the mean: the member's gradient against the program's mean of three
+    # copies of it (no cancellation between them): 1e-4
     np.testing.assert_allclose(np.asarray(w @ g), one, rtol=1e-4, atol=1e-6 * np.abs(one).max())
     # and it is not the mean's direction
     assert np.linalg.norm(one - flat) > 0.1 * np.linalg.norm(flat)
@@ -473,13 +510,16 @@ def test_minmax_scores_its_gains_by_its_objective_on_the_heldout_set():
     pool, rest = np.array([1.0, 2.0, 3.0, 10.0]), np.array([2.0, 6.0])
     mm = tuning.Tuning().minmax
     assert (mm.objective, mm.q, mm.w_average) == ("cvar", 0.25, 0.35)
+    # float64 host arithmetic, a few operations on O(10) numbers: a few ulp, inside approx's
+    # default rel 1e-6 (the softmax's smooth maximum below included)
     assert minmax.heldout_objective(pool, rest, mm) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
     mean = dataclasses.replace(mm, objective="mean")
     assert minmax.heldout_objective(pool, rest, mean) == pytest.approx(24.0 / 6.0)
     half = dataclasses.replace(mm, q=0.5)
     assert minmax.heldout_objective(pool, rest, half) == pytest.approx(0.65 * 6.5 + 0.35 * 4.0)
     soft = dataclasses.replace(mm, objective="softmax")
-    # t = 0.05 * 4 = 0.2: the smooth maximum is the maximum to rounding; t = 4: log-sum-exp
+    # t = 0.05 * 4 = 0.2: the smooth maximum is the maximum to rounding (it exceeds it by
+    # t e^(-7 / t) ~ 1e-16); t = 4: log-sum-exp, shifted by the maximum there and not here
     assert minmax.heldout_objective(pool, rest, soft) == pytest.approx(0.65 * 10.0 + 0.35 * 4.0)
     lse = 4.0 * np.log(np.sum(np.exp(pool / 4.0)))
     warm = dataclasses.replace(soft, temperature=1.0)
@@ -500,6 +540,7 @@ def test_minmax_heldout_pool_is_a_function_of_the_gains_and_ascends():
     costs = minmax.heldout_pool(pr, settings, wp, ascend, ascent)
     theta = tuning.initial_theta(pr)
     first, second = costs(theta), costs(theta)
+    # bit-identical: the same programs from the same start
     np.testing.assert_array_equal(first, second)
     # the training pool's start (minmax.build's init), ascended as the held-out pool is
     sp, key = wp.space, jax.random.fold_in(jax.random.PRNGKey(settings.seed), 7)
