@@ -17,8 +17,13 @@ from auvjax.cli import main
 from auvjax.experiments import montecarlo
 
 #: max |eta_tsit5 - eta_dop853| over 60 s at the default sim.rtol / sim.atol, every component
+#: (each step's error within atol + rtol |y|, 1e-6 of the metre-sized pose, accumulated over
+#: the stable loop's 60 s: 1e-5; DOP853 at rtol 1e-10 adds nothing; seen 8.3e-7)
 SOLVE_IVP_TOL = 1e-5
 #: relative gap of a forward-mode derivative to central differences
+#: (h = 1e-2 on K_d = 300: truncation (h / K_d)^2 ~ 1e-9; Tsit5's error at rtol 1e-10, which
+#: moves with the accepted steps, over 2 h: 1e-10 |eta| / 1e-2 ~ 1e-8 m per unit K_d against
+#: derivatives of ~1e-4 m: 5e-5; seen 8.6e-6)
 GRAD_RTOL = 5e-5
 #: Tsit5's tolerances in the batch-against-one-vehicle test
 BATCH_RTOL, BATCH_ATOL = 1e-8, 1e-10
@@ -34,6 +39,9 @@ PAPER_ETA0 = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
 #: times (an independent DOP853 solution at rtol 1e-11)
 VIOLENT = [357, 1534]
 VIOLENT_SETTLE_S = [17.55, 17.53]
+#: the settling instant is sampled every dt = 0.01 and the times above are rounded to it; the
+#: float32 run's error (eps32 of the pose, and the adaptive tolerances) moves the crossing by
+#: that error over the error's rate: a few steps, 0.05 s
 SETTLE_TOL_S = 0.05
 FINAL_TOL_M = 1e-3
 
@@ -132,6 +140,7 @@ def test_integrator_table_and_failed_interval():
     out = integrators.adaptive(stiff, jnp.ones(3), 1.0, rtol=1e-12, atol=1e-14)
     assert np.all(np.isnan(out))
     ok = integrators.adaptive(lambda x: -x, jnp.ones(3), 1.0, rtol=1e-10, atol=1e-12)
+    # Tsit5 at rtol 1e-10: the global error a small multiple of rtol over one time constant
     np.testing.assert_allclose(ok, np.exp(-1.0), rtol=1e-8)
 
 
@@ -173,6 +182,7 @@ def test_violent_members_are_verified_and_confirmed(violent_batch):
     assert stats["success_rate"] == 1.0 and stats["diverged"]["count"] == 0
     # the ordinary members are untouched
     for k in montecarlo.RESULT_KEYS:
+        # bit-identical: unflagged members keep the batch's own results
         np.testing.assert_array_equal(res[k][2:], raw[k][2:])
 
 
@@ -194,7 +204,8 @@ def test_flag_criteria():
     n = 6
     res = {
         "diverged": np.array([0, 1, 0, 0, 0, 0], bool),
-        "v_increase_count": np.array([0, 0, 3, 0, 0, 0]),
+        # member 2: a single rise of V beyond its tolerance is enough to flag it
+        "v_increase_count": np.array([0, 0, 1, 0, 0, 0]),
         "pitch_max": np.array([0.5, 1.0, 0.5, 1.53, 0.5, 1.50]),
         "rate_max": np.array([5.0, 5.0, 5.0, 5.0, 30.0, 20.0]),
     }
@@ -249,4 +260,5 @@ def test_verification_off_is_the_plain_batch(tmp_path):
     assert summary["statistics"]["verification"]["flagged"] == 0
     a, b = np.load(out / "montecarlo.npz"), np.load(out2 / "montecarlo.npz")
     for k in montecarlo.RESULT_KEYS:
+        # bit-identical: the same program on the same inputs, nothing flagged to redo
         np.testing.assert_array_equal(a[k], b[k])

@@ -1,7 +1,8 @@
-"""The closed loop against scipy's DOP853 on the independent NumPy right-hand side, and RK4's
-measured convergence order (float64)."""
+"""The closed loop against scipy's DOP853 on the independent NumPy right-hand side, and the
+measured convergence orders of RK4 and explicit Euler (float64)."""
 
 import dataclasses
+import functools
 
 import jax
 import numpy as np
@@ -12,7 +13,12 @@ from reference_solutions import dop853
 import auvjax as A
 
 SOLVE_IVP_TOL = 2e-5  # max |eta_rk4 - eta_dop853| over 60 s, every pose component
+# (RK4's global error C dt^p at dt = 0.01 (REMUS 0.002), p >= 3.3 with the regions' kinks:
+# 1e-7 to 1e-6 of the metre-sized pose times C; DOP853 at rtol 1e-10 adds nothing; seen 5.6e-6)
+# The measured order differs from 4 by the next term of RK4's error expansion, O(dt) relative
+# at dt = 0.02 to 0.08: 0.3.
 ORDER_TOL = 0.3
+# The region forces' kinks (non-smooth at the sphere's surface) cost RK4 some of its order.
 PAPER_ORDER_MIN = 3.3
 PAPER_ETA0 = np.array([1.5, 0.0, 1.0, 0.0, 0.0, 0.0])
 
@@ -36,22 +42,23 @@ def test_paper_scenario_matches_dop853():
     assert np.all(err < SOLVE_IVP_TOL), err
 
 
-@jax.jit
-def _rk4_final_eta(system, x0, dt, n):
-    """eta after n RK4 steps of dt: dt and n are traced, so every step size of an order sweep
-    runs the same compiled program."""
+@functools.partial(jax.jit, static_argnames="method")
+def _final_eta(system, x0, dt, n, method="rk4"):
+    """eta after n steps of dt of the fixed-step ``method``: dt and n are traced, so every step
+    size of an order sweep runs the same compiled program."""
+    step = getattr(A.integrators, method)
 
     def body(_, x):
-        return A.integrators.rk4(lambda y: A.closed_loop.rhs(system, y)[0], x, dt)
+        return step(lambda y: A.closed_loop.rhs(system, y)[0], x, dt)
 
     return jax.lax.fori_loop(0, n, body, x0).eta
 
 
-def _order(system, eta0, ref_final, dts, t_final):
+def _order(system, eta0, ref_final, dts, t_final, method="rk4"):
     x0 = A.initial_state(system, eta0)
     errs = np.array(
         [
-            np.abs(_rk4_final_eta(system, x0, dt, round(t_final / dt)) - ref_final).max()
+            np.abs(_final_eta(system, x0, dt, round(t_final / dt), method) - ref_final).max()
             for dt in dts
         ]
     )
@@ -68,6 +75,21 @@ def test_rk4_order_on_smooth_closed_loop():
     ref = dop853(PAPER_ETA0, [t_final], t_final, c)[-1]
     orders, errs = _order(system, PAPER_ETA0, ref, [0.08, 0.04, 0.02], t_final)
     assert np.all(np.abs(orders - 4.0) < ORDER_TOL), (errs, orders)
+
+
+@pytest.mark.slow
+def test_euler_order_on_smooth_closed_loop():
+    # Explicit Euler, order 1, on the smooth loop (no regions), over 1 s at dt = 4, 2, 1 ms (over
+    # longer runs the error's components start to cancel and the measured order wanders: 1.37
+    # at 5 s). It differs from 1 by the next term of the error expansion, O(dt) relative: 0.08
+    # and 0.04 measured, against the tolerance 0.3 that a step of the wrong size far exceeds.
+    ctrl = dataclasses.replace(A.paper_controller(), regions=())
+    system = A.make_system(A.odin(), ctrl)
+    c = dict(reference.paper_controller(), k1=0.0, k2=0.0)
+    t_final = 1.0
+    ref = dop853(PAPER_ETA0, [t_final], t_final, c)[-1]
+    orders, errs = _order(system, PAPER_ETA0, ref, [0.004, 0.002, 0.001], t_final, "euler")
+    assert np.all(np.abs(orders - 1.0) < ORDER_TOL), (errs, orders)
 
 
 @pytest.mark.slow

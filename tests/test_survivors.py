@@ -1,8 +1,10 @@
 """Tests written against mutations of ``tuning/`` that changed results and passed every other test
-(a mutation probe's survivors): each test below fails under the mutation named in its docstring.
+(survivors of the mutation check, ``tests/mutations.py``): each test below fails under the
+mutation named in its docstring.
 
 - The gradient-free baselines minimise: a CMA-ES told the negated fitness (so maximising) drove
-  its held-out cost from 28.98 to 145.97 unnoticed.
+  its held-out cost from 28.98 to 145.97 unnoticed. The gradient methods (Adam, L-BFGS) lower it
+  too, and the worst-case gradient search climbs.
 - Robust tuning's member programs roll out the members' own plants: programs that ignore them
   give the nominal cost.
 - A resumed run returns the best point of the uninterrupted run, not its last.
@@ -58,6 +60,35 @@ def test_each_baseline_lowers_its_best_heldout_cost_below_the_start(name):
         assert scores[-1] < (1.0 - BASELINE_GAIN) * start, (name, start, scores)
 
 
+#: The gradient methods' runs: 4 steps, the held-out cost after each.
+GRADIENT_RUN = {"iterations": 4, "eval_every": 1}
+
+
+@pytest.mark.parametrize("name", ["adam", "lbfgs"])
+def test_each_gradient_method_lowers_its_best_heldout_cost_below_the_start(name):
+    """Mutation: ``tuning/methods/solvers.py``, Adam given ``-lin.grad`` (so ascending). LM's
+    acceptance has its own test (tests/test_tuning_solvers.py). Measured (float64, seed 0): the
+    held-out cost falls from 28.98 to 26.88 in 4 Adam steps (7.3 %) and to 25.70 in 4 L-BFGS
+    steps (11.3 %), above the baselines' margin; an ascending method's best stays the start."""
+    res = tuning_cases.run_method(name, **GRADIENT_RUN)
+    start = res.history[0]["heldout_cost"]
+    scores = [h["heldout_cost"] for h in res.history if h.get("heldout_cost") is not None]
+    assert len(scores) == GRADIENT_RUN["iterations"] + 1 and all(map(math.isfinite, scores))
+    assert res.best_heldout < (1.0 - BASELINE_GAIN) * start, (name, start, scores)
+
+
+def test_the_gradient_worst_case_search_climbs():
+    """Mutation: ``tuning/methods/worst.py``, the ascent given ``+g`` (so descending). Measured
+    (float64): the worst cost of the small search's two starts, 77.43, climbs at each of its
+    three ascent steps, to 136.98, 138.69 and 139.41; a descending search never gets above its
+    starts' (its running worst stays 77.43). Half the measured gain is the margin."""
+    found = tuning_cases.run_method("worst-gradient")
+    worst = [w for _, w in found.curve]
+    assert len(worst) == tuning_cases.WORST_BUDGET // tuning_cases.WORST_BATCH
+    assert all(b > a for a, b in zip(worst, worst[1:], strict=False)), worst
+    assert worst[-1] > 1.4 * worst[0] and found.worst == worst[-1], worst
+
+
 # ---- 2. the robust members roll out their own plants ------------------------------------------
 
 #: The members' costs under the held-out perturbed plants (default ``[tuning.perturb]``
@@ -93,6 +124,8 @@ def _differ(a, b, what):
 
 
 def _agree(a, b, what):
+    # the nominal plant per member against the batch-last program: the same float64 arithmetic
+    # fused differently, round-off ~1e-16 per step times the steps and the loop's gains: 1e-12
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, err_msg=what)
 
 
@@ -200,6 +233,7 @@ def test_a_resumed_run_returns_the_best_point_not_the_last(tmp_path, cut):
     settings = loop.Settings(FAKE_STEPS, eval_every=1)
     kw = dict(progress=False, fingerprint="down-then-up")
     full = loop.run(method, evaluator, settings, **kw)
+    # bit-identical: the fake method's points are integers, and a resume reloads stored values
     np.testing.assert_array_equal(full.best, np.full(2, float(FAKE_BEST)))
     np.testing.assert_array_equal(full.last, np.full(2, float(FAKE_STEPS)))
     assert full.best_score == 0.0 and full.best_iteration == FAKE_BEST
@@ -258,5 +292,6 @@ def test_a_resumed_adam_run_that_overshot_returns_its_best_gains(tmp_path):
     # checkpoint keeps whatever point it holds: only the gains show a wrong best point
     assert resumed.best_heldout == full.best_heldout and resumed.best_score == full.best_score
     for k in full.best_theta:
+        # bit-identical: the same programs continue from the checkpoint's stored state
         np.testing.assert_array_equal(resumed.best_theta[k], full.best_theta[k], err_msg=k)
         np.testing.assert_array_equal(resumed.last_theta[k], full.last_theta[k], err_msg=k)
