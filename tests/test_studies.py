@@ -67,6 +67,58 @@ def _tight_rollout(system, x0, cfg, monitors, save_every):
     return _tsit5(system, x0, rtol, cfg.sim.dt, config.n_steps(cfg), save_every, monitors)
 
 
+def _percentiles(x):
+    """p50, p90, p99 as the reports define them: the smallest sample with at least that share
+    of the samples at or below it (NumPy's inverted CDF; a never-settled inf stays inf)."""
+    x = np.asarray(x, float)
+    if x.size == 0:
+        return {f"p{q}": float("nan") for q in (50, 90, 99)}
+    return {f"p{q}": float(np.percentile(x, q, method="inverted_cdf")) for q in (50, 90, 99)}
+
+
+def _expected_stats(res, eta_d):
+    """A variant's or level's statistics from its per-member arrays, by the definitions
+    (auvjax.analysis.statistics): success is settling in the ball or reaching the target set
+    without diverging, and an unresolved member never succeeds; the percentiles are over the
+    members that did not diverge; the chatter's RMS is sqrt(sum of squares / its time)."""
+    diverged = np.asarray(res["diverged"], bool)
+    ok = ~diverged
+    ball = np.asarray(res["settle_time"], float)
+    region = np.asarray(res["target_set_time"], float)
+    status = res.get("verification")
+    settled = ok & np.isfinite(ball)
+    success = settled | (ok & np.isfinite(region))
+    if status is not None:
+        success &= np.asarray(status) != verification.UNRESOLVED
+    eb = np.asarray(res["eta_final"], float) - np.asarray(eta_d, float)
+    out = {
+        "n": diverged.size,
+        "diverged": int(np.count_nonzero(diverged)),
+        "success_rate": np.count_nonzero(success) / diverged.size,
+        "settled_rate": np.count_nonzero(settled) / diverged.size,
+        "settling_time_s": _percentiles(ball[ok]),
+        "final_position_error_m": _percentiles(np.sqrt(np.sum(eb[ok, :3] ** 2, axis=1))),
+        "final_angle_error_max_rad": _percentiles(np.abs(eb[ok, 3:]).max(axis=1)),
+    }
+    if "chatter_sq" in res:
+        sq = np.asarray(res["chatter_sq"], float)[ok]
+        t = np.asarray(res["chatter_t"], float)[ok]
+        rms = np.sqrt(sq / t[:, None])
+        out["chatter_force_rms_N_per_s"] = _percentiles(np.sqrt(np.sum(rms[:, :3] ** 2, 1)))
+        out["chatter_moment_rms_Nm_per_s"] = _percentiles(np.sqrt(np.sum(rms[:, 3:] ** 2, 1)))
+    if status is not None:
+        status = np.asarray(status)
+        out["verification"] = {
+            "flagged": int(np.count_nonzero(status != verification.NOT_FLAGGED)),
+            "resolved": int(np.count_nonzero(status == verification.RESOLVED)),
+            "unresolved": int(np.count_nonzero(status == verification.UNRESOLVED)),
+            "unresolved_indices": [
+                int(i) for i in np.nonzero(status == verification.UNRESOLVED)[0]
+            ],
+        }
+    return out
+
+
 def _assert_stats_close(got, want):
     """Statistics equal, numbers to the re-runs' agreement with the references."""
     assert got.keys() == want.keys()
@@ -140,7 +192,8 @@ def test_mismatch_study_replaces_a_flagged_member_by_its_own_plants_rerun(mismat
     for k in ("diverged", "eta_final", "settle_time", "target_set_time"):
         expected[k][FLAGGED] = ref[k][0]
     expected["verification"] = res["verification"]
-    want = studies._stats(expected, np.asarray(cfg.target.eta_d))
+    want = _expected_stats(expected, np.asarray(cfg.target.eta_d))
+    _assert_stats_close(studies._stats(expected, np.asarray(cfg.target.eta_d)), want)
     _assert_stats_close({k: stats[k] for k in want}, want)
     # the other members keep their fixed-step results
     for k in ("eta_final", "settle_time", "diverged", "pitch_max"):
@@ -267,7 +320,8 @@ def test_sensing_study_reruns_a_flagged_member_with_its_own_noise(sensing_runs):
         expected[k][FLAGGED] = ref[k][0]
     expected["chatter_t"][FLAGGED] = ref["chatter_t"][0]
     expected["verification"] = res["verification"]
-    want = studies._stats(expected, np.asarray(cfg.target.eta_d))
+    want = _expected_stats(expected, np.asarray(cfg.target.eta_d))
+    _assert_stats_close(studies._stats(expected, np.asarray(cfg.target.eta_d)), want)
     _assert_stats_close(got["stats"], want)
 
 
