@@ -10,9 +10,10 @@
 - One persistent XLA compilation cache per test session, in a fresh temporary directory removed
   at the end (none left from an earlier session; a ``JAX_COMPILATION_CACHE_DIR`` already set by
   the user is used as it is). The same programs are compiled by many tests, by the parallel test
-  workers and by the command-line subprocesses and notebook kernels, which inherit the directory
-  through ``JAX_COMPILATION_CACHE_DIR``. Compilation dominates the suite's time; a cache hit
-  loads the same executable, so results are unchanged.
+  workers and by the command-line subprocesses, which inherit the directory through
+  ``JAX_COMPILATION_CACHE_DIR`` (the docs build's notebook kernels use the build's own cache).
+  Compilation dominates the suite's time; a cache hit loads the same executable, so results are
+  unchanged.
 """
 
 import os
@@ -88,7 +89,12 @@ def site(tmp_path_factory) -> Path:
     """The docs site, built with ``mkdocs build --strict`` (which runs every notebook)."""
     out = tmp_path_factory.mktemp("site")
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "PYTHONPATH": path}
+    # The notebooks' kernels compile into the build's own cache, not the session's: inside a
+    # whole suite run (the other worker filling the session's cache) the build took 816 s at
+    # 7c5d926 against 95 s alone, and the explorer's Voila run stalled on the session's cache
+    # (not on its own), see docs/development.md#the-browser-tests.
+    env = {k: v for k, v in os.environ.items() if k != _CACHE_ENV}
+    env.update(NO_MKDOCS_2_WARNING="1", PYTHONPATH=path)
     proc = subprocess.run(
         [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(out)],
         cwd=ROOT,
