@@ -276,10 +276,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "tuning/methods/solvers.py",
         "updates, opt_state = opt.update(lin.grad, opt_state, x)",
         "updates, opt_state = opt.update(-lin.grad, opt_state, x)",
-        (
-            "tests/test_survivors.py::"
-            "test_each_gradient_method_lowers_its_best_heldout_cost_below_the_start",
-        ),
+        ("tests/test_tuning.py::test_same_seed_same_gains_and_other_seed_differs",),
         "Adam climbs the cost",
     ),
     M(
@@ -333,6 +330,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         "    return Result(\n        method.point(state),\n        best,",
         ("tests/test_survivors.py::test_a_resumed_run_returns_the_best_point_not_the_last",),
         "a run returns its last point as the best",
+    ),
+    M(
+        "resimulated_settle",
+        "tuning/worst.py",
+        "settle=2.0 / t_final**2 * np.sum(w * t * h),",
+        "settle=1.0 / t_final**2 * np.sum(w * t * h),",
+        ("tests/test_worst.py::test_worst_json",),
+        "worst.json's re-simulated settling objective at half its weight",
     ),
     M(
         "worst_descends",

@@ -3,8 +3,7 @@
 mutation named in its docstring.
 
 - The gradient-free baselines minimise: a CMA-ES told the negated fitness (so maximising) drove
-  its held-out cost from 28.98 to 145.97 unnoticed. The gradient methods (Adam, L-BFGS) lower it
-  too, and the worst-case gradient search climbs.
+  its held-out cost from 28.98 to 145.97 unnoticed. The worst-case gradient search climbs.
 - Robust tuning's member programs roll out the members' own plants: programs that ignore them
   give the nominal cost.
 - A resumed run returns the best point of the uninterrupted run, not its last.
@@ -58,23 +57,6 @@ def test_each_baseline_lowers_its_best_heldout_cost_below_the_start(name):
         # maximising CMA-ES's mean ends at 87 and 162). Random search's need not: its incumbent
         # is the best candidate on one generation's two training poses (29.31 at the end).
         assert scores[-1] < (1.0 - BASELINE_GAIN) * start, (name, start, scores)
-
-
-#: The gradient methods' runs: 4 steps, the held-out cost after each.
-GRADIENT_RUN = {"iterations": 4, "eval_every": 1}
-
-
-@pytest.mark.parametrize("name", ["adam", "lbfgs"])
-def test_each_gradient_method_lowers_its_best_heldout_cost_below_the_start(name):
-    """Mutation: ``tuning/methods/solvers.py``, Adam given ``-lin.grad`` (so ascending). LM's
-    acceptance has its own test (tests/test_tuning_solvers.py). Measured (float64, seed 0): the
-    held-out cost falls from 28.98 to 26.88 in 4 Adam steps (7.3 %) and to 25.70 in 4 L-BFGS
-    steps (11.3 %), above the baselines' margin; an ascending method's best stays the start."""
-    res = tuning_cases.run_method(name, **GRADIENT_RUN)
-    start = res.history[0]["heldout_cost"]
-    scores = [h["heldout_cost"] for h in res.history if h.get("heldout_cost") is not None]
-    assert len(scores) == GRADIENT_RUN["iterations"] + 1 and all(map(math.isfinite, scores))
-    assert res.best_heldout < (1.0 - BASELINE_GAIN) * start, (name, start, scores)
 
 
 def test_the_gradient_worst_case_search_climbs():

@@ -52,6 +52,11 @@ METHODS = {
         "minmax.steps": 1,
         "minmax.keep": 1,
         "minmax.warmup": 1,
+        # explicit Euler: the pool ascent's reverse pass, the min-max run's longest compile, is
+        # a quarter of RK4's; dt = 0.01 keeps Euler stable on the stiff rotational axes
+        "cost.method": "euler",
+        "cost.dt": 0.01,
+        "cost.segment": 10,
     },
     "cmaes": {"optimizer": "cmaes", "baseline.batch": 1},
     "pycma": {"optimizer": "pycma", "baseline.batch": 1},
