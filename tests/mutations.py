@@ -9,7 +9,7 @@ check lists the survivors and exits 1 if there are any. Before the mutations it 
 their tests on the unchanged copy: a test that fails there would kill every mutation and prove
 nothing, so the check stops (exit 2).
 
-    python tests/mutations.py                 # every mutation (about 20 minutes on 2 cores)
+    python tests/mutations.py                 # every mutation (about 15 minutes on 2 cores)
     python tests/mutations.py --list          # the list, nothing run
     python tests/mutations.py --only lam_in_tanh filter_k_filt
     python tests/mutations.py --json out.json # the results as JSON too
