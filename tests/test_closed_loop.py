@@ -65,15 +65,19 @@ def _order(system, eta0, ref_final, dts, t_final, method="rk4"):
     return np.log2(errs[:-1] / errs[1:]), errs
 
 
+def _smooth_order(dts, t_final, method):
+    """(orders, errors) of ``method`` on the paper loop without regions (smooth: the tanh
+    feedback alone) from PAPER_ETA0, against DOP853 on the NumPy reference at t_final."""
+    system = A.make_system(A.odin(), dataclasses.replace(A.paper_controller(), regions=()))
+    c = dict(reference.paper_controller(), k1=0.0, k2=0.0)
+    ref = dop853(PAPER_ETA0, [t_final], t_final, c)[-1]
+    return _order(system, PAPER_ETA0, ref, dts, t_final, method)
+
+
 @pytest.mark.slow
 def test_rk4_order_on_smooth_closed_loop():
     # No regions: the tanh feedback alone is smooth, so RK4 shows its full order.
-    ctrl = dataclasses.replace(A.paper_controller(), regions=())
-    system = A.make_system(A.odin(), ctrl)
-    c = dict(reference.paper_controller(), k1=0.0, k2=0.0)
-    t_final = 10.0
-    ref = dop853(PAPER_ETA0, [t_final], t_final, c)[-1]
-    orders, errs = _order(system, PAPER_ETA0, ref, [0.08, 0.04, 0.02], t_final)
+    orders, errs = _smooth_order([0.08, 0.04, 0.02], 10.0, "rk4")
     assert np.all(np.abs(orders - 4.0) < ORDER_TOL), (errs, orders)
 
 
@@ -83,12 +87,7 @@ def test_euler_order_on_smooth_closed_loop():
     # longer runs the error's components start to cancel and the measured order wanders: 1.37
     # at 5 s). It differs from 1 by the next term of the error expansion, O(dt) relative: 0.08
     # and 0.04 measured, against the tolerance 0.3 that a step of the wrong size far exceeds.
-    ctrl = dataclasses.replace(A.paper_controller(), regions=())
-    system = A.make_system(A.odin(), ctrl)
-    c = dict(reference.paper_controller(), k1=0.0, k2=0.0)
-    t_final = 1.0
-    ref = dop853(PAPER_ETA0, [t_final], t_final, c)[-1]
-    orders, errs = _order(system, PAPER_ETA0, ref, [0.004, 0.002, 0.001], t_final, "euler")
+    orders, errs = _smooth_order([0.004, 0.002, 0.001], 1.0, "euler")
     assert np.all(np.abs(orders - 1.0) < ORDER_TOL), (errs, orders)
 
 
