@@ -92,6 +92,7 @@ nav:
           - auvjax.sharding: api/sharding.md
           - auvjax.layout: api/layout.md
       - auvjax.analysis:
+          - auvjax.analysis.intervals: api/analysis/intervals.md
           - auvjax.analysis.monitors: api/analysis/monitors.md
           - auvjax.analysis.statistics: api/analysis/statistics.md
           - auvjax.analysis.verification: api/analysis/verification.md

@@ -120,8 +120,9 @@ def _expected_stats(res, eta_d):
 
 
 def _assert_stats_close(got, want):
-    """Statistics equal, numbers to the re-runs' agreement with the references."""
-    assert got.keys() == want.keys()
+    """Statistics equal, numbers to the re-runs' agreement with the references (the intervals
+    beside them, ``*_ci95`` and ``failure_upper95``, are tests/test_intervals.py's)."""
+    assert {k for k in got if not k.endswith("_ci95") and k != "failure_upper95"} == want.keys()
     for k, v in want.items():
         if isinstance(v, dict):
             _assert_stats_close(got[k], v)

@@ -8,7 +8,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from auvjax.analysis import statistics
+from auvjax.analysis import intervals, statistics
 from tuning import params, worst
 from tuning.problem import Problem
 
@@ -41,7 +41,10 @@ def evaluate(problem: Problem, theta, eta0, plants=None) -> dict:
     the fraction settled in the tolerance ball and not diverged, which is the Monte Carlo's
     ``settled_rate`` (its ``success_rate`` also counts members inside the paper's target set).
     ``at_bound``: the tuned parameters that ended on a bound of their box (:func:`at_bound`) is
-    the caller's to add.
+    the caller's to add. Beside ``success_rate``, ``settle_p50_s`` and ``settle_p90_s`` their
+    exact 95 % intervals ``<key>_ci95`` ([lo, hi]; a percentile's ends may be ``inf`` or ``-inf``,
+    ``null`` in the JSON) and ``failure_upper95``, the one-sided bound of the probability of not
+    settling (:mod:`auvjax.analysis.statistics`).
     """
     r = problem.programs.evaluate(theta, eta0, plants)
     r = {k: np.asarray(v) for k, v in r._asdict().items()}
@@ -51,30 +54,45 @@ def evaluate(problem: Problem, theta, eta0, plants=None) -> dict:
         v = statistics.percentile(settle, q)
         return v if math.isfinite(v) else None
 
+    ci = intervals.CI
+    n = int(r["cost"].shape[0])
     return dict(
-        n=int(r["cost"].shape[0]),
+        n=n,
         cost=float(np.mean(r["cost"])),
         error_term=float(np.mean(r["error"])),
         torque_term=float(np.mean(r["torque"])),
         settle_p50_s=pct(50),
+        **{"settle_p50_s" + ci: list(intervals.percentile_interval(settle, 50))},
         settle_p90_s=pct(90),
+        **{"settle_p90_s" + ci: list(intervals.percentile_interval(settle, 90))},
         peak_force_N=float(np.max(r["peak_tau"][:, :3])),
         peak_moment_Nm=float(np.max(r["peak_tau"][:, 3:])),
-        success_rate=float(np.mean(r["settled"])),
+        **statistics.success_entries(int(np.sum(r["settled"])), n),
         diverged=int(np.sum(r["diverged"])),
     )
 
 
+def _cell(m: Mapping, key: str, fmt: str) -> str:
+    """A table cell: the value (``n/a``: None), then its 95 % interval where the row has one
+    (a rate's rounded outwards), and for the success rate the failure bound where none failed."""
+    v = m.get(key)
+    text = "n/a" if v is None else fmt.format(v)
+    ci = m.get(key + intervals.CI)
+    if ci is None:
+        return text
+    if key == "success_rate":  # three decimals, as the column's
+        lo, hi = math.floor(ci[0] * 1000) / 1000, math.ceil(ci[1] * 1000) / 1000
+        return f"{text} [{lo:.3f}, {hi:.3f}]" + intervals.format_failure(m, short=True)
+    return f"{text} {intervals.format_interval(ci, fmt)}"
+
+
 def format_table(rows: Mapping[str, Mapping]) -> str:
-    """Plain-text table: one line per row name (e.g. "paper", "tuned")."""
+    """Plain-text table: one line per row name (e.g. "paper", "tuned"); rates and percentiles
+    with their exact 95 % intervals in brackets."""
     head = ["gains"] + [h for _, h, _ in COLUMNS]
     lines = []
     for name, m in rows.items():
-        cells = [name]
-        for key, _, fmt in COLUMNS:
-            v = m.get(key)
-            cells.append("n/a" if v is None else fmt.format(v))
-        lines.append(cells)
+        lines.append([name] + [_cell(m, key, fmt) for key, _, fmt in COLUMNS])
     widths = [max(len(head[i]), *(len(c[i]) for c in lines)) for i in range(len(head))]
     fmt_line = lambda cs: "  ".join(c.rjust(w) for c, w in zip(cs, widths, strict=True))  # noqa: E731
     return "\n".join(
@@ -88,10 +106,7 @@ def format_markdown(rows: Mapping[str, Mapping]) -> str:
     sep = "|---" * (len(COLUMNS) + 1) + "|"
     body = []
     for name, m in rows.items():
-        vals = []
-        for key, _, fmt in COLUMNS:
-            v = m.get(key)
-            vals.append("n/a" if v is None else fmt.format(v))
+        vals = [_cell(m, key, fmt) for key, _, fmt in COLUMNS]
         body.append(f"| {name} | " + " | ".join(vals) + " |")
     return "\n".join([head, sep, *body])
 

@@ -17,6 +17,27 @@ Definitions (the Monte Carlo, the studies and ``summary.json`` use exactly these
   spacing at 1, S = sum(k_d / lam + k_v / (k_filt delta))).
 - *Percentile* ``pXX``: the smallest sample value ``v`` such that at least XX % of the samples are
   ``<= v`` (inverted CDF; no interpolation, so a never-settled ``inf`` stays ``inf``).
+- *Interval* ``K_ci95`` (beside every rate or percentile key ``K``, the same shape with ``[lo,
+  hi]`` in place of each value): an exact 95 % confidence interval (:data:`LEVEL`).
+- *Rate interval*: of k successes in n members, Clopper-Pearson's: ``lo`` the p with
+  P(Binomial(n, p) >= k) = 2.5 % and ``hi`` the p with P(Binomial(n, p) <= k) = 2.5 % (the Beta
+  quantiles ``B^-1(0.025; k, n - k + 1)`` and ``B^-1(0.975; k + 1, n - k)``), ``lo = 0`` when k = 0
+  and ``hi = 1`` when k = n. Computed by :mod:`auvjax.analysis.intervals` (no SciPy), to about
+  1e-12 relative.
+- *Failure bound* ``failure_upper95``: of f = n - successes failures, the exact one-sided 95 %
+  upper bound of the failure probability, the p with P(Binomial(n, p) <= f) = 5 % (1 when f = n);
+  with no failure ``1 - 0.05^(1/n)``, 3.0e-4 for n = 10,000 ("failure probability <= 3.0e-4 at
+  95 %"). Printed rate intervals and bounds are rounded outwards (``lo`` down, ``hi`` up).
+- *Percentile interval* of ``pXX``: ``[x(l), x(u)]``, order statistics of the sorted samples
+  (ranks from 1), which holds the true XX-th percentile with probability at least the coverage
+  ``P(l <= B <= u - 1)``, B ~ Binomial(n, XX / 100), whatever the distribution. Equal tails
+  (symmetric in probability rather than in ranks about pXX's rank, which is narrower): l is
+  the largest rank with ``P(B <= l - 1) <= 2.5 %``, u the smallest with ``P(B >= u) <= 2.5 %``,
+  both moved out if needed to hold the rank ``k = ceil(XX n / 100)`` of ``pXX``; so the coverage
+  is at least 95 % (n = 20, median: ``[x(6), x(15)]``, 95.9 %). Where no sample rank leaves a tail
+  of at most 2.5 %, that end is ``-inf`` (l = 0) or ``inf`` (u = n + 1), ``null`` in the JSON: the
+  sample cannot bound that side at 95 % (the median's of n <= 5, p99's upper end for n < 368). A
+  never-settled ``inf`` stays ``inf``; no samples give ``[nan, nan]``.
 """
 
 from __future__ import annotations
@@ -26,6 +47,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from auvjax.analysis.intervals import (
+    CI,
+    FAILURE_UPPER,
+    LEVEL,
+    binomial_interval,
+    binomial_upper,
+    percentile_interval,
+)
 from auvjax.analysis.monitors import SettleState
 from auvjax.vehicle import AXES, FORCE_AXES
 
@@ -48,6 +77,42 @@ def percentile(x: Any, q: float) -> float:
 def percentiles(x: Any, qs=PERCENTILES) -> dict[str, float]:
     """``{"p50": ..., "p90": ..., "p99": ...}`` by :func:`percentile`."""
     return {f"p{q}": percentile(x, q) for q in qs}
+
+
+def percentile_intervals(x: Any, qs=PERCENTILES, level: float = LEVEL) -> dict[str, list]:
+    """``{"p50": [lo, hi], ...}`` by :func:`percentile_interval`."""
+    return {f"p{q}": list(percentile_interval(x, q, level)) for q in qs}
+
+
+def with_intervals(samples: dict[str, Any]) -> dict[str, Any]:
+    """Report entries of percentile samples: for each key ``K`` of ``samples`` (an array, or a
+    dict of them, nested) ``K`` with its :func:`percentiles` and ``K + CI`` with its
+    :func:`percentile_intervals`, in the same nesting."""
+
+    def tree(fn, v):
+        return {k: tree(fn, w) for k, w in v.items()} if isinstance(v, dict) else fn(v)
+
+    out: dict[str, Any] = {}
+    for key, v in samples.items():
+        out[key] = tree(percentiles, v)
+        out[key + CI] = tree(percentile_intervals, v)
+    return out
+
+
+def rate_entries(key: str, k: int, n: int) -> dict[str, Any]:
+    """``{key: k / n, key + CI: [lo, hi]}`` (:func:`binomial_interval`); NaN for n = 0."""
+    if n == 0:
+        return {key: math.nan, key + CI: [math.nan, math.nan]}
+    return {key: k / n, key + CI: list(binomial_interval(k, n))}
+
+
+def success_entries(successes: int, n: int) -> dict[str, Any]:
+    """``success_rate`` and its interval (:func:`rate_entries`) and :data:`FAILURE_UPPER`, the
+    one-sided upper bound of the failure probability (:func:`binomial_upper` of the n -
+    successes failures; NaN for n = 0)."""
+    out = rate_entries("success_rate", successes, n)
+    out[FAILURE_UPPER] = binomial_upper(n - successes, n) if n else math.nan
+    return out
 
 
 class Outcomes(NamedTuple):
@@ -94,7 +159,9 @@ def statistics(
     """Batch statistics for ``summary.json`` from per-member results (leading axis N).
 
     Percentiles are over the members that did not diverge; rates are over all N (a diverged
-    member is a failure, and so is an ``unresolved`` one (N,) bool, if given).
+    member is a failure, and so is an ``unresolved`` one (N,) bool, if given). Beside each rate
+    and percentile key ``K`` the key ``K_ci95`` holds its exact 95 % intervals, and
+    ``failure_upper95`` the one-sided bound of the failure probability (module docstring).
     """
     diverged = np.asarray(diverged, bool)
     n = diverged.size
@@ -107,22 +174,26 @@ def statistics(
     v_bad = (np.asarray(v_count) > 0) & ok
     return {
         "n": n,
-        "success_rate": float(success.mean()) if n else math.nan,
-        "settled_rate": float(settled.mean()) if n else math.nan,
-        "target_set_rate": float(in_set.mean()) if n else math.nan,
-        "settling_time_s": percentiles(ball[ok]),
-        "target_set_time_s": percentiles(region[ok]),
-        "settling_time_axis_s": {
-            a: percentiles(np.asarray(settle.axes, float)[ok, i]) for i, a in enumerate(AXES)
-        },
-        "final_error": {
-            "position_m": percentiles(pos_err[ok]),
-            "angle_max_abs_rad": percentiles(ang_err[ok]),
-            "axis_abs": {a: percentiles(np.abs(eb[ok, i])) for i, a in enumerate(AXES)},
-        },
-        "peak_abs_tau": {
-            a: percentiles(np.asarray(peak_tau, float)[ok, i]) for i, a in enumerate(FORCE_AXES)
-        },
+        **success_entries(int(success.sum()), n),
+        **rate_entries("settled_rate", int(settled.sum()), n),
+        **rate_entries("target_set_rate", int(in_set.sum()), n),
+        **with_intervals(
+            {
+                "settling_time_s": ball[ok],
+                "target_set_time_s": region[ok],
+                "settling_time_axis_s": {
+                    a: np.asarray(settle.axes, float)[ok, i] for i, a in enumerate(AXES)
+                },
+                "final_error": {
+                    "position_m": pos_err[ok],
+                    "angle_max_abs_rad": ang_err[ok],
+                    "axis_abs": {a: np.abs(eb[ok, i]) for i, a in enumerate(AXES)},
+                },
+                "peak_abs_tau": {
+                    a: np.asarray(peak_tau, float)[ok, i] for i, a in enumerate(FORCE_AXES)
+                },
+            }
+        ),
         "v_check": {
             "members_with_increase_beyond_tolerance": int(v_bad.sum()),
             "indices": np.flatnonzero(v_bad).tolist()[:1000],

@@ -12,6 +12,7 @@ import threading
 import time
 
 from auvjax import config
+from auvjax.analysis import intervals
 from auvjax.cli.common import add_common_arguments
 from auvjax.experiments import montecarlo
 
@@ -21,8 +22,8 @@ Monte Carlo over initial poses. Default pose distribution: positions uniform in 
 (config section [poses]); the rest is the paper scenario (passive law, printed inner region, paper
 gains, dt 0.01 s, 60 s). Writes montecarlo.npz (t, eta0, eta/nu/tau/eps/V on a stored grid every
 montecarlo.save_every steps including the final time, diverged, settling times, ...),
-summary.json (success rate, settling-time / final-error / peak-torque percentiles, V checks,
-diverged members) and figures."""
+summary.json (success rate, settling-time / final-error / peak-torque percentiles, each with its
+exact 95 % confidence interval, V checks, diverged members) and figures."""
 
 
 def resume_command(args: argparse.Namespace) -> str:
@@ -95,11 +96,16 @@ def run(args: argparse.Namespace) -> int:
     wall = time.perf_counter() - t0
     summary = montecarlo.finish(study, res, wall, figures=not args.no_figures)
     s = summary["statistics"]
+    qs = [f"p{q}" for q in montecarlo.PERCENTILES]
     print(
-        f"{s['n']} rollouts in {wall:.1f} s: success {100 * s['success_rate']:.1f} %, "
-        f"settling time p50/p90/p99 = "
-        + "/".join(_fmt(s["settling_time_s"][f"p{q}"]) for q in montecarlo.PERCENTILES)
-        + f" s, diverged {s['diverged']['count']}, V increases beyond tolerance "
+        f"{s['n']} rollouts in {wall:.1f} s: success "
+        f"{intervals.format_rate(s['success_rate'], s['success_rate' + intervals.CI])}"
+        + intervals.format_failure(s)
+        + f"; settling time {'/'.join(qs)} = "
+        + "/".join(_fmt(s["settling_time_s"][q]) for q in qs)
+        + f" s ({100 * intervals.LEVEL:g} % intervals "
+        + " ".join(intervals.format_interval(s["settling_time_s" + intervals.CI][q]) for q in qs)
+        + f" s), diverged {s['diverged']['count']}, V increases beyond tolerance "
         f"{s['v_check']['members_with_increase_beyond_tolerance']}"
         + _verification_text(s.get("verification"))
         + f"; wrote {study.out}"

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from auvjax import batch, config, sensing
+from auvjax.analysis import intervals
 from auvjax.config import monitor_spec
 from auvjax.experiments import montecarlo, paper, studies
 from auvjax.io import plots
@@ -242,6 +243,8 @@ def headline(numbers: Mapping[str, Any]) -> str:
         f"start: settled {_seconds(r['settling_time_s']['pose'])}, final error "
         f"{r['final_error']['position_norm_m']:.3g} m, peak surge force "
         f"{r['peak_abs_tau']['surge']:.3g} N, V non-increasing: {r['v_check']['non_increasing']}"
-        f" | batch of {b['n']}: success {100 * b['success_rate']:.0f} %, settling p50 "
+        f" | batch of {b['n']}: success "
+        f"{intervals.format_rate(b['success_rate'], b['success_rate' + intervals.CI], 0, 0)}"
+        f", settling p50 "
         f"{_seconds(st['p50'])}, p90 {_seconds(st['p90'])}, diverged {b['diverged']['count']}"
     )

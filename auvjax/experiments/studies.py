@@ -48,8 +48,9 @@ import numpy as np
 
 from auvjax import batch, closed_loop, compensation, config, mismatch, sensing
 from auvjax.analysis import verification
+from auvjax.analysis.intervals import CI, format_failure, format_interval, format_rate
 from auvjax.analysis.monitors import attitude_monitor, chatter_monitor
-from auvjax.analysis.statistics import outcomes, percentiles
+from auvjax.analysis.statistics import outcomes, rate_entries, success_entries, with_intervals
 from auvjax.experiments import montecarlo
 from auvjax.io import plots, results
 
@@ -125,21 +126,25 @@ def _stats(res: dict[str, np.ndarray], eta_d) -> dict[str, Any]:
     status = res.get("verification")
     unresolved = None if status is None else status == verification.UNRESOLVED
     ok, settled, _, success = outcomes(diverged, ball, res["target_set_time"], unresolved)
-    out = {
-        "n": int(diverged.size),
-        "diverged": int(diverged.sum()),
-        "success_rate": float(success.mean()),
-        "settled_rate": float(settled.mean()),
-        "settling_time_s": percentiles(ball[ok]),
-        "final_position_error_m": percentiles(pos[ok]),
-        "final_angle_error_max_rad": percentiles(np.max(np.abs(eb[ok, 3:]), axis=1)),
+    n = int(diverged.size)
+    samples = {
+        "settling_time_s": ball[ok],
+        "final_position_error_m": pos[ok],
+        "final_angle_error_max_rad": np.max(np.abs(eb[ok, 3:]), axis=1),
     }
     if "chatter_sq" in res:
         rms = np.sqrt(
             np.asarray(res["chatter_sq"], float) / np.asarray(res["chatter_t"], float)[:, None]
         )
-        out["chatter_force_rms_N_per_s"] = percentiles(np.linalg.norm(rms[ok, :3], axis=1))
-        out["chatter_moment_rms_Nm_per_s"] = percentiles(np.linalg.norm(rms[ok, 3:], axis=1))
+        samples["chatter_force_rms_N_per_s"] = np.linalg.norm(rms[ok, :3], axis=1)
+        samples["chatter_moment_rms_Nm_per_s"] = np.linalg.norm(rms[ok, 3:], axis=1)
+    out = {
+        "n": n,
+        "diverged": int(diverged.sum()),
+        **success_entries(int(success.sum()), n),
+        **rate_entries("settled_rate", int(settled.sum()), n),
+        **with_intervals(samples),
+    }
     if status is not None:
         out["verification"] = verification.summary(status)
     return out
@@ -196,26 +201,42 @@ def sensing_study(
     return out
 
 
+def _success_cell(s: dict[str, Any]) -> str:
+    """``"100 % [79.4, 100] %, failure <= 1.8e-1"``: the success rate, its 95 % interval and,
+    where no member failed, the failure probability's one-sided bound."""
+    return format_rate(s["success_rate"], s["success_rate" + CI], 0, 1) + format_failure(s, True)
+
+
+def _rate_cell(s: dict[str, Any], key: str) -> str:
+    return format_rate(s[key], s[key + CI], 0, 1)
+
+
+def _pct_cell(s: dict[str, Any], key: str, qs=("p50", "p90"), fmt: str = "{:.2f}") -> str:
+    """``"p50 [lo, hi] / p90 [lo, hi]"`` of a percentile entry and its 95 % intervals."""
+    d, ci = s[key], s[key + CI]
+    f = lambda x: "inf" if math.isinf(x) else fmt.format(x)  # noqa: E731
+    return " / ".join(f"{f(d[q])} {format_interval(ci[q], fmt)}" for q in qs)
+
+
 def sensing_table(res: dict[str, Any]) -> str:
-    """Markdown table of the sensing study (medians, with p90 in brackets)."""
-
-    def cell(d, fmt="{:.2f}"):
-        f = lambda x: "inf" if math.isinf(x) else fmt.format(x)  # noqa: E731
-        return f"{f(d['p50'])} ({f(d['p90'])})"
-
+    """Markdown table of the sensing study: success with its exact 95 % interval (and the
+    failure bound where none failed), p50 / p90 of the rest, each with its 95 % interval in
+    brackets (:mod:`auvjax.analysis.statistics`)."""
     lines = [
-        "| method | success | settling time, s | final position error, m | "
-        "final max angle error, rad | force chatter, N/s | moment chatter, N m/s |",
+        "| method | success | settling time p50 / p90, s | "
+        "final position error p50 / p90, m | final max angle error p50 / p90, rad | "
+        "force chatter p50 / p90, N/s | moment chatter p50 / p90, N m/s |",
         "|---|---|---|---|---|---|---|",
     ]
     for method in METHODS:
         s = res["methods"][method]["stats"]
         lines.append(
-            f"| {METHOD_TEXT[method]} | {100 * s['success_rate']:.0f} % | "
-            f"{cell(s['settling_time_s'])} | {cell(s['final_position_error_m'], '{:.3f}')} | "
-            f"{cell(s['final_angle_error_max_rad'], '{:.3f}')} | "
-            f"{cell(s['chatter_force_rms_N_per_s'], '{:.0f}')} | "
-            f"{cell(s['chatter_moment_rms_Nm_per_s'], '{:.0f}')} |"
+            f"| {METHOD_TEXT[method]} | {_success_cell(s)} | "
+            f"{_pct_cell(s, 'settling_time_s')} | "
+            f"{_pct_cell(s, 'final_position_error_m', fmt='{:.3f}')} | "
+            f"{_pct_cell(s, 'final_angle_error_max_rad', fmt='{:.3f}')} | "
+            f"{_pct_cell(s, 'chatter_force_rms_N_per_s', fmt='{:.0f}')} | "
+            f"{_pct_cell(s, 'chatter_moment_rms_Nm_per_s', fmt='{:.0f}')} |"
         )
     return "\n".join(lines)
 
@@ -296,8 +317,10 @@ def _mismatch_level(mode_cfg: config.Config, dtype, eta0, level: float, save_eve
     )
     stats = _stats(res, np.asarray(mode_cfg.target.eta_d, float))
     stats["level"] = level
-    stats["net_buoyancy_N"] = percentiles(
-        np.abs(np.asarray(plants.buoyancy - plants.weight, float))
+    stats.update(
+        with_intervals(
+            {"net_buoyancy_N": np.abs(np.asarray(plants.buoyancy - plants.weight, float))}
+        )
     )
     if nominal.ctrl.comp is not None and nominal.ctrl.comp.mode == "adaptive":
         _, lo, hi = compensation.box(nominal.ctrl.comp, nominal.model)
@@ -311,34 +334,34 @@ def _mismatch_level(mode_cfg: config.Config, dtype, eta0, level: float, save_eve
 
 def mismatch_table(res: dict[str, Any]) -> str:
     """Markdown table of the mismatch study: success, settled, final error per spread level,
-    one block of columns per compensation mode run."""
+    one block of columns per compensation mode run; rates and percentiles with their exact
+    95 % intervals in brackets (the failure bound where no member failed)."""
     modes = list(res.get("modes", {"none": res["results"]}))
+    err = "final position error p50 / p90, m"
     if len(modes) == 1:
         lines = [
-            "| spread | success | settled | final position error p50 / p90, m | diverged |",
+            f"| spread | success | settled | {err} | diverged |",
             "|---|---|---|---|---|",
         ]
         for s in res["results"]:
-            e = s["final_position_error_m"]
             lines.append(
-                f"| {100 * s['level']:.0f} % | {100 * s['success_rate']:.0f} % | "
-                f"{100 * s['settled_rate']:.0f} % | {e['p50']:.3f} / {e['p90']:.3f} | "
-                f"{s['diverged']} |"
+                f"| {100 * s['level']:.0f} % | {_success_cell(s)} | "
+                f"{_rate_cell(s, 'settled_rate')} | "
+                f"{_pct_cell(s, 'final_position_error_m', fmt='{:.3f}')} | {s['diverged']} |"
             )
         return "\n".join(lines)
     head = "| spread | " + " | ".join(
-        f"{m}: success | {m}: settled | {m}: final error p50 / p90, m" for m in modes
+        f"{m}: success | {m}: settled | {m}: {err.replace('position ', '')}" for m in modes
     )
     lines = [head + " |", "|---" * (1 + 3 * len(modes)) + "|"]
     for i, level in enumerate(res["levels"]):
         cells = [f"{100 * level:.0f} %"]
         for m in modes:
             s = res["modes"][m][i]
-            e = s["final_position_error_m"]
             cells += [
-                f"{100 * s['success_rate']:.0f} %",
-                f"{100 * s['settled_rate']:.0f} %",
-                f"{e['p50']:.3f} / {e['p90']:.3f}",
+                _success_cell(s),
+                _rate_cell(s, "settled_rate"),
+                _pct_cell(s, "final_position_error_m", fmt="{:.3f}"),
             ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
