@@ -324,6 +324,17 @@ MUTATIONS: tuple[Mutation, ...] = (
         "the checkpoint keeps the last point as the best, so a resumed run returns it",
     ),
     M(
+        "resume_commits_state",
+        "tuning/checkpoint.py",
+        "t.sharding if committed else None",
+        "t.sharding if isinstance(t, jax.Array) else None",
+        (
+            "tests/test_resume.py::test_every_method_resumes_after_sigkill_to_the_uninterrupted"
+            "_results[minmax]",
+        ),
+        "a resumed run's state comes back committed to a device, and its programs compile again",
+    ),
+    M(
         "result_best_is_last",
         "tuning/loop.py",
         "    return Result(\n        best,\n        method.point(state),",

@@ -1,6 +1,6 @@
 """Interrupting a run and resuming it gives the uninterrupted run's results: ``auvjax
 montecarlo`` (Ctrl-C and SIGKILL), and every tuning method and worst-case search (SIGKILL between
-a checkpoint's two files).
+a checkpoint's two files), without compiling again what the uninterrupted run compiled.
 
 The Monte-Carlo interruption is made deterministic by letting the chunk runner raise
 KeyboardInterrupt (what Ctrl-C raises) on its second call; a tuning run is killed while it is
@@ -13,6 +13,7 @@ import json
 import re
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 import tuning_cases
@@ -379,16 +380,35 @@ def _same_run(a, b):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field)
 
 
+#: Seconds of XLA compilation while :func:`_compiling` measures (one listener for the module).
+_COMPILE_S: list[float] = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, s, **_: (
+        _COMPILE_S.append(s) if event == "/jax/core/compile/backend_compile_duration" else None
+    )
+)
+
+
+def _compiling(fn):
+    """(fn(), the seconds XLA spent compiling during the call)."""
+    before = len(_COMPILE_S)
+    out = fn()
+    return out, sum(_COMPILE_S[before:])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [*tuning_cases.METHODS, *tuning_cases.WORST])
 def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_path, name):
     """A run of the method killed (SIGKILL) after its second checkpoint's npz reached the disk
     and before its readable copy did, then resumed from what the kill left: its result, history
-    and final checkpoint equal the uninterrupted run's bit for bit."""
+    and final checkpoint equal the uninterrupted run's bit for bit, and the resumed run (in the
+    same process) compiles next to nothing: its state comes back as the programs saw it (a
+    leaf restored committed to a device where the run's was not made the min-max run compile
+    its steps again, 30 s)."""
     import subprocess
     import sys
 
-    full = tuning_cases.run_method(name, tmp_path / "full")
+    full, full_compile_s = _compiling(lambda: tuning_cases.run_method(name, tmp_path / "full"))
     cut = tmp_path / "cut"
     proc = subprocess.Popen(
         [sys.executable, str(CASES), name, str(cut), "2"], stderr=subprocess.PIPE
@@ -398,8 +418,11 @@ def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_pat
     readable = json.loads((cut / "checkpoint.json").read_text())
     assert readable["iteration"] < record["iteration"]  # the kill fell between the two files
     assert record["iteration"] < full.history[-1]["iteration"]  # and before the end
-    resumed = tuning_cases.run_method(name, cut, resume=True)
+    resumed, resumed_compile_s = _compiling(lambda: tuning_cases.run_method(name, cut, resume=True))
     _same_run(full, resumed)
+    # what is left to compile: the small programs of the session's cache threshold (0.3 s,
+    # tests/conftest.py), a fraction of the uninterrupted run's compilation
+    assert resumed_compile_s <= 0.25 * full_compile_s + 0.5, (resumed_compile_s, full_compile_s)
     (ra, xa), (rb, xb) = _checkpoint(tmp_path / "full"), _checkpoint(cut)
     assert sorted(xa) == sorted(xb) and xa
     for k in xa:

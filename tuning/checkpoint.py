@@ -55,7 +55,8 @@ def freeze(tree: Any) -> tuple[list[str], list[np.ndarray]]:
 
 def thaw(kinds: list[str], arrays: list[np.ndarray], template: Any) -> Any:
     """The tree of ``template``'s structure from :func:`freeze`'s (kinds, arrays): each leaf
-    of the kind and dtype it was saved as, a JAX leaf placed as the template's leaf is."""
+    of the kind and dtype it was saved as, a JAX leaf placed as the template's leaf is
+    (committed to its sharding, or uncommitted on the default device)."""
     leaves0, treedef = jax.tree.flatten(template)
     if len(leaves0) != len(kinds):
         raise ValueError(
@@ -66,8 +67,11 @@ def thaw(kinds: list[str], arrays: list[np.ndarray], template: Any) -> Any:
         if kind == "pickle":
             out.append(pickle.loads(a.tobytes()))
         elif kind == "jax":
-            sharding = getattr(t, "sharding", None)
-            out.append(jax.device_put(np.asarray(a), sharding))
+            # committed to the template's sharding only where the template is: a leaf that
+            # comes back committed where the run's was not changes the signature of every
+            # jitted program it enters, and each would compile again on resume
+            committed = isinstance(t, jax.Array) and t.committed
+            out.append(jax.device_put(np.asarray(a), t.sharding if committed else None))
         elif kind == "numpy":
             out.append(a[()] if isinstance(t, np.generic) else np.asarray(a))
         else:
