@@ -26,25 +26,11 @@ from auvjax.kinematics import PITCH_LIMIT
 from tuning import worst
 from tuning.methods import minmax
 
-#: One nominal step, then a refresh every two steps: refreshes at steps 1 and 3 (0-based).
-RUN = {
-    "optimizer": "minmax",
-    "iterations": 5,
-    "eval_every": 1,
-    "patience": 10,
-    "adam.learning_rate": 0.5,
-    "cost.w_divergence": 1000.0,
-    # explicit Euler (the ascent's reverse pass, the run's longest compile, is a quarter of
-    # RK4's) at a step that keeps it stable on the stiff rotational axes
-    "cost.method": "euler",
-    "cost.dt": 0.01,
-    "cost.segment": 10,
-    "minmax.every": 2,
-    "minmax.pool": 2,
-    "minmax.steps": 1,
-    "minmax.keep": 1,
-    "minmax.warmup": 1,
-}
+#: The min-max case of the tuning tests (tests/tuning_cases.py: Adam at 0.5, the divergence
+#: penalty's weight 1000, explicit Euler at 0.01 s, a pool of two starts ascended one step per
+#: refresh, a refresh every two steps after one nominal step), run for five steps with a
+#: held-out score at each: refreshes at steps 1 and 3 (0-based).
+RUN = {**tuning_cases.METHODS["minmax"], "iterations": 5, "eval_every": 1, "patience": 10}
 #: The run's monitor integrals (the ascent's rollout form) against trapezoid sums over a stored
 #: plain rollout, both float64: the same steps, summed in another order. Round-off of the 100
 #: samples' sums (~100 eps = 2e-14 of the cost) times the growth of rounding differences

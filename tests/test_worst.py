@@ -104,30 +104,32 @@ def _vector_fn(pr, objectives):
     return (lambda u: batch(u[None])[0]), batch
 
 
-def _jacobians(pr, objectives, u):
+def _jacobians(pr, objectives, u, forward=True):
     """(reverse, forward, central differences) Jacobians (k, d) of the objectives at u, and the
-    objectives (k,) at u."""
+    objectives (k,) at u; ``forward`` False: the forward Jacobian is None (not computed)."""
     one, batch = _vector_fn(pr, objectives)
     rev = jax.jit(jax.jacrev(one))(u)
-    fwd = jax.jit(jax.jacfwd(one))(u)
+    fwd = jax.jit(jax.jacfwd(one))(u) if forward else None
     eye = np.eye(u.shape[0])
     # the differences' points and u itself, in one call: the objectives at u come for free
     pts = jnp.concatenate([u + FD_STEP * eye, u - FD_STEP * eye, u[None]])
     vals = np.asarray(jax.jit(batch)(pts))
     d = u.shape[0]
     cd = ((vals[:d] - vals[d : 2 * d]) / (2 * FD_STEP)).T
-    return np.asarray(rev), np.asarray(fwd), cd, vals[-1]
+    return np.asarray(rev), None if fwd is None else np.asarray(fwd), cd, vals[-1]
 
 
 def _check(rev, fwd, cd):
-    """Row by row (one objective each), relative to that row's norm."""
+    """Row by row (one objective each), relative to that row's norm (``fwd`` None: reverse
+    against the differences only)."""
     assert np.all(np.isfinite(rev))
-    for r, f, c in zip(rev, fwd, cd, strict=True):
+    for i, (r, c) in enumerate(zip(rev, cd, strict=True)):
         scale = np.linalg.norm(r)
         assert scale > 0
         # forward against reverse: one float64 derivative accumulated in two orders, rounding
         # ~1e-16 times the steps' terms, far under GRAD_RTOL; differences: GRAD_RTOL above
-        np.testing.assert_allclose(f, r, rtol=0, atol=GRAD_RTOL * scale)
+        if fwd is not None:
+            np.testing.assert_allclose(fwd[i], r, rtol=0, atol=GRAD_RTOL * scale)
         np.testing.assert_allclose(c, r, rtol=0, atol=GRAD_RTOL * scale)
 
 
@@ -179,7 +181,9 @@ def test_projected_search_gradient_equals_forward_and_differences():
 @pytest.mark.slow
 def test_objective_gradients_through_the_thruster_path():
     """ODIN-like thrusters with lag behind the smooth per-axis limit, a searched current and
-    plant (the vmap path): forward = reverse = central differences at a generic case."""
+    plant (the vmap path): reverse mode (the search's) = central differences at a generic case.
+    Forward mode through the thrusters is checked on the rollout (tests/test_thruster_path.py)
+    and the gradient form (tests/test_gradient_form.py); its compile here cost 15 s."""
     objectives = ("cost", "settle", "peak_thrust", "final_error")
     pr = _problem("cost", actuated=True, current=True, plant=True, gains=dict(k_d=20.0))
     z = jnp.asarray([8.9, 0.7, 5.4, 0.31, 0.05, 0.27, 0.11, -0.07, 0.04, 1.01, 0.93, 1.12, 0.995])
@@ -187,7 +191,7 @@ def test_objective_gradients_through_the_thruster_path():
     # an interior point: the projection's scale clip(r) / r = 1 and the clips leave z, to an
     # ulp or two, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(worst.project(pr.space, z), z)  # an interior point
-    rev, fwd, cd, at_u = _jacobians(pr, objectives, u)
+    rev, fwd, cd, at_u = _jacobians(pr, objectives, u, forward=False)
     _check(rev, fwd, cd)
     # the thrusters stay inside their limits here, so the check is of the smooth path
     assert 0.0 < at_u[objectives.index("peak_thrust")] < 1.0

@@ -45,8 +45,12 @@ METHODS = {
         "coarse.dt": 0.1,
         "coarse.t_final": 1.0,
     },
+    # tests/test_minmax_run.py runs this case for more steps: the same programs, compiled once
+    # in a test session (the session's compilation cache)
     "minmax": {
         "optimizer": "minmax",
+        "adam.learning_rate": 0.5,
+        "cost.w_divergence": 1000.0,
         "minmax.every": 2,
         "minmax.pool": 2,
         "minmax.steps": 1,
