@@ -46,6 +46,7 @@ nav:
   - The paper: paper.md
   - Configuration: configuration.md
   - Monte Carlo: montecarlo.md
+  - Basin of attraction: basin.md
   - Violent transients: attitude.md
   - Realistic conditions: realistic.md
   - Realistic performance: realistic-performance.md
@@ -108,6 +109,7 @@ nav:
       - auvjax.experiments:
           - auvjax.experiments.paper: api/experiments/paper.md
           - auvjax.experiments.montecarlo: api/experiments/montecarlo.md
+          - auvjax.experiments.basin: api/experiments/basin.md
           - auvjax.experiments.studies: api/experiments/studies.md
           - auvjax.experiments.bench: api/experiments/bench.md
           - auvjax.experiments.explorer: api/experiments/explorer.md

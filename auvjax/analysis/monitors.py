@@ -248,3 +248,27 @@ def chatter_monitor_traced(dt: Any, t_start: float = 0.0) -> Monitor:
         )
 
     return Monitor(init, update)
+
+
+@functools.lru_cache(maxsize=16)
+def tail_error_monitor(
+    eta_d: tuple[float, ...], pos_tol: float, ang_tol: float, t_from: float
+) -> Monitor:
+    """Monitor of the largest normalised squared pose error over the samples at ``t >= t_from``:
+    ``max(|p - p_d|^2 / pos_tol^2, max_i (eb_i / ang_tol)^2)`` over the angles i (0 before
+    ``t_from``). It is <= 1 exactly when every such sample is in the tolerance ball (the
+    settling-time condition of :func:`settle_monitor` over that window), and continuous in the
+    start, so its logarithm is the smooth margin of ``auvjax basin``'s Newton steps (no square
+    root: no NaN gradient at zero error). Cached, as :func:`settle_monitor`."""
+    target = np.asarray(eta_d, float)
+
+    def init(s: Sample) -> jax.Array:
+        return jnp.zeros_like(s.t)
+
+    def update(worst: jax.Array, s: Sample, w) -> jax.Array:
+        eb = s.eta - jnp.asarray(target, s.eta.dtype)
+        d2, _ = _in_ball(eb, pos_tol, ang_tol)
+        e2 = jnp.maximum(d2 / (pos_tol * pos_tol), jnp.max(eb[3:] * eb[3:]) / (ang_tol * ang_tol))
+        return jnp.where(s.t >= t_from, jnp.maximum(worst, e2), worst)
+
+    return Monitor(init, update)

@@ -30,6 +30,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "auvjax.cli.config",
     "auvjax.cli.paper",
     "auvjax.cli.montecarlo",
+    "auvjax.cli.basin",
     "auvjax.cli.studies",
     "auvjax.cli.vehicles",
     "auvjax.cli.bench",

@@ -302,6 +302,63 @@ class Montecarlo:
 
 
 @table(
+    "Basin of attraction (auvjax basin): the starts from which the closed loop settles. A "
+    "direction is a unit vector u in the scaled start space [position offset (3), attitude "
+    "offset (3), initial body velocity (6, with velocity = true)]; the start at distance s "
+    "along it is eta_d + s [u_p, angle_per_m u_a] with nu0 = s [speed_per_m u_v, rate_per_m "
+    "u_w]. Settled: not diverged, |pitch| < pi/2 at the start, and in the [settle] tolerance "
+    "ball over the last `hold` seconds of sim.t_final."
+)
+class Basin:
+    directions: int = integer(
+        64, "number of directions, drawn uniformly on the sphere", at_least(1)
+    )
+    seed: int = integer(0, "seed of the direction and volume-sample draws", at_least(0))
+    distance_max: float = number(
+        200.0, "search range s_max: each direction's distance searched in [0, s_max], m", positive
+    )
+    angle_per_m: float = number(
+        0.02, "attitude offset per unit distance, rad per m (0: attitude not searched)", nonneg
+    )
+    velocity: bool = flag(True, "search the initial velocity too (a 12- instead of 6-D space)")
+    speed_per_m: float = number(0.05, "initial linear speed per unit distance, (m/s) per m", nonneg)
+    rate_per_m: float = number(
+        0.02, "initial angular rate per unit distance, (rad/s) per m", nonneg
+    )
+    hold: float = number(
+        5.0, "settled: in the tolerance ball over the last `hold` s of the horizon", nonneg
+    )
+    bisection: int = integer(10, "bisection rounds (one batch rollout each)", at_least(1))
+    newton: int = integer(
+        2,
+        "safeguarded Newton rounds on the smooth margin after the bisection (jax.jvp)",
+        at_least(0),
+    )
+    confirm_margin: float = number(
+        0.02,
+        "confirmation: each finite critical distance s* re-simulated in float64 at (1 - margin) "
+        "s* (must settle) and (1 + margin) s* (must not)",
+        positive,
+        below(1.0),
+    )
+    lyapunov_rounds: int = integer(
+        7,
+        "Lyapunov estimate: batch rollouts of the directions at s_max / 2^k, k = 1 .. this, so "
+        "that small starts are simulated too",
+        at_least(0),
+    )
+    samples: int = integer(
+        256, "uniform samples in the search ball for the volume and the Lyapunov level", at_least(1)
+    )
+    section_grid: int = integer(
+        12, "points per side of the x-z section (at the target attitude, at rest)", at_least(2)
+    )
+    section_rays: int = integer(
+        16, "directions in the x-z section bisected with the others, for its boundary", at_least(0)
+    )
+
+
+@table(
     "Tolerances: settled = |position error| <= pos_tol and every |angle error| <= ang_tol from "
     "some time until the end. V check: an increase of V between steps counts when it exceeds "
     "v_rtol * max(V(0), 1) + v_ulps * eps * S, where eps is the float spacing at 1 of the dtype "
@@ -421,6 +478,7 @@ for _name, _cls, _apply in (
     ("sim", Sim, None),
     ("poses", Poses, None),
     ("montecarlo", Montecarlo, None),
+    ("basin", Basin, None),
     ("settle", Settle, None),
     ("actuators", Actuators, realism.apply_actuators),
     ("current", Current, realism.apply_current),

@@ -681,3 +681,138 @@ def update_explorer_figures(
         f"diverged {b['diverged']['count']}"
     )
     return figs
+
+
+#: Basin figures: name -> title.
+BASIN_FIGURES = {
+    "basin_distances": "Critical distance per direction",
+    "basin_bounds": "Where the basin is bounded: the critical start's offsets",
+    "basin_section_xz": "x-z section at the target attitude, at rest",
+}
+
+
+def basin_figures(arrays: dict[str, np.ndarray], summary: dict[str, Any], n_dirs: int) -> dict:
+    """Figures of ``auvjax basin`` (:func:`auvjax.experiments.basin.run`): the critical
+    distances sorted (bracket, confirmation, settling throughout at the range's end), the
+    critical starts' position offset against their largest attitude offset, and the x-z
+    section coloured by settling time with the boundary from the section's rays. ``arrays``:
+    the arrays of ``basin.npz``; ``summary``: that of ``basin.json``; ``n_dirs``: how many of
+    the directions are the random ones (the rest are the section's rays)."""
+    figs: dict[str, Any] = {}
+    s_max = float(summary["settings"]["basin"]["distance_max"])
+    lo, hi = np.asarray(arrays["lo"])[:n_dirs], np.asarray(arrays["hi"])[:n_dirs]
+    s = np.asarray(arrays["s_star"])[:n_dirs]
+    through = np.asarray(arrays["throughout"], bool)[:n_dirs]
+    ok = np.asarray(arrays["confirmed"], bool)[:n_dirs]
+    order = np.argsort(np.where(through, np.inf, s), kind="stable")
+    fig = Figure(figsize=FIGSIZE)
+    ax = fig.add_subplot()
+    k = np.arange(n_dirs)
+    fin = ~through[order]
+    conf = ok[order]
+    ax.vlines(k[fin], lo[order][fin], hi[order][fin], color="0.6", linewidth=3)
+    ax.plot(
+        k[fin & conf],
+        s[order][fin & conf],
+        "o",
+        ms=3,
+        color="C0",
+        label="confirmed",
+        gid="basin:confirmed",
+    )
+    ax.plot(
+        k[fin & ~conf],
+        s[order][fin & ~conf],
+        "x",
+        color="C3",
+        label="unconfirmed",
+        gid="basin:unconfirmed",
+    )
+    ax.plot(
+        k[~fin],
+        np.full((~fin).sum(), s_max),
+        "^",
+        ms=4,
+        color="C2",
+        label="settles throughout the range",
+        gid="basin:throughout",
+    )
+    ax.axhline(s_max, color="0.5", linewidth=0.8, linestyle="--")
+    _finish(
+        fig,
+        ax,
+        BASIN_FIGURES["basin_distances"],
+        "direction (sorted)",
+        "critical distance s* (scaled, m)",
+    )
+    figs["basin_distances"] = fig
+
+    u = np.asarray(arrays["directions"])[:n_dirs]
+    scale = np.asarray(summary["settings"]["scale"], float)
+    z = np.where(through, s_max, s)[:, None] * u * scale
+    pos = np.linalg.norm(z[:, :3], axis=1)
+    ang = np.max(np.abs(z[:, 3:6]), axis=1)
+    pitch = np.abs(np.asarray(summary["settings"]["target"]["eta_d"], float)[4] + z[:, 4])
+    fig = Figure(figsize=FIGSIZE)
+    ax = fig.add_subplot()
+    sc = ax.scatter(
+        pos[~through],
+        ang[~through],
+        c=pitch[~through],
+        s=14,
+        cmap="viridis",
+        vmin=0.0,
+        vmax=np.pi / 2,
+        label="critical start",
+    )
+    ax.scatter(
+        pos[through],
+        ang[through],
+        marker="^",
+        facecolors="none",
+        edgecolors="C2",
+        s=18,
+        label="at the range's end (settles)",
+    )
+    fig.colorbar(sc, ax=ax, label="|pitch| at the start (rad)")
+    _finish(
+        fig,
+        ax,
+        BASIN_FIGURES["basin_bounds"],
+        "position offset (m)",
+        "largest attitude offset (rad)",
+    )
+    figs["basin_bounds"] = fig
+
+    x, zz = np.asarray(arrays["section_x"]), np.asarray(arrays["section_z"])
+    ts = np.asarray(arrays["section_settle_time"], float)
+    fig = Figure(figsize=(5.4, 4.6))
+    ax = fig.add_subplot()
+    mesh = ax.pcolormesh(
+        x, zz, np.where(np.isfinite(ts), ts, np.nan).T, shading="nearest", cmap="viridis"
+    )
+    mesh.cmap.set_bad("0.85")
+    fig.colorbar(mesh, ax=ax, label="settling time (s); grey: does not settle")
+    ru = np.asarray(arrays["directions"])[n_dirs:]
+    if ru.size:
+        rs = np.where(
+            np.asarray(arrays["throughout"], bool)[n_dirs:],
+            s_max,
+            np.asarray(arrays["s_star"])[n_dirs:],
+        )
+        bx, bz = (
+            np.append(rs * ru[:, 0], rs[0] * ru[0, 0]),
+            np.append(rs * ru[:, 2], rs[0] * ru[0, 2]),
+        )
+        ax.plot(bx, bz, "r-", linewidth=1.2, label="boundary (section rays)", gid="basin:boundary")
+    ax.set_aspect("equal")
+    _finish(
+        fig,
+        ax,
+        BASIN_FIGURES["basin_section_xz"],
+        "x offset (m, north)",
+        "z offset (m, down)",
+        legend=bool(ru.size),
+    )
+    figs["basin_section_xz"] = fig
+    return figs
