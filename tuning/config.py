@@ -277,6 +277,21 @@ class Minmax:
             raise Invalid("keep", f"at most pool = {self.pool}, got {self.keep!r}")
 
 
+@table(
+    "The worst-case search's requirement (auvjax worst --objective robustness, docs/worst-case.md"
+    "#falsification): within t_reach, enter the [settle] tolerance ball and stay in it to the "
+    "horizon's end (tuning.cost.t_final)."
+)
+class Worst:
+    t_reach: float = number(
+        20.0,
+        "the time by which the vehicle must be in the [settle] ball and from which it must stay "
+        "there to the end of the horizon, s (below tuning.cost.t_final, checked where the "
+        "objective is robustness)",
+        positive,
+    )
+
+
 def _was_minmax(every: Any) -> dict:
     # a min-max run was nominal (it refused robust tuning)
     return {"optimizer": "minmax", "robust": False} if isinstance(every, int) and every > 0 else {}
@@ -426,6 +441,7 @@ class Tuning:
     coarse: Coarse = sub(Coarse)
     baseline: Baseline = sub(Baseline)
     minmax: Minmax = sub(Minmax)
+    worst: Worst = sub(Worst)
 
     def check(self):
         if not self.params:

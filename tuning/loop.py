@@ -4,14 +4,15 @@ checkpoints and exact resume.
 The driver runs any :class:`~tuning.methods.base.Method`: ``init`` (or the state of the
 checkpoint), ``prepare`` (the programs compiled ahead of time), then blocks of ``eval_every``
 steps. After each block it waits for the point, scores it with the
-:class:`~tuning.methods.base.Evaluator` (a point the method left where it was keeps its score:
-a rejected step is not evaluated again), records one history entry per step, keeps the best
-point, and hands a copy of the checkpoint to a writer thread, so that files are written while the
-next block runs. The run stops after ``iterations`` steps, when the score has not improved by a
+:class:`~tuning.methods.base.Evaluator` (a point the method left where it was keeps its score: a
+rejected step is not evaluated again), records one history entry per step, keeps the best point,
+and hands a copy of the checkpoint to a writer thread, so that files are written while the next
+block runs. The run stops after ``iterations`` steps, when the score has not improved by a
 relative ``min_delta`` for ``patience`` evaluations, or after the step that passes
-``time_limit_s``. A resumed run continues from the checkpoint to the results of an
-uninterrupted run bit for bit: a method's steps depend on its state and the iteration only, the
-checkpoints are taken at the same iterations, and they hold the method's whole state.
+``time_limit_s``, or after the evaluation whose score passes ``target``. A resumed run continues
+from the checkpoint to the results of an uninterrupted run bit for bit: a method's steps depend
+on its state and the iteration only, the checkpoints are taken at the same iterations, and they
+hold the method's whole state.
 """
 
 from __future__ import annotations
@@ -34,14 +35,17 @@ from tuning.methods.base import Evaluator, Method
 class Settings(NamedTuple):
     """How long a run goes and how it is watched: ``iterations`` steps at most, an evaluation
     (history entry's score, best point, checkpoint) every ``eval_every`` steps, a stop after
-    ``patience`` evaluations without a relative gain of ``min_delta`` (None: never) or after
-    the step that passes ``time_limit_s`` seconds (None: no limit)."""
+    ``patience`` evaluations without a relative gain of ``min_delta`` (None: never), after
+    the step that passes ``time_limit_s`` seconds (None: no limit), or after the evaluation
+    whose best score passes ``target`` (below it for an evaluator of sense min, above it for
+    max; None: never; the run then counts as stopped early)."""
 
     iterations: int
     eval_every: int = 1
     patience: int | None = None
     min_delta: float = 0.0
     time_limit_s: float | None = None
+    target: float | None = None
 
 
 class Result(NamedTuple):
@@ -298,6 +302,8 @@ def _block(method, state, best, record, settings, scorer, deadline):
     entries[-1].update(ev)
     if _judge(record, score, settings):
         best = points[-1]
+    if settings.target is not None and record["best_score"] < scorer.sign * settings.target:
+        record["stopped_early"] = True
     if deadline is not None and time.perf_counter() >= deadline:
         record["timed_out"] = True
     n_it, t3 = len(entries), time.perf_counter()

@@ -198,12 +198,16 @@ def bound_hits(space, theta, rel: float = 1e-3) -> list[str]:
 def worst_entry(problem: worst.Problem, res) -> dict:
     """The ``methods.<name>`` entry of ``worst.json`` of a search's result
     (``tuning.run.Found``): the worst case, the values at it, the re-simulated objective and
-    its relative difference, the budget spent and the curve."""
+    its relative (and absolute) difference, the budget spent and the curve. The objective and
+    the curve are the objective's own values (``tuning.worst.reported``: the robustness, which
+    the search minimised, not its negation)."""
     re = worst.resimulate(problem, res.z)
     again = re[problem.objective]
-    rel = abs(again - res.worst) / max(abs(res.worst), np.finfo(np.float64).tiny)
+    found = worst.reported(problem.objective, res.worst)
+    rel = abs(again - found) / max(abs(found), np.finfo(np.float64).tiny)
+    curve = [[n, None if w is None else worst.reported(problem.objective, w)] for n, w in res.curve]
     return dict(
-        worst_cost=res.worst,
+        worst_cost=found,
         **worst.case_dict(problem, res.z),
         rollouts=res.rollouts,
         wall_s=res.wall_s,
@@ -211,5 +215,46 @@ def worst_entry(problem: worst.Problem, res) -> dict:
         resimulated=again,
         resimulated_values=re,
         rel_diff=rel,
-        curve=res.curve,
+        abs_diff=abs(again - found),
+        curve=curve,
+    )
+
+
+def campaign_entry(problem: worst.Problem, camp, level: float = intervals.LEVEL) -> dict:
+    """The ``methods.<name>`` entry of ``campaign.json`` of a ``tuning.run.Campaign``: per seed
+    (``runs``) whether it falsified, the rollouts to the first counterexample, the least
+    robustness found and its re-simulation (``worst_entry``'s); the falsification ``rate`` over
+    the seeds with its exact ``interval`` at ``level``
+    (``auvjax.analysis.intervals.binomial_interval``), and the median rollouts to the first
+    counterexample over the seeds that found one (None where none did)."""
+    runs = []
+    for seed, res, hit, n_first in zip(
+        camp.seeds, camp.found, camp.falsified, camp.to_first, strict=True
+    ):
+        e = worst_entry(problem, res)
+        runs.append(
+            dict(
+                seed=seed,
+                falsified=hit,
+                to_first=n_first,
+                robustness=e["worst_cost"],
+                resimulated=e["resimulated"],
+                abs_diff=e["abs_diff"],
+                resimulated_falsified=bool(e["resimulated"] < 0),
+                **worst.case_dict(problem, res.z),
+                rollouts=res.rollouts,
+                wall_s=res.wall_s,
+                curve=e["curve"],
+            )
+        )
+    k, n = sum(camp.falsified), len(camp.seeds)
+    hits = [r["to_first"] for r in runs if r["falsified"]]
+    return dict(
+        runs=runs,
+        falsified=k,
+        seeds=n,
+        rate=k / n,
+        interval=list(intervals.binomial_interval(k, n, level)),
+        level=level,
+        median_to_first=float(np.median(hits)) if hits else None,
     )

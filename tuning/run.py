@@ -145,19 +145,23 @@ def search_worst(
     resume: bool = False,
     callback=None,
     patience: int | None = None,
+    target: float | None = None,
+    programs: worst_methods.Programs | None = None,
     **options,
 ) -> Found:
     """The worst case of ``problem`` that ``method`` finds spending ``budget`` rollouts
     (``tuning.methods.worst``); ``options``: the fields of ``tuning.methods.worst.Options``
     (batch, seed, learning_rate, sigma, starts; their defaults there); ``out``, ``resume``,
     ``callback``: the driver's checkpoints and exact resume; ``patience``: stop after that many
-    calls that found nothing worse (None: never)."""
+    calls that found nothing worse (None: never); ``target``: stop after the call whose worst
+    case's maximised objective (``tuning.worst.objective_of``) exceeds it (None: never);
+    ``programs``: ``tuning.methods.worst.programs`` built before (not compiled again)."""
     opts = worst_methods.Options(**options)
-    plan, n_calls = worst_methods.build(problem, method, budget, opts)
+    plan, n_calls = worst_methods.build(problem, method, budget, opts, programs)
     res = loop.run(
         plan.method,
         plan.evaluator,
-        loop.Settings(n_calls, 1, patience),
+        loop.Settings(n_calls, 1, patience, target=target),
         out=out,
         resume=resume,
         progress=progress,
@@ -177,3 +181,59 @@ def search_worst(
         curve,
         res.history,
     )
+
+
+class Campaign(NamedTuple):
+    """A falsification campaign (:func:`campaign`): ``seeds``; per seed its search's
+    :class:`Found` (``found``), whether it found a counterexample (``falsified``: robustness
+    below zero) and the rollouts spent up to the end of the call that found the first one
+    (``to_first``, None where none was found)."""
+
+    seeds: list
+    found: list
+    falsified: list
+    to_first: list
+
+
+def first_counterexample(curve: list) -> int | None:
+    """Rollouts up to the end of the first call of ``curve`` ([[rollouts, worst so far], ...]
+    of a robustness search, whose worst is ``-robustness``) whose worst case is a
+    counterexample (robustness < 0); None if none is."""
+    return next((int(n) for n, w in curve if w is not None and w > 0), None)
+
+
+def campaign(
+    problem: worst.Problem,
+    method: str,
+    budget: int,
+    seeds,
+    *,
+    progress: bool = True,
+    stop_early: bool = True,
+    **options,
+) -> Campaign:
+    """Falsification campaign of ``problem`` (objective ``robustness``): the search ``method``
+    of ``budget`` rollouts once per seed of ``seeds``, each stopped after the call that found a
+    counterexample (``stop_early``), all through the same compiled programs
+    (``tuning.methods.worst.programs``); ``options`` as :func:`search_worst`'s."""
+    if problem.objective != "robustness":
+        raise ValueError(
+            f"--campaign: needs --objective robustness, got --objective {problem.objective}"
+        )
+    seeds = [int(s) for s in seeds]
+    opts = worst_methods.Options(**options)
+    progs = worst_methods.programs(problem, method, budget, opts)
+    found = [
+        search_worst(
+            problem,
+            method,
+            budget,
+            progress=progress,
+            target=0.0 if stop_early else None,
+            programs=progs,
+            **(options | {"seed": s}),
+        )
+        for s in seeds
+    ]
+    to_first = [first_counterexample(f.curve) for f in found]
+    return Campaign(seeds, found, [n is not None for n in to_first], to_first)

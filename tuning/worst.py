@@ -21,7 +21,11 @@ Objectives of one rollout (:data:`OBJECTIVES`; all of them are computed by monit
 * ``peak_thrust``: the largest ``|f_i| / f_max,i`` of ``f = B^+ tau``, the least-norm thrusts of
   the force that acted (a thruster layout is needed);
 * ``peak_tau``: the largest ``|tau_i| / torque_scale_i`` over time and axes;
-* ``final_error``: ``|eb(T) / error_scale|``.
+* ``final_error``: ``|eb(T) / error_scale|``;
+* ``robustness``: the robustness of the requirement "within ``t_reach``, enter the tolerance ball
+  and stay in it to the horizon's end" (:func:`robustness_monitor`), m; it is *minimised*: the
+  search maximises ``-robustness`` (:func:`objective_of`) and reports the robustness itself
+  (:func:`reported`); a negative robustness is a counterexample.
 
 A diverged rollout scores ``divergence_cost`` (zero gradient), and is flagged. Sensor noise and a
 Gauss-Markov current draw from one fixed key (``noise_seed``), the same for every case, so the
@@ -34,6 +38,7 @@ shape (``tuning.methods.worst``); measured comparisons: docs/worst-case.md.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -50,9 +55,15 @@ from auvjax.layout import sum_rows
 from auvjax.rollouts import Monitor, Sample
 from auvjax.sampling import poses_jax
 from tuning import cost as cost_mod, sampling
-from tuning.config import Perturb
+from tuning.config import Perturb, Worst
 
-OBJECTIVES = ("cost", "settle", "peak_thrust", "peak_tau", "final_error")
+OBJECTIVES = ("cost", "settle", "peak_thrust", "peak_tau", "final_error", "robustness")
+#: Objectives that are minimised: the search maximises their negation.
+MINIMISED = ("robustness",)
+#: Sharpness of the robustness's soft-min, per ``pos_tol`` of margin: the smooth form is at most
+#: ``pos_tol log(N) / ROBUSTNESS_SHARPNESS`` below the exact minimum over its N terms (7 per
+#: sample; 8e-3 m at the defaults' 0.1 m and 1400 terms).
+ROBUSTNESS_SHARPNESS = 100.0
 #: Slope of the smooth hinge of the settling surrogate (per unit of scaled excess).
 SETTLE_SHARPNESS = 10.0
 #: Added under square roots (scaled, dimensionless) so that their gradients stay finite at zero.
@@ -203,7 +214,10 @@ def draw(space: SearchSpace, key: jax.Array, n: int, dtype) -> jax.Array:
 class Values(NamedTuple):
     """Every objective (see the module docstring) and report figures of a batch of cases, each
     (M,): cost, settle, peak_thrust (NaN without thrusters), peak_tau, final_error; diverged
-    (bool); settle_time (s, the settling time; ``inf``: not settled by the horizon)."""
+    (bool); settle_time (s, the settling time; ``inf``: not settled by the horizon);
+    robustness (m, the exact minimum of :func:`robustness_monitor`) and robustness_smooth (m,
+    its soft-min, which the gradient search differentiates); a diverged case has
+    ``-divergence_cost`` for both."""
 
     cost: jax.Array
     settle: jax.Array
@@ -212,19 +226,22 @@ class Values(NamedTuple):
     final_error: jax.Array
     diverged: jax.Array
     settle_time: jax.Array
+    robustness: jax.Array
+    robustness_smooth: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
 class Problem:
     """One worst-case search: the closed loop (its gains are searched against), the cost
-    settings (horizon, dt, scales), the objective, the set and the noise key's seed. Build with
-    :func:`make_problem`."""
+    settings (horizon, dt, scales), the objective, the set, the noise key's seed and the
+    requirement's ``t_reach`` (s, ``tuning.worst.t_reach``). Build with :func:`make_problem`."""
 
     system: System
     cs: cost_mod.CostSettings
     objective: str
     space: SearchSpace
     noise_seed: int = 0
+    t_reach: float = Worst().t_reach
     monitors: tuple = dataclasses.field(default=(), compare=False, repr=False)
 
     @property
@@ -266,15 +283,78 @@ def _peak_thrust_monitor(system: System) -> Monitor:
     return Monitor(init, update)
 
 
+def reach_index(t_reach: float, dt: float) -> int:
+    """Index of the first sample at or after ``t_reach`` (s) on the grid ``t_k = k dt``."""
+    return math.ceil(round(t_reach / dt, 9))
+
+
+def margin_terms(eb: jax.Array, pos_tol: float, ang_tol: float) -> list:
+    """The seven terms (each (), m) whose minimum is the margin of the pose error ``eb`` (6,)
+    to the tolerance ball: ``pos_tol - |dp|`` and ``k (ang_tol -+ da_i)``, with
+    ``k = pos_tol / ang_tol`` (m/rad), so that the margin is ``pos_tol (1 - max(|dp| /
+    pos_tol, max_i |da_i| / ang_tol))``: positive inside the ball (as
+    :func:`auvjax.analysis.monitors.ball_monitor` defines it), negative outside, each error
+    counted in units of its own tolerance."""
+    d2 = eb[0] * eb[0] + eb[1] * eb[1] + eb[2] * eb[2]
+    # floored: the norm's gradient at a zero offset would be NaN
+    terms = [pos_tol - jnp.sqrt(d2 + (SQRT_FLOOR * pos_tol) ** 2)]
+    k = pos_tol / ang_tol
+    for i in range(3, 6):
+        terms += [k * (ang_tol - eb[i]), k * (ang_tol + eb[i])]
+    return terms
+
+
+def robustness_monitor(eta_d: jax.Array, cs: cost_mod.CostSettings, t_reach: float) -> Monitor:
+    """Monitor of the robustness of ``phi = F_[0, t_reach] G_[t, T] (eb in the ball)``: within
+    ``t_reach`` the pose enters the ``[settle]`` ball and stays in it to the horizon's end T.
+
+    With the margin ``m(s)`` of :func:`margin_terms`, the robustness of phi is ``max_{t <=
+    t_reach} min_{s in [t, T]} m(s) = min_{s in [t_reach, T]} m(s)``: the inner minimum is over
+    a window that shrinks as t grows, so it is non-decreasing in t and its maximum over ``t <=
+    t_reach`` is at ``t = t_reach``. Sampled, the minimum is over the samples at or after
+    ``t_reach`` (:func:`reach_index`). The state is ``(c, S)``: ``c`` the exact minimum so far
+    (``inf`` before ``t_reach``), ``S = sum exp(-beta (m_j - c))`` over every term of every
+    sample so far, so that ``c - log(S) / beta`` is the soft-min, ``beta =
+    ROBUSTNESS_SHARPNESS / pos_tol``."""
+    beta = ROBUSTNESS_SHARPNESS / cs.pos_tol
+    t_on = (reach_index(t_reach, cs.dt) - 0.5) * cs.dt
+
+    def init(s: Sample):
+        return jnp.full((), jnp.inf, s.t.dtype), jnp.zeros((), s.t.dtype)
+
+    def update(acc, s: Sample, w):
+        c, total = acc
+        terms = margin_terms(s.eta - eta_d, cs.pos_tol, cs.ang_tol)
+        c_new = jnp.minimum(c, functools.reduce(jnp.minimum, terms))
+        # double where: before t_reach c is inf, and inf - inf would reach the gradient
+        c_old = jnp.where(jnp.isfinite(c), c, c_new)
+        s_new = total * jnp.exp(-beta * (c_old - c_new))
+        for m in terms:
+            s_new = s_new + jnp.exp(-beta * (m - c_new))
+        on = s.t >= t_on
+        return jnp.where(on, c_new, c), jnp.where(on, s_new, total)
+
+    return Monitor(init, update)
+
+
+def soft_min(problem: Problem, acc) -> jax.Array:
+    """The soft-min (*batch) m of :func:`robustness_monitor`'s final states."""
+    c, total = acc
+    beta = ROBUSTNESS_SHARPNESS / problem.cs.pos_tol
+    return c - jnp.log(total) / beta
+
+
 def make_problem(
     system: System,
     cs: cost_mod.CostSettings,
     objective: str,
     space: SearchSpace,
     noise_seed: int = 0,
+    t_reach: float | None = None,
 ) -> Problem:
-    """:class:`Problem` with its monitors built once; ValueError for an unknown objective or
-    ``peak_thrust`` without a thruster layout."""
+    """:class:`Problem` with its monitors built once (``t_reach`` None: the default of
+    ``tuning.worst.t_reach``); ValueError for an unknown objective, ``peak_thrust`` without a
+    thruster layout or (objective ``robustness``) a ``t_reach`` not below the horizon."""
     if objective not in OBJECTIVES:
         raise ValueError(
             f"--objective: unknown objective {objective!r} (known: {', '.join(OBJECTIVES)})"
@@ -282,6 +362,12 @@ def make_problem(
     if objective == "peak_thrust" and _thrusters(system) is None:
         raise ValueError(
             "--objective: peak_thrust needs a thruster layout (set actuators.thrusters)"
+        )
+    t_reach = Worst().t_reach if t_reach is None else float(t_reach)
+    if objective == "robustness" and not 0 < t_reach < cs.n_steps * cs.dt:
+        raise ValueError(
+            f"tuning.worst.t_reach: must be in (0, tuning.cost.t_final = {cs.t_final}), got "
+            f"{t_reach}"
         )
     eta_d = system.ctrl.eta_d
     mons = [
@@ -291,7 +377,9 @@ def make_problem(
     ]
     if _thrusters(system) is not None:
         mons.append(_peak_thrust_monitor(system))
-    return Problem(system, cs, objective, space, int(noise_seed), tuple(mons))
+    if objective == "robustness":  # static: the other searches compute nothing more
+        mons.append(robustness_monitor(eta_d, cs, t_reach))
+    return Problem(system, cs, objective, space, int(noise_seed), t_reach, tuple(mons))
 
 
 def noise_key(problem: Problem) -> jax.Array:
@@ -356,10 +444,9 @@ def _values_of(problem: Problem, summ) -> Values:
     err, tq, pen = cost_mod.combine(cs, terms)
     raw = err + tq + pen if cs.w_divergence else err + tq
     settle = 2.0 / t_final**2 * surrogate
-    if len(summ.monitors) > 3:
-        peak_f = summ.monitors[3]
-    else:
-        peak_f = jnp.full_like(raw, jnp.nan)
+    thrusters = _thrusters(problem.system) is not None
+    nan = jnp.full_like(raw, jnp.nan)
+    peak_f = summ.monitors[3] if thrusters else nan
     inv_t = 1.0 / jnp.asarray(cs.torque_scale, raw.dtype)
     peak_tau = jnp.max(summ.peak_tau * inv_t, axis=-1)
     inv_e = 1.0 / jnp.asarray(cs.error_scale, raw.dtype)
@@ -373,15 +460,43 @@ def _values_of(problem: Problem, summ) -> Values:
         b = bad | ~jnp.isfinite(v)
         return jnp.where(b, div, jnp.where(b, jnp.zeros_like(v), v))
 
-    peak_f = peak_f if _thrusters(problem.system) is None else guard(peak_f)
+    def low(v):
+        # a diverged case is a counterexample of every requirement: -divergence_cost
+        b = bad | ~jnp.isfinite(v)
+        return jnp.where(b, -div, jnp.where(b, jnp.zeros_like(v), v))
+
+    if problem.objective == "robustness":
+        robust = summ.monitors[-1]
+        rho, rho_smooth = low(robust[0]), low(soft_min(problem, robust))
+    else:
+        rho = rho_smooth = nan
+    peak_f = guard(peak_f) if thrusters else peak_f
     return Values(
-        guard(raw), guard(settle), peak_f, guard(peak_tau), guard(final), bad, settle_time
+        guard(raw),
+        guard(settle),
+        peak_f,
+        guard(peak_tau),
+        guard(final),
+        bad,
+        settle_time,
+        rho,
+        rho_smooth,
     )
 
 
-def objective_of(problem: Problem, v: Values) -> jax.Array:
-    """The searched objective (M,) of :class:`Values`."""
+def objective_of(problem: Problem, v: Values, smooth: bool = False) -> jax.Array:
+    """The maximised objective (M,) of :class:`Values`: the objective's value, negated where it
+    is minimised (:data:`MINIMISED`); ``smooth``: the form the gradient search differentiates
+    (the robustness's soft-min; the other objectives are smooth already)."""
+    if problem.objective == "robustness":
+        return -(v.robustness_smooth if smooth else v.robustness)
     return getattr(v, problem.objective)
+
+
+def reported(objective: str, score: float) -> float:
+    """The objective's own value of a maximised ``score`` (:func:`objective_of`): the
+    robustness, not its negation."""
+    return -score if objective in MINIMISED else score
 
 
 def objective_fn(problem: Problem, for_gradient: bool = True):
@@ -390,7 +505,7 @@ def objective_fn(problem: Problem, for_gradient: bool = True):
 
     def f(u):
         z = project(problem.space, from_unit(problem.space, u))
-        return objective_of(problem, values(problem, z, for_gradient))
+        return objective_of(problem, values(problem, z, for_gradient), smooth=True)
 
     return f
 
@@ -417,6 +532,7 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     eta = np.asarray(traj.eta, np.float64)
     tau = np.asarray(traj.tau, np.float64)
     n, t_final = cs.n_steps, cs.n_steps * cs.dt
+    k_reach = reach_index(problem.t_reach, cs.dt)
     w = np.full(n + 1, cs.dt)
     w[0] = w[-1] = 0.5 * cs.dt
     eb = eta - np.asarray(sys.ctrl.eta_d, np.float64)
@@ -444,6 +560,7 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
         peak_thrust=math.nan,
         peak_tau=float(np.max(np.abs(tau) / np.asarray(cs.torque_scale))),
         final_error=float(np.sqrt(np.sum(e_s[-1] ** 2) + SQRT_FLOOR)),
+        robustness=float(np.min(margin_np(eb, cs.pos_tol, cs.ang_tol)[k_reach:])),
     )
     if thr is not None:
         f = tau @ np.asarray(thr.b_pinv, np.float64).T
@@ -451,8 +568,17 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
         out["peak_thrust"] = float(np.max(np.abs(f) / f_lim))
     diverged = bool(summ.diverged)
     if diverged:
-        out = {k: cs.divergence_cost for k in out}
+        out = {k: cs.divergence_cost for k in out} | {"robustness": -cs.divergence_cost}
     return {k: float(v) for k, v in out.items()} | {"diverged": diverged}
+
+
+def margin_np(eb: np.ndarray, pos_tol: float, ang_tol: float) -> np.ndarray:
+    """The margin (n,) m of pose errors ``eb`` (n, 6) to the tolerance ball, in NumPy:
+    ``min(pos_tol - |dp|, (pos_tol / ang_tol) (ang_tol - max_i |da_i|))``
+    (:func:`margin_terms`)."""
+    dp = np.sqrt(np.sum(eb[:, :3] ** 2, axis=1))
+    da = np.max(np.abs(eb[:, 3:]), axis=1)
+    return np.minimum(pos_tol - dp, pos_tol / ang_tol * (ang_tol - da))
 
 
 def case_dict(problem: Problem, z: np.ndarray) -> dict:

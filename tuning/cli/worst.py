@@ -14,6 +14,13 @@ and ``--resume`` continues them. Writes into ``--out DIR``:
   objective (``.resimulated``, ``.rel_diff``) and the worst-found-vs-budget ``.curve``;
 * ``worst_curve.png``: those curves.
 
+With ``--campaign N`` (objective ``robustness``) it runs a falsification campaign instead: each
+method's search once per seed ``--seed .. --seed + N - 1``, each seed stopped after the call that
+found a counterexample (unless ``--full-budget``), and writes ``campaign.json``: per method the
+``runs`` (per seed ``falsified``, ``to_first``: the rollouts up to the end of the call that found
+the first counterexample, ``robustness`` and its re-simulation, ``curve``), the falsification
+``rate`` with its exact 95 % ``interval`` and ``median_to_first``.
+
 Measured comparisons of the methods: docs/worst-case.md.
 """
 
@@ -52,7 +59,24 @@ def register(subparsers) -> None:
     p.add_argument(
         "--objective",
         default="cost",
-        help=f"what is maximised: {' | '.join(worst.OBJECTIVES)} (default cost)",
+        help=f"what is searched for: {' | '.join(worst.OBJECTIVES)} (default cost); every "
+        "objective is maximised but robustness (of 'within tuning.worst.t_reach enter the "
+        "[settle] ball and stay', m), which is minimised: below zero is a counterexample",
+    )
+    p.add_argument(
+        "--campaign",
+        type=int,
+        default=None,
+        metavar="N",
+        help="falsification campaign (--objective robustness): each method's search for seeds "
+        "--seed .. --seed+N-1, the falsification rate and its exact 95%% interval into "
+        "DIR/campaign.json",
+    )
+    p.add_argument(
+        "--full-budget",
+        action="store_true",
+        help="campaign: spend each seed's whole budget (default: stop a seed after the call "
+        "that found a counterexample)",
     )
     p.add_argument("--budget", type=int, default=256, help="rollouts per method (default 256)")
     opts = worst_methods.DEFAULT_OPTIONS
@@ -113,7 +137,10 @@ def problem_from_args(args: argparse.Namespace):
         settings.perturb if args.search_plant else None,
     )
     cs = cost.settings_of(settings.cost, cfg.settle, cfg.sim)
-    return cfg, dtype, worst.make_problem(system, cs, args.objective, space, args.noise_seed)
+    problem = worst.make_problem(
+        system, cs, args.objective, space, args.noise_seed, settings.worst.t_reach
+    )
+    return cfg, dtype, problem
 
 
 def _methods(text: str) -> list[str]:
@@ -127,11 +154,29 @@ def _methods(text: str) -> list[str]:
     return names
 
 
+def _check_campaign(args: argparse.Namespace) -> None:
+    """ValueError naming the option of a campaign that cannot run."""
+    if args.campaign is None:
+        if args.full_budget:
+            raise ValueError("--full-budget: only with --campaign")
+        return
+    if args.campaign < 1:
+        raise ValueError(f"--campaign: must be >= 1 seed, got {args.campaign}")
+    if args.objective != "robustness":
+        raise ValueError(
+            f"--campaign: needs --objective robustness, got --objective {args.objective}"
+        )
+    if args.resume:
+        raise ValueError("--campaign: cannot --resume (each seed's search runs to its end)")
+
+
 def _summary(cfg, dtype, args, problem, entries: dict) -> dict:
     sp = problem.space
+    pick = min if problem.objective in worst.MINIMISED else max
     return dict(
         metadata=run_metadata(cfg, args.seed, dtype),
         objective=args.objective,
+        t_reach=problem.t_reach,
         budget=args.budget,
         batch=min(args.batch, args.budget),
         starts=min(args.starts, args.budget),
@@ -145,7 +190,7 @@ def _summary(cfg, dtype, args, problem, entries: dict) -> dict:
             plant=None if sp.plant is None else sp.plant,
         ),
         methods=entries,
-        worst_method=max(entries, key=lambda m: entries[m]["worst_cost"]),
+        worst_method=pick(entries, key=lambda m: entries[m]["worst_cost"]) if entries else None,
     )
 
 
@@ -153,10 +198,13 @@ def run(args: argparse.Namespace) -> int:
     """Run the search described by ``args``; returns the exit status."""
     worst.check_budget(args.budget, args.batch)
     worst.check_budget(args.budget, args.starts, "--starts")
+    _check_campaign(args)
     methods = _methods(args.methods)
     cfg, dtype, problem = problem_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.campaign is not None:
+        return _campaign(cfg, dtype, args, problem, methods, out)
     entries = {}
     for m in methods:
         (out / m).mkdir(exist_ok=True)
@@ -185,4 +233,48 @@ def run(args: argparse.Namespace) -> int:
             f"  eta0={[round(v, 3) for v in e['eta0']]}"
         )
     print(f"worst found by {summary['worst_method']}; wrote {out}/worst.json")
+    return 0
+
+
+def _campaign(cfg, dtype, args, problem, methods: list, out: Path) -> int:
+    seeds = list(range(args.seed, args.seed + args.campaign))
+    entries = {}
+    for m in methods:
+        camp = runs.campaign(
+            problem,
+            m,
+            args.budget,
+            seeds,
+            progress=not args.no_progress,
+            stop_early=not args.full_budget,
+            batch=args.batch,
+            learning_rate=args.learning_rate,
+            sigma=args.sigma,
+            starts=args.starts,
+        )
+        entries[m] = report.campaign_entry(problem, camp)
+    summary = _summary(cfg, dtype, args, problem, {})
+    del summary["methods"], summary["worst_method"]
+    summary.update(seeds=seeds, stop_early=not args.full_budget, methods=entries)
+    write_json(out / "campaign.json", summary)
+    print(
+        f"{'method':<9} {'seed':>4} {'falsified':>9} {'to first':>8} {'robustness':>11} "
+        f"{'re-simulated':>12} {'wall [s]':>8}"
+    )
+    for m, e in entries.items():
+        for r in e["runs"]:
+            first = "-" if r["to_first"] is None else str(r["to_first"])
+            print(
+                f"{m:<9} {r['seed']:>4} {'yes' if r['falsified'] else 'no':>9} {first:>8} "
+                f"{r['robustness']:>11.4g} {r['resimulated']:>12.4g} {r['wall_s']:>8.2f}"
+            )
+    for m, e in entries.items():
+        lo, hi = e["interval"]
+        med = "-" if e["median_to_first"] is None else f"{e['median_to_first']:g}"
+        print(
+            f"{m}: falsified {e['falsified']}/{e['seeds']} = {e['rate']:.2f}, exact "
+            f"{e['level']:.0%} interval [{lo:.3f}, {hi:.3f}]; median rollouts to the first "
+            f"counterexample {med}"
+        )
+    print(f"wrote {out}/campaign.json")
     return 0

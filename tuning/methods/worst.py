@@ -87,14 +87,27 @@ class _Run(NamedTuple):
     sigma: float
 
 
-def _gradient(problem: worst.Problem, run: _Run):
+class Programs(NamedTuple):
+    """The jitted programs of one search (:func:`programs`), built once and shared by searches
+    that differ in their seed alone: the seed's key is an argument of each, never a constant of
+    its program, so a campaign over seeds compiles them once. ``settings``: (method, batch,
+    calls, Adam's step, CMA-ES's spread) they were built for; ``fns``: the method's programs."""
+
+    settings: tuple
+    fns: tuple
+
+
+def _gradient_programs(problem: worst.Problem, run: _Run) -> tuple:
     sp, dtype = problem.space, problem.dtype
     opt = optax.adam(optax.cosine_decay_schedule(run.lr, max(run.n_calls, 1), alpha=0.1))
 
     def total(uu):
         v = worst.values(problem, worst.project(sp, worst.from_unit(sp, uu)), for_gradient=True)
-        obj = worst.objective_of(problem, v)
-        return jnp.sum(obj), (obj, v)
+        # ascends the smooth form; the cases are ranked by the exact one
+        return jnp.sum(worst.objective_of(problem, v, smooth=True)), (
+            worst.objective_of(problem, v),
+            v,
+        )
 
     @jax.jit
     def ascend(u, state):
@@ -104,9 +117,17 @@ def _gradient(problem: worst.Problem, run: _Run):
         moved = worst.project(sp, worst.from_unit(sp, optax.apply_updates(u, upd)))
         return worst.to_unit(sp, moved), state, obj, vals
 
-    def init():
-        u = worst.to_unit(sp, worst.draw(sp, run.key, run.batch, dtype))
-        return (u, opt.init(u))
+    @jax.jit
+    def start(key):
+        u = worst.to_unit(sp, worst.draw(sp, key, run.batch, dtype))
+        return u, opt.init(u)
+
+    return ascend, start
+
+
+def _gradient(problem: worst.Problem, run: _Run, fns: tuple):
+    sp = problem.space
+    ascend, start = fns
 
     def step(carry, c: int):
         u, state = carry
@@ -114,16 +135,24 @@ def _gradient(problem: worst.Problem, run: _Run):
         u, state, obj, vals = ascend(u, state)
         return (u, state), (z, vals, obj)
 
-    return init, step
+    return (lambda: start(run.key)), step
 
 
-def _random(problem: worst.Problem, run: _Run):
-    ev = jax.jit(lambda z: worst.values(problem, z))
+def _random_programs(problem: worst.Problem, run: _Run) -> tuple:
+    @jax.jit
+    def ev(key, c):
+        z = worst.draw(problem.space, jax.random.fold_in(key, c), run.batch, problem.dtype)
+        v = worst.values(problem, z)
+        return z, v, worst.objective_of(problem, v)
+
+    return (ev,)
+
+
+def _random(problem: worst.Problem, run: _Run, fns: tuple):
+    (ev,) = fns
 
     def step(carry, c: int):
-        z = worst.draw(problem.space, jax.random.fold_in(run.key, c), run.batch, problem.dtype)
-        v = ev(z)
-        return carry, (z, v, worst.objective_of(problem, v))
+        return carry, ev(run.key, np.int32(c))
 
     return (lambda: ()), step
 
@@ -137,36 +166,52 @@ def _cma_eval(problem: worst.Problem, xs):
     return z, v, obj, -obj + CMA_PENALTY * jnp.sum(gap * gap, axis=1)
 
 
-def _cmaes(problem: worst.Problem, run: _Run):
+def _cmaes_programs(problem: worst.Problem, run: _Run) -> tuple:
     if not evosax_available():
         raise ValueError("--methods: cmaes needs the evosax package (extra cmaes)")
-    d, dtype, key = problem.space.dim, problem.dtype, run.key
+    d, dtype = problem.space.dim, problem.dtype
     es = CMA_ES(population_size=run.batch, solution=jnp.zeros(d, dtype))
 
     def es_params():
         return es.default_params.replace(std_init=jnp.asarray(run.sigma))
 
     @jax.jit
-    def gen(state, g):
+    def gen(state, key, g):
         xs, state = es.ask(jax.random.fold_in(key, 2 * g + 1), state, es_params())
         z, v, obj, fit = _cma_eval(problem, xs.astype(dtype))
         state, _ = es.tell(jax.random.fold_in(key, 2 * g + 2), xs, fit, state, es_params())
         return state, z, v, obj
 
-    init = jax.jit(lambda: es.init(jax.random.fold_in(key, 0), jnp.zeros(d), es_params()))
+    @jax.jit
+    def init(key):
+        state = es.init(jax.random.fold_in(key, 0), jnp.zeros(d), es_params())
+        # the types a generation returns (not weak, the search's dtype), so that the second
+        # generation runs the first one's program instead of compiling its own
+        like = jax.eval_shape(lambda st: gen(st, key, jnp.int32(0))[0], state)
+        return jax.tree.map(lambda a, t: jax.lax.convert_element_type(a, t.dtype), state, like)
+
+    return gen, init
+
+
+def _cmaes(problem: worst.Problem, run: _Run, fns: tuple):
+    gen, init = fns
 
     def step(state, c: int):
-        state, z, v, obj = gen(state, np.int32(c))
+        state, z, v, obj = gen(state, run.key, np.int32(c))
         return state, (z, v, obj)
 
-    return init, step
+    return (lambda: init(run.key)), step
 
 
-def _pycma(problem: worst.Problem, run: _Run):
+def _pycma_programs(problem: worst.Problem, run: _Run) -> tuple:
     if not cma_available():
         raise ValueError("--methods: pycma needs the cma package (extra cmaes)")
+    return (jax.jit(lambda xs: _cma_eval(problem, xs)),)
+
+
+def _pycma(problem: worst.Problem, run: _Run, fns: tuple):
     d, dtype = problem.space.dim, problem.dtype
-    ev = jax.jit(lambda xs: _cma_eval(problem, xs))
+    (ev,) = fns
 
     def init():
         randn = np.random.RandomState(run.seed + 1).randn
@@ -183,7 +228,12 @@ def _pycma(problem: worst.Problem, run: _Run):
     return init, step
 
 
-_SEARCHES = {"gradient": _gradient, "random": _random, "cmaes": _cmaes, "pycma": _pycma}
+_SEARCHES = {
+    "gradient": (_gradient_programs, _gradient),
+    "random": (_random_programs, _random),
+    "cmaes": (_cmaes_programs, _cmaes),
+    "pycma": (_pycma_programs, _pycma),
+}
 
 
 def calls(method: str, budget: int, batch: int, starts: int) -> tuple[int, int]:
@@ -199,18 +249,45 @@ def calls(method: str, budget: int, batch: int, starts: int) -> tuple[int, int]:
     return batch, budget // batch
 
 
-def build(
+def _run_of(method: str, budget: int, options: Options) -> _Run:
+    batch, n_calls = calls(method, budget, options.batch, options.starts)
+    key = jax.random.fold_in(jax.random.PRNGKey(options.seed), METHODS.index(method))
+    return _Run(key, options.seed, batch, n_calls, options.learning_rate, options.sigma)
+
+
+def programs(
     problem: worst.Problem, method: str, budget: int, options: Options = DEFAULT_OPTIONS
+) -> Programs:
+    """The jitted programs of the search ``method`` of ``budget`` rollouts (compiled on their
+    first call), for :func:`build` to share across seeds; ValueError naming the option."""
+    run = _run_of(method, budget, options)
+    fns = _SEARCHES[method][0](problem, run)
+    return Programs((method, *run[2:]), fns)
+
+
+def build(
+    problem: worst.Problem,
+    method: str,
+    budget: int,
+    options: Options = DEFAULT_OPTIONS,
+    progs: Programs | None = None,
 ) -> tuple[Plan, int]:
     """(the :class:`~tuning.methods.base.Plan` of the search ``method``, its number of calls)
     spending ``budget`` rollouts (see the module docstring; ``options.seed`` picks the starts
     and draws). The evaluator's score is ``worst``, the worst objective so far (higher is
-    worse)."""
+    worse). ``progs``: the :func:`programs` of an earlier build that differs at most in the
+    seed (None: built here); ValueError if they were built for other settings."""
     seed = options.seed
-    batch, n_calls = calls(method, budget, options.batch, options.starts)
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), METHODS.index(method))
-    run = _Run(key, seed, batch, n_calls, options.learning_rate, options.sigma)
-    init_search, search_step = _SEARCHES[method](problem, run)
+    run = _run_of(method, budget, options)
+    batch, n_calls = run.batch, run.n_calls
+    if progs is None:
+        progs = programs(problem, method, budget, options)
+    if progs.settings != (method, *run[2:]):
+        raise ValueError(
+            f"programs built for {progs.settings}, not for {(method, *run[2:])} (method, batch, "
+            "calls, learning rate, sigma)"
+        )
+    init_search, search_step = _SEARCHES[method][1](problem, run, progs.fns)
     first = _first_case(problem.space.dim, problem.dtype)
 
     def init():
@@ -227,6 +304,8 @@ def build(
 
     system = [np.asarray(a).tolist() for a in jax.tree.leaves(problem.system)]
     identity = (problem.space, problem.cs, problem.objective, problem.noise_seed, system)
+    if problem.objective == "robustness":
+        identity += (problem.t_reach,)
     plan = Plan(
         Method(method, init, step, lambda state: state[1], nothing_to_prepare),
         Evaluator(evaluate, key="worst", sense="max"),
