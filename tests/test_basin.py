@@ -75,6 +75,8 @@ def _plain_settled(cfg, p, u, s):
     return ~np.asarray(summ.diverged) & (ball <= p.t_from + 0.5 * cfg.sim.dt)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
 def test_bracket_invariant_against_plain_rollouts(run):
     summary, arrays, cfg, p = run
     fin = ~arrays["throughout"]
@@ -89,6 +91,8 @@ def test_bracket_invariant_against_plain_rollouts(run):
     assert not np.any(_plain_settled(cfg, p, u, hi))
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
 def test_settles_throughout_reported_with_the_range(run):
     summary, arrays, cfg, p = run
     u = np.zeros((WIDTH, p.space.dim))
@@ -104,6 +108,8 @@ def test_settles_throughout_reported_with_the_range(run):
     assert all(r["confirmation"] == "confirmed" for r in rows)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
 def test_confirmation_resimulates_both_sides(run):
     summary, arrays, cfg, p = run
     rows = summary["directions"]["rows"]
@@ -127,6 +133,8 @@ def test_confirmation_resimulates_both_sides(run):
     )
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
 def test_volume_interval_is_binomial_of_the_counts(run):
     summary, arrays, cfg, p = run
     v = summary["volume"]
@@ -149,6 +157,8 @@ def _reference_v0(p, u, s):
     )
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
 def test_lyapunov_level_property_with_the_reference_v(run):
     summary, arrays, cfg, p = run
     v_ref = _reference_v0(p, arrays["pool_u"], arrays["pool_s"])
@@ -177,6 +187,8 @@ def test_lyapunov_level_property_with_the_reference_v(run):
     assert ly["fraction_ci95"] == list(binomial_interval(k, n_s))
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
 def test_pitch_singularity_is_refused_not_nan(run):
     summary, arrays, cfg, p = run
     u = np.zeros((WIDTH, p.space.dim))

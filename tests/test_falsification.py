@@ -77,6 +77,7 @@ def _numpy_robustness(pr, eta0):
     return float(np.min(margin[t >= pr.t_reach - 1e-9])), margin.size
 
 
+@pytest.mark.slow
 def test_robustness_monitor_is_the_min_of_the_margin_after_t_reach():
     pr = _problem()
     eta_d = np.asarray(pr.system.ctrl.eta_d)
@@ -94,6 +95,7 @@ def test_robustness_monitor_is_the_min_of_the_margin_after_t_reach():
     assert np.all(-np.asarray(v.robustness) == worst.objective_of(pr, v))
 
 
+@pytest.mark.slow
 def test_smooth_robustness_gradient_equals_central_differences():
     pr = _problem()
     eta_d = np.asarray(pr.system.ctrl.eta_d)
@@ -119,6 +121,7 @@ def test_smooth_robustness_gradient_equals_central_differences():
     assert np.linalg.norm(g - fd) <= GRAD_RTOL * np.linalg.norm(g), (g, fd)
 
 
+@pytest.mark.slow
 def test_campaign_json_and_programs_compiled_once(tmp_path, entry_points, monkeypatch):
     built = []
     programs = worst_methods.programs
