@@ -380,6 +380,10 @@ def _same_run(a, b):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field)
 
 
+#: The longest compilation a resumed run may do: the session cache keeps what took 0.3 s or
+#: more, and a program just under that compiles again (at 1.0 s a loaded machine's 3-fold
+#: slowdown of one failed a run); the min-max case's steps took 5 s and 8 s.
+RECOMPILE_S = 2.5
 #: Seconds of XLA compilation while :func:`_compiling` measures (one listener for the module).
 _COMPILE_S: list[float] = []
 jax.monitoring.register_event_duration_secs_listener(
@@ -390,10 +394,10 @@ jax.monitoring.register_event_duration_secs_listener(
 
 
 def _compiling(fn):
-    """(fn(), the seconds XLA spent compiling during the call)."""
+    """(fn(), the seconds of each XLA compilation during the call)."""
     before = len(_COMPILE_S)
     out = fn()
-    return out, sum(_COMPILE_S[before:])
+    return out, _COMPILE_S[before:]
 
 
 @pytest.mark.slow
@@ -408,7 +412,7 @@ def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_pat
     import subprocess
     import sys
 
-    full, full_compile_s = _compiling(lambda: tuning_cases.run_method(name, tmp_path / "full"))
+    full = tuning_cases.run_method(name, tmp_path / "full")
     cut = tmp_path / "cut"
     proc = subprocess.Popen(
         [sys.executable, str(CASES), name, str(cut), "2"], stderr=subprocess.PIPE
@@ -418,11 +422,12 @@ def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_pat
     readable = json.loads((cut / "checkpoint.json").read_text())
     assert readable["iteration"] < record["iteration"]  # the kill fell between the two files
     assert record["iteration"] < full.history[-1]["iteration"]  # and before the end
-    resumed, resumed_compile_s = _compiling(lambda: tuning_cases.run_method(name, cut, resume=True))
+    resumed, compiled_s = _compiling(lambda: tuning_cases.run_method(name, cut, resume=True))
     _same_run(full, resumed)
-    # what is left to compile: the small programs of the session's cache threshold (0.3 s,
-    # tests/conftest.py), a fraction of the uninterrupted run's compilation
-    assert resumed_compile_s <= 0.25 * full_compile_s + 0.5, (resumed_compile_s, full_compile_s)
+    # what is left to compile: programs under the session cache's threshold (0.3 s,
+    # tests/conftest.py; each took ~0.05 s here), never one of the run's steps (the min-max
+    # case's took 5 s and 8 s when they compiled again)
+    assert max(compiled_s, default=0.0) < RECOMPILE_S, sorted(compiled_s)[-3:]
     (ra, xa), (rb, xb) = _checkpoint(tmp_path / "full"), _checkpoint(cut)
     assert sorted(xa) == sorted(xb) and xa
     for k in xa:

@@ -551,6 +551,7 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
     if cs.w_divergence:
         r = eta[:, 4] / cost_mod.PITCH_LIMIT
         cost += cs.w_divergence / t_final * np.sum(w * r ** (2 * cost_mod.DIVERGENCE_POWER))
+    margin = margin_np(eb, cs.pos_tol, cs.ang_tol)
     dp, da = eb[:, :3] / cs.pos_tol, eb[:, 3:] / cs.ang_tol
     e = np.sqrt(np.sum(dp**2, axis=1) + np.sum(da**2, axis=1) + SQRT_FLOOR)
     h = np.logaddexp(0.0, SETTLE_SHARPNESS * (e - 1.0)) / SETTLE_SHARPNESS
@@ -560,7 +561,8 @@ def resimulate(problem: Problem, z: np.ndarray) -> dict:
         peak_thrust=math.nan,
         peak_tau=float(np.max(np.abs(tau) / np.asarray(cs.torque_scale))),
         final_error=float(np.sqrt(np.sum(e_s[-1] ** 2) + SQRT_FLOOR)),
-        robustness=float(np.min(margin_np(eb, cs.pos_tol, cs.ang_tol)[k_reach:])),
+        # NaN where t_reach lies beyond the horizon (a problem of another objective)
+        robustness=float(np.min(margin[k_reach:])) if k_reach < margin.size else math.nan,
     )
     if thr is not None:
         f = tau @ np.asarray(thr.b_pinv, np.float64).T
