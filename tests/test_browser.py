@@ -217,6 +217,16 @@ def _explorer_copy(folder: Path) -> Path:
     return out
 
 
+def _hooks():
+    """The docs build's hooks module (docs/hooks/generate.py)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs/hooks/generate.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @contextlib.contextmanager
 def _voila(notebook: Path, log: Path) -> Iterator[str]:
     """Voila serving ``notebook`` on a free localhost port; yields its URL, stops it at the end."""
@@ -230,6 +240,9 @@ def _voila(notebook: Path, log: Path) -> Iterator[str]:
         # a compilation cache of its own: with the session's, filled by the site's build, the
         # notebook was seen to stall in Voila (its widget cell never finished)
         "JAX_COMPILATION_CACHE_DIR": str(log.parent / "xla-cache"),
+        # the docs build's kernel configuration (docs/hooks/generate.py, KERNEL_CONFIG): the
+        # kernel's stderr not captured at the file descriptor, where a kernel stalled
+        "IPYTHONDIR": str(_hooks().kernel_profile(log.parent / "ipython")),
         # Voila's user files (its notebook-signing key) stay in the test's folder
         "JUPYTER_DATA_DIR": str(log.parent / "jupyter-data"),
         "JUPYTER_RUNTIME_DIR": str(log.parent / "jupyter-runtime"),

@@ -360,13 +360,31 @@ PARALLEL = 1
 _executed: dict[str, object] = {}
 
 
+#: The kernels' IPython configuration. ipykernel (6 and later) captures the process's own
+#: stdout and stderr file descriptors by a thread that drains pipes; a kernel whose C++ library
+#: writes to stderr (XLA's warnings of a slow compile, on a loaded machine) was seen to stall
+#: there: the site's build took 840 s instead of under 200 s and the explorer's Voila run never
+#: finished a cell (2026-12-24; ipykernel issue #847). Python-level output is still captured.
+KERNEL_CONFIG = "c.IPKernelApp.capture_fd_output = False\n"
+
+
+def kernel_profile(folder: Path) -> Path:
+    """An ``IPYTHONDIR`` in ``folder`` whose default profile holds :data:`KERNEL_CONFIG`."""
+    profile = Path(folder) / "profile_default"
+    profile.mkdir(parents=True, exist_ok=True)
+    (profile / "ipython_kernel_config.py").write_text(KERNEL_CONFIG)
+    return Path(folder)
+
+
 def kernel_env(cache: Path) -> dict[str, str]:
     """The kernels' environment: this one, with this checkout first on the path, a backend that
-    needs no display, and one XLA compilation cache for all of them (``cache``, unless
+    needs no display, the IPython configuration of :func:`kernel_profile` (next to ``cache``)
+    and one XLA compilation cache for all of them (``cache``, unless
     ``JAX_COMPILATION_CACHE_DIR`` is set already): notebooks that compile the same program (the
     tuning problem of 03 and of the explorer's button) compile it once."""
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "PYTHONPATH": path, "MPLBACKEND": "Agg"}
+    env["IPYTHONDIR"] = str(kernel_profile(Path(cache).parent / "ipython"))
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache))
     return env
 
