@@ -440,22 +440,19 @@ def run(
     wall = time.perf_counter() - t0
 
     nd = b.directions
-    main = slice(0, nd)
-    fin = ~found["throughout"][main]
     k = int(vol["settled"].sum())
     n = b.samples
     box = ball_volume(dim, b.distance_max)
     scale_prod = float(np.prod(p.space.scale))
     frac = k / n
     ray_frac = float(
-        np.mean((np.minimum(found["s_star"][main], b.distance_max) / b.distance_max) ** dim)
+        np.mean((np.minimum(found["s_star"][:nd], b.distance_max) / b.distance_max) ** dim)
     )
     lyap_k = int(np.sum(v0 <= lyap["level"])) if lyap["level"] is not None else 0
     lyap_frac = lyap_k / n
     r_c = sublevel_radius(p64, u[:nd], lyap["level"], b.distance_max)
     lyap_ray = float(np.mean((r_c / b.distance_max) ** dim))
     rows = _per_direction(u, found, conf, p.space, b.distance_max)
-    causes = [r["bounded_by"] for r in rows[:nd] if r["bounded_by"]]
     summary = {
         "settings": config.summary_settings(
             cfg,
@@ -469,21 +466,7 @@ def run(
             settling_window_from_s=p.t_from,
             confirmation_dtype="float64",
         ),
-        "directions": {
-            "n": nd,
-            "finite": int(fin.sum()),
-            "settles_throughout": int((~fin).sum()),
-            "confirmed_finite": int((conf["confirmed"][main] & fin).sum()),
-            "unconfirmed_finite": int((~conf["confirmed"][main] & fin).sum()),
-            "confirmed_throughout": int((conf["confirmed"][main] & ~fin).sum()),
-            "bounded_by": {c: causes.count(c) for c in CAUSES[1:]},
-            "critical_distance_range": (
-                [float(found["s_star"][main][fin].min()), float(found["s_star"][main][fin].max())]
-                if fin.any()
-                else None
-            ),
-            "rows": rows[:nd],
-        },
+        "directions": _directions_summary(found, conf, rows, nd),
         "section_rays": rows[nd:],
         "volume": {
             "samples": n,
@@ -513,7 +496,6 @@ def run(
         "peak_rss_mb": results.peak_rss_mb(),
         "metadata": results.run_metadata(cfg, b.seed, dtype),
     }
-    out.mkdir(parents=True, exist_ok=True)
     arrays = {
         "directions": u,
         "lo": found["lo"],
@@ -537,6 +519,36 @@ def run(
             gx.size, gz.size
         ),
     }
+    _write(out, summary, arrays, nd, figures)
+    return summary
+
+
+def _directions_summary(found: dict, conf: dict, rows: list, nd: int) -> dict:
+    """basin.json's ``directions``: the counts of the first ``nd`` directions (the section's
+    rays follow them), what bounds the finite ones, their range and their rows."""
+    main = slice(0, nd)
+    fin = ~found["throughout"][main]
+    causes = [r["bounded_by"] for r in rows[:nd] if r["bounded_by"]]
+    return {
+        "n": nd,
+        "finite": int(fin.sum()),
+        "settles_throughout": int((~fin).sum()),
+        "confirmed_finite": int((conf["confirmed"][main] & fin).sum()),
+        "unconfirmed_finite": int((~conf["confirmed"][main] & fin).sum()),
+        "confirmed_throughout": int((conf["confirmed"][main] & ~fin).sum()),
+        "bounded_by": {c: causes.count(c) for c in CAUSES[1:]},
+        "critical_distance_range": (
+            [float(found["s_star"][main][fin].min()), float(found["s_star"][main][fin].max())]
+            if fin.any()
+            else None
+        ),
+        "rows": rows[:nd],
+    }
+
+
+def _write(out: Path, summary: dict, arrays: dict, nd: int, figures: bool) -> None:
+    """basin.npz, basin.json and (``figures``) the PNG figures into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
     results.write_npz(
         out / "basin.npz",
         allow_nonfinite=("sample_settle_time", "section_settle_time"),
@@ -549,4 +561,3 @@ def run(
         for name, fig in figs.items():
             results.save_figure(fig, out / f"{name}.png")
         plots.close(figs)
-    return summary
