@@ -15,10 +15,8 @@ import functools
 from collections.abc import Callable
 from typing import Literal, get_args
 
-import diffrax
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 
 Method = Literal["rk4", "euler", "tsit5", "dopri5"]
 METHODS = get_args(Method)
@@ -106,7 +104,9 @@ def rk4_unrolled(f: Callable, x, dt, has_aux: bool = False):
     return (x_next, aux) if has_aux else x_next
 
 
-_SOLVERS = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
+#: The adaptive methods, by their diffrax solver's name (diffrax is imported where one is used:
+#: its import costs a fixed-step run's cold start a third of a second).
+_SOLVERS = {"tsit5": "Tsit5", "dopri5": "Dopri5"}
 
 
 def is_adaptive(method: str) -> bool:
@@ -135,12 +135,15 @@ def adaptive(
     interval's start. ``reverse``: differentiable in reverse mode (diffrax's checkpointed
     adjoint); otherwise in forward mode (a plain loop, also the faster one to evaluate).
     """
+    import diffrax
+    import optimistix as optx
+
     fa = f if has_aux else (lambda y: (f(y), None))
     _, aux = fa(x)
     dt = jnp.asarray(dt)
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(lambda t, y, args: fa(y)[0]),
-        _SOLVERS[solver](),
+        getattr(diffrax, _SOLVERS[solver])(),
         t0=jnp.zeros_like(dt),
         t1=dt,
         dt0=dt,

@@ -351,6 +351,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         "worst.json's re-simulated settling objective at half its weight",
     ),
     M(
+        "cache_not_configured",
+        "auvjax/cli/cache.py",
+        '    jax.config.update("jax_compilation_cache_dir", str(folder))',
+        "    pass",
+        ("tests/test_cache.py::test_a_second_process_compiles_nothing_new",),
+        "the console command keeps no compiled program between runs",
+    ),
+    M(
         "worst_descends",
         "tuning/methods/worst.py",
         "upd, state = opt.update(-jnp.where(jnp.isfinite(g), g, 0.0), state, u)",

@@ -6,7 +6,8 @@ them, with floors of its own (:data:`TUNING_FLOORS`: its settings, the problem a
 the methods, the driver, the runs and reports, the curated API, the commands). A module imports
 only modules on its own floor or below. The core (the physics and the rollout machinery: the
 top-level modules of ``auvjax``) imports nothing above it and none of argparse, matplotlib, tqdm
-or tuning. An import inside a function is allowed only for an optional dependency, listed in
+or tuning. An import inside a function is allowed only for an outside library that one path
+alone uses (an optional extra, or a slow import every other run would pay), listed in
 :data:`DEFERRED_OK`. No import cycle exists among the modules of either package. No function
 of ``tuning`` is longer than :data:`MAX_FUNCTION_LINES`, and the driver names no method.
 """
@@ -63,9 +64,10 @@ TUNING_FLOORS = {
 }
 #: Outside packages a floor may import only from the given floor up (by name, not by module).
 EXTERNAL_FROM = {"argparse": "cli", "matplotlib": "io", "tqdm": "experiments", "tuning": "tuning"}
-#: The only imports allowed inside functions: optional dependencies that may be missing (none:
-#: the optional CMA-ES packages are imported at the top of their module, in a try).
-DEFERRED_OK: set[str] = set()
+#: The only imports allowed inside functions: outside libraries of one path, which every other
+#: command's cold start would otherwise import (docs/configuration.md#the-compilation-cache):
+#: the optional CMA-ES packages, and diffrax with optimistix for the adaptive integrators.
+DEFERRED_OK: set[str] = {"cma", "evosax", "diffrax", "optimistix"}
 #: The longest a function of ``tuning`` may be, in lines.
 MAX_FUNCTION_LINES = 80
 

@@ -5,7 +5,8 @@ Every module named in :data:`COMMAND_MODULES`, and every entry point of the grou
 exposes ``register(subparsers)``: it adds its parser and ``set_defaults(func=run)``, where
 ``run(args) -> int`` is the exit status. A ``ValueError`` from a command is reported as one
 line ``auvjax: error: <message>`` with exit status 2, as argparse does for usage errors; Ctrl-C
-exits with status 130. ``--x64`` switches JAX to float64 before any array is built.
+exits with status 130. ``--x64`` switches JAX to float64 before any array is built. The console
+command keeps compiled programs between runs (:mod:`auvjax.cli.cache`).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from importlib import metadata
 import jax
 import matplotlib
 
+from auvjax.cli import cache
 from auvjax.cli.common import add_common_arguments as add_common_arguments
 from auvjax.config import RenamedKey
 from auvjax.sharding import configure_host_devices
@@ -34,6 +36,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "auvjax.cli.studies",
     "auvjax.cli.vehicles",
     "auvjax.cli.bench",
+    "auvjax.cli.cache",
 )
 
 #: Entry-point group through which other packages add subcommands.
@@ -121,6 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``auvjax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     if argv is None:  # the console command (not a caller that set JAX up itself)
         configure_host_devices()  # one host device per core; must precede JAX's backend start
+        cache.configure()  # compiled programs kept between runs; must precede the first compile
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -21,6 +21,7 @@ search (:func:`resolve`; the plan's method names which runs).
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 import time
 
@@ -46,25 +47,32 @@ from tuning.problem import (
     train_draw,
 )
 
-try:  # optional extra: the gradient-free search on the device
-    from evosax.algorithms import CMA_ES
-except ImportError:  # pragma: no cover - depends on the environment
-    CMA_ES = None
-
-try:  # optional extra: the reference CMA-ES
-    import cma
-except ImportError:  # pragma: no cover - depends on the environment
-    cma = None
+# The optional extras are imported where a search uses them (pycma brings SciPy's statistics:
+# importing it cost every cold start of a gradient run 0.6 s); their presence is looked up only.
 
 
 def cma_available() -> bool:
     """True when the optional ``cma`` package (extra ``cmaes``) is importable."""
-    return cma is not None
+    return importlib.util.find_spec("cma") is not None
 
 
 def evosax_available() -> bool:
     """True when the optional ``evosax`` package (extras ``cmaes`` and ``test``) is importable."""
-    return CMA_ES is not None
+    return importlib.util.find_spec("evosax") is not None
+
+
+def pycma():
+    """The ``cma`` module (the reference CMA-ES)."""
+    import cma
+
+    return cma
+
+
+def evosax_cma_es():
+    """evosax's ``CMA_ES`` class (the search on the device)."""
+    from evosax.algorithms import CMA_ES
+
+    return CMA_ES
 
 
 def popsize(n: int) -> int:
@@ -169,7 +177,7 @@ class _Members:
 def _evosax(m: _Members, x0, sigma: float, seed: int):
     """(init, step, point) of evosax's CMA-ES: ask, evaluate and tell, each generation's keys
     folded from the seed (its state is a pytree on the devices)."""
-    es = CMA_ES(population_size=m.lam, solution=jnp.zeros_like(x0))
+    es = evosax_cma_es()(population_size=m.lam, solution=jnp.zeros_like(x0))
     key = sampling.device_key(seed, "baseline")
 
     def es_params():
@@ -211,7 +219,7 @@ def _pycma(m: _Members, x0, sigma: float, seed: int):
             "verbose": -9,
             "randn": np.random.RandomState(seed + 1).randn,
         }
-        return cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), sigma, opts)
+        return pycma().CMAEvolutionStrategy(np.asarray(x0, np.float64), sigma, opts)
 
     def step(es, g: int):
         xs = np.asarray(es.ask())

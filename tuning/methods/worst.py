@@ -23,7 +23,7 @@ import optax
 
 from tuning import worst
 from tuning.methods.base import Evaluator, Method, Plan, fingerprint_of, nothing_to_prepare
-from tuning.methods.search import CMA_ES, cma, cma_available, evosax_available
+from tuning.methods.search import cma_available, evosax_available, evosax_cma_es, pycma
 
 METHODS = ("gradient", "random", "cmaes", "pycma")
 #: Weight of the squared distance of a CMA-ES candidate from its projection (unit coordinates):
@@ -170,7 +170,7 @@ def _cmaes_programs(problem: worst.Problem, run: _Run) -> tuple:
     if not evosax_available():
         raise ValueError("--methods: cmaes needs the evosax package (extra cmaes)")
     d, dtype = problem.space.dim, problem.dtype
-    es = CMA_ES(population_size=run.batch, solution=jnp.zeros(d, dtype))
+    es = evosax_cma_es()(population_size=run.batch, solution=jnp.zeros(d, dtype))
 
     def es_params():
         return es.default_params.replace(std_init=jnp.asarray(run.sigma))
@@ -215,7 +215,7 @@ def _pycma(problem: worst.Problem, run: _Run, fns: tuple):
 
     def init():
         randn = np.random.RandomState(run.seed + 1).randn
-        return cma.CMAEvolutionStrategy(
+        return pycma().CMAEvolutionStrategy(
             np.zeros(d), run.sigma, {"popsize": run.batch, "verbose": -9, "randn": randn}
         )
 
