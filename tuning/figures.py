@@ -114,3 +114,32 @@ def worst_figure(curves: dict, objective: str, title: str = ""):
     ax.legend()
     fig.tight_layout()
     return fig
+
+
+def rare_figure(estimate: Mapping, brute_values=None, title: str = ""):
+    """The failure probability's ladder: ``P(robustness <= b)`` against ``b`` at each subset
+    level's threshold (``p0^j``) and at 0 (the estimate, with its 95 % interval), beside the
+    empirical distribution of plain Monte Carlo's robustness where it was run."""
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
+    p, ladder = 1.0, []
+    for row in estimate["levels"]:
+        p *= row["p"] if row["threshold"] <= 0 else estimate["p0"]
+        ladder.append((row["threshold"], p))
+    if brute_values is not None and len(brute_values):
+        v = np.sort(np.asarray(brute_values, float))
+        ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", lw=1, label="plain Monte Carlo")
+    b, q = zip(*ladder, strict=True)
+    ax.plot(b, q, "o-", ms=4, label="subset simulation (level thresholds)")
+    lo, hi = estimate["interval"]
+    if estimate["probability"] > 0:
+        prob = estimate["probability"]
+        ax.errorbar([0.0], [prob], yerr=[[prob - lo], [hi - prob]], fmt="s", capsize=4, color="C3")
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xlabel("robustness threshold b, m (below 0: the requirement fails)")
+    ax.set_ylabel("P(robustness <= b)")
+    ax.set_title(title or "failure probability")
+    ax.legend()
+    fig.tight_layout()
+    return fig

@@ -258,3 +258,52 @@ def campaign_entry(problem: worst.Problem, camp, level: float = intervals.LEVEL)
         level=level,
         median_to_first=float(np.median(hits)) if hits else None,
     )
+
+
+#: Failures of a subset simulation re-simulated by the plain rollout (the least robust first).
+RARE_RESIMULATED = 5
+
+
+def rare_entry(problem: worst.Problem, res, level: float = intervals.LEVEL) -> dict:
+    """``rare.json``'s figures of a ``tuning.run.Rare``: the subset simulation's estimate, c.o.v.,
+    95 % interval, levels and rollouts; its least robust failures (at most
+    :data:`RARE_RESIMULATED`) re-simulated by the plain rollout (``tuning.worst.resimulate``:
+    float64 NumPy from the stored trajectory), each ``confirmed`` where that robustness is below
+    zero too; and plain Monte Carlo's failures, fraction and exact ``interval`` at ``level``
+    beside it, with the ratio of the two estimates."""
+    est = dict(res.estimate)
+    cases, vals = est.pop("cases"), est.pop("failure_values")
+    order = np.argsort(vals, kind="stable")[:RARE_RESIMULATED]
+    checked = []
+    for i in order:
+        again = worst.resimulate(problem, cases[i])["robustness"]
+        checked.append(
+            dict(
+                robustness=float(vals[i]),
+                resimulated=again,
+                confirmed=bool(again < 0),
+                **worst.case_dict(problem, cases[i]),
+            )
+        )
+    out = dict(
+        subset=dict(
+            est,
+            failures_found=int(len(vals)),
+            resimulated=checked,
+            wall_s=res.wall_s,
+        )
+    )
+    if res.brute is not None:
+        k, n = res.brute["failures"], res.brute["n"]
+        frac = k / n
+        out["brute"] = dict(
+            n=n,
+            failures=k,
+            fraction=frac,
+            interval=list(intervals.binomial_interval(k, n, level)),
+            level=level,
+            wall_s=res.brute_wall_s,
+        )
+        out["ratio_to_brute"] = est["probability"] / frac if frac > 0 else None
+        out["rollouts_ratio"] = n / est["evaluations"]
+    return out

@@ -8,11 +8,15 @@ through these functions, so a config tunes the same way whoever runs it.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from auvjax.analysis import rare
 from tuning import loop, methods, worst
 from tuning.config import Tuning
 from tuning.methods import search, worst as worst_methods
@@ -237,3 +241,82 @@ def campaign(
     ]
     to_first = [first_counterexample(f.curve) for f in found]
     return Campaign(seeds, found, [n is not None for n in to_first], to_first)
+
+
+class Rare(NamedTuple):
+    """A failure probability (:func:`failure_probability`): ``estimate``, the dict of
+    :func:`auvjax.analysis.rare.subset_simulation` (xi of its failures mapped to cases ``z``);
+    ``brute``, plain Monte Carlo beside it (None where not asked): ``n`` rollouts, ``failures``
+    and the robustness of every rollout (``values``, for the figure); wall times in s."""
+
+    estimate: dict
+    brute: dict | None
+    wall_s: float
+    brute_wall_s: float | None
+
+
+def robustness_program(problem: worst.Problem):
+    """``xi (m, d + 1) -> robustness (m,)`` of the cases :func:`tuning.worst.from_normal` maps
+    xi to: the exact minimum of the requirement's margin (a diverged case ``-divergence_cost``),
+    jitted; one compilation per batch size."""
+    if problem.objective != "robustness":
+        raise ValueError(
+            f"--rare: needs --objective robustness, got --objective {problem.objective}"
+        )
+
+    @jax.jit
+    def g(xi):
+        return worst.values(problem, worst.from_normal(problem.space, xi)).robustness
+
+    def call(xi: np.ndarray) -> np.ndarray:
+        return np.asarray(g(jnp.asarray(xi, problem.dtype)), np.float64)
+
+    return call
+
+
+def failure_probability(
+    problem: worst.Problem,
+    n: int,
+    *,
+    p0: float = 0.1,
+    seed: int = 0,
+    brute: int = 0,
+    progress=None,
+) -> Rare:
+    """The probability that a case drawn as :func:`tuning.worst.draw` draws them (uniform over
+    the pose set, and the current and plant boxes when searched) falsifies the requirement of
+    ``problem`` (robustness below zero), by subset simulation of ``n`` rollouts per level
+    (:func:`auvjax.analysis.rare.subset_simulation`); with ``brute`` > 0, also plain Monte
+    Carlo of ``brute`` rollouts (in batches of ``n``, through the same program, seeded apart).
+    ``progress(kind, row)``: called per level (``"level"``) and per brute-force batch
+    (``"brute"``, the rollouts so far)."""
+    g = robustness_program(problem)
+    dim = worst.normal_dim(problem.space)
+    t0 = time.perf_counter()
+    est = rare.subset_simulation(
+        g,
+        dim,
+        n=n,
+        p0=p0,
+        seed=seed,
+        progress=None if progress is None else (lambda row: progress("level", row)),
+    )
+    wall = time.perf_counter() - t0
+    xi = est.pop("failures")
+    est["cases"] = np.asarray(worst.from_normal(problem.space, jnp.asarray(xi, problem.dtype)))
+    if brute <= 0:
+        return Rare(est, None, wall, None)
+    t1 = time.perf_counter()
+    rng = np.random.default_rng([seed, 1])  # apart from the subset simulation's stream
+    vals = []
+    done = 0
+    while done < brute:
+        m = min(n, brute - done)
+        x = rng.standard_normal((n, dim))  # one batch size: one program
+        vals.append(g(x)[:m])
+        done += m
+        if progress is not None:
+            progress("brute", dict(rollouts=done))
+    v = np.where(np.isnan(np.concatenate(vals)), -np.inf, np.concatenate(vals))
+    out = dict(n=int(brute), failures=int(np.sum(v <= 0.0)), values=v)
+    return Rare(est, out, wall, time.perf_counter() - t1)

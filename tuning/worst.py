@@ -211,6 +211,33 @@ def draw(space: SearchSpace, key: jax.Array, n: int, dtype) -> jax.Array:
     return jnp.concatenate([eta0, rest], axis=1)
 
 
+def normal_dim(space: SearchSpace) -> int:
+    """Standard normals per case of :func:`from_normal`: one more than ``space.dim`` (the
+    position's direction takes three, its distance one)."""
+    return space.dim + 1
+
+
+def from_normal(space: SearchSpace, xi: jax.Array) -> jax.Array:
+    """Cases z (n, d) of standard normals xi (n, d + 1), distributed as :func:`draw` draws them
+    (:func:`auvjax.sampling.poses_jax`, kind shell): the direction of ``xi[:, :3]``, the
+    distance ``lo + (hi - lo) Phi(xi[:, 3])``, each angle ``+- angle (2 Phi - 1)`` about the
+    target's and every other entry ``lo + (hi - lo) Phi`` in its box. The measure under which
+    :func:`tuning.run.failure_probability` estimates a failure probability (its Markov chains
+    move in xi). Traceable."""
+    dtype = xi.dtype
+    u = jax.scipy.special.ndtr(xi)
+    d = xi[:, :3] / jnp.sqrt(jnp.sum(xi[:, :3] * xi[:, :3], axis=1, keepdims=True))
+    lo_r, hi_r = space.distance
+    r = lo_r + (hi_r - lo_r) * u[:, 3:4]
+    eta_d = jnp.asarray(space.eta_d, dtype)
+    angles = eta_d[3:] + space.angle * (2.0 * u[:, 4:7] - 1.0)
+    parts = [eta_d[:3] + r * d, angles]
+    if space.dim > 6:
+        lo, hi = space.box()
+        parts.append(jnp.asarray(lo[6:], dtype) + jnp.asarray(hi[6:] - lo[6:], dtype) * u[:, 7:])
+    return jnp.concatenate(parts, axis=1)
+
+
 class Values(NamedTuple):
     """Every objective (see the module docstring) and report figures of a batch of cases, each
     (M,): cost, settle, peak_thrust (NaN without thrusters), peak_tau, final_error; diverged

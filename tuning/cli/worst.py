@@ -29,6 +29,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tqdm.auto import tqdm
+
 from auvjax import config as scenario
 from auvjax.cli import add_common_arguments
 from auvjax.io.results import run_metadata, save_figure, write_json
@@ -77,6 +79,25 @@ def register(subparsers) -> None:
         action="store_true",
         help="campaign: spend each seed's whole budget (default: stop a seed after the call "
         "that found a counterexample)",
+    )
+    p.add_argument(
+        "--rare",
+        type=int,
+        default=None,
+        metavar="N",
+        help="failure probability (--objective robustness) of a case drawn uniformly from the "
+        "set, by subset simulation of N rollouts per level, with its 95%% interval, into "
+        "DIR/rare.json (replaces the searches)",
+    )
+    p.add_argument(
+        "--p0", type=float, default=0.1, help="--rare: each level's conditional probability"
+    )
+    p.add_argument(
+        "--brute",
+        type=int,
+        default=0,
+        metavar="M",
+        help="--rare: plain Monte Carlo of M rollouts beside it, with its exact interval",
     )
     p.add_argument("--budget", type=int, default=256, help="rollouts per method (default 256)")
     opts = worst_methods.DEFAULT_OPTIONS
@@ -154,6 +175,30 @@ def _methods(text: str) -> list[str]:
     return names
 
 
+def _check_rare(args: argparse.Namespace) -> None:
+    """ValueError naming the option of a failure-probability run that cannot run."""
+    if args.rare is None:
+        if args.brute:
+            raise ValueError("--brute: only with --rare")
+        return
+    if args.rare < 2:
+        raise ValueError(f"--rare: must be >= 2 rollouts per level, got {args.rare}")
+    if args.objective != "robustness":
+        raise ValueError(f"--rare: needs --objective robustness, got --objective {args.objective}")
+    if args.campaign is not None or args.resume:
+        raise ValueError("--rare: not with --campaign or --resume")
+    if args.brute < 0:
+        raise ValueError(f"--brute: must be >= 0 rollouts, got {args.brute}")
+    k = args.rare * args.p0
+    if not (0 < args.p0 < 1) or abs(k - round(k)) > 1e-9 or round(k) < 1:
+        raise ValueError(
+            f"--p0: must be in (0, 1) with --rare * --p0 a whole number >= 1, got --p0 "
+            f"{args.p0} and --rare {args.rare}"
+        )
+    if abs(1 / args.p0 - round(1 / args.p0)) > 1e-9:
+        raise ValueError(f"--p0: 1 / p0 must be a whole number, got {args.p0}")
+
+
 def _check_campaign(args: argparse.Namespace) -> None:
     """ValueError naming the option of a campaign that cannot run."""
     if args.campaign is None:
@@ -199,10 +244,13 @@ def run(args: argparse.Namespace) -> int:
     worst.check_budget(args.budget, args.batch)
     worst.check_budget(args.budget, args.starts, "--starts")
     _check_campaign(args)
+    _check_rare(args)
     methods = _methods(args.methods)
     cfg, dtype, problem = problem_from_args(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.rare is not None:
+        return _rare(cfg, dtype, args, problem, out)
     if args.campaign is not None:
         return _campaign(cfg, dtype, args, problem, methods, out)
     entries = {}
@@ -277,4 +325,59 @@ def _campaign(cfg, dtype, args, problem, methods: list, out: Path) -> int:
             f"counterexample {med}"
         )
     print(f"wrote {out}/campaign.json")
+    return 0
+
+
+def _rare(cfg, dtype, args, problem, out: Path) -> int:
+    bars = {"level": tqdm(desc="subset simulation", unit="level", disable=args.no_progress)}
+
+    def progress(kind, row):
+        if kind == "level":
+            bars["level"].set_postfix_str(f"b={row['threshold']:.3g} p={row['p']:.3g}")
+            bars["level"].update(1)
+            return
+        if "brute" not in bars:
+            bars["level"].close()
+            bars["brute"] = tqdm(
+                desc="plain Monte Carlo", total=args.brute, unit="rollout", disable=args.no_progress
+            )
+        bars["brute"].n = row["rollouts"]
+        bars["brute"].refresh()
+
+    try:
+        res = runs.failure_probability(
+            problem, args.rare, p0=args.p0, seed=args.seed, brute=args.brute, progress=progress
+        )
+    finally:
+        for bar in bars.values():
+            bar.close()
+    entry = report.rare_entry(problem, res)
+    summary = _summary(cfg, dtype, args, problem, {})
+    for key in ("methods", "worst_method", "budget", "batch", "starts"):
+        del summary[key]
+    summary.update(n=args.rare, p0=args.p0, seed=args.seed, **entry)
+    write_json(out / "rare.json", summary)
+    brute = None if res.brute is None else res.brute["values"]
+    title = f"robustness of 'within {problem.t_reach:g} s enter and stay'"
+    save_figure(figures.rare_figure(res.estimate, brute, title), out / "rare.png")
+    sub = entry["subset"]
+    lo, hi = sub["interval"]
+    flag = "" if sub["converged"] else "  (NOT converged: the level limit was reached)"
+    print(
+        f"subset simulation: P(fail) = {sub['probability']:.3g}, c.o.v. {sub['cov']:.2f}, 95% "
+        f"interval [{lo:.3g}, {hi:.3g}], {len(sub['levels'])} levels, {sub['evaluations']} "
+        f"rollouts, {sub['wall_s']:.1f} s{flag}"
+    )
+    ok = sum(c["confirmed"] for c in sub["resimulated"])
+    print(f"  least robust failures re-simulated: {ok} of {len(sub['resimulated'])} below zero")
+    if "brute" in entry:
+        b, ratio = entry["brute"], entry["ratio_to_brute"]
+        blo, bhi = b["interval"]
+        ratio = "-" if ratio is None else f"{ratio:.3f}"
+        print(
+            f"plain Monte Carlo: {b['failures']} of {b['n']} = {b['fraction']:.3g}, exact 95% "
+            f"interval [{blo:.3g}, {bhi:.3g}], {b['wall_s']:.1f} s; ratio "
+            f"{ratio}, {entry['rollouts_ratio']:.1f} times the rollouts"
+        )
+    print(f"wrote {out}/rare.json")
     return 0
