@@ -95,6 +95,7 @@ nav:
       - auvjax.analysis:
           - auvjax.analysis.intervals: api/analysis/intervals.md
           - auvjax.analysis.monitors: api/analysis/monitors.md
+          - auvjax.analysis.rare: api/analysis/rare.md
           - auvjax.analysis.statistics: api/analysis/statistics.md
           - auvjax.analysis.verification: api/analysis/verification.md
       - auvjax.config:

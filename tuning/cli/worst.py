@@ -65,40 +65,7 @@ def register(subparsers) -> None:
         "objective is maximised but robustness (of 'within tuning.worst.t_reach enter the "
         "[settle] ball and stay', m), which is minimised: below zero is a counterexample",
     )
-    p.add_argument(
-        "--campaign",
-        type=int,
-        default=None,
-        metavar="N",
-        help="falsification campaign (--objective robustness): each method's search for seeds "
-        "--seed .. --seed+N-1, the falsification rate and its exact 95%% interval into "
-        "DIR/campaign.json",
-    )
-    p.add_argument(
-        "--full-budget",
-        action="store_true",
-        help="campaign: spend each seed's whole budget (default: stop a seed after the call "
-        "that found a counterexample)",
-    )
-    p.add_argument(
-        "--rare",
-        type=int,
-        default=None,
-        metavar="N",
-        help="failure probability (--objective robustness) of a case drawn uniformly from the "
-        "set, by subset simulation of N rollouts per level, with its 95%% interval, into "
-        "DIR/rare.json (replaces the searches)",
-    )
-    p.add_argument(
-        "--p0", type=float, default=0.1, help="--rare: each level's conditional probability"
-    )
-    p.add_argument(
-        "--brute",
-        type=int,
-        default=0,
-        metavar="M",
-        help="--rare: plain Monte Carlo of M rollouts beside it, with its exact interval",
-    )
+    _add_falsification_arguments(p)
     p.add_argument("--budget", type=int, default=256, help="rollouts per method (default 256)")
     opts = worst_methods.DEFAULT_OPTIONS
     p.add_argument("--seed", type=int, default=opts.seed, help="seed of the starts and draws")
@@ -140,6 +107,44 @@ def register(subparsers) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
+
+
+def _add_falsification_arguments(p) -> None:
+    """The options of a falsification campaign and of a failure probability."""
+    p.add_argument(
+        "--campaign",
+        type=int,
+        default=None,
+        metavar="N",
+        help="falsification campaign (--objective robustness): each method's search for seeds "
+        "--seed .. --seed+N-1, the falsification rate and its exact 95%% interval into "
+        "DIR/campaign.json",
+    )
+    p.add_argument(
+        "--full-budget",
+        action="store_true",
+        help="campaign: spend each seed's whole budget (default: stop a seed after the call "
+        "that found a counterexample)",
+    )
+    p.add_argument(
+        "--rare",
+        type=int,
+        default=None,
+        metavar="N",
+        help="failure probability (--objective robustness) of a case drawn uniformly from the "
+        "set, by subset simulation of N rollouts per level, with its 95%% interval, into "
+        "DIR/rare.json (replaces the searches)",
+    )
+    p.add_argument(
+        "--p0", type=float, default=0.1, help="--rare: each level's conditional probability"
+    )
+    p.add_argument(
+        "--brute",
+        type=int,
+        default=0,
+        metavar="M",
+        help="--rare: plain Monte Carlo of M rollouts beside it, with its exact interval",
+    )
 
 
 def problem_from_args(args: argparse.Namespace):
