@@ -35,6 +35,19 @@ except ImportError:  # pragma: no cover
 BATCH_AXIS = "batch"
 
 _FLAG = "--xla_force_host_platform_device_count"
+_WIDTH_FLAG = "--xla_cpu_prefer_vector_width"
+#: The flags this module put into XLA_FLAGS (whatever else is there is the user's).
+_ADDED: list[str] = []
+
+
+def _user_flags() -> str:
+    """XLA_FLAGS without the flags this module added: the user's own."""
+    return " ".join(w for w in os.environ.get("XLA_FLAGS", "").split() if w not in _ADDED)
+
+
+def _add_flag(flag: str) -> None:
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flag}".strip()
+    _ADDED.append(flag)
 
 
 def cpu_count() -> int:
@@ -57,19 +70,49 @@ def configure_host_devices(n: int | None = None) -> int | None:
     """Ask XLA for ``n`` host (CPU) devices, default one per available core.
 
     Must run before JAX initialises its backend (the first array, ``jax.devices()``, ...).
-    Does nothing when the user has set ``XLA_FLAGS`` (their choice wins), when the backend is
-    already up, or when only one core is available. Harmless on GPU: the host devices exist but
-    arrays go to the accelerator. Returns the count requested, or None when nothing was changed.
+    Does nothing when the user has set ``XLA_FLAGS`` (their choice wins; the vector width of
+    :func:`configure_vector_width` is not theirs), when the backend is already up, or when only
+    one core is available. Harmless on GPU: the host devices exist but arrays go to the
+    accelerator. Returns the count requested, or None when nothing was changed.
     """
-    if "XLA_FLAGS" in os.environ or backend_initialised():
+    if _user_flags() or backend_initialised():
         return None
     n = cpu_count() if n is None else int(n)
     if n < 1:
         raise ValueError(f"devices: host device count must be >= 1, got {n}")
     if n == 1:
         return None
-    os.environ["XLA_FLAGS"] = f"{_FLAG}={n}"
+    _add_flag(f"{_FLAG}={n}")
     return n
+
+
+def cpu_vector_width(cpuinfo: str | None = None) -> int | None:
+    """512 where the CPU has AVX-512 (``avx512f`` among the flags of ``/proc/cpuinfo``, or of
+    the text given), else None: XLA's own choice is kept."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+                cpuinfo = f.read()
+        except OSError:  # not Linux
+            return None
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            return 512 if "avx512f" in line.split() else None
+    return None
+
+
+def configure_vector_width() -> int | None:
+    """Ask XLA:CPU for the CPU's widest vectors (512-bit on AVX-512; XLA prefers 256 there),
+    as ``import auvjax`` does: the rollout runs faster (docs/performance.md#vector-width).
+    Does nothing when ``XLA_FLAGS`` already name a vector width (the user's choice wins) or
+    the backend is up. Returns the width asked for, or None."""
+    if _WIDTH_FLAG in os.environ.get("XLA_FLAGS", "") or backend_initialised():
+        return None
+    width = cpu_vector_width()
+    if width is None:
+        return None
+    _add_flag(f"{_WIDTH_FLAG}={width}")
+    return width
 
 
 #: ``shard="auto"`` splits a batch over CPU host devices only when each gets at least this many

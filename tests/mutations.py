@@ -375,6 +375,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         "the failure probability's measure draws distances unlike the set's own draws",
     ),
     M(
+        "host_devices_see_own_flags",
+        "auvjax/sharding.py",
+        'for w in os.environ.get("XLA_FLAGS", "").split() if w not in _ADDED)',
+        'for w in os.environ.get("XLA_FLAGS", "").split())',
+        ("tests/test_sharding.py::test_configure_host_devices",),
+        "the vector width asked for at import reads as the user's XLA_FLAGS: one host device",
+    ),
+    M(
         "cache_not_configured",
         "auvjax/cli/cache.py",
         '    jax.config.update("jax_compilation_cache_dir", str(folder))',

@@ -200,3 +200,40 @@ def test_describe_devices():
     info = sharding.describe_devices()
     assert info["count"] == jax.local_device_count() >= 1
     assert info["kind"] and info["platform"] == jax.devices()[0].platform
+
+
+def test_cpu_vector_width_reads_the_flags():
+    assert (
+        sharding.cpu_vector_width("processor: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512bw\n")
+        == 512
+    )
+    assert sharding.cpu_vector_width("flags : fpu sse2 avx2 avx512_bf16\n") is None
+    assert sharding.cpu_vector_width("model name: something\n") is None
+
+
+WIDTH = textwrap.dedent(
+    """
+    import json, os
+    import auvjax
+    print(json.dumps({"flags": os.environ.get("XLA_FLAGS"),
+                      "width": auvjax.sharding.cpu_vector_width()}))
+    """
+)
+
+
+@pytest.mark.parametrize("user_flags", [None, "--xla_cpu_prefer_vector_width=256"])
+def test_import_asks_for_the_cpus_vector_width_unless_the_user_chose(user_flags):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if user_flags is not None:
+        env["XLA_FLAGS"] = user_flags
+    proc = subprocess.run(
+        [sys.executable, "-c", WIDTH], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    if user_flags is not None:
+        assert info["flags"] == user_flags
+    elif info["width"] is None:
+        assert info["flags"] is None
+    else:
+        assert info["flags"] == f"--xla_cpu_prefer_vector_width={info['width']}"

@@ -27,7 +27,9 @@ levels are taken as uncorrelated, ``delta^2 = sum_j delta_j^2`` (a lower bound o
 c.o.v.: the thresholds are themselves random, and successive levels share their chains). The
 interval is ``p exp(+- z delta)`` (a log-normal reading of the estimate, which is skewed right).
 The tests check the estimate and the interval's coverage against ``Phi(-beta)`` of a linear
-limit state, computed independently.
+limit state, computed independently. Where the failure region is small and scattered, too few
+samples per level seed too few chains to find all of it and the estimate runs low
+(docs/worst-case.md#rare-failures measures it for the closed loop).
 """
 
 from __future__ import annotations

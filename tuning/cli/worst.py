@@ -21,6 +21,11 @@ found a counterexample (unless ``--full-budget``), and writes ``campaign.json``:
 the first counterexample, ``robustness`` and its re-simulation, ``curve``), the falsification
 ``rate`` with its exact 95 % ``interval`` and ``median_to_first``.
 
+With ``--rare N`` (objective ``robustness``) it estimates the probability that a case drawn
+uniformly from the set falsifies the requirement, by subset simulation of N rollouts per level
+(``tuning.run.failure_probability``), optionally beside plain Monte Carlo (``--brute M``), and
+writes ``rare.json`` (``tuning.report.rare_entry``) and ``rare.png``.
+
 Measured comparisons of the methods: docs/worst-case.md.
 """
 
@@ -133,7 +138,8 @@ def _add_falsification_arguments(p) -> None:
         metavar="N",
         help="failure probability (--objective robustness) of a case drawn uniformly from the "
         "set, by subset simulation of N rollouts per level, with its 95%% interval, into "
-        "DIR/rare.json (replaces the searches)",
+        "DIR/rare.json (replaces the searches); near 1e-5 use 8000 or more: fewer chains "
+        "estimate low (docs/worst-case.md#rare-failures)",
     )
     p.add_argument(
         "--p0", type=float, default=0.1, help="--rare: each level's conditional probability"
