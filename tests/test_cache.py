@@ -40,6 +40,14 @@ def test_clear_deletes_the_entries_and_nothing_below(tmp_path):
     assert cache.size(tmp_path) == (0, 0) and (tmp_path / "sub" / "kept").exists()
 
 
+def test_the_bench_times_compilation_without_the_cache():
+    from auvjax.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["bench", "--quick"]).compile_cache is False
+    assert getattr(parser.parse_args(["montecarlo", "--out", "x"]), "compile_cache", True)
+
+
 def _auvjax(args, env, cwd):
     script = Path(sys.executable).with_name("auvjax")
     cmd = [str(script)] if script.exists() else [sys.executable, "-m", "auvjax.cli"]

@@ -6,7 +6,8 @@ exposes ``register(subparsers)``: it adds its parser and ``set_defaults(func=run
 ``run(args) -> int`` is the exit status. A ``ValueError`` from a command is reported as one
 line ``auvjax: error: <message>`` with exit status 2, as argparse does for usage errors; Ctrl-C
 exits with status 130. ``--x64`` switches JAX to float64 before any array is built. The console
-command keeps compiled programs between runs (:mod:`auvjax.cli.cache`).
+command keeps compiled programs between runs (:mod:`auvjax.cli.cache`), unless the command's
+parser sets ``compile_cache=False`` (``auvjax bench``, which times compilation).
 """
 
 from __future__ import annotations
@@ -124,7 +125,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``auvjax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     if argv is None:  # the console command (not a caller that set JAX up itself)
         configure_host_devices()  # one host device per core; must precede JAX's backend start
-        cache.configure()  # compiled programs kept between runs; must precede the first compile
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -135,6 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
+    if argv is None and getattr(args, "compile_cache", True):
+        cache.configure()  # compiled programs kept between runs; before the first compile
     try:
         enable_x64(bool(getattr(args, "x64", False)))
         use_file_backend()

@@ -24,7 +24,8 @@ def register(subparsers) -> None:
         help="N = 1024 only, forward-mode gradient only (a short check; see docs/performance.md)",
     )
     p.add_argument("--json", metavar="FILE", help="write the results as one flat JSON object")
-    p.set_defaults(func=run)
+    # compile times are measured: no persistent cache (auvjax.cli.cache)
+    p.set_defaults(func=run, compile_cache=False)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,9 +6,9 @@ version and its flags, so the next process that builds the same program loads it
 compiling it again (the executable is the same, so results are unchanged). Tracing still happens
 in every process: the key is computed from the traced program.
 
-:func:`configure` (the console command calls it first thing, as it does
-:func:`auvjax.sharding.configure_host_devices`) turns the cache on in the user's cache folder,
-``$XDG_CACHE_HOME/auvjax/xla`` (default ``~/.cache/auvjax/xla``; ``%LOCALAPPDATA%\\auvjax\\xla``
+:func:`configure` (the console command calls it once its arguments are parsed, before any
+compilation; not for ``auvjax bench``, which times compilation) turns the cache on in the user's
+cache folder, ``$XDG_CACHE_HOME/auvjax/xla`` (default ``~/.cache/auvjax/xla``; ``%LOCALAPPDATA%\\auvjax\\xla``
 on Windows). The environment moves or disables it:
 
 - ``AUVJAX_CACHE_DIR=/some/folder``: use that folder;
