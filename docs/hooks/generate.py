@@ -52,6 +52,7 @@ if str(ROOT) not in sys.path:  # the checkout's code, also when the package is i
     sys.path.insert(0, str(ROOT))
 
 BENCH_RESULTS = RESULTS / "bench"
+C_CEILING_RESULTS = RESULTS / "c_ceiling"
 EXPLORER_RESULTS = RESULTS / "explorer_update"
 NOTEBOOK_RESULTS = RESULTS / "notebook_times"
 
@@ -219,13 +220,6 @@ def bench_table(res: dict) -> str:
 #: (goal, target, key, predicate, format) of the bench's goals (float32, N = 1024 x 2000 steps).
 GOALS = (
     (
-        "forward, float32, N = 1024",
-        ">= 10 M vehicle-steps/s",
-        "forward_vsps_f32_n1024",
-        lambda v: v >= 10e6,
-        lambda v: f"{v / 1e6:.3f} M/s",
-    ),
-    (
         "gradient ÷ cost without derivatives, faster mode",
         "<= 4",
         "grad_ratio_f32_n1024",
@@ -256,9 +250,20 @@ GOALS = (
 )
 
 
-def bench_goals(res: dict) -> str:
-    """The goals table against the stored run."""
+#: (goal, target, dtype, least rate) of the forward rollout against the hand-written C kernel: the
+#: newest ``benchmarks/c_ceiling.py`` run's own interleaved pairs (JAX's rate / C's).
+C_GOALS = (
+    ("forward, float32, N = 1024, against the C kernel", ">= 0.7 of its rate", "f32", 0.7),
+    ("forward, float64, N = 1024, against the C kernel", ">= 0.6 of its rate", "f64", 0.6),
+)
+
+
+def bench_goals(res: dict, ceiling: dict | None = None) -> str:
+    """The goals table against the stored run (and, where given, the newest C-ceiling run)."""
     lines = ["| goal | target | measured | met |", "|---|---|---:|---|"]
+    for goal, target, dtype, least in C_GOALS if ceiling else ():
+        rate = 1.0 / ceiling[f"ratio_jax_over_c_{dtype}"]
+        lines.append(f"| {goal} | {target} | {rate:.2f} | {'yes' if rate >= least else 'no'} |")
     for goal, target, key, ok, fmt in GOALS:
         if key in res:
             lines.append(
@@ -489,7 +494,8 @@ def on_page_markdown(markdown, page, config, files):
         path, res = newest_bench()
         markdown = markdown.replace(BENCH_RUN, bench_run(path, res))
         markdown = markdown.replace(BENCH_TABLE, bench_table(res))
-        markdown = markdown.replace(BENCH_GOALS, bench_goals(res))
+        ceiling = newest_bench(C_CEILING_RESULTS)[1] if C_CEILING_RESULTS.is_dir() else None
+        markdown = markdown.replace(BENCH_GOALS, bench_goals(res, ceiling))
     return markdown
 
 
