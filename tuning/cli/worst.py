@@ -76,9 +76,10 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=opts.seed, help="seed of the starts and draws")
     p.add_argument(
         "--methods",
-        default="gradient,random,cmaes",
-        help=f"comma-separated, of {', '.join(worst_methods.METHODS)} (default "
-        "gradient,random,cmaes)",
+        default="gradient",
+        help=f"comma-separated, of {', '.join(worst_methods.METHODS)} (default gradient: at "
+        "equal wall time it found the worst starts on 5 of 6 seeds, docs/worst-case.md#methods; "
+        "gradient,random,cmaes compares them at equal rollouts)",
     )
     p.add_argument(
         "--batch", type=int, default=opts.batch, help="cases per call of random search and CMA-ES"
