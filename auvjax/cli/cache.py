@@ -7,9 +7,9 @@ compiling it again (the executable is the same, so results are unchanged). Traci
 in every process: the key is computed from the traced program.
 
 :func:`configure` (the console command calls it once its arguments are parsed, before any
-compilation; not for ``auvjax bench``, which times compilation) turns the cache on in the user's
-cache folder, ``$XDG_CACHE_HOME/auvjax/xla`` (default ``~/.cache/auvjax/xla``; ``%LOCALAPPDATA%\\auvjax\\xla``
-on Windows). The environment moves or disables it:
+compilation; not for ``auvjax bench``, which times compilation) turns the cache on in the
+user's cache folder, ``$XDG_CACHE_HOME/auvjax/xla`` (default ``~/.cache/auvjax/xla``;
+``%LOCALAPPDATA%\\auvjax\\xla`` on Windows). The environment moves or disables it:
 
 - ``AUVJAX_CACHE_DIR=/some/folder``: use that folder;
 - ``AUVJAX_CACHE_DIR=off`` (or ``0``, ``false``, ``no``, or empty): no persistent cache;
