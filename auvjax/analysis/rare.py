@@ -63,6 +63,68 @@ def _gamma(indicators: np.ndarray, p: float) -> float:
     return max(gamma, 0.0)
 
 
+def _grow_chains(evaluate, seeds_x, seeds_g, b, spread, n_steps, rng):
+    """Markov chains from each seed (its first state), ``n_steps`` states each, by the pCN
+    proposal of spread ``spread``, accepted where ``g <= b``: all chains' states (n, dim) chain
+    by chain, their ``g`` and the acceptance rate. One batch call of ``g`` per step."""
+    n_seeds, dim = seeds_x.shape
+    chains_x = np.empty((n_seeds, n_steps, dim))
+    chains_g = np.empty((n_seeds, n_steps))
+    chains_x[:, 0], chains_g[:, 0] = seeds_x, seeds_g
+    rho = math.sqrt(max(0.0, 1.0 - spread * spread))
+    accepted = 0
+    for k in range(1, n_steps):
+        cur_x, cur_g = chains_x[:, k - 1], chains_g[:, k - 1]
+        prop = rho * cur_x + spread * rng.standard_normal(cur_x.shape)
+        gp = evaluate(prop)
+        ok = gp <= b
+        accepted += int(np.sum(ok))
+        chains_x[:, k] = np.where(ok[:, None], prop, cur_x)
+        chains_g[:, k] = np.where(ok, gp, cur_g)
+    acc = accepted / (n_seeds * (n_steps - 1))
+    return chains_x.reshape(-1, dim), chains_g.reshape(-1), acc
+
+
+def _checked(g):
+    """``g`` returning float64 values, one per point, NaN as ``-inf`` (a failure)."""
+
+    def evaluate(x):
+        v = np.asarray(g(x), np.float64).reshape(-1)
+        if v.shape != (x.shape[0],):
+            raise ValueError(f"rare: g returned shape {v.shape} for {x.shape[0]} points")
+        return np.where(np.isnan(v), -np.inf, v)
+
+    return evaluate
+
+
+def _threshold(gx: np.ndarray, n_seeds: int) -> tuple[np.ndarray, float]:
+    """(the order of ``gx``, the level's threshold): midway between the ``n_seeds``-th and the
+    next smallest value (the lower where the midpoint is not finite)."""
+    order = np.argsort(gx, kind="stable")
+    b = 0.5 * (gx[order[n_seeds - 1]] + gx[order[n_seeds]])
+    return order, float(b if np.isfinite(b) else gx[order[n_seeds - 1]])
+
+
+def _estimate(p: float, var: float) -> dict:
+    """``probability``, ``cov`` and the 95 % ``interval`` ``p exp(+- z cov)`` of an estimate."""
+    cov = math.sqrt(var) if p > 0 else math.inf
+    interval = (p * math.exp(-Z95 * cov), p * math.exp(Z95 * cov)) if p > 0 else (0.0, math.nan)
+    return dict(probability=p, cov=cov, interval=[float(interval[0]), float(interval[1])])
+
+
+def _sizes(n: int, p0: float) -> tuple[int, int]:
+    """(seeds, states per chain) of a level: ``n p0`` and ``1 / p0``, both whole."""
+    if not 0 < p0 < 1:
+        raise ValueError(f"rare: p0 must be in (0, 1), got {p0}")
+    n_seeds = round(n * p0)
+    n_steps = round(1.0 / p0)
+    if n_seeds < 1 or abs(n_seeds - n * p0) > 1e-9:
+        raise ValueError(f"rare: n * p0 must be a whole number >= 1, got n={n}, p0={p0}")
+    if abs(n_steps - 1.0 / p0) > 1e-9 or n_seeds * n_steps != n:
+        raise ValueError(f"rare: 1 / p0 must be a whole number, got p0={p0}")
+    return n_seeds, n_steps
+
+
 def subset_simulation(
     g: Callable[[np.ndarray], np.ndarray],
     dim: int,
@@ -87,22 +149,10 @@ def subset_simulation(
     and spread), ``evaluations`` (calls of g's points in all), ``converged``, ``failures``
     (the points of the last level with ``g <= 0``, (k, dim)) and their ``g`` values.
     """
-    if not 0 < p0 < 1:
-        raise ValueError(f"rare: p0 must be in (0, 1), got {p0}")
-    n_seeds = round(n * p0)
-    n_steps = round(1.0 / p0)
-    if n_seeds < 1 or abs(n_seeds - n * p0) > 1e-9:
-        raise ValueError(f"rare: n * p0 must be a whole number >= 1, got n={n}, p0={p0}")
-    if abs(n_steps - 1.0 / p0) > 1e-9 or n_seeds * n_steps != n:
-        raise ValueError(f"rare: 1 / p0 must be a whole number, got p0={p0}")
+    n_seeds, n_steps = _sizes(n, p0)
     rng = np.random.default_rng(seed)
 
-    def evaluate(x):
-        v = np.asarray(g(x), np.float64).reshape(-1)
-        if v.shape != (x.shape[0],):
-            raise ValueError(f"rare: g returned shape {v.shape} for {x.shape[0]} points")
-        return np.where(np.isnan(v), -np.inf, v)
-
+    evaluate = _checked(g)
     x = rng.standard_normal((n, dim))
     gx = evaluate(x)
     evaluations, levels, spread = n, [], SPREAD0
@@ -110,19 +160,12 @@ def subset_simulation(
     log_p, var = 0.0, 0.0
     converged = False
     for _ in range(max_levels + 1):
-        order = np.argsort(gx, kind="stable")
-        b = 0.5 * (gx[order[n_seeds - 1]] + gx[order[n_seeds]])
-        if not np.isfinite(b):
-            b = gx[order[n_seeds - 1]]
+        order, b = _threshold(gx, n_seeds)
         last = b <= 0.0 or len(levels) == max_levels
-        if last:
-            b = 0.0 if b <= 0.0 else b
-            fails = gx <= 0.0
-            p_j = float(np.mean(fails))
-            converged = bool(b <= 0.0)
-        else:
-            fails = gx <= b
-            p_j = float(np.mean(fails))
+        converged = bool(b <= 0.0)
+        b = 0.0 if converged else b
+        fails = gx <= (0.0 if last else b)
+        p_j = float(np.mean(fails))
         ind = None if indicators is None else fails[indicators]
         gamma = 0.0 if ind is None else _gamma(ind.astype(np.float64), p_j)
         row = dict(threshold=float(b), p=p_j, gamma=float(gamma), spread=spread)
@@ -137,22 +180,10 @@ def subset_simulation(
                 progress(row)
             break
         # the seeds of the next level: the n p0 lowest (ties at b broken by order)
-        seeds = order[:n_seeds]
-        chains_x = np.empty((n_seeds, n_steps, dim))
-        chains_g = np.empty((n_seeds, n_steps))
-        chains_x[:, 0], chains_g[:, 0] = x[seeds], gx[seeds]
-        rho = math.sqrt(max(0.0, 1.0 - spread * spread))
-        accepted = 0
-        for k in range(1, n_steps):
-            cur_x, cur_g = chains_x[:, k - 1], chains_g[:, k - 1]
-            prop = rho * cur_x + spread * rng.standard_normal(cur_x.shape)
-            gp = evaluate(prop)
-            evaluations += n_seeds
-            ok = gp <= b
-            accepted += int(np.sum(ok))
-            chains_x[:, k] = np.where(ok[:, None], prop, cur_x)
-            chains_g[:, k] = np.where(ok, gp, cur_g)
-        acc = accepted / (n_seeds * (n_steps - 1))
+        x, gx, acc = _grow_chains(
+            evaluate, x[order[:n_seeds]], gx[order[:n_seeds]], b, spread, n_steps, rng
+        )
+        evaluations += n_seeds * (n_steps - 1)
         row["acceptance"] = acc
         levels.append(row)
         if progress:
@@ -160,16 +191,11 @@ def subset_simulation(
         # adapt the spread towards the target acceptance (in log, relative to it, bounded)
         step = (acc - TARGET_ACCEPTANCE) / TARGET_ACCEPTANCE
         spread = float(np.clip(spread * math.exp(step), SPREAD_MIN, SPREAD_MAX))
-        x, gx = chains_x.reshape(n, dim), chains_g.reshape(n)
         indicators = np.arange(n).reshape(n_seeds, n_steps)
     p = math.exp(log_p) if math.isfinite(log_p) else 0.0
-    cov = math.sqrt(var) if p > 0 else math.inf
-    interval = (p * math.exp(-Z95 * cov), p * math.exp(Z95 * cov)) if p > 0 else (0.0, math.nan)
     fail = gx <= 0.0
     return dict(
-        probability=p,
-        cov=cov,
-        interval=[float(interval[0]), float(interval[1])],
+        **_estimate(p, var),
         levels=levels,
         evaluations=int(evaluations),
         converged=converged,
