@@ -385,12 +385,29 @@ def _same_run(a, b):
 #: slowdown of one failed a run); the min-max case's steps took 5 s and 8 s.
 RECOMPILE_S = 2.5
 #: Seconds of XLA compilation while :func:`_compiling` measures (one listener for the module).
+#: JAX times a program loaded from the persistent cache under the same event as a compilation
+#: (one of the L-BFGS case's loads took 0.56 s alone and 4.1 s in the whole suite): a load,
+#: announced by a cache-hit event just before, is not counted.
 _COMPILE_S: list[float] = []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda event, s, **_: (
-        _COMPILE_S.append(s) if event == "/jax/core/compile/backend_compile_duration" else None
-    )
-)
+_LOADED = [False]
+
+
+def _on_event(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _LOADED[0] = True
+
+
+def _on_duration(event: str, s: float, **_) -> None:
+    if event != "/jax/core/compile/backend_compile_duration":
+        return
+    if _LOADED[0]:
+        _LOADED[0] = False
+    else:
+        _COMPILE_S.append(s)
+
+
+jax.monitoring.register_event_listener(_on_event)
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 def _compiling(fn):

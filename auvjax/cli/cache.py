@@ -15,10 +15,11 @@ user's cache folder, ``$XDG_CACHE_HOME/auvjax/xla`` (default ``~/.cache/auvjax/x
 - ``AUVJAX_CACHE_DIR=off`` (or ``0``, ``false``, ``no``, or empty): no persistent cache;
 - ``JAX_COMPILATION_CACHE_DIR``, JAX's own variable, set: JAX's choice, left as it is.
 
-Programs that compile in under :data:`MIN_COMPILE_S` are not stored (a disk round trip is not
-worth it). The folder is not pruned (JAX's size limit needs the ``filelock`` package, which
-is not a dependency): ``auvjax cache`` prints the folder and its size, ``auvjax cache --clear``
-empties it. What the cache saves is measured on docs/configuration.md#the-compilation-cache.
+Every program is stored (:data:`MIN_COMPILE_S` = 0: a tuning run's start compiles some thirty
+small programs, 0.35 s together, that a load beats). The folder is not pruned (JAX's size
+limit needs the ``filelock`` package, which is not a dependency): ``auvjax cache`` prints the
+folder and its size, ``auvjax cache --clear`` empties it. What the cache saves is measured on
+docs/configuration.md#the-compilation-cache.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import jax
 ENV = "AUVJAX_CACHE_DIR"
 #: Values of :data:`ENV` that disable the cache.
 OFF = frozenset({"", "off", "0", "false", "no", "none"})
-#: Programs compiling faster than this (seconds) are not stored.
+#: Programs compiling faster than this (seconds) are not stored; 0: every one is.
 MIN_COMPILE_S = 0.0
 
 
