@@ -70,10 +70,10 @@ def configure_host_devices(n: int | None = None) -> int | None:
     """Ask XLA for ``n`` host (CPU) devices, default one per available core.
 
     Must run before JAX initialises its backend (the first array, ``jax.devices()``, ...).
-    Does nothing when the user has set ``XLA_FLAGS`` (their choice wins; the vector width of
-    :func:`configure_vector_width` is not theirs), when the backend is already up, or when only
-    one core is available. Harmless on GPU: the host devices exist but arrays go to the
-    accelerator. Returns the count requested, or None when nothing was changed.
+    Does nothing when the user has set ``XLA_FLAGS`` (their choice wins; a vector width asked
+    for by :func:`configure_vector_width` is not theirs), when the backend is already up, or
+    when only one core is available. Harmless on GPU: the host devices exist but arrays go to
+    the accelerator. Returns the count requested, or None when nothing was changed.
     """
     if _user_flags() or backend_initialised():
         return None
@@ -102,10 +102,12 @@ def cpu_vector_width(cpuinfo: str | None = None) -> int | None:
 
 
 def configure_vector_width() -> int | None:
-    """Ask XLA:CPU for the CPU's widest vectors (512-bit on AVX-512; XLA prefers 256 there),
-    as ``import auvjax`` does: the rollout runs faster (docs/performance.md#vector-width).
-    Does nothing when ``XLA_FLAGS`` already name a vector width (the user's choice wins) or
-    the backend is up. Returns the width asked for, or None."""
+    """Ask XLA:CPU for the CPU's widest vectors (512-bit on AVX-512; XLA prefers 256 there):
+    the rollout runs faster. Opt-in, before JAX starts its backend; not called at import, since
+    under this width the explorer notebook's kernels stalled at its widget cell in two of three
+    whole test runs (docs/performance.md#vector-width). Does nothing when ``XLA_FLAGS`` already
+    name a vector width (the user's choice wins) or the backend is up. Returns the width asked
+    for, or None."""
     if _WIDTH_FLAG in os.environ.get("XLA_FLAGS", "") or backend_initialised():
         return None
     width = cpu_vector_width()

@@ -157,6 +157,7 @@ CONFIGURE = textwrap.dedent(
     """
     import json, os, sys
     from auvjax import sharding
+    sharding.configure_vector_width()  # a flag of ours: the host devices are still added
     before = os.environ.get("XLA_FLAGS")
     got = sharding.configure_host_devices()
     import jax
@@ -215,14 +216,16 @@ WIDTH = textwrap.dedent(
     """
     import json, os
     import auvjax
-    print(json.dumps({"flags": os.environ.get("XLA_FLAGS"),
+    imported = os.environ.get("XLA_FLAGS")
+    auvjax.sharding.configure_vector_width()
+    print(json.dumps({"flags": os.environ.get("XLA_FLAGS"), "imported": imported,
                       "width": auvjax.sharding.cpu_vector_width()}))
     """
 )
 
 
 @pytest.mark.parametrize("user_flags", [None, "--xla_cpu_prefer_vector_width=256"])
-def test_import_asks_for_the_cpus_vector_width_unless_the_user_chose(user_flags):
+def test_the_vector_width_is_asked_for_unless_the_user_chose(user_flags):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if user_flags is not None:
         env["XLA_FLAGS"] = user_flags
@@ -231,6 +234,7 @@ def test_import_asks_for_the_cpus_vector_width_unless_the_user_chose(user_flags)
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["imported"] == user_flags  # the import itself changes nothing
     if user_flags is not None:
         assert info["flags"] == user_flags
     elif info["width"] is None:
