@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import hashlib
 import json
 import os
@@ -213,9 +214,18 @@ def params_of(system) -> np.ndarray:
 # ---- the two rollouts -------------------------------------------------------------------------
 
 
-def setup(dtype: str, n: int):
-    """(system, JAX initial batch, the same starts as (n, 18) float64) of the bench."""
+def setup(dtype: str, n: int, gains: dict | None = None):
+    """(system, JAX initial batch, the same starts as (n, 18) float64) of the bench; ``gains``:
+    controller gains set instead of the paper's (``k_d``, ``lam``, ... as arrays or scalars)."""
     system = bench.paper_system(jnp.dtype(dtype))
+    if gains:
+        g = system.ctrl.gains
+        new = {
+            k: jnp.broadcast_to(jnp.asarray(v, g.k_d.dtype), jnp.shape(getattr(g, k)))
+            for k, v in gains.items()
+        }
+        ctrl = dataclasses.replace(system.ctrl, gains=dataclasses.replace(g, **new))
+        system = dataclasses.replace(system, ctrl=ctrl)
     x0 = bench.initial_batch(system, n)
     flat = np.concatenate([np.asarray(a, np.float64) for a in (x0.eta, x0.nu, x0.zf)], axis=1)
     return system, x0, flat
@@ -288,13 +298,14 @@ def agreement(
     cc: str,
     g: float | None = None,
     reference: np.ndarray | None = None,
+    gains: dict | None = None,
 ) -> tuple[dict, np.ndarray]:
     """The C kernel against the JAX rollout in ``dtype`` from the bench's first ``n`` starts:
     (the largest differences, their bounds and whether all hold; the JAX final state (n, 18):
     eta, nu, eps, float64). ``g``: the growth G (measured here, with this dtype's JAX rollout,
     when None: pass float64's). ``reference``: a float64 JAX final state from the same starts,
-    against which both float32 results' errors are reported."""
-    system, x0, flat = setup(dtype, n)
+    against which both float32 results' errors are reported. ``gains``: as :func:`setup`'s."""
+    system, x0, flat = setup(dtype, n, gains)
     params = params_of(system)
     kernel = Kernel(dtype, len(system.ctrl.regions), cc)
     c = c_summary(kernel.rollout(params, flat, n_steps, bench.DT, threads()), params)

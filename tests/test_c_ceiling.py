@@ -18,6 +18,16 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+#: Gains that are not 1 and differ per axis, so that a gain dropped from the kernel shows.
+GAINS = {
+    "k_d": [280.0, 320.0, 300.0, 260.0, 340.0, 310.0],
+    "k_v": [380.0, 420.0, 400.0, 360.0, 440.0, 410.0],
+    "lam": [0.8, 1.3, 0.9, 1.2, 0.7, 1.1],
+    "delta": [1.2, 0.8, 1.1, 0.9, 1.3, 0.7],
+    "k_filt": [1.1, 0.9, 1.2, 0.8, 1.0, 1.15],
+    "alpha": 0.6,
+}
+
 CHILD = """
 import importlib.util, json, sys
 import jax
@@ -29,14 +39,14 @@ cc = driver.compiler()
 if cc is None:
     print(json.dumps(None))
 else:
-    res, _ = driver.agreement("float64", 64, 100, cc)
+    res, _ = driver.agreement("float64", 64, 100, cc, gains=json.loads(sys.argv[2]))
     print(json.dumps({"res": res, "summaries": list(driver.SUMMARIES)}, default=str))
 """
 
 
 def test_c_kernel_agrees_with_the_jax_rollout_in_float64():
     proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(ROOT / "benchmarks/c_ceiling.py")],
+        [sys.executable, "-c", CHILD, str(ROOT / "benchmarks/c_ceiling.py"), json.dumps(GAINS)],
         capture_output=True,
         text=True,
         timeout=300,
