@@ -89,10 +89,9 @@ def site(tmp_path_factory) -> Path:
     """The docs site, built with ``mkdocs build --strict`` (which runs every notebook)."""
     out = tmp_path_factory.mktemp("site")
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    # The notebooks' kernels compile into the build's own cache, not the session's: inside a
-    # whole suite run (the other worker filling the session's cache) the build took 816 s at
-    # 7c5d926 against 95 s alone, and the explorer's Voila run stalled on the session's cache
-    # (not on its own), see docs/development.md#the-browser-tests.
+    # The notebooks' kernels compile into the build's own cache, not the session's (their
+    # programs are theirs alone). The stalls once put down to the session's cache were
+    # nbclient's Output-widget wait, see docs/development.md#the-explorers-stall-and-its-cause.
     env = {k: v for k, v in os.environ.items() if k != _CACHE_ENV}
     env.update(NO_MKDOCS_2_WARNING="1", PYTHONPATH=path)
     proc = subprocess.run(

@@ -237,11 +237,9 @@ def _voila(notebook: Path, log: Path) -> Iterator[str]:
         "PYTHONPATH": path,
         # the notebook draws inline (%matplotlib inline) whatever the caller's backend
         "MPLBACKEND": "module://matplotlib_inline.backend_inline",
-        # a compilation cache of its own: with the session's, filled by the site's build, the
-        # notebook was seen to stall in Voila (its widget cell never finished)
+        # a compilation cache of its own, not the session's
         "JAX_COMPILATION_CACHE_DIR": str(log.parent / "xla-cache"),
-        # the docs build's kernel configuration (docs/hooks/generate.py, KERNEL_CONFIG): the
-        # kernel's stderr not captured at the file descriptor, where a kernel stalled
+        # the docs build's kernel configuration (docs/hooks/generate.py, KERNEL_CONFIG)
         "IPYTHONDIR": str(_hooks().kernel_profile(log.parent / "ipython")),
         # Voila's user files (its notebook-signing key) stay in the test's folder
         "JUPYTER_DATA_DIR": str(log.parent / "jupyter-data"),
@@ -272,16 +270,16 @@ def _voila(notebook: Path, log: Path) -> Iterator[str]:
             proc.wait()
 
 
-#: The explorer's status line (the numbers, before the timing line) and its figures (the images
-#: of the output widget that holds them) on the page.
+#: The explorer's status line (the numbers, before the timing line) and its figures (the image
+#: widgets of the box that holds them, ``explorer-figures``, that show an image) on the page.
 _EXPLORER_STATE = """() => {
     const status = Array.from(document.querySelectorAll(".widget-html-content"))
         .map((e) => e.innerHTML).find((h) => h.includes("batch of"));
-    const out = Array.from(document.querySelectorAll(".widget-output"))
-        .find((e) => e.querySelector("img"));
+    const out = document.querySelector(".explorer-figures");
     return [
         status === undefined ? null : status.split("<br>")[0],
-        out === undefined ? [] : Array.from(out.querySelectorAll("img"), (i) => i.src),
+        out === null ? [] : Array.from(out.querySelectorAll("img"))
+            .filter((i) => i.complete && i.naturalWidth > 0).map((i) => i.src),
     ];
 }"""
 
@@ -309,7 +307,7 @@ def test_gain_explorer_redraws_its_figure_when_a_gain_slider_moves(browser, tmp_
         try:
             # Voila runs every cell before it sends the end of the page
             page.goto(url, wait_until="commit", timeout=PAGE_TIMEOUT_S * 1000)
-            figure = page.locator(".widget-output", has=page.locator("img")).first
+            figure = page.locator(".explorer-figures", has=page.locator("img")).first
             try:
                 figure.wait_for(timeout=PAGE_TIMEOUT_S * 1000)
             except PlaywrightTimeout:
@@ -318,6 +316,14 @@ def test_gain_explorer_redraws_its_figure_when_a_gain_slider_moves(browser, tmp_
                     f"the explorer's figure never showed; the page ends:\n{shown[-2000:]}\n"
                     f"Voila's log ends:\n{log.read_text()[-3000:]}"
                 )
+            try:  # every figure drawn, not only its widget there
+                page.wait_for_function(
+                    f"(n) => ({_EXPLORER_STATE})()[1].length === n",
+                    arg=len(EXPLORER_FIGURES),
+                    timeout=REDRAW_TIMEOUT_S * 1000,
+                )
+            except PlaywrightTimeout:
+                pass
             numbers, images = _explorer_state(page)
             assert numbers and len(images) == len(EXPLORER_FIGURES), (numbers, images)
             pixels = figure.screenshot()

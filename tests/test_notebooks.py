@@ -29,6 +29,8 @@ EXPECTED = (
 )
 NOTEBOOKS = sorted(p.name for p in NOTEBOOK_DIR.glob("*.ipynb"))
 KERNEL = "python3"
+#: Where nbclient stores an executed notebook's widgets (their models and states).
+WIDGET_STATE = "application/vnd.jupyter.widget-state+json"
 
 
 def _read(name: str):
@@ -117,3 +119,10 @@ def test_executes_top_to_bottom(name, site):
     assert html.count("data:image/png") >= len(images), name
     timings = json.loads((site / "notebooks" / "timings.json").read_text())
     assert timings[name] > 0
+    # no Output widget (ipywidgets' Output, or interact, which holds one): nbclient, under the
+    # docs' build and Voila, echoes each of its outputs to the kernel on the socket it waits on
+    # for the cell's reply, and now and then missed the reply until the cell's timeout
+    # (docs/development.md#the-explorers-stall-and-its-cause)
+    state = book.metadata.get("widgets", {}).get(WIDGET_STATE, {}).get("state", {})
+    outputs = [k for k, v in state.items() if v.get("model_name") == "OutputModel"]
+    assert not outputs, f"{name} shows {len(outputs)} Output widget(s)"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import io
 import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
@@ -228,6 +229,17 @@ def explore(
     else:
         figs = plots.explorer_figures(one, res, cfg, numbers)
     return Exploration(figs, numbers, one, res, eta0, eta0_batch, cfg)
+
+
+def png(fig) -> bytes:
+    """``fig`` drawn as PNG bytes (cropped to what it shows), the value of an image widget. The
+    notebook shows its figures in image widgets, not in an Output widget: a notebook runner
+    (nbclient, under the docs' build and Voila) echoes each output of an Output widget back to
+    the kernel on the socket it waits on for the cell's reply, and can then miss the reply until
+    the cell's timeout (docs/development.md#the-explorers-stall-and-its-cause)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    return buf.getvalue()
 
 
 def _seconds(t: float | None) -> str:

@@ -357,19 +357,18 @@ _FIGURE_LINK = re.compile(r"\]\(((?:\.\./)+)notebooks/figures/")
 #: Kernel of the notebooks, and how long one cell may run while the site builds.
 KERNEL = "python3"
 CELL_TIMEOUT_S = 600
-#: Notebooks run at once (each in its own kernel). One: run from two threads of one process,
-#: two clients stalled each other (a notebook whose cells took 20 s waited 600 s, the cell
-#: timeout, between two cells), and one after the other the five finish far sooner.
+#: Notebooks run at once (each in its own kernel): one. With two, a notebook once waited 600 s
+#: between two cells; that was nbclient's Output-widget wait
+#: (docs/development.md#the-explorers-stall-and-its-cause), and two have not been timed since.
 PARALLEL = 1
 
 _executed: dict[str, object] = {}
 
 
-#: The kernels' IPython configuration. ipykernel (6 and later) captures the process's own
-#: stdout and stderr file descriptors by a thread that drains pipes; a kernel whose C++ library
-#: writes to stderr (XLA's warnings of a slow compile, on a loaded machine) was seen to stall
-#: there: the site's build took 840 s instead of under 200 s and the explorer's Voila run never
-#: finished a cell (2026-12-24; ipykernel issue #847). Python-level output is still captured.
+#: The kernels' IPython configuration: ipykernel (6 and later) captures the process's own stdout
+#: and stderr file descriptors into the cells' outputs; off, XLA's C++ warnings (a slow compile
+#: on a loaded machine) go to the build's log, not into the pages. Python-level output is still
+#: captured.
 KERNEL_CONFIG = "c.IPKernelApp.capture_fd_output = False\n"
 
 
