@@ -124,5 +124,7 @@ def test_executes_top_to_bottom(name, site):
     # for the cell's reply, and now and then missed the reply until the cell's timeout
     # (docs/development.md#the-explorers-stall-and-its-cause)
     state = book.metadata.get("widgets", {}).get(WIDGET_STATE, {}).get("state", {})
+    if any("ipywidgets" in c.source for c in code):
+        assert state, f"{name} shows widgets but its executed copy records none"
     outputs = [k for k, v in state.items() if v.get("model_name") == "OutputModel"]
     assert not outputs, f"{name} shows {len(outputs)} Output widget(s)"
