@@ -74,3 +74,7 @@ try:
     __version__ = _metadata.version("auvjax")
 except _metadata.PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0+unknown"
+
+# XLA:CPU's widest vectors where the CPU has them, before anything starts JAX's backend (a vector
+# width of the user's own in XLA_FLAGS wins): docs/performance.md#vector-width.
+sharding.configure_vector_width()

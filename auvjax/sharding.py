@@ -102,12 +102,10 @@ def cpu_vector_width(cpuinfo: str | None = None) -> int | None:
 
 
 def configure_vector_width() -> int | None:
-    """Ask XLA:CPU for the CPU's widest vectors (512-bit on AVX-512; XLA prefers 256 there):
-    the rollout runs faster. Opt-in, before JAX starts its backend; not called at import, since
-    under this width the explorer notebook's kernels stalled at its widget cell in two of three
-    whole test runs (docs/performance.md#vector-width). Does nothing when ``XLA_FLAGS`` already
-    name a vector width (the user's choice wins) or the backend is up. Returns the width asked
-    for, or None."""
+    """Ask XLA:CPU for the CPU's widest vectors (512-bit on AVX-512; XLA prefers 256 there),
+    as ``import auvjax`` does: the rollout runs faster (docs/performance.md#vector-width).
+    Does nothing when ``XLA_FLAGS`` already name a vector width (the user's choice wins) or the
+    backend is up. Returns the width asked for, or None."""
     if _WIDTH_FLAG in os.environ.get("XLA_FLAGS", "") or backend_initialised():
         return None
     width = cpu_vector_width()

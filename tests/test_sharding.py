@@ -216,16 +216,14 @@ WIDTH = textwrap.dedent(
     """
     import json, os
     import auvjax
-    imported = os.environ.get("XLA_FLAGS")
-    auvjax.sharding.configure_vector_width()
-    print(json.dumps({"flags": os.environ.get("XLA_FLAGS"), "imported": imported,
+    print(json.dumps({"flags": os.environ.get("XLA_FLAGS"),
                       "width": auvjax.sharding.cpu_vector_width()}))
     """
 )
 
 
 @pytest.mark.parametrize("user_flags", [None, "--xla_cpu_prefer_vector_width=256"])
-def test_the_vector_width_is_asked_for_unless_the_user_chose(user_flags):
+def test_import_asks_for_the_cpus_vector_width_unless_the_user_chose(user_flags):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if user_flags is not None:
         env["XLA_FLAGS"] = user_flags
@@ -234,7 +232,6 @@ def test_the_vector_width_is_asked_for_unless_the_user_chose(user_flags):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     info = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert info["imported"] == user_flags  # the import itself changes nothing
     if user_flags is not None:
         assert info["flags"] == user_flags
     elif info["width"] is None:
