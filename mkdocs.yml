@@ -91,6 +91,7 @@ nav:
           - auvjax.batch: api/batch.md
           - auvjax.sampling: api/sampling.md
           - auvjax.sharding: api/sharding.md
+          - auvjax.processes: api/processes.md
           - auvjax.layout: api/layout.md
       - auvjax.analysis:
           - auvjax.analysis.intervals: api/analysis/intervals.md

@@ -383,6 +383,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         "the vector width asked for at import reads as the user's XLA_FLAGS: one host device",
     ),
     M(
+        "processes_every_chunk_everywhere",
+        "auvjax/processes.py",
+        "return chunk % self.count == self.index",
+        "return True",
+        ("tests/test_processes.py::test_two_processes_give_the_one_process_files",),
+        "every process of a group runs every chunk, not its share",
+    ),
+    M(
         "cache_not_configured",
         "auvjax/cli/cache.py",
         '    jax.config.update("jax_compilation_cache_dir", str(folder))',

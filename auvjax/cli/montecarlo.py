@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 
-from auvjax import config
+from auvjax import config, processes
 from auvjax.analysis import intervals
 from auvjax.cli.common import add_common_arguments
 from auvjax.experiments import montecarlo
@@ -73,8 +73,15 @@ def run(args: argparse.Namespace) -> int:
     """``auvjax montecarlo``."""
     cfg = config_of_args(args)
     dtype = config.dtype_of(cfg, args.x64)
-    study = montecarlo.prepare(cfg, dtype, args.out, bool(getattr(args, "resume", False)))
+    group = processes.start(
+        getattr(args, "coordinator", None),
+        getattr(args, "num_processes", None),
+        getattr(args, "process_id", None),
+    )
+    study = montecarlo.prepare(cfg, dtype, args.out, bool(getattr(args, "resume", False)), group)
     done = [study.resumed]
+    own = [i for i in range(study.n_chunks) if group.owns(i)]
+    todo = [i for i in own if not montecarlo.chunk_path(study.partial, i).exists()]
     t0 = time.perf_counter()
     interrupted: list = []
 
@@ -94,7 +101,16 @@ def run(args: argparse.Namespace) -> int:
         )
         return 130
     wall = time.perf_counter() - t0
+    if res is None:  # another process of the group writes the results
+        print(
+            f"auvjax montecarlo: process {group.index} of {group.count} ran {len(todo)} of its "
+            f"{len(own)} chunks (of {study.n_chunks}) in {wall:.1f} s; process 0 writes the "
+            f"results in {study.out}"
+        )
+        processes.barrier(group, "montecarlo-finished")
+        return 0
     summary = montecarlo.finish(study, res, wall, figures=not args.no_figures)
+    processes.barrier(group, "montecarlo-finished")
     s = summary["statistics"]
     qs = [f"p{q}" for q in montecarlo.PERCENTILES]
     print(
@@ -161,5 +177,16 @@ def register(subparsers) -> None:
         help="do not re-run suspect members with the adaptive integrator (montecarlo.verify)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = p.add_argument_group(
+        "several processes",
+        "one run across processes or hosts under jax.distributed, all writing their chunks "
+        "into the same --out (a shared folder); process 0 writes the merged results. Without "
+        "these flags, a cluster's environment (SLURM, Open MPI) that names several tasks "
+        "starts the group the same way. A process that dies ends the others; run every one "
+        "again with --resume.",
+    )
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
+    g.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process, 0 to N-1")
     add_common_arguments(p)
     p.set_defaults(func=run)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from auvjax import batch, config, rollouts, sampling
+from auvjax import batch, config, processes, rollouts, sampling
 from auvjax.analysis import verification
 from auvjax.analysis.monitors import (
     SettleState as SettleState,
@@ -421,7 +421,8 @@ def simulate_batch(
     progress: bool = True,
     partial: str | Path | None = None,
     on_chunk=None,
-) -> dict[str, np.ndarray]:
+    share: processes.Group = processes.ALONE,
+) -> dict[str, np.ndarray] | None:
     """Roll out every pose of ``eta0`` (N, 6) at rest with eps(0) = 0, in padded chunks of a
     jitted ``vmap`` (one compilation for all chunks, and for every gain set of the same shapes).
     Returns NumPy arrays: ``t (T',)``, ``eta, nu, tau, eps (N, T', 6)``, ``V (N, T')`` on the
@@ -434,6 +435,10 @@ def simulate_batch(
     interrupted batch resumes where it stopped. The pose draw is the caller's (seeded), so the
     caller must make sure the folder belongs to the same settings (``auvjax montecarlo`` does,
     with ``progress.json``). ``on_chunk(i, n_chunks)`` is called after chunk ``i`` is done.
+
+    ``share``: this process's place in a group of several (:mod:`auvjax.processes`); it runs (or
+    finds in ``partial``, which is then required) only the chunks it owns, writes them, and
+    returns None: the group's writer reads every chunk afterwards with a call on its own.
     """
     eta0 = np.asarray(eta0, float)
     n = eta0.shape[0]
@@ -442,6 +447,8 @@ def simulate_batch(
     steps = check_save_every(cfg, save_every)
     starts = list(range(0, n, chunk))
     parts = []
+    if share.count > 1 and partial is None:
+        raise ValueError("simulate_batch: a process's share of the chunks needs the partial folder")
     if partial is not None:
         partial = Path(partial)
         partial.mkdir(parents=True, exist_ok=True)
@@ -454,6 +461,8 @@ def simulate_batch(
     try:
         for i, start in enumerate(starts):
             stop = min(n, start + chunk)
+            if not share.owns(i):  # another process's chunk: it writes it into ``partial``
+                continue
             path = chunk_path(partial, i) if partial is not None else None
             if path is not None and path.exists():
                 part = _load_chunk(path, stop - start)
@@ -470,6 +479,8 @@ def simulate_batch(
                 on_chunk(i, len(starts))
     finally:
         bar.close()
+    if share.count > 1:
+        return None
     keys = RESULT_KEYS + (("quat",) if "quat" in parts[0] else ())
     res = {k: np.concatenate([p[k] for p in parts], axis=0) for k in keys}
     res["t"] = parts[0]["t"]
@@ -489,7 +500,8 @@ def settings_hash(cfg: config.Config, dtype) -> str:
 
 
 def _prepare_partial(out: Path, cfg: config.Config, dtype, resume: bool, n_chunks: int) -> Path:
-    """The folder of finished chunks, checked against ``progress.json`` when resuming."""
+    """The folder of finished chunks, checked against ``progress.json`` when resuming (and by
+    every process but the writer of a group, after the writer made it)."""
     partial = out / PARTIAL
     progress = partial / PROGRESS
     mc = cfg.montecarlo
@@ -532,8 +544,9 @@ def _prepare_partial(out: Path, cfg: config.Config, dtype, resume: bool, n_chunk
 @dataclasses.dataclass(frozen=True)
 class Study:
     """A Monte-Carlo study set up by :func:`prepare`: its config and dtype, the output folder, the
-    closed loop, the seeded pose draw ``eta0`` (N, 6), the folder of finished chunks and how many
-    of the ``n_chunks`` chunks were already there (``resumed``: loaded, not run)."""
+    closed loop, the seeded pose draw ``eta0`` (N, 6), the folder of finished chunks, how many
+    of the ``n_chunks`` chunks were already there (``resumed``: loaded, not run) and the group of
+    processes that runs it (:mod:`auvjax.processes`; one process on its own by default)."""
 
     cfg: config.Config
     dtype: Any
@@ -543,26 +556,63 @@ class Study:
     partial: Path
     n_chunks: int
     resumed: int
+    group: processes.Group = processes.ALONE
 
 
-def prepare(cfg: config.Config, dtype, out: str | Path, resume: bool = False) -> Study:
+def prepare(
+    cfg: config.Config,
+    dtype,
+    out: str | Path,
+    resume: bool = False,
+    group: processes.Group = processes.ALONE,
+) -> Study:
     """Build the system, draw the poses and check the output folder (``resume``: it must hold an
     interrupted run of the same settings; otherwise it must not hold one). Everything that can be
-    refused is refused here, before a rollout runs."""
+    refused is refused here, before a rollout runs. In a ``group`` of processes the writer
+    (process 0) checks and records the folder; the others wait for it, then check that it holds
+    their settings (a resumed run may have more or fewer processes than the first)."""
     out = Path(out)
     mc = cfg.montecarlo
     system = config.build_system(cfg, dtype)
     eta0 = poses_of(cfg, mc.n, mc.seed)
     check_save_every(cfg, mc.save_every)  # before anything is written to out
     n_chunks = -(-mc.n // min(mc.chunk, mc.n))
-    partial = _prepare_partial(out, cfg, dtype, resume, n_chunks)
+    if group.writer:
+        partial = _prepare_partial(out, cfg, dtype, resume, n_chunks)
+    processes.barrier(group, "montecarlo-prepared")
+    if not group.writer:
+        partial = _prepare_partial(out, cfg, dtype, True, n_chunks)
     resumed = sum(chunk_path(partial, i).exists() for i in range(n_chunks))
-    return Study(cfg, dtype, out, system, eta0, partial, n_chunks, resumed)
+    return Study(cfg, dtype, out, system, eta0, partial, n_chunks, resumed, group)
 
 
-def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, np.ndarray]:
+def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, np.ndarray] | None:
     """:func:`simulate_batch` of the study's poses, each finished chunk kept in its folder,
-    then (``montecarlo.verify.enabled``) :func:`verify_members`."""
+    then (``montecarlo.verify.enabled``) :func:`verify_members`. In a group of processes each
+    runs its own chunks, then all wait for the last; the writer reads every chunk and verifies
+    (the results of a one-process run, bit for bit), the others return None."""
+    group = study.group
+    if group.count > 1:
+        simulate_batch(
+            study.system,
+            study.eta0,
+            study.cfg,
+            study.dtype,
+            progress=progress,
+            partial=study.partial,
+            on_chunk=on_chunk,
+            share=group,
+        )
+        processes.barrier(group, "montecarlo-chunks")
+        if not group.writer:
+            return None
+        missing = [i for i in range(study.n_chunks) if not chunk_path(study.partial, i).exists()]
+        if missing:  # each process has written its share by now, or the group is broken
+            raise RuntimeError(
+                f"montecarlo: chunks {missing} of {study.n_chunks} are not in {study.partial} "
+                "after every process finished its share"
+            )
+        progress, on_chunk = False, None  # every chunk is on disk now: read, not run
     res = simulate_batch(
         study.system,
         study.eta0,
@@ -597,7 +647,11 @@ def finish(study: Study, res: dict[str, np.ndarray], wall: float, figures: bool 
         "settings": settings,
         "statistics": stats,
         "wall_time_s": wall,
-        "chunks": {"total": study.n_chunks, "resumed_from_disk": study.resumed},
+        "chunks": {
+            "total": study.n_chunks,
+            "resumed_from_disk": study.resumed,
+            "processes": study.group.count,
+        },
         "peak_rss_mb": results.peak_rss_mb(),
         "metadata": results.run_metadata(cfg, mc.seed, dtype),
     }
@@ -628,9 +682,14 @@ def run(
     resume: bool = False,
     progress: bool = True,
     figures: bool = True,
-) -> dict:
-    """The whole study from Python: :func:`prepare`, :func:`run_chunks`, :func:`finish`."""
-    study = prepare(cfg, dtype, out, resume)
+    group: processes.Group = processes.ALONE,
+) -> dict | None:
+    """The whole study from Python: :func:`prepare`, :func:`run_chunks`, :func:`finish` (in a
+    ``group`` of processes, by its writer, which returns the summary; the others return None once
+    it is written)."""
+    study = prepare(cfg, dtype, out, resume, group)
     t0 = time.perf_counter()
     res = run_chunks(study, progress)
-    return finish(study, res, time.perf_counter() - t0, figures)
+    summary = None if res is None else finish(study, res, time.perf_counter() - t0, figures)
+    processes.barrier(group, "montecarlo-finished")
+    return summary
