@@ -14,6 +14,9 @@ from __future__ import annotations
 import os
 from typing import NamedTuple
 
+import jax
+from jax._src import distributed as _distributed  # the coordination service's client
+
 #: Environment variables whose presence (with more than one task) means a cluster launched this
 #: process as one of several: ``jax.distributed.initialize()`` then reads the rest itself.
 CLUSTER_SIZE_VARIABLES = ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE")
@@ -90,8 +93,6 @@ def start(
     flags = coordinator is not None and (num_processes or 1) > 1
     if not flags and cluster_size() == 1:
         return ALONE
-    import jax
-
     if flags:
         jax.distributed.initialize(
             coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
@@ -106,9 +107,7 @@ def barrier(group: Group, name: str) -> None:
     on its own)."""
     if group.count == 1:
         return
-    from jax._src import distributed
-
-    client = distributed.global_state.client
+    client = _distributed.global_state.client
     if client is None:
         raise RuntimeError("processes.barrier: jax.distributed is not initialised")
     client.wait_at_barrier(f"auvjax:{name}", BARRIER_TIMEOUT_S * 1000)
