@@ -73,7 +73,8 @@ WINDOWS = (0.4, 0.8, 1.2, 1.6, 2.0)
 
 
 def _env():
-    return {**os.environ, "MPLBACKEND": "Agg"}
+    # cold processes: no persistent compilation cache (the command keeps one by default)
+    return {**os.environ, "MPLBACKEND": "Agg", "AUVJAX_CACHE_DIR": "off"}
 
 
 def truth_vehicle(seed: int):

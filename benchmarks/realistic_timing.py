@@ -49,7 +49,8 @@ def run_case(sets: list[str], n: int, out: Path) -> tuple[float, dict]:
     cmd += ["--out", str(out)]
     for s in sets:
         cmd += ["--set", s]
-    env = {**os.environ, "MPLBACKEND": "Agg"}
+    # cold: no persistent compilation cache (the command keeps one by default)
+    env = {**os.environ, "MPLBACKEND": "Agg", "AUVJAX_CACHE_DIR": "off"}
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True, env=env)
     wall = time.perf_counter() - t0

@@ -31,9 +31,9 @@ def one(name: str, seed: int) -> dict:
         argv = [sys.executable, "-m", "auvjax.cli", "tune", *RUNS[name], "--no-progress"]
         argv += ["--set", f"tuning.seed={seed}", "--out", d]
         t0 = time.perf_counter()
-        subprocess.run(
-            argv, check=True, capture_output=True, env={**os.environ, "MPLBACKEND": "Agg"}
-        )
+        # cold: no persistent compilation cache (the command keeps one by default)
+        env = {**os.environ, "MPLBACKEND": "Agg", "AUVJAX_CACHE_DIR": "off"}
+        subprocess.run(argv, check=True, capture_output=True, env=env)
         wall = time.perf_counter() - t0
         res = json.loads((Path(d) / "tune.json").read_text())
     success = {
