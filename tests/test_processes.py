@@ -5,7 +5,6 @@ per-member arrays bit for bit in float64; a process killed mid-run is resumed wi
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -14,7 +13,7 @@ import subprocess
 import sys
 import time
 
-import numpy as np
+import montecarlo_files
 import pytest
 
 from auvjax import processes
@@ -116,24 +115,12 @@ def one_process(tmp_path_factory):
     return out
 
 
-def _same_results(a_dir, b_dir):
-    with np.load(a_dir / "montecarlo.npz") as a, np.load(b_dir / "montecarlo.npz") as b:
-        assert sorted(a.files) == sorted(b.files)
-        for k in a.files:
-            # bit for bit: the same chunk programs on the same members, stored exactly
-            assert k == "metadata" or np.array_equal(a[k], b[k]), k
-    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a_dir, b_dir))
-    assert sa["statistics"] == sb["statistics"]
-    assert sa["settings"] == sb["settings"]
-    return sb
-
-
 @pytest.mark.slow
 @pytest.mark.xdist_group("processes")
 def test_two_processes_give_the_one_process_files(tmp_path, one_process):
     out = tmp_path / "two"
     logs = _finish(_group(out, _port()))
-    summary = _same_results(one_process, out)
+    summary = montecarlo_files.same_results(one_process, out)
     assert summary["chunks"] == {"total": N_CHUNKS, "resumed_from_disk": 0, "processes": 2}
     assert "process 1 of 2 ran 4 of its 4 chunks (of 8)" in logs[1], logs[1]
     assert not (out / "partial").exists()
@@ -163,6 +150,6 @@ def test_a_process_killed_mid_run_then_resumed_completes_it(tmp_path, one_proces
     procs[0].communicate(timeout=60)
     assert not (out / "montecarlo.npz").exists()
     _finish(_group(out, _port(), "--resume"))
-    summary = _same_results(one_process, out)
+    summary = montecarlo_files.same_results(one_process, out)
     assert summary["chunks"]["resumed_from_disk"] >= 1
     assert not (out / "partial").exists()

@@ -14,6 +14,7 @@ import re
 from pathlib import Path
 
 import jax
+import montecarlo_files
 import numpy as np
 import pytest
 import tuning_cases
@@ -268,16 +269,6 @@ def uninterrupted_console(tmp_path_factory):
     return out
 
 
-def _same_results(a_dir, b_dir):
-    with np.load(a_dir / "montecarlo.npz") as a, np.load(b_dir / "montecarlo.npz") as b:
-        assert sorted(a.files) == sorted(b.files)
-        for k in a.files:
-            # bit-identical: the same chunk programs on the same members, chunks stored exactly
-            assert k == "metadata" or np.array_equal(a[k], b[k]), k
-    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (a_dir, b_dir))
-    assert sa["statistics"] == sb["statistics"]
-
-
 def _kill_when(proc, path, deadline_s=300):
     import signal
     import time
@@ -311,7 +302,7 @@ def test_sigkill_at_a_random_chunk_then_resume(tmp_path, uninterrupted_console, 
     assert not (cut / "montecarlo.npz").exists()
     _console(*KILL_ARGS, "--out", str(cut), "--resume")
     assert not (cut / "partial").exists()
-    _same_results(cut, uninterrupted_console)
+    montecarlo_files.same_results(cut, uninterrupted_console)
 
 
 @pytest.mark.xdist_group("resume-console")  # one worker builds uninterrupted_console
@@ -333,7 +324,7 @@ def test_sigkill_during_a_chunk_write_then_resume(tmp_path, uninterrupted_consol
     partial = sorted(p.name for p in (cut / "partial").iterdir())
     assert target not in partial and any(n.startswith(f".{target}.") for n in partial), partial
     _console(*KILL_ARGS, "--out", str(cut), "--resume")
-    _same_results(cut, uninterrupted_console)
+    montecarlo_files.same_results(cut, uninterrupted_console)
 
 
 # ---- SIGKILL of every tuning method between its two checkpoint files ---------------------------

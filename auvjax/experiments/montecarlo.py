@@ -592,17 +592,18 @@ def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, 
     runs its own chunks, then all wait for the last; the writer reads every chunk and verifies
     (the results of a one-process run, bit for bit), the others return None."""
     group = study.group
-    if group.count > 1:
-        simulate_batch(
-            study.system,
-            study.eta0,
-            study.cfg,
-            study.dtype,
+
+    def chunks(share, progress, on_chunk):
+        return simulate_batch(
+            *(study.system, study.eta0, study.cfg, study.dtype),
             progress=progress,
             partial=study.partial,
             on_chunk=on_chunk,
-            share=group,
+            share=share,
         )
+
+    if group.count > 1:
+        chunks(group, progress, on_chunk)
         processes.barrier(group, "montecarlo-chunks")
         if not group.writer:
             return None
@@ -613,15 +614,7 @@ def run_chunks(study: Study, progress: bool = True, on_chunk=None) -> dict[str, 
                 "after every process finished its share"
             )
         progress, on_chunk = False, None  # every chunk is on disk now: read, not run
-    res = simulate_batch(
-        study.system,
-        study.eta0,
-        study.cfg,
-        study.dtype,
-        progress=progress,
-        partial=study.partial,
-        on_chunk=on_chunk,
-    )
+    res = chunks(processes.ALONE, progress, on_chunk)
     if study.cfg.montecarlo.verify.enabled:
         res = verify_members(study.system, study.eta0, res, study.cfg, study.dtype)
     return res
