@@ -8,6 +8,7 @@ import math
 import shlex
 import signal
 import sys
+import textwrap
 import threading
 import time
 
@@ -179,11 +180,15 @@ def register(subparsers) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group(
         "several processes",
-        "one run across processes or hosts under jax.distributed, all writing their chunks "
-        "into the same --out (a shared folder); process 0 writes the merged results. Without "
-        "these flags, a cluster's environment (SLURM, Open MPI) that names several tasks "
-        "starts the group the same way. A process that dies ends the others; run every one "
-        "again with --resume.",
+        textwrap.fill(  # the parser keeps its descriptions' line breaks: break this one here
+            "One run across processes or hosts under jax.distributed, all writing their chunks "
+            "into the same --out (a shared folder); process 0 writes the merged results. "
+            "Without these flags, a cluster's environment (SLURM, Open MPI) that names several "
+            "tasks starts the group the same way. A process that dies ends the others; run "
+            "every one again with --resume (docs/scaling.md#several-processes).",
+            width=78,
+            break_on_hyphens=False,
+        ),
     )
     g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address")
     g.add_argument("--num-processes", type=int, metavar="N", help="processes in the run")
