@@ -166,13 +166,7 @@ def test_sigint_in_a_real_process_then_resume(tmp_path):
     subprocess.run([exe, *argv[1:]], check=True, capture_output=True, timeout=120)
     subprocess.run([*base, "--out", str(full)], check=True, capture_output=True, timeout=120)
     assert not (cut / "partial").exists()
-    with np.load(cut / "montecarlo.npz") as a, np.load(full / "montecarlo.npz") as b:
-        assert sorted(a.files) == sorted(b.files)
-        for k in a.files:
-            # bit-identical: the same chunk programs on the same members, chunks stored exactly
-            assert k == "metadata" or np.array_equal(a[k], b[k]), k
-    sa, sb = (json.loads((d / "summary.json").read_text()) for d in (cut, full))
-    assert sa["statistics"] == sb["statistics"]
+    montecarlo_files.same_results(full, cut)
 
 
 @pytest.mark.parametrize("damage", ["garbage", "truncated"])
