@@ -33,8 +33,11 @@ jax.config.update("jax_enable_x64", True)
 _CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
 #: The REMUS 100 preset file, relative to the repository root.
 PRESET = "auvjax/presets/remus100.toml"
-#: Programs that compile faster than this are not worth a disk round trip.
-_MIN_COMPILE_S = "0.3"
+#: Every program is cached, the smallest too: the suite's many processes (two workers, the
+#: commands' subprocesses) each compiled the same small programs again; caching them all took
+#: 11-17 % off the CPU time of subprocess-heavy test files
+#: (docs/development.md#the-compilation-cache).
+_MIN_COMPILE_S = "0"
 
 
 def pytest_configure(config):

@@ -26,8 +26,8 @@ POSES = np.array(
 #: The gains the rollouts run at (none equal to 1, so no weight hides behind a unit factor):
 #: K_d, K_v, alpha, Lambda, Delta, the filter's K.
 P0 = np.array([320.0, 410.0, 0.45, 1.3, 0.8, 1.7])
-#: The thruster path of tests/test_thruster_path.py: odin's thrusters saturating
-#: (redistribution), tanh per-axis limits, lag.
+#: The thruster path of tests/test_thruster_path.py (whose whole-rollout derivatives are checked
+#: here): odin's thrusters saturating (redistribution), tanh per-axis limits, lag.
 THRUSTERS = {"saturation": "tanh", "tau_max": 400.0, "thrusters": "odin", "lag": True}
 
 PLAIN = A.Sim(save_every=10, for_gradient=False)

@@ -365,9 +365,10 @@ def _same_run(a, b):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=field)
 
 
-#: The longest compilation a resumed run may do: the session cache keeps what took 0.3 s or
-#: more, and a program just under that compiles again (at 1.0 s a loaded machine's 3-fold
-#: slowdown of one failed a run); the min-max case's steps took 5 s and 8 s.
+#: The longest compilation a resumed run may do: the session cache keeps every program (a
+#: ``JAX_COMPILATION_CACHE_DIR`` of the user's own may keep fewer, and a program under its
+#: threshold compiles again: at 1.0 s a loaded machine's 3-fold slowdown of one failed a run);
+#: the min-max case's steps took 5 s and 8 s.
 RECOMPILE_S = 2.5
 #: Seconds of XLA compilation while :func:`_compiling` measures (one listener for the module).
 #: JAX times a program loaded from the persistent cache under the same event as a compilation
@@ -426,9 +427,9 @@ def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_pat
     assert record["iteration"] < full.history[-1]["iteration"]  # and before the end
     resumed, compiled_s = _compiling(lambda: tuning_cases.run_method(name, cut, resume=True))
     _same_run(full, resumed)
-    # what is left to compile: programs under the session cache's threshold (0.3 s,
-    # tests/conftest.py; each took ~0.05 s here), never one of the run's steps (the min-max
-    # case's took 5 s and 8 s when they compiled again)
+    # what is left to compile: at most programs under a cache threshold (none in the session's
+    # cache, tests/conftest.py; ~0.05 s each under the 0.3 s of an earlier one), never one of
+    # the run's steps (the min-max case's took 5 s and 8 s when they compiled again)
     assert max(compiled_s, default=0.0) < RECOMPILE_S, sorted(compiled_s)[-3:]
     (ra, xa), (rb, xb) = _checkpoint(tmp_path / "full"), _checkpoint(cut)
     assert sorted(xa) == sorted(xb) and xa

@@ -1,7 +1,8 @@
 """The thruster path (saturation, allocation, lag): the allocation's table of least-squares
 shares against an independent pseudo-inverse and against the per-member solve it replaces, and
 gradients through the path (forward = reverse = central differences, float64), saturated
-cases included."""
+cases included. A whole rollout's derivatives through this path (thrusters saturating, tanh
+limits, lag; the checkpointed form for gradients) are checked in tests/test_gradient_form.py."""
 
 import dataclasses
 
@@ -10,8 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import auvjax as A
-from auvjax import actuators, config
+from auvjax import actuators
 
 #: Damping of the least-squares share, relative (float64): sqrt(eps).
 REL_DAMPING = float(np.finfo(np.float64).eps) ** actuators.REDISTRIBUTE_DAMPING_POWER
@@ -26,11 +26,6 @@ SOLVE_NOISE = 50 * float(np.finfo(np.float64).eps) / REL_DAMPING
 #: |tau|, ~1e-5 N at these forces) would have needed steps of newtons, across pieces.
 FD_STEP = 1e-3
 GRAD_RTOL, GRAD_ATOL = 1e-7, 1e-9
-#: Relative step of the rollout's central differences in the gains (K_d ~ 300, alpha ~ 0.5),
-#: and their tolerance: rounding of the final pose (~eps |eta|, |eta| ~ 8 m) over the step
-#: (5e-6 for alpha) gives ~4e-10 absolute; truncation (step^2) stays below the rtol.
-ROLLOUT_FD_REL_STEP = 1e-5
-ROLLOUT_RTOL, ROLLOUT_ATOL = 1e-6, 2e-9
 
 
 @pytest.fixture(scope="module")
@@ -197,54 +192,6 @@ def test_tanh_saturation_keeps_a_useful_gradient(odin):
     clip = actuators.make_actuator("clip", tau_max, odin)
     jac = jax.jacfwd(lambda t: actuators.apply(clip, t)[0])(jnp.asarray(5.0 * tau_max))
     np.testing.assert_array_equal(jac, 0.0)
-
-
-@pytest.mark.slow
-def test_rollout_gradient_through_thrusters_agrees():
-    """A short rollout with thrusters saturating (redistribution), tanh per-axis limits and
-    lag: d(final pose) / d(K_d, K_v, alpha) by forward mode = reverse mode (checkpointed, the
-    form for gradients) = central differences, per component."""
-    cfg = config.load_config(
-        {"actuators": {"saturation": "tanh", "tau_max": 400.0, "thrusters": "odin", "lag": True}}
-    )
-    system = config.build_system(cfg, jnp.float64)
-    x0 = A.initial_states(system, np.array([[3.0, -2.0, 2.5, 0.2, -0.1, 0.4]]))
-
-    def final_pose(p):
-        gains = dataclasses.replace(
-            system.ctrl.gains, k_d=p[0] * jnp.ones(6), k_v=p[1] * jnp.ones(6), alpha=p[2]
-        )
-        sys_ = dataclasses.replace(system, ctrl=dataclasses.replace(system.ctrl, gains=gains))
-        _, summ = A.rollout_batch(
-            sys_,
-            x0,
-            0.01,
-            30,
-            store=False,
-            sim=A.Sim(save_every=10, checkpoint=True, for_gradient=True),
-        )
-        return summ.final.eta[0]
-
-    p = jnp.array([300.0, 400.0, 0.5])
-    act = system.actuator
-    tau_cmd0, _ = A.controller.update(system.ctrl, system.model, x0.eta[0], x0.zf[0])
-    assert np.max(np.abs(act.thrusters.b_pinv @ actuators.saturate(act, tau_cmd0))) > 150.0
-    fwd = np.asarray(jax.jit(jax.jacfwd(final_pose))(p))
-    rev = np.asarray(jax.jit(jax.jacrev(final_pose))(p))
-    run = jax.jit(final_pose)
-    fd = np.stack(
-        [
-            (run(p.at[j].mul(1 + ROLLOUT_FD_REL_STEP)) - run(p.at[j].mul(1 - ROLLOUT_FD_REL_STEP)))
-            / (2 * ROLLOUT_FD_REL_STEP * p[j])
-            for j in range(3)
-        ],
-        axis=1,
-    )
-    assert np.all(np.isfinite(fwd)) and np.any(fwd != 0)
-    # one derivative summed in two orders over the rollout: eps times the steps and the
-    # gains' products (~1e2 to 1e3), ~1e-12: 1e-9
-    np.testing.assert_allclose(rev, fwd, rtol=1e-9, atol=1e-14)
-    np.testing.assert_allclose(fd, fwd, rtol=ROLLOUT_RTOL, atol=ROLLOUT_ATOL)
 
 
 @pytest.mark.parametrize("scale", [1.0, 3.0])

@@ -178,7 +178,7 @@ def _realistic_problem(overrides, params_per_axis=""):
 def _check_forward_against_differences(problem, theta, eta0, plants):
     """Forward mode (the tuning's default) against central differences, component by component.
     Reverse against forward mode is checked on the ideal problem above and through the thruster
-    path in test_thruster_path.py: compiling the reverse pass of this large program would cost
+    path in test_gradient_form.py: compiling the reverse pass of this large program would cost
     more than the rest of the test."""
     names = problem.space.names
     _, g_fwd, res = problem.programs.gradient["forward"](theta, eta0, plants)

@@ -182,8 +182,8 @@ def test_projected_search_gradient_equals_forward_and_differences():
 def test_objective_gradients_through_the_thruster_path():
     """ODIN-like thrusters with lag behind the smooth per-axis limit, a searched current and
     plant (the vmap path): reverse mode (the search's) = central differences at a generic case.
-    Forward mode through the thrusters is checked on the rollout (tests/test_thruster_path.py)
-    and the gradient form (tests/test_gradient_form.py); its compile here cost 15 s."""
+    Forward mode through the thrusters is checked on the gradient form
+    (tests/test_gradient_form.py); its compile here cost 15 s."""
     objectives = ("cost", "settle", "peak_thrust", "final_error")
     pr = _problem("cost", actuated=True, current=True, plant=True, gains=dict(k_d=20.0))
     z = jnp.asarray([8.9, 0.7, 5.4, 0.31, 0.05, 0.27, 0.11, -0.07, 0.04, 1.01, 0.93, 1.12, 0.995])
