@@ -1,6 +1,7 @@
 """``auvjax basin``: the bracket invariant against plain rollouts, settling throughout, the
-confirmation, the sampled volume's interval, the Lyapunov level against the NumPy reference, and
-bad input. Float64 (conftest), ODIN thrusters, a short horizon and few directions."""
+confirmation and the re-search after it (on a synthetic non-monotone ray and on the real run),
+the sampled volume's interval, the Lyapunov level against the NumPy reference, and bad input.
+Float64 (conftest), ODIN thrusters, a short horizon and few directions."""
 
 from __future__ import annotations
 
@@ -84,8 +85,10 @@ def test_bracket_invariant_against_plain_rollouts(run):
     u = arrays["directions"][fin]
     lo, hi = arrays["lo"][fin], arrays["hi"][fin]
     assert np.all(lo < hi) and np.all(lo <= arrays["s_star"][fin])
-    # every bisection round halves the bracket (Newton rounds only shrink it further)
-    assert np.all(hi - lo <= 20.0 / 2**8 * (1 + 1e-12))
+    # every bisection round halves the bracket (Newton rounds only shrink it further); one the
+    # re-search confirmed (or last tried) is narrow relative to the margin instead
+    narrow = np.array([basin.narrow(a, b, 0.02) for a, b in zip(lo, hi, strict=True)])
+    assert np.all((hi - lo <= 20.0 / 2**8 * (1 + 1e-12)) | narrow)
     assert np.all(arrays["s_star"][fin] <= hi)
     assert np.all(_plain_settled(cfg, p, u, lo))
     assert not np.any(_plain_settled(cfg, p, u, hi))
@@ -102,7 +105,8 @@ def test_settles_throughout_reported_with_the_range(run):
     assert np.all(found["throughout"])
     assert np.all(found["lo"] == s_max) and np.all(found["hi"] == s_max)
     conf = basin.confirm(p, u, found, 0.02, s_max, chunk=WIDTH)
-    rows = basin._per_direction(u, found, conf, p.space, s_max)
+    found, conf = basin.research(None, found, conf, 0.02, rounds=0)
+    rows = basin._per_direction(u, found, conf, p.space, s_max, 0.02)
     assert all(r["status"] == "settles_throughout" for r in rows)
     assert all(r["critical_distance"] is None and r["range"] == [0.0, s_max] for r in rows)
     assert all(r["confirmation"] == "confirmed" for r in rows)
@@ -123,6 +127,24 @@ def test_confirmation_resimulates_both_sides(run):
     np.testing.assert_array_equal(conf["outside_settles"][fin], outside[fin])
     for i, r in enumerate(rows):
         assert r["confirmation"].startswith("confirmed" if conf["confirmed"][i] else "unconf")
+    # what the run reports confirmed (after its re-search) settles at 0.98 s* and not at 1.02 s*
+    # by plain re-simulation; the rows say so, and which crossing it is where the ray is not
+    # monotone
+    ok = fin & arrays["confirmed"][:WIDTH]
+    s_ok = arrays["s_star"][:WIDTH][ok]
+    assert np.all(_plain_settled(cfg, p, u[:WIDTH][ok], 0.98 * s_ok))
+    assert not np.any(_plain_settled(cfg, p, u[:WIDTH][ok], 1.02 * s_ok))
+    for i, r in enumerate(rows):
+        assert r["confirmation"].startswith("confirmed" if arrays["confirmed"][i] else "unconf")
+        assert r["inside_settles"] and not r["outside_settles"] or not arrays["confirmed"][i]
+        assert r["non_monotone"] == bool(arrays["non_monotone"][i])
+        assert r["research_rounds"] == int(arrays["research_rounds"][i])
+        if r["non_monotone"] and arrays["confirmed"][i]:
+            assert "there may be others, nearer" in r["confirmation"]
+    d = summary["directions"]
+    assert d["research_rounds_used"] <= cfg.basin.confirm_rounds
+    ends = ("beyond_range", "exhausted", "rounds_out")
+    assert d["unconfirmed_finite"] == sum(d[f"unconfirmed_{k}"] for k in ends)
     # a claimed critical distance at half the true one settles outside too: unconfirmed
     half = dict(found, s_star=np.where(fin, 0.5 * arrays["lo"], arrays["s_star"]))
     bad = basin.confirm(p, u, half, 0.02, 20.0, chunk=WIDTH)
@@ -131,6 +153,32 @@ def test_confirmation_resimulates_both_sides(run):
         summary["directions"]["confirmed_finite"] + summary["directions"]["unconfirmed_finite"]
         == summary["directions"]["finite"]
     )
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("basin")  # one worker builds the module's run
+def test_research_with_rollouts_ends_at_a_crossing_plain_rollouts_confirm(run):
+    summary, arrays, cfg, p = run
+    u = arrays["directions"]
+    found = basin.search(p, u, 20.0, bisection=8, newton=0)
+    fin = ~found["throughout"]
+    # a claimed critical distance at half the bracket's lo fails (the outside start settles):
+    # the re-search goes above it to the search's own bracket and confirms a crossing there
+    half = dict(found, s_star=np.where(fin, 0.5 * found["lo"], found["s_star"]))
+    conf = basin.confirm(p, u, half, 0.02, 20.0, chunk=WIDTH)
+    assert not np.any(conf["confirmed"][fin])
+
+    def ev(idx, s):
+        return basin.evaluate(p, u[idx], s, chunk=WIDTH)
+
+    f, c = basin.research(ev, half, conf, 0.02, rounds=8)
+    assert np.all(c["confirmed"][fin]) and 0 < c["rounds_used"] <= 8
+    s = f["s_star"][fin]
+    assert np.all(_plain_settled(cfg, p, u[fin], 0.98 * s))
+    assert not np.any(_plain_settled(cfg, p, u[fin], 1.02 * s))
+    assert np.all(_plain_settled(cfg, p, u[fin], f["lo"][fin]))
+    assert not np.any(_plain_settled(cfg, p, u[fin], f["hi"][fin]))
+    assert np.all((found["lo"][fin] <= f["lo"][fin]) & (f["hi"][fin] <= found["hi"][fin]))
 
 
 @pytest.mark.slow
@@ -217,3 +265,177 @@ def test_bad_input_one_line_exit_2(tmp_path, capsys, extra, needle):
     assert status == 2
     assert err.count("\n") == 1 and err.startswith("auvjax: error: ") and needle in err
     assert not (tmp_path / "o" / "basin.json").exists()
+
+
+# ---- the re-search after a failed confirmation, on synthetic rays (no rollout) -----------------
+
+
+def _stub(settled, calls=None):
+    """An ``ev`` for :func:`basin.research` from an indicator ``settled(s)``; records each
+    round's (idx, s) in ``calls``."""
+
+    def ev(idx, s):
+        if calls is not None:
+            calls.append((np.asarray(idx), np.asarray(s)))
+        ok = np.array([settled(x) for x in s], bool)
+        return {
+            "settled": ok,
+            "cause": np.where(ok, 0, 3),
+            "settle_time": np.where(ok, 1.0, np.inf),
+        }
+
+    return ev
+
+
+def _synthetic(settled, s_max, bisection, margin):
+    """What :func:`basin.search` and :func:`basin.confirm` give for one ray with the indicator
+    ``settled``: bisection in [0, s_max], then the pair (1 -+ margin) s*."""
+    ev = _stub(settled)
+    s = np.array([s_max])
+    e = ev(None, s)
+    zero = {"v_increase_count": np.zeros(1, int)}
+    rounds, lo, hi = [dict(e, s=s, **zero)], np.zeros(1), s.copy()
+    for _ in range(bisection):
+        mid = 0.5 * (lo + hi)
+        e = ev(None, mid)
+        rounds.append(dict(e, s=mid, **zero))
+        lo, hi = np.where(e["settled"], mid, lo), np.where(e["settled"], hi, mid)
+    s_star = 0.5 * (lo + hi)
+    found = {
+        "lo": lo,
+        "hi": hi,
+        "s_star": s_star,
+        "throughout": rounds[0]["settled"].copy(),
+        "cause_hi": np.full(1, 3),
+        "settle_time_lo": np.ones(1),
+        "newton_steps": np.zeros(1, int),
+        "rounds": rounds,
+    }
+    a, b = ev(None, (1 - margin) * s_star), ev(None, (1 + margin) * s_star)
+    conf = {
+        "inside_settles": a["settled"],
+        "outside_settles": b["settled"],
+        "confirmed": a["settled"] & ~b["settled"],
+        "s_inside": (1 - margin) * s_star,
+        "s_outside": (1 + margin) * s_star,
+        "inside_cause": a["cause"],
+        "outside_cause": b["cause"],
+        "inside_settle_time": a["settle_time"],
+        "outside_settle_time": b["settle_time"],
+    }
+    return found, conf
+
+
+@pytest.mark.parametrize(
+    ("settled", "s_max", "margin", "crossing", "search_crossing"),
+    [
+        # the search lands in a settling island (4, 4.05) narrower than the margin: the inside
+        # start fails, the re-search goes below it and confirms the crossing at 3
+        (lambda s: s < 3 or 4 < s < 4.05, 8.05, 0.02, 3.0, 4.05),
+        # the search finds 3, but the ray settles again from 3.05: the outside start settles, the
+        # re-search goes above it and confirms the crossing at 5
+        (lambda s: s < 3 or 3.05 < s < 5, 6.0, 0.02, 5.0, 3.0),
+        # settled = s < 3 or 4 < s < 5: at a margin of 0.3 the crossing at 5 fails inside (3.5),
+        # the one at 3 confirms (2.1 settles, 3.9 does not)
+        (lambda s: s < 3 or 4 < s < 5, 9.0, 0.3, 3.0, 5.0),
+    ],
+)
+def test_research_ends_confirmed_at_a_true_crossing(
+    settled, s_max, margin, crossing, search_crossing
+):
+    found, conf = _synthetic(settled, s_max, 10, margin)
+    assert abs(found["s_star"][0] - search_crossing) < s_max / 2**10
+    assert not conf["confirmed"][0]
+    calls = []
+    f, c = basin.research(_stub(settled, calls), found, conf, margin, rounds=16)
+    lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
+    assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
+    # a true crossing: settled at lo, not at hi, narrow around s*, confirmed by the indicator
+    assert settled(lo) and not settled(hi) and lo <= s_star <= hi
+    assert basin.narrow(lo, hi, margin) and lo <= crossing <= hi
+    assert settled((1 - margin) * s_star) and not settled((1 + margin) * s_star)
+    # seen non-monotone, one round per call, the search's estimate kept
+    assert c["non_monotone"][0] and c["research_rounds"][0] == c["rounds_used"] == len(calls)
+    assert f["search_s_star"][0] == found["s_star"][0]
+    # every call: one midpoint strictly inside a bracket or one confirmation pair (1 -+ m) s*
+    assert all(idx.size in (1, 2) and np.all(idx == 0) for idx, _ in calls)
+    pair = calls[-1][1]
+    np.testing.assert_allclose(pair, [(1 - margin) * s_star, (1 + margin) * s_star])
+
+
+def test_research_bracket_invariant_every_round():
+    """Each round's point is the midpoint of a bracket of evaluated starts, settled at lo and
+    not at hi (a pair: (1 -+ m) times that of a narrow one)."""
+    island = lambda s: s < 3 or 4 < s < 4.05  # noqa: E731
+    found, conf = _synthetic(island, 8.05, 10, 0.02)
+    calls = []
+    basin.research(_stub(island, calls), found, conf, 0.02, rounds=16)
+    seen = [0.0, *(float(r["s"][0]) for r in found["rounds"])]
+    seen += [float(conf["s_inside"][0]), float(conf["s_outside"][0])]
+    assert len(calls) > 3
+    for _, s in calls:
+        mid = s[0] if s.size == 1 else s[0] / 0.98
+        brackets = [
+            (lo, hi)
+            for lo in seen
+            for hi in seen
+            if island(lo) and not island(hi) and lo < hi and np.isclose(0.5 * (lo + hi), mid)
+        ]
+        assert brackets, s
+        assert s.size == 1 or any(basin.narrow(lo, hi, 0.02) for lo, hi in brackets)
+        seen += [float(x) for x in s]
+
+
+def test_rebracket_below_a_failing_inside_and_above_a_settling_outside():
+    s = [0.0, 2.0, 3.5, 4.5, 6.0, 10.0]
+    ok = [True, True, False, True, False, False]
+    # the inside start 4.41 fails: the crossing below it, narrowed to the adjacent pair (2, 3.5)
+    assert basin.rebracket([*s, 4.41], [*ok, False], 4.41, False, 4.59, False) == (2.0, 3.5)
+    # the outside start 3.57 settles: the crossing above it, (4.5, 6), 4.5 settling above 3.57
+    assert basin.rebracket([*s, 3.57], [*ok, True], 3.43, True, 3.57, True) == (4.5, 6.0)
+    # a bracket tried before is skipped: the next one on that side, else the other side's
+    assert basin.rebracket([*s, 3.57], [*ok, True], 3.43, True, 3.57, True, [(4.5, 6.0)]) == (
+        2.0,
+        3.5,
+    )
+    # confirmed: nothing to re-search; a settling outside start beyond every failing s: the
+    # nearest crossing below, none where every one was tried
+    assert basin.rebracket(s, ok, 1.9, True, 2.1, False) is None
+    beyond = ([*s, 10.2], [*ok, True], 9.8, True, 10.2, True)
+    assert basin.rebracket(*beyond) == (4.5, 6.0)
+    assert basin.rebracket(*beyond, [(4.5, 6.0), (2.0, 3.5)]) is None
+    assert basin.crossings([0.0, 1.0, 1.0, 2.0, 3.0], [True, False, True, False, True]) == [
+        (0.0, 1.0),
+        (1.0, 2.0),
+    ]
+    assert basin.narrow(100.0, 101.0, 0.02) and not basin.narrow(100.0, 101.5, 0.02)
+    assert not basin.narrow(0.0, 1e-9, 0.02)
+
+
+def test_research_reports_beyond_range_and_rounds_out_honestly():
+    # the ray settles again past the range's end (6, which fails): no crossing above to confirm
+    beyond = lambda s: s < 3 or 3.04 < s < 5.99 or s > 6.01  # noqa: E731
+    found, conf = _synthetic(beyond, 6.0, 10, 0.02)
+    f, c = basin.research(_stub(beyond), found, conf, 0.02, rounds=16)
+    assert not c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "beyond_range"
+    assert c["non_monotone"][0] and f["lo"][0] <= f["s_star"][0] <= f["hi"][0]
+    assert "beyond the search range" in basin.confirmation_text(c, 0, 0.02)
+    # pockets at the margin's scale around both crossings (121.6 and 124.5): each one's pair
+    # fails, the other is then tried already, the re-search stops at once instead of cycling
+    pockets = lambda s: s < 121.6 or 123.9 < s < 124.5  # noqa: E731
+    found, conf = _synthetic(pockets, 200.0, 10, 0.02)
+    calls = []
+    f, c = basin.research(_stub(pockets, calls), found, conf, 0.02, rounds=16)
+    assert not c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "exhausted"
+    assert c["non_monotone"][0] and c["rounds_used"] == len(calls) <= 2
+    assert basin.confirmation_text(c, 0, 0.02).startswith("unconfirmed (non-monotone)")
+    # too few rounds: unconfirmed, with the last pair that failed (the search's here)
+    island = lambda s: s < 3 or 4 < s < 4.05  # noqa: E731
+    found, conf = _synthetic(island, 8.05, 10, 0.02)
+    f, c = basin.research(_stub(island), found, conf, 0.02, rounds=2)
+    assert not c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "rounds_out"
+    assert c["rounds_used"] == 2 and f["s_star"][0] == found["s_star"][0]
+    assert basin.confirmation_text(c, 0, 0.02).startswith("unconfirmed (non-monotone)")
+    # 0 rounds: the confirmation alone, no call
+    f, c = basin.research(None, found, conf, 0.02, rounds=0)
+    assert not c["confirmed"][0] and c["rounds_used"] == 0

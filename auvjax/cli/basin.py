@@ -20,8 +20,11 @@ by basin.bisection bisection rounds and basin.newton Newton rounds on a smooth m
 derivative by jax.jvp), one batch rollout of every direction per round; a direction settling at
 the range's end is reported as settling throughout. Each finite critical distance s* is
 re-simulated in float64 at (1 - basin.confirm_margin) s* (must settle) and (1 +
-basin.confirm_margin) s* (must not). Then basin.samples uniform samples of the search ball
-(settled fraction with its exact 95 % interval); the Lyapunov estimate: the largest level of V(0)
+basin.confirm_margin) s* (must not); where that fails (settling is not monotone along the ray),
+up to basin.confirm_rounds more batch rollouts bisect the bracket the failing start gives
+(below a failing inside start, above a settling outside one) and confirm its midpoint, until a
+crossing confirms. Then basin.samples uniform samples of the search ball (settled fraction
+with its exact 95 % interval); the Lyapunov estimate: the largest level of V(0)
 on which every simulated start (the search's, basin.lyapunov_rounds rounds at s_max / 2^k, the
 samples, the section) settles with V not rising, and its volume against the sampled basin's;
 and the x-z section. Computed in float64. Writes basin.json, basin.npz and figures to --out. All
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     ratio = ly["ratio_to_basin"]
     print(
         f"{d['n']} directions in {s['wall_time_s']:.1f} s: {d['finite']} finite "
-        f"({d['confirmed_finite']} confirmed, {d['unconfirmed_finite']} unconfirmed), "
+        f"({d['confirmed_finite']} confirmed, {d['unconfirmed_finite']} unconfirmed, "
+        f"{d['non_monotone']} non-monotone; {d['research_rounds_used']} re-search rounds), "
         f"{d['settles_throughout']} settle throughout [0, {bmax:g}]; bounded by "
         + ", ".join(f"{k} {n}" for k, n in d["bounded_by"].items())
         + f"; sampled basin {intervals.format_rate(v['fraction'], v['fraction_ci95'])} of the "

@@ -341,6 +341,13 @@ class Basin:
         positive,
         below(1.0),
     )
+    confirm_rounds: int = integer(
+        12,
+        "re-search after a failed confirmation: at most this many batch rollouts (one bisection "
+        "midpoint or one confirmation pair per unconfirmed direction each) looking for a crossing "
+        "that confirms; 0: confirm once, no re-search",
+        at_least(0),
+    )
     lyapunov_rounds: int = integer(
         7,
         "Lyapunov estimate: batch rollouts of the directions at s_max / 2^k, k = 1 .. this, so "

@@ -9,6 +9,9 @@ pose offset and initial body velocity); the start at distance ``s`` along it is
 not refused (``|theta0| < kinematics.PITCH_LIMIT``) and the pose in the ``[settle]`` tolerance
 ball over the last ``basin.hold`` seconds of the horizon. Each search round is one batch rollout
 of every direction at once (:func:`evaluate`), keeping the invariant *settles at lo, not at hi*.
+Each finite critical distance is confirmed by re-simulation at +-``basin.confirm_margin``
+(:func:`confirm`); where settling is not monotone along a ray and that fails, the re-search
+(:func:`research`) looks for a crossing that confirms, one batch rollout a round.
 """
 
 from __future__ import annotations
@@ -207,7 +210,8 @@ def evaluate(p: Programs, u: np.ndarray, s: np.ndarray, tangent: bool = False, c
 
 
 def _round(s: np.ndarray, ev: dict) -> dict:
-    return {"s": s, "settled": ev["settled"], "v_increase_count": ev["v_increase_count"]}
+    keys = ("settled", "v_increase_count", "cause", "settle_time")
+    return {"s": s, **{k: ev[k] for k in keys}}
 
 
 def search(p: Programs, u: np.ndarray, s_max: float, bisection: int, newton: int, bar=None):
@@ -222,7 +226,8 @@ def search(p: Programs, u: np.ndarray, s_max: float, bisection: int, newton: int
     arrays (N,): ``lo``, ``hi``, ``s_star`` (the final estimate, inside [lo, hi]; ``s_max``
     where settling throughout), ``throughout``, ``cause_hi`` (why the start at ``hi`` does not
     settle), ``settle_time_lo`` (s; at ``lo``), ``newton_steps`` (rounds whose Newton step was
-    taken) and ``rounds`` (per round a dict of ``s``, ``settled`` and ``v_increase_count``).
+    taken) and ``rounds`` (per round a dict of ``s``, ``settled``, ``v_increase_count``,
+    ``cause`` and ``settle_time``).
     """
     n = u.shape[0]
 
@@ -279,7 +284,9 @@ def confirm(p: Programs, u: np.ndarray, found: dict, margin: float, s_max: float
     critical distance s* at (1 - margin) s*, which must settle, and (1 + margin) s*, which must
     not; a direction settling throughout at ``s_max``, which must settle. Returns (N,) arrays
     ``inside_settles``, ``outside_settles`` (False where settling throughout) and
-    ``confirmed``."""
+    ``confirmed``, and of the pair ``s_inside``, ``s_outside``, ``inside_cause``,
+    ``outside_cause``, ``inside_settle_time`` and ``outside_settle_time`` (the outside start's
+    only where finite)."""
     fin = ~found["throughout"]
     s_in = np.where(fin, (1.0 - margin) * found["s_star"], s_max)
     s_out = (1.0 + margin) * found["s_star"]
@@ -288,11 +295,208 @@ def confirm(p: Programs, u: np.ndarray, found: dict, margin: float, s_max: float
     inside = ev["settled"][:n]
     outside = np.zeros(n, bool)
     outside[fin] = ev["settled"][n:]
+    cause_out, t_out = np.zeros(n, int), np.full(n, np.inf)
+    cause_out[fin], t_out[fin] = ev["cause"][n:], ev["settle_time"][n:]
     return {
         "inside_settles": inside,
         "outside_settles": outside,
         "confirmed": inside & ~outside,
+        "s_inside": s_in,
+        "s_outside": s_out,
+        "inside_cause": ev["cause"][:n],
+        "outside_cause": cause_out,
+        "inside_settle_time": ev["settle_time"][:n],
+        "outside_settle_time": t_out,
     }
+
+
+#: How a direction's confirmation ended (:func:`research`): a crossing confirmed (at once or
+#: after the re-search); the outside start settled with no failing start evaluated above it (it
+#: lies beyond the range) and no other crossing left to try; every crossing the evaluated starts
+#: bracket failed its confirmation; the rounds ran out; or none (a direction settling
+#: throughout).
+OUTCOMES = ("confirmed", "beyond_range", "exhausted", "rounds_out", "none")
+
+
+def narrow(lo: float, hi: float, margin: float) -> bool:
+    """Whether the bracket [lo, hi] is narrow enough to confirm its midpoint s*: ``hi - lo <=
+    margin lo / 2``. Then s* is within ``margin s* / 4`` of the crossing inside the bracket, and
+    the confirmation pair (1 -+ margin) s* lies outside [lo, hi], at least ``3/4 margin s*``
+    from that crossing: it tests the ray beyond the bracket's ends, not at them, and bisecting
+    further would not change which crossing the pair tests (lo = 0 is never narrow)."""
+    return hi - lo <= 0.5 * margin * lo
+
+
+def crossings(s, ok) -> list[tuple[float, float]]:
+    """The crossings that the starts evaluated along one ray bracket: every pair (lo, hi) of
+    neighbours in the order of ``s`` with lo settling and hi not (``ok``: settled)."""
+    pts = sorted({(float(x), bool(y)) for x, y in zip(s, ok, strict=True)})
+    pairs = zip(pts[:-1], pts[1:], strict=True)
+    return [(a, b) for (a, ya), (b, yb) in pairs if ya and not yb and a < b]
+
+
+def rebracket(s, ok, s_in: float, in_ok: bool, s_out: float, out_ok: bool, tried=()):
+    """The bracket (lo, hi) to re-search after one direction's confirmation pair failed, from
+    every ``s`` evaluated along it and whether it settled (``ok``; the pair and s = 0, which
+    settles, included), skipping the brackets in ``tried`` (those whose pair failed before).
+    Where the inside start ``s_in`` did not settle, the crossing below it: hi = ``s_in``, lo the
+    largest settling s below; else, where the outside start ``s_out`` settled, the one above
+    it: lo = ``s_out``, hi the smallest failing s above. Either is taken as the :func:`crossings`
+    bracket nearest to that start on that side, the adjacent evaluated pair (no evaluated start
+    between, located that far at no cost), the next one beyond where that was tried; where that
+    side has none left, the nearest one on the other side. Settled at lo, not at hi, both
+    evaluated. None where the pair confirms or no crossing is left untried."""
+    if in_ok and not out_ok:
+        return None
+    left = [c for c in crossings(s, ok) if c not in set(tried)]
+    if not in_ok:
+        near = max((c for c in left if c[1] <= s_in), default=None, key=lambda c: c[1])
+        other = min((c for c in left if c[1] > s_in), default=None)
+    else:
+        near = min((c for c in left if c[0] >= s_out), default=None)
+        other = max((c for c in left if c[0] < s_out), default=None, key=lambda c: c[1])
+    return near if near is not None else other
+
+
+def _histories(found: dict, conf: dict) -> list[list[tuple]]:
+    """Per direction every (s, settled, cause, settle time) evaluated so far: s = 0 (the target
+    at rest, settles), each search round's start and the confirmation pair."""
+    n = found["s_star"].size
+    fin = ~np.asarray(found["throughout"], bool)
+    hist = [[(0.0, True, 0, 0.0)] for _ in range(n)]
+    cols = [(r["s"], r["settled"], r["cause"], r["settle_time"]) for r in found["rounds"]]
+    cols.append(
+        (conf["s_inside"], conf["inside_settles"], conf["inside_cause"], conf["inside_settle_time"])
+    )
+    pair_out = (
+        conf["s_outside"],
+        conf["outside_settles"],
+        conf["outside_cause"],
+        conf["outside_settle_time"],
+    )
+    for i in range(n):
+        for c in cols + ([pair_out] if fin[i] else []):
+            hist[i].append((float(c[0][i]), bool(c[1][i]), int(c[2][i]), float(c[3][i])))
+    return hist
+
+
+def _entry(h: list[tuple], s: float, ok: bool) -> tuple:
+    return next(e for e in h if e[0] == s and e[1] == ok)
+
+
+def non_monotone(h: list[tuple]) -> bool:
+    """Whether a failing s was evaluated below a settling s along the ray of history ``h``."""
+    good = [e[0] for e in h if e[1]]
+    bad = [e[0] for e in h if not e[1]]
+    return bool(good and bad and min(bad) < max(good))
+
+
+def research(ev, found: dict, conf: dict, margin: float, rounds: int, bar=None):
+    """After the confirmation ``conf`` (:func:`confirm`) of ``found`` (:func:`search`), look for
+    a crossing that confirms along every finite direction that did not, for at most ``rounds``
+    rounds; each round is one call ``ev(idx, s)`` over every direction still open: the starts at
+    distances ``s`` (k,) along the directions ``idx`` (k,), returning (k,) arrays ``settled``,
+    ``cause`` and ``settle_time`` (in :func:`run`, one batch rollout in float64).
+
+    Per direction every (s, settled) evaluated is kept (:func:`_histories`). A failed pair gives
+    a bracket (:func:`rebracket`: the crossing below a failing inside start, or above a settling
+    outside one, never one whose pair failed before), bisected one midpoint a round until
+    :func:`narrow`; then its midpoint s* is confirmed by the pair (1 -+ ``margin``) s* in the
+    next round (at once where already narrow), and re-bracketed if that fails too. The bracket
+    invariant holds throughout: settled at lo, not at hi, both evaluated.
+
+    Returns (``found``, ``conf``) updated: ``lo``, ``hi``, ``s_star``, ``cause_hi``,
+    ``settle_time_lo``, ``inside_settles``, ``outside_settles`` and ``confirmed`` those of the
+    confirmed crossing or, where none, of the last pair that failed; ``search_s_star`` (the
+    search's estimate), ``non_monotone`` (:func:`non_monotone`), ``research_rounds`` (rounds
+    the direction was evaluated in), ``outcome`` (index into :data:`OUTCOMES`) and
+    ``rounds_used``. ``rounds`` = 0: the confirmation alone."""
+    search_s = np.array(found.get("search_s_star", found["s_star"]), float)
+    found = {k: (np.array(v, copy=True) if k != "rounds" else v) for k, v in found.items()}
+    conf = {k: np.array(v, copy=True) for k, v in conf.items()}
+    n = found["s_star"].size
+    fin = ~np.asarray(found["throughout"], bool)
+    hist = _histories(found, conf)
+    taken = np.zeros(n, int)
+    outcome = np.where(fin, OUTCOMES.index("confirmed"), OUTCOMES.index("none"))
+    todo: dict[int, tuple[float, float]] = {}
+    # the search's bracket counts as tried where the pair was that of an s* inside it
+    lo0, hi0, s0 = found["lo"], found["hi"], found["s_star"]
+    tried = {i: {(lo0[i], hi0[i])} if lo0[i] <= s0[i] <= hi0[i] else set() for i in range(n)}
+
+    def reopen(i, s_in, in_ok, s_out, out_ok):
+        s, ok = [e[0] for e in hist[i]], [e[1] for e in hist[i]]
+        br = rebracket(s, ok, s_in, in_ok, s_out, out_ok, tried[i])
+        todo.pop(i, None)
+        if br is not None:
+            todo[i] = br
+        elif in_ok and not any(x > s_out and not y for x, y in zip(s, ok, strict=True)):
+            outcome[i] = OUTCOMES.index("beyond_range")
+        else:
+            outcome[i] = OUTCOMES.index("exhausted")
+
+    def keep(i, lo, hi, s_star, in_ok, out_ok):
+        h = hist[i]
+        found["lo"][i], found["hi"][i], found["s_star"][i] = lo, hi, s_star
+        found["settle_time_lo"][i] = _entry(h, lo, True)[3]
+        found["cause_hi"][i] = _entry(h, hi, False)[2]
+        conf["inside_settles"][i], conf["outside_settles"][i] = in_ok, out_ok
+        conf["confirmed"][i] = in_ok and not out_ok
+
+    for i in np.flatnonzero(fin & ~conf["confirmed"]):
+        if rounds > 0:
+            reopen(
+                i,
+                conf["s_inside"][i],
+                conf["inside_settles"][i],
+                conf["s_outside"][i],
+                conf["outside_settles"][i],
+            )
+        else:
+            outcome[i] = OUTCOMES.index("rounds_out")
+    used = 0
+    while todo and used < rounds:
+        plan = [(i, lo, hi, narrow(lo, hi, margin)) for i, (lo, hi) in todo.items()]
+        idx, s = [], []
+        for i, lo, hi, pair in plan:
+            mid = 0.5 * (lo + hi)
+            idx += [i, i] if pair else [i]
+            s += [(1.0 - margin) * mid, (1.0 + margin) * mid] if pair else [mid]
+        e = ev(np.asarray(idx), np.asarray(s, float))
+        used += 1
+        if bar is not None:
+            bar.update(1)
+        j = 0
+        for i, lo, hi, pair in plan:
+            taken[i] += 1
+            k = range(j, j + 2 if pair else j + 1)
+            j = k.stop
+            for q in k:
+                hist[i].append(
+                    (s[q], bool(e["settled"][q]), int(e["cause"][q]), float(e["settle_time"][q]))
+                )
+            mid = 0.5 * (lo + hi)
+            if not pair:
+                todo[i] = (mid, hi) if e["settled"][k[0]] else (lo, mid)
+                continue
+            in_ok, out_ok = bool(e["settled"][k[0]]), bool(e["settled"][k[1]])
+            keep(i, lo, hi, mid, in_ok, out_ok)
+            tried[i].add((lo, hi))
+            if in_ok and not out_ok:
+                outcome[i] = OUTCOMES.index("confirmed")
+                del todo[i]
+            else:
+                reopen(i, s[k[0]], in_ok, s[k[1]], out_ok)
+    for i in todo:
+        outcome[i] = OUTCOMES.index("rounds_out")
+    found["search_s_star"] = search_s
+    conf.update(
+        non_monotone=np.array([non_monotone(h) for h in hist]) & fin,
+        research_rounds=taken,
+        outcome=outcome,
+        rounds_used=used,
+    )
+    return found, conf
 
 
 def start_lyapunov(p: Programs, eta0: np.ndarray, nu0: np.ndarray) -> np.ndarray:
@@ -340,7 +544,29 @@ def lyapunov_level(v0: np.ndarray, good: np.ndarray) -> dict[str, Any]:
     }
 
 
-def _per_direction(u, found, conf, space: Space, s_max: float) -> list[dict]:
+def confirmation_text(conf: dict, i: int, margin: float) -> str:
+    """basin.json's ``confirmation`` of direction ``i`` of ``conf`` (:func:`research`): which
+    crossing is reported and how its confirmation at +-``margin`` ended."""
+    at = f"\u00b1{100 * margin:g} %"
+    shape = " (non-monotone)" if conf["non_monotone"][i] else ""
+    outcome = OUTCOMES[int(conf["outcome"][i])]
+    if outcome == "none":
+        return "confirmed" if conf["confirmed"][i] else "unconfirmed: does not settle at s_max"
+    if outcome == "confirmed":
+        if not conf["non_monotone"][i]:
+            return f"confirmed at {at}: the one crossing the evaluated starts bracket"
+        return (
+            f"confirmed: a crossing confirmed at {at}; along a non-monotone ray there may be "
+            "others, nearer"
+        )
+    if outcome == "beyond_range":
+        return f"unconfirmed{shape}: settles again at (1 + margin) s*, beyond the search range"
+    if outcome == "exhausted":
+        return f"unconfirmed{shape}: every crossing the evaluated starts bracket failed at {at}"
+    return f"unconfirmed{shape}: no crossing confirmed within basin.confirm_rounds"
+
+
+def _per_direction(u, found, conf, space: Space, s_max: float, margin: float) -> list[dict]:
     rows = []
     eta0, nu0 = starts(space, u, found["s_star"])
     for i in range(u.shape[0]):
@@ -357,11 +583,13 @@ def _per_direction(u, found, conf, space: Space, s_max: float) -> list[dict]:
                 "start_nu0": nu0[i].tolist(),
                 "settle_time_at_lo_s": float(found["settle_time_lo"][i]),
                 "newton_steps_taken": int(found["newton_steps"][i]),
-                "confirmation": (
-                    "confirmed" if conf["confirmed"][i] else "unconfirmed (non-monotone)"
-                ),
+                "confirmation": confirmation_text(conf, i, margin),
                 "inside_settles": bool(conf["inside_settles"][i]),
                 "outside_settles": bool(conf["outside_settles"][i]),
+                "search_critical_distance": None if through else float(found["search_s_star"][i]),
+                "non_monotone": bool(conf["non_monotone"][i]),
+                "research_rounds": int(conf["research_rounds"][i]),
+                "confirmation_outcome": OUTCOMES[int(conf["outcome"][i])],
             }
         )
     return rows
@@ -399,7 +627,7 @@ def run(
     width = u.shape[0]
     n_chunks = -(-b.samples // width) + -(-(b.section_grid**2) // width) + b.lyapunov_rounds
     bar = tqdm(
-        total=1 + b.bisection + b.newton + n_chunks + 1,
+        total=1 + b.bisection + b.newton + n_chunks + 1 + b.confirm_rounds,
         desc="basin",
         unit="round",
         disable=not progress,
@@ -419,6 +647,14 @@ def run(
         p64 = p if np.dtype(dtype) == np.float64 else programs(cfg, config.dtype_of(cfg, True))
         conf = confirm(p64, u, found, b.confirm_margin, b.distance_max, chunk=width)
         bar.update(1)
+
+        def ev(idx, s):
+            return evaluate(p64, u[idx], s, chunk=width)
+
+        found, conf = research(ev, found, conf, b.confirm_margin, b.confirm_rounds, bar)
+        # the re-search ends early once every direction is confirmed: the bar ends there, full
+        bar.total = bar.n
+        bar.refresh()
     finally:
         bar.close()
     # the level from every start simulated (the rounds at s_max / 2^k reach the small starts
@@ -452,7 +688,7 @@ def run(
     lyap_frac = lyap_k / n
     r_c = sublevel_radius(p64, u[:nd], lyap["level"], b.distance_max)
     lyap_ray = float(np.mean((r_c / b.distance_max) ** dim))
-    rows = _per_direction(u, found, conf, p.space, b.distance_max)
+    rows = _per_direction(u, found, conf, p.space, b.distance_max, b.confirm_margin)
     summary = {
         "settings": config.summary_settings(
             cfg,
@@ -503,6 +739,9 @@ def run(
         "s_star": found["s_star"],
         "throughout": found["throughout"],
         "confirmed": conf["confirmed"],
+        "search_s_star": found["search_s_star"],
+        "non_monotone": conf["non_monotone"],
+        "research_rounds": conf["research_rounds"],
         "sample_u": u_v,
         "sample_s": s_v,
         "sample_settled": vol["settled"],
@@ -529,6 +768,7 @@ def _directions_summary(found: dict, conf: dict, rows: list, nd: int) -> dict:
     main = slice(0, nd)
     fin = ~found["throughout"][main]
     causes = [r["bounded_by"] for r in rows[:nd] if r["bounded_by"]]
+    outcome = conf["outcome"][main]
     return {
         "n": nd,
         "finite": int(fin.sum()),
@@ -536,6 +776,12 @@ def _directions_summary(found: dict, conf: dict, rows: list, nd: int) -> dict:
         "confirmed_finite": int((conf["confirmed"][main] & fin).sum()),
         "unconfirmed_finite": int((~conf["confirmed"][main] & fin).sum()),
         "confirmed_throughout": int((conf["confirmed"][main] & ~fin).sum()),
+        "non_monotone": int(conf["non_monotone"][main].sum()),
+        "researched": int((conf["research_rounds"][main] > 0).sum()),
+        "unconfirmed_beyond_range": int(np.sum(outcome == OUTCOMES.index("beyond_range"))),
+        "unconfirmed_exhausted": int(np.sum(outcome == OUTCOMES.index("exhausted"))),
+        "unconfirmed_rounds_out": int(np.sum(outcome == OUTCOMES.index("rounds_out"))),
+        "research_rounds_used": int(conf["rounds_used"]),
         "bounded_by": {c: causes.count(c) for c in CAUSES[1:]},
         "critical_distance_range": (
             [float(found["s_star"][main][fin].min()), float(found["s_star"][main][fin].max())]
