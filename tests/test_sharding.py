@@ -49,15 +49,18 @@ SCRIPT = textwrap.dedent(
                                store=False, monitors=(bench.COST_MONITOR,), shard=True, sim=euler)
         return jax.numpy.mean(s.monitors[0])
     p0 = bench.paper_log_gains(system)
-    g_rev, g_fwd = jax.grad(cost)(p0), jax.jacfwd(cost)(p0)
+    g_rev = jax.grad(cost)(p0)
+    # forward mode, against which the reverse gradient is checked, on one device only (a
+    # tangent is not summed over devices, and the four-device run need not compile it too)
+    g_fwd = {{"g_fwd": jax.jacfwd(cost)(p0)}} if jax.device_count() == 1 else {{}}
     # one system per member (the vmapped path), members with different gains
     systems = A.batch.stack_systems(
         [bench.with_gains(system, p0 + 0.05 * k) for k in range(n)])
     _, summ_b = A.rollout_batch(systems, x0, {dt}, {steps}, store=False, batched_system=True,
                                 shard=True, sim=A.Sim(method="euler"))
     np.savez(out, eta=traj.eta, tau=traj.tau, v=traj.v, final=summ.final.eta,
-             diverged=summ.diverged, v_inc=summ.v_max_increase, g_rev=g_rev, g_fwd=g_fwd,
-             final_b=summ_b.final.eta)
+             diverged=summ.diverged, v_inc=summ.v_max_increase, g_rev=g_rev,
+             final_b=summ_b.final.eta, **g_fwd)
     try:
         A.sharding.shard_batch(jax.numpy.ones((jax.device_count() + 1, 2)))
         rejects = False
@@ -110,7 +113,8 @@ def test_one_and_four_host_devices_agree(tmp_path, n):
     # the same bound: one program partitioned or not, round-off over 60 steps
     assert info4["unsplit_diff"] <= ATOL
     assert info4["shard_rows"] == [2, 2, 2, 2] and info4["shard_first"] == [0.0, 6.0, 12.0, 18.0]
-    for key in one:
+    assert set(one) - set(four) == {"g_fwd"}
+    for key in four:
         assert one[key].shape == four[key].shape, key
         assert one[key].shape[0] == (5 if key.startswith("g_") else n), key
         np.testing.assert_allclose(four[key], one[key], rtol=RTOL, atol=ATOL, err_msg=key)
