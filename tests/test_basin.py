@@ -140,10 +140,10 @@ def test_confirmation_resimulates_both_sides(run):
         assert r["non_monotone"] == bool(arrays["non_monotone"][i])
         assert r["research_rounds"] == int(arrays["research_rounds"][i])
         if r["non_monotone"] and arrays["confirmed"][i]:
-            assert "there may be others, nearer" in r["confirmation"]
+            assert "the nearest crossing that holds" in r["confirmation"]
     d = summary["directions"]
     assert d["research_rounds_used"] <= cfg.basin.confirm_rounds
-    ends = ("beyond_range", "exhausted", "rounds_out")
+    ends = ("settles_beyond", "exhausted", "rounds_out")
     assert d["unconfirmed_finite"] == sum(d[f"unconfirmed_{k}"] for k in ends)
     # a claimed critical distance at half the true one settles outside too: unconfirmed
     half = dict(found, s_star=np.where(fin, 0.5 * arrays["lo"], arrays["s_star"]))
@@ -340,14 +340,15 @@ def _synthetic(settled, s_max, bisection, margin):
         (lambda s: s < 3 or 4 < s < 5, 9.0, 0.3, 3.0, 5.0),
     ],
 )
+@pytest.mark.parametrize("width", [None, 16])
 def test_research_ends_confirmed_at_a_true_crossing(
-    settled, s_max, margin, crossing, search_crossing
+    settled, s_max, margin, crossing, search_crossing, width
 ):
     found, conf = _synthetic(settled, s_max, 10, margin)
     assert abs(found["s_star"][0] - search_crossing) < s_max / 2**10
     assert not conf["confirmed"][0]
     calls = []
-    f, c = basin.research(_stub(settled, calls), found, conf, margin, rounds=16)
+    f, c = basin.research(_stub(settled, calls), found, conf, margin, rounds=16, width=width)
     lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
     assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
     # a true crossing: settled at lo, not at hi, narrow around s*, confirmed by the indicator
@@ -357,6 +358,13 @@ def test_research_ends_confirmed_at_a_true_crossing(
     # seen non-monotone, one round per call, the search's estimate kept
     assert c["non_monotone"][0] and c["research_rounds"][0] == c["rounds_used"] == len(calls)
     assert f["search_s_star"][0] == found["s_star"][0]
+    assert not c["scanned"][0]
+    if width is not None:
+        # several starts a call, never more than the width, the pair among the last call's
+        assert all(idx.size <= width and np.all(idx == 0) for idx, _ in calls)
+        assert max(idx.size for idx, _ in calls) > 2
+        assert np.isclose(calls[-1][1], (1 - margin) * s_star).any()
+        return
     # every call: one midpoint strictly inside a bracket or one confirmation pair (1 -+ m) s*
     assert all(idx.size in (1, 2) and np.all(idx == 0) for idx, _ in calls)
     pair = calls[-1][1]
@@ -386,49 +394,60 @@ def test_research_bracket_invariant_every_round():
         seen += [float(x) for x in s]
 
 
-def test_rebracket_below_a_failing_inside_and_above_a_settling_outside():
+def test_candidates_nearest_first_the_scan_grid_and_the_bisection_points():
     s = [0.0, 2.0, 3.5, 4.5, 6.0, 10.0]
     ok = [True, True, False, True, False, False]
-    # the inside start 4.41 fails: the crossing below it, narrowed to the adjacent pair (2, 3.5)
-    assert basin.rebracket([*s, 4.41], [*ok, False], 4.41, False, 4.59, False) == (2.0, 3.5)
-    # the outside start 3.57 settles: the crossing above it, (4.5, 6), 4.5 settling above 3.57
-    assert basin.rebracket([*s, 3.57], [*ok, True], 3.43, True, 3.57, True) == (4.5, 6.0)
-    # a bracket tried before is skipped: the next one on that side, else the other side's
-    assert basin.rebracket([*s, 3.57], [*ok, True], 3.43, True, 3.57, True, [(4.5, 6.0)]) == (
-        2.0,
-        3.5,
-    )
-    # confirmed: nothing to re-search; a settling outside start beyond every failing s: the
-    # nearest crossing below, none where every one was tried
-    assert basin.rebracket(s, ok, 1.9, True, 2.1, False) is None
-    beyond = ([*s, 10.2], [*ok, True], 9.8, True, 10.2, True)
-    assert basin.rebracket(*beyond) == (4.5, 6.0)
-    assert basin.rebracket(*beyond, [(4.5, 6.0), (2.0, 3.5)]) is None
+    assert basin.candidates(s, ok) == [(2.0, 3.5), (4.5, 6.0)]
+    # a bracket tried is skipped, and so are the brackets that starts evaluated in it later give
+    assert basin.candidates([*s, 2.5, 2.7], [*ok, True, False], [(2.0, 3.5)]) == [(4.5, 6.0)]
+    # once a crossing confirmed, only nearer ones; none starting at or past the scan's end
+    assert basin.candidates(s, ok, below=4.5) == [(2.0, 3.5)]
+    assert basin.candidates(s, ok, upto=4.5) == [(2.0, 3.5)]
     assert basin.crossings([0.0, 1.0, 1.0, 2.0, 3.0], [True, False, True, False, True]) == [
         (0.0, 1.0),
         (1.0, 2.0),
     ]
     assert basin.narrow(100.0, 101.0, 0.02) and not basin.narrow(100.0, 101.5, 0.02)
     assert not basin.narrow(0.0, 1e-9, 0.02)
+    # the scan: ascending, ratio 1 + 0.75 m (below 1 + m), from s_from up to s_to exactly;
+    # neighbouring grid starts are narrow after one bisection
+    g = basin.scan_grid(50.0, 208.0, 0.02)
+    assert g[-1] == 208.0 and 50.0 <= g[0] < 50.0 * 1.015
+    np.testing.assert_allclose(g[1:] / g[:-1], 1.015)
+    assert all(basin.narrow(a, 0.5 * (a + b), 0.02) for a, b in zip(g[:-1], g[1:], strict=True))
+    # the bisection points of a wide bracket: coarsest first, down to narrow sub-brackets
+    assert basin._dyadic(0.0, 8.0, 0.02, 3) == [4.0, 2.0, 6.0]
+    assert basin._dyadic(100.0, 104.0, 0.02, 100) == [102.0, 101.0, 103.0]
 
 
-def test_research_reports_beyond_range_and_rounds_out_honestly():
-    # the ray settles again past the range's end (6, which fails): no crossing above to confirm
+def test_research_reports_settles_beyond_exhausted_and_rounds_out_honestly():
+    # the ray settles again past the range's end (6, which fails) up to the scan's end (6.24):
+    # no crossing holds at 2 %, it settles at every start sampled beyond its pocket
     beyond = lambda s: s < 3 or 3.04 < s < 5.99 or s > 6.01  # noqa: E731
     found, conf = _synthetic(beyond, 6.0, 10, 0.02)
+    f, c = basin.research(_stub(beyond), found, conf, 0.02, rounds=16, width=16)
+    assert not c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "settles_beyond"
+    assert c["scanned"][0] and c["non_monotone"][0] and f["lo"][0] <= f["s_star"][0] <= f["hi"][0]
+    assert 6.0 <= c["last_failing"][0] <= 6.01 and c["scan_end"] == 6.0 * 1.04
+    text = basin.confirmation_text(c, 0, 0.02)
+    assert "settles at every sampled start beyond its last failing one" in text
+    # one start a round: the scan does not end within the rounds
     f, c = basin.research(_stub(beyond), found, conf, 0.02, rounds=16)
-    assert not c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "beyond_range"
-    assert c["non_monotone"][0] and f["lo"][0] <= f["s_star"][0] <= f["hi"][0]
-    assert "beyond the search range" in basin.confirmation_text(c, 0, 0.02)
+    assert basin.OUTCOMES[c["outcome"][0]] == "rounds_out" and c["rounds_used"] == 16
     # pockets at the margin's scale around both crossings (121.6 and 124.5): each one's pair
-    # fails, the other is then tried already, the re-search stops at once instead of cycling
+    # fails, the other is then tried already, and the scan of [60.8, 208] finds no other
     pockets = lambda s: s < 121.6 or 123.9 < s < 124.5  # noqa: E731
     found, conf = _synthetic(pockets, 200.0, 10, 0.02)
     calls = []
-    f, c = basin.research(_stub(pockets, calls), found, conf, 0.02, rounds=16)
+    f, c = basin.research(_stub(pockets, calls), found, conf, 0.02, rounds=16, width=16)
     assert not c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "exhausted"
-    assert c["non_monotone"][0] and c["rounds_used"] == len(calls) <= 2
-    assert basin.confirmation_text(c, 0, 0.02).startswith("unconfirmed (non-monotone)")
+    assert c["non_monotone"][0] and c["scanned"][0] and c["rounds_used"] == len(calls) <= 10
+    text = basin.confirmation_text(c, 0, 0.02)
+    assert text.startswith("unconfirmed (non-monotone)")
+    assert "the ray alternates between settling and failing" in text
+    # the scan's starts: the grid from half the nearest failing start, up to 1.04 s_max
+    s = np.concatenate([x for _, x in calls])
+    assert np.all(s <= 208.0 * (1 + 1e-12)) and np.isclose(s, 208.0).any() and s.min() > 60.0
     # too few rounds: unconfirmed, with the last pair that failed (the search's here)
     island = lambda s: s < 3 or 4 < s < 4.05  # noqa: E731
     found, conf = _synthetic(island, 8.05, 10, 0.02)
@@ -439,3 +458,56 @@ def test_research_reports_beyond_range_and_rounds_out_honestly():
     # 0 rounds: the confirmation alone, no call
     f, c = basin.research(None, found, conf, 0.02, rounds=0)
     assert not c["confirmed"][0] and c["rounds_used"] == 0
+
+
+def test_research_scan_finds_the_one_crossing_that_holds_at_the_margin():
+    """Along this ray the crossings the search and its confirmation bracket (121.6, 124.5) are
+    pockets narrower than 2 % and fail; the one crossing that holds at 2 %, 80, lies in a
+    failing band the search never sampled: only the scan brackets it."""
+    band = lambda s: s < 80 or 90 < s < 121.6 or 123.9 < s < 124.5  # noqa: E731
+    found, conf = _synthetic(band, 200.0, 10, 0.02)
+    assert not conf["confirmed"][0] and found["s_star"][0] > 121
+    calls = []
+    f, c = basin.research(_stub(band, calls), found, conf, 0.02, rounds=16, width=16)
+    lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
+    assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
+    assert c["scanned"][0] and c["non_monotone"][0] and c["nearer_untried"][0] == 0
+    assert band(lo) and not band(hi) and lo <= 80.0 <= hi and basin.narrow(lo, hi, 0.02)
+    assert band(0.98 * s_star) and not band(1.02 * s_star)
+    assert all(idx.size <= 16 for idx, _ in calls) and c["rounds_used"] == len(calls) <= 12
+    assert "found by the scan" in basin.confirmation_text(dict(c, lo=f["lo"]), 0, 0.02)
+
+
+def test_research_confirms_a_crossing_past_s_max():
+    """s_max = 6 fails, in a pocket; the crossings at 3 and 5.95 fail their pairs (3.06 and
+    6.07 settle); the ray fails again from 6.2, past the range: the scan, up to 6.24, brackets
+    that crossing, and its pair (6.08, 6.33) confirms it."""
+    past = lambda s: s < 3 or 3.04 < s < 5.95 or 6.0 < s < 6.2  # noqa: E731
+    found, conf = _synthetic(past, 6.0, 10, 0.02)
+    assert not conf["confirmed"][0]
+    f, c = basin.research(_stub(past), found, conf, 0.02, rounds=24, width=16)
+    lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
+    assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
+    assert 6.0 < lo <= 6.2 <= hi and basin.narrow(lo, hi, 0.02) and c["scanned"][0]
+    assert past(0.98 * s_star) and not past(1.02 * s_star)
+    text = basin.confirmation_text(dict(c, lo=f["lo"], s_star=f["s_star"]), 0, 0.02)
+    assert "past s_max = 6" in text
+
+
+def test_research_prefers_the_nearest_crossing_that_confirms():
+    """The search's crossing (10) confirms, but a start simulated elsewhere along the ray (the
+    Lyapunov estimate's round at 3.5, passed as ``extra``) fails nearer: the crossing below it
+    that confirms (3) is the one reported, the farther one only while none nearer holds."""
+    two = lambda s: s < 3 or 4 < s < 10  # noqa: E731
+    found, conf = _synthetic(two, 12.0, 10, 0.02)
+    assert conf["confirmed"][0] and abs(found["s_star"][0] - 10.0) < 0.02
+    e = _stub(two)(None, np.array([3.5]))
+    extra = [dict(e, s=np.array([3.5]), v_increase_count=np.zeros(1, int))]
+    f, c = basin.research(_stub(two), found, conf, 0.02, rounds=16, width=8, extra=extra)
+    lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
+    assert c["confirmed"][0] and lo <= 3.0 <= hi and basin.narrow(lo, hi, 0.02)
+    assert two(0.98 * s_star) and not two(1.02 * s_star) and c["non_monotone"][0]
+    assert c["nearer_untried"][0] == 0 and f["search_s_star"][0] == found["s_star"][0]
+    # without it the search's crossing stands, confirmed at once
+    f, c = basin.research(_stub(two), found, conf, 0.02, rounds=16, width=8)
+    assert c["confirmed"][0] and c["rounds_used"] == 0 and f["s_star"][0] == found["s_star"][0]

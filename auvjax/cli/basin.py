@@ -21,10 +21,12 @@ derivative by jax.jvp), one batch rollout of every direction per round; a direct
 the range's end is reported as settling throughout. Each finite critical distance s* is
 re-simulated in float64 at (1 - basin.confirm_margin) s* (must settle) and (1 +
 basin.confirm_margin) s* (must not); where that fails (settling is not monotone along the ray),
-up to basin.confirm_rounds more batch rollouts bisect the bracket the failing start gives
-(below a failing inside start, above a settling outside one) and confirm its midpoint, until a
-crossing confirms. Then basin.samples uniform samples of the search ball (settled fraction
-with its exact 95 % interval); the Lyapunov estimate: the largest level of V(0)
+up to basin.confirm_rounds more batch rollouts (the usual width, several starts per open
+direction) bisect and confirm the other crossings the simulated starts bracket, nearest first,
+and where all fail scan the ray (a geometric grid finer than the margin, up to (1 + 2
+basin.confirm_margin) s_max), until the nearest crossing that confirms is found. Then
+basin.samples uniform samples of the search ball (settled fraction with its exact 95 %
+interval); the Lyapunov estimate: the largest level of V(0)
 on which every simulated start (the search's, basin.lyapunov_rounds rounds at s_max / 2^k, the
 samples, the section) settles with V not rising, and its volume against the sampled basin's;
 and the x-z section. Computed in float64. Writes basin.json, basin.npz and figures to --out. All

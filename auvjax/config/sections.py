@@ -343,9 +343,10 @@ class Basin:
     )
     confirm_rounds: int = integer(
         12,
-        "re-search after a failed confirmation: at most this many batch rollouts (one bisection "
-        "midpoint or one confirmation pair per unconfirmed direction each) looking for a crossing "
-        "that confirms; 0: confirm once, no re-search",
+        "re-search after a failed confirmation: at most this many batch rollouts of the usual "
+        "width (bisection points, confirmation pairs and, where every crossing seen failed, scan "
+        "starts up to (1 + 2 confirm_margin) distance_max) looking for the nearest crossing that "
+        "confirms; 0: confirm once, no re-search",
         at_least(0),
     )
     lyapunov_rounds: int = integer(

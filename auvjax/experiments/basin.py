@@ -11,7 +11,8 @@ ball over the last ``basin.hold`` seconds of the horizon. Each search round is o
 of every direction at once (:func:`evaluate`), keeping the invariant *settles at lo, not at hi*.
 Each finite critical distance is confirmed by re-simulation at +-``basin.confirm_margin``
 (:func:`confirm`); where settling is not monotone along a ray and that fails, the re-search
-(:func:`research`) looks for a crossing that confirms, one batch rollout a round.
+(:func:`research`) looks for the nearest crossing that confirms, one batch rollout of the usual
+width a round, scanning the ray afresh where every crossing seen failed.
 """
 
 from __future__ import annotations
@@ -310,12 +311,18 @@ def confirm(p: Programs, u: np.ndarray, found: dict, margin: float, s_max: float
     }
 
 
-#: How a direction's confirmation ended (:func:`research`): a crossing confirmed (at once or
-#: after the re-search); the outside start settled with no failing start evaluated above it (it
-#: lies beyond the range) and no other crossing left to try; every crossing the evaluated starts
-#: bracket failed its confirmation; the rounds ran out; or none (a direction settling
-#: throughout).
-OUTCOMES = ("confirmed", "beyond_range", "exhausted", "rounds_out", "none")
+#: How a direction's confirmation ended (:func:`research`): a crossing confirmed (at once, after
+#: the re-search or found by the scan); no crossing sampled holds at the margin's scale and the
+#: ray settles at every sampled start beyond its last failing one, up to the scan's end past
+#: ``s_max`` (``settles_beyond``: it fails only in pockets below that); every crossing sampled,
+#: the scan's included, failed its pair (``exhausted``); the rounds ran out with crossings or
+#: scan starts left (``rounds_out``); or none (a direction settling throughout).
+OUTCOMES = ("confirmed", "settles_beyond", "exhausted", "rounds_out", "none")
+
+#: The scan's grid ratio is ``1 + SCAN_STEP * margin`` (:func:`scan_grid`): below ``1 +
+#: margin``, and one bisection of a bracket of two neighbouring grid starts makes it
+#: :func:`narrow` (``SCAN_STEP <= 1``).
+SCAN_STEP = 0.75
 
 
 def narrow(lo: float, hi: float, margin: float) -> bool:
@@ -335,36 +342,57 @@ def crossings(s, ok) -> list[tuple[float, float]]:
     return [(a, b) for (a, ya), (b, yb) in pairs if ya and not yb and a < b]
 
 
-def rebracket(s, ok, s_in: float, in_ok: bool, s_out: float, out_ok: bool, tried=()):
-    """The bracket (lo, hi) to re-search after one direction's confirmation pair failed, from
-    every ``s`` evaluated along it and whether it settled (``ok``; the pair and s = 0, which
-    settles, included), skipping the brackets in ``tried`` (those whose pair failed before).
-    Where the inside start ``s_in`` did not settle, the crossing below it: hi = ``s_in``, lo the
-    largest settling s below; else, where the outside start ``s_out`` settled, the one above
-    it: lo = ``s_out``, hi the smallest failing s above. Either is taken as the :func:`crossings`
-    bracket nearest to that start on that side, the adjacent evaluated pair (no evaluated start
-    between, located that far at no cost), the next one beyond where that was tried; where that
-    side has none left, the nearest one on the other side. Settled at lo, not at hi, both
-    evaluated. None where the pair confirms or no crossing is left untried."""
-    if in_ok and not out_ok:
-        return None
-    left = [c for c in crossings(s, ok) if c not in set(tried)]
-    if not in_ok:
-        near = max((c for c in left if c[1] <= s_in), default=None, key=lambda c: c[1])
-        other = min((c for c in left if c[1] > s_in), default=None)
-    else:
-        near = min((c for c in left if c[0] >= s_out), default=None)
-        other = max((c for c in left if c[0] < s_out), default=None, key=lambda c: c[1])
-    return near if near is not None else other
+def candidates(s, ok, tried=(), below=None, upto=None) -> list[tuple[float, float]]:
+    """The crossings (:func:`crossings`) of the starts ``s`` evaluated along one ray (``ok``:
+    settled) still to be confirmed, nearest first: none inside a bracket of ``tried`` (one
+    whose pair was simulated; starts evaluated inside it later split it, it is not tried
+    again), only those entirely below ``below`` (the lo of the crossing confirmed so far: only
+    a nearer one can replace it) and starting below ``upto`` (the scan's end)."""
+    out = []
+    for a, b in crossings(s, ok):
+        if any(t0 <= a and b <= t1 for t0, t1 in tried):
+            continue
+        if (below is not None and b > below) or (upto is not None and a >= upto):
+            continue
+        out.append((a, b))
+    return out
 
 
-def _histories(found: dict, conf: dict) -> list[list[tuple]]:
+def scan_grid(s_from: float, s_to: float, margin: float) -> np.ndarray:
+    """The scan's starts along a ray, ascending: ``s_to / (1 + SCAN_STEP margin)^j``, j = 0, 1,
+    ..., down to ``s_from``. The ratio is below ``1 + margin``: a crossing c around which the
+    ray is monotone over [(1 - margin) c, (1 + margin) c] (settled below c, not above) has two
+    neighbouring grid starts within that interval, one on each side, so the scan brackets every
+    crossing that holds at the margin's scale, and one bisection makes that bracket
+    :func:`narrow`."""
+    r = 1.0 + SCAN_STEP * margin
+    n = int(math.floor(math.log(s_to / s_from) / math.log(r))) + 1
+    return s_to / r ** np.arange(n - 1, -1, -1, dtype=float)
+
+
+def _dyadic(lo: float, hi: float, margin: float, limit: int) -> list[float]:
+    """Up to ``limit`` points bisecting [lo, hi], coarsest first (the midpoint, the quarters,
+    ...), down to the level whose sub-brackets are :func:`narrow`: however many of them a round
+    takes, they split the bracket evenly."""
+    out, w, level = [], hi - lo, 1
+    while len(out) < limit and not narrow(lo, lo + w / 2 ** (level - 1), margin):
+        step = w / 2**level
+        out += [lo + (2 * j + 1) * step for j in range(2 ** (level - 1))]
+        level += 1
+    return out[:limit]
+
+
+def _histories(found: dict, conf: dict, extra=()) -> list[list[tuple]]:
     """Per direction every (s, settled, cause, settle time) evaluated so far: s = 0 (the target
-    at rest, settles), each search round's start and the confirmation pair."""
+    at rest, settles), each search round's start, those of ``extra`` (round dicts like the
+    search's: in :func:`run`, the Lyapunov estimate's rounds at s_max / 2^k) and the
+    confirmation pair."""
     n = found["s_star"].size
     fin = ~np.asarray(found["throughout"], bool)
     hist = [[(0.0, True, 0, 0.0)] for _ in range(n)]
-    cols = [(r["s"], r["settled"], r["cause"], r["settle_time"]) for r in found["rounds"]]
+    cols = [
+        (r["s"], r["settled"], r["cause"], r["settle_time"]) for r in [*found["rounds"], *extra]
+    ]
     cols.append(
         (conf["s_inside"], conf["inside_settles"], conf["inside_cause"], conf["inside_settle_time"])
     )
@@ -391,49 +419,111 @@ def non_monotone(h: list[tuple]) -> bool:
     return bool(good and bad and min(bad) < max(good))
 
 
-def research(ev, found: dict, conf: dict, margin: float, rounds: int, bar=None):
-    """After the confirmation ``conf`` (:func:`confirm`) of ``found`` (:func:`search`), look for
-    a crossing that confirms along every finite direction that did not, for at most ``rounds``
-    rounds; each round is one call ``ev(idx, s)`` over every direction still open: the starts at
-    distances ``s`` (k,) along the directions ``idx`` (k,), returning (k,) arrays ``settled``,
-    ``cause`` and ``settle_time`` (in :func:`run`, one batch rollout in float64).
+def research(
+    ev,
+    found: dict,
+    conf: dict,
+    margin: float,
+    rounds: int,
+    bar=None,
+    *,
+    width: int | None = None,
+    s_max: float | None = None,
+    extra=(),
+):
+    """After the confirmation ``conf`` (:func:`confirm`) of ``found`` (:func:`search`), find
+    along every finite direction the nearest crossing that confirms at +-``margin``, for at
+    most ``rounds`` rounds; each round is one call ``ev(idx, s)`` over the directions still
+    open: the starts at distances ``s`` (k,) along the directions ``idx`` (k,), returning (k,)
+    arrays ``settled``, ``cause`` and ``settle_time`` (in :func:`run`, one batch rollout in
+    float64, padded to the batch's ``width``).
 
-    Per direction every (s, settled) evaluated is kept (:func:`_histories`). A failed pair gives
-    a bracket (:func:`rebracket`: the crossing below a failing inside start, or above a settling
-    outside one, never one whose pair failed before), bisected one midpoint a round until
-    :func:`narrow`; then its midpoint s* is confirmed by the pair (1 -+ ``margin``) s* in the
-    next round (at once where already narrow), and re-bracketed if that fails too. The bracket
-    invariant holds throughout: settled at lo, not at hi, both evaluated.
+    Per direction every (s, settled) evaluated is kept (:func:`_histories`, with the rounds of
+    ``extra``). The crossings they bracket that no pair has tested yet (:func:`candidates`),
+    nearest first, are bisected until :func:`narrow`, then confirmed by the pair (1 -+
+    ``margin``) s* at their midpoint s*; a failed pair leaves its bracket tried, and the starts
+    of that pair bracket new crossings (below a failing inside start, above a settling outside
+    one). Where a crossing confirms, only crossings below it are worked on further: the one
+    reported is the nearest crossing that confirms among those the simulated starts bracket.
+    Where none is left untried and none confirmed, the ray is scanned: the starts of
+    :func:`scan_grid` from half its nearest failing start up to ``(1 + 2 margin) s_max``,
+    nearest first (the scan brackets every crossing that holds at the margin's scale there; its
+    end lets a crossing whose inside start (1 - margin) s* lies in the range, or just past it,
+    be bracketed: the range bounds the search, not the physics). Each round, every open
+    direction gets its first point (a midpoint, a scan start) or pair; the rest of the
+    ``width`` points (None: none) go round the open directions, one more each in turn, to
+    their further bisection points, pairs and scan starts in that order. The bracket invariant
+    holds throughout: settled at lo, not at hi, both evaluated.
 
     Returns (``found``, ``conf``) updated: ``lo``, ``hi``, ``s_star``, ``cause_hi``,
     ``settle_time_lo``, ``inside_settles``, ``outside_settles`` and ``confirmed`` those of the
-    confirmed crossing or, where none, of the last pair that failed; ``search_s_star`` (the
-    search's estimate), ``non_monotone`` (:func:`non_monotone`), ``research_rounds`` (rounds
-    the direction was evaluated in), ``outcome`` (index into :data:`OUTCOMES`) and
-    ``rounds_used``. ``rounds`` = 0: the confirmation alone."""
+    crossing confirmed or, where none, of the nearest one whose pair failed;
+    ``search_s_star`` (the search's estimate), ``non_monotone`` (:func:`non_monotone`),
+    ``research_rounds`` (rounds the direction was evaluated in), ``outcome`` (index into
+    :data:`OUTCOMES`), ``scanned``, ``nearest_failing`` and ``last_failing`` (the nearest and
+    farthest failing start evaluated along the ray, inf and -inf where none), ``last_settling``
+    (the farthest settling one), ``crossings_seen`` (how many crossings the simulated starts
+    bracket),
+    ``nearer_untried`` (crossings and scan starts below the confirmed crossing left when the
+    rounds ran out), ``rounds_used``, ``s_max`` and ``scan_end``. ``rounds`` = 0: the
+    confirmation alone."""
     search_s = np.array(found.get("search_s_star", found["s_star"]), float)
     found = {k: (np.array(v, copy=True) if k != "rounds" else v) for k, v in found.items()}
     conf = {k: np.array(v, copy=True) for k, v in conf.items()}
     n = found["s_star"].size
     fin = ~np.asarray(found["throughout"], bool)
-    hist = _histories(found, conf)
+    if s_max is None:
+        s_max = float(np.max(found["rounds"][0]["s"]))
+    s_end = (1.0 + 2.0 * margin) * s_max
+    hist = _histories(found, conf, extra)
     taken = np.zeros(n, int)
-    outcome = np.where(fin, OUTCOMES.index("confirmed"), OUTCOMES.index("none"))
-    todo: dict[int, tuple[float, float]] = {}
-    # the search's bracket counts as tried where the pair was that of an s* inside it
     lo0, hi0, s0 = found["lo"], found["hi"], found["s_star"]
-    tried = {i: {(lo0[i], hi0[i])} if lo0[i] <= s0[i] <= hi0[i] else set() for i in range(n)}
-
-    def reopen(i, s_in, in_ok, s_out, out_ok):
-        s, ok = [e[0] for e in hist[i]], [e[1] for e in hist[i]]
-        br = rebracket(s, ok, s_in, in_ok, s_out, out_ok, tried[i])
-        todo.pop(i, None)
-        if br is not None:
-            todo[i] = br
-        elif in_ok and not any(x > s_out and not y for x, y in zip(s, ok, strict=True)):
-            outcome[i] = OUTCOMES.index("beyond_range")
+    # per direction: the crossing confirmed and the failed ones, each (lo, hi, s*, inside
+    # settles, outside settles); the brackets tried; the scan's grid where it was started
+    best: dict[int, tuple] = {}
+    failed: dict[int, list] = {i: [] for i in range(n)}
+    tried: dict[int, list] = {i: [] for i in range(n)}
+    grid: dict[int, np.ndarray] = {}
+    for i in np.flatnonzero(fin):
+        rec = (lo0[i], hi0[i], s0[i], bool(conf["inside_settles"][i]))
+        rec += (bool(conf["outside_settles"][i]),)
+        if conf["confirmed"][i]:
+            best[i] = rec
         else:
-            outcome[i] = OUTCOMES.index("exhausted")
+            failed[i].append(rec)
+            # the search's bracket counts as tried where the pair was that of an s* inside it
+            if lo0[i] <= s0[i] <= hi0[i]:
+                tried[i].append((lo0[i], hi0[i]))
+
+    def cands(i):
+        s, ok = [e[0] for e in hist[i]], [e[1] for e in hist[i]]
+        b = best.get(i)
+        return candidates(s, ok, tried[i], None if b is None else b[0], s_end)
+
+    def scan_left(i):
+        if i not in grid:
+            return []
+        seen = {e[0] for e in hist[i]}
+        b = best.get(i)
+        return [float(x) for x in grid[i] if x not in seen and (b is None or x < b[0])]
+
+    def pending(i):
+        scan_due = i not in best and i not in grid
+        return bool(cands(i) or scan_left(i) or scan_due)
+
+    def wants(i, limit):
+        """Direction i's items for the next round, in order: (bracket or None, points)."""
+        items = []
+        for lo, hi in cands(i):
+            if narrow(lo, hi, margin):
+                mid = 0.5 * (lo + hi)
+                items.append(((lo, hi, mid), [(1.0 - margin) * mid, (1.0 + margin) * mid]))
+            else:
+                items += [(None, [x]) for x in _dyadic(lo, hi, margin, limit)]
+            if len(items) >= limit:
+                return items[:limit]
+        items += [(None, [x]) for x in scan_left(i)[: limit - len(items)]]
+        return items
 
     def keep(i, lo, hi, s_star, in_ok, out_ok):
         h = hist[i]
@@ -443,58 +533,87 @@ def research(ev, found: dict, conf: dict, margin: float, rounds: int, bar=None):
         conf["inside_settles"][i], conf["outside_settles"][i] = in_ok, out_ok
         conf["confirmed"][i] = in_ok and not out_ok
 
-    for i in np.flatnonzero(fin & ~conf["confirmed"]):
-        if rounds > 0:
-            reopen(
-                i,
-                conf["s_inside"][i],
-                conf["inside_settles"][i],
-                conf["s_outside"][i],
-                conf["outside_settles"][i],
-            )
-        else:
-            outcome[i] = OUTCOMES.index("rounds_out")
     used = 0
-    while todo and used < rounds:
-        plan = [(i, lo, hi, narrow(lo, hi, margin)) for i, (lo, hi) in todo.items()]
-        idx, s = [], []
-        for i, lo, hi, pair in plan:
-            mid = 0.5 * (lo + hi)
-            idx += [i, i] if pair else [i]
-            s += [(1.0 - margin) * mid, (1.0 + margin) * mid] if pair else [mid]
+    slots = int(width or 0)
+    while used < rounds:
+        open_ = [i for i in np.flatnonzero(fin) if pending(i)]
+        if not open_:
+            break
+        for i in open_:
+            if i not in best and i not in grid and not cands(i):
+                # every crossing seen failed its pair: scan the ray for one it has not seen
+                f = min((e[0] for e in hist[i] if not e[1]), default=s_max)
+                grid[i] = scan_grid(0.5 * f, s_end, margin)
+        lists = {i: wants(i, max(slots, 1)) for i in open_}
+        open_ = [i for i in open_ if lists[i]]
+        if not open_:
+            break
+        take = dict.fromkeys(open_, 1)
+        total = sum(len(lists[i][0][1]) for i in open_)
+        grew = True
+        while grew:
+            grew = False
+            for i in open_:
+                k = take[i]
+                if k < len(lists[i]) and total + len(lists[i][k][1]) <= slots:
+                    take[i], total, grew = k + 1, total + len(lists[i][k][1]), True
+        idx, s, pairs = [], [], []
+        for i in open_:
+            for br, pts in lists[i][: take[i]]:
+                if br is not None:
+                    pairs.append((i, br, len(s)))
+                idx += [i] * len(pts)
+                s += pts
         e = ev(np.asarray(idx), np.asarray(s, float))
         used += 1
         if bar is not None:
             bar.update(1)
-        j = 0
-        for i, lo, hi, pair in plan:
+        for i in open_:
             taken[i] += 1
-            k = range(j, j + 2 if pair else j + 1)
-            j = k.stop
-            for q in k:
-                hist[i].append(
-                    (s[q], bool(e["settled"][q]), int(e["cause"][q]), float(e["settle_time"][q]))
-                )
-            mid = 0.5 * (lo + hi)
-            if not pair:
-                todo[i] = (mid, hi) if e["settled"][k[0]] else (lo, mid)
-                continue
-            in_ok, out_ok = bool(e["settled"][k[0]]), bool(e["settled"][k[1]])
-            keep(i, lo, hi, mid, in_ok, out_ok)
-            tried[i].add((lo, hi))
-            if in_ok and not out_ok:
-                outcome[i] = OUTCOMES.index("confirmed")
-                del todo[i]
-            else:
-                reopen(i, s[k[0]], in_ok, s[k[1]], out_ok)
-    for i in todo:
-        outcome[i] = OUTCOMES.index("rounds_out")
+        for q, i in enumerate(idx):
+            row = (s[q], bool(e["settled"][q]), int(e["cause"][q]), float(e["settle_time"][q]))
+            hist[i].append(row)
+        for i, (lo, hi, mid), q in pairs:
+            in_ok, out_ok = bool(e["settled"][q]), bool(e["settled"][q + 1])
+            rec = (lo, hi, mid, in_ok, out_ok)
+            tried[i].append((lo, hi))
+            if not in_ok or out_ok:
+                failed[i].append(rec)
+            elif i not in best or lo < best[i][0]:
+                best[i] = rec
+    outcome = np.where(fin, OUTCOMES.index("confirmed"), OUTCOMES.index("none"))
+    untried = np.zeros(n, int)
+    for i in np.flatnonzero(fin):
+        if i in best:
+            keep(i, *best[i])
+            untried[i] = len(cands(i)) + len(scan_left(i))
+            continue
+        keep(i, *min(failed[i], key=lambda r: r[0]))
+        if pending(i):
+            outcome[i] = OUTCOMES.index("rounds_out")
+        elif max(hist[i], key=lambda e: e[0])[1]:
+            outcome[i] = OUTCOMES.index("settles_beyond")
+        else:
+            outcome[i] = OUTCOMES.index("exhausted")
+    bad = [[e[0] for e in h if not e[1]] for h in hist]
+    good = [[e[0] for e in h if e[1]] for h in hist]
+    s_all, ok_all = [[e[0] for e in h] for h in hist], [[e[1] for e in h] for h in hist]
     found["search_s_star"] = search_s
     conf.update(
         non_monotone=np.array([non_monotone(h) for h in hist]) & fin,
         research_rounds=taken,
         outcome=outcome,
+        scanned=np.array([i in grid for i in range(n)]),
+        nearest_failing=np.array([min(b, default=np.inf) for b in bad]),
+        last_failing=np.array([max(b, default=-np.inf) for b in bad]),
+        last_settling=np.array([max(g, default=-np.inf) for g in good]),
+        crossings_seen=np.array(
+            [len(crossings(s, ok)) for s, ok in zip(s_all, ok_all, strict=True)]
+        ),
+        nearer_untried=untried,
         rounds_used=used,
+        s_max=s_max,
+        scan_end=s_end,
     )
     return found, conf
 
@@ -545,24 +664,56 @@ def lyapunov_level(v0: np.ndarray, good: np.ndarray) -> dict[str, Any]:
 
 
 def confirmation_text(conf: dict, i: int, margin: float) -> str:
-    """basin.json's ``confirmation`` of direction ``i`` of ``conf`` (:func:`research`): which
-    crossing is reported and how its confirmation at +-``margin`` ended."""
+    """basin.json's ``confirmation`` of direction ``i`` of ``conf`` (:func:`research`, with
+    ``found``'s lo and s* as ``conf["lo"]`` and ``conf["s_star"]`` where given): which crossing
+    is reported and how its confirmation at +-``margin`` ended."""
     at = f"\u00b1{100 * margin:g} %"
-    shape = " (non-monotone)" if conf["non_monotone"][i] else ""
+    mono = not conf["non_monotone"][i]
+    shape = "" if mono else " (non-monotone)"
     outcome = OUTCOMES[int(conf["outcome"][i])]
+    scanned = bool(conf.get("scanned", np.zeros(i + 1, bool))[i])
     if outcome == "none":
         return "confirmed" if conf["confirmed"][i] else "unconfirmed: does not settle at s_max"
     if outcome == "confirmed":
-        if not conf["non_monotone"][i]:
-            return f"confirmed at {at}: the one crossing the evaluated starts bracket"
+        if mono:
+            text = f"confirmed at {at}: the one crossing the simulated starts bracket"
+        else:
+            text = (
+                f"confirmed at {at}: the nearest crossing that holds at {at} among those the "
+                "simulated starts bracket" + (" (found by the scan)" if scanned else "")
+            )
+            f, lo = float(conf["nearest_failing"][i]), conf.get("lo")
+            if lo is not None and f < lo[i]:
+                text += (
+                    f"; the ray also fails nearer, from s = {f:.4g}, in pockets whose crossings "
+                    f"fail at {at}"
+                )
+        if conf.get("nearer_untried") is not None and conf["nearer_untried"][i]:
+            text += "; nearer crossings or scan starts left untried: basin.confirm_rounds ran out"
+        s_star, s_max = conf.get("s_star"), conf.get("s_max")
+        if s_star is not None and s_max is not None and s_star[i] > s_max:
+            text += (
+                f"; past s_max = {float(s_max):g} (the range bounds the search, not the physics)"
+            )
+        return text
+    if outcome == "settles_beyond":
         return (
-            f"confirmed: a crossing confirmed at {at}; along a non-monotone ray there may be "
-            "others, nearer"
+            f"unconfirmed{shape}: no crossing sampled holds at {at}; the ray settles at every "
+            f"sampled start beyond its last failing one (s = {float(conf['last_failing'][i]):.4g})"
+            f", up to the scan's end {float(conf['scan_end']):.4g}, past s_max"
         )
-    if outcome == "beyond_range":
-        return f"unconfirmed{shape}: settles again at (1 + margin) s*, beyond the search range"
     if outcome == "exhausted":
-        return f"unconfirmed{shape}: every crossing the evaluated starts bracket failed at {at}"
+        text = (
+            f"unconfirmed{shape}: every crossing the simulated starts bracket, the scan's "
+            f"included, failed at {at}"
+        )
+        a, b = float(conf["nearest_failing"][i]), float(conf["last_settling"][i])
+        if a < b:
+            text += (
+                f": from s = {a:.4g} to {b:.4g} the ray alternates between settling and failing "
+                f"({int(conf['crossings_seen'][i])} crossings) at scales finer than {at}"
+            )
+        return text
     return f"unconfirmed{shape}: no crossing confirmed within basin.confirm_rounds"
 
 
@@ -583,13 +734,22 @@ def _per_direction(u, found, conf, space: Space, s_max: float, margin: float) ->
                 "start_nu0": nu0[i].tolist(),
                 "settle_time_at_lo_s": float(found["settle_time_lo"][i]),
                 "newton_steps_taken": int(found["newton_steps"][i]),
-                "confirmation": confirmation_text(conf, i, margin),
+                "confirmation": confirmation_text(
+                    dict(conf, lo=found["lo"], s_star=found["s_star"]), i, margin
+                ),
                 "inside_settles": bool(conf["inside_settles"][i]),
                 "outside_settles": bool(conf["outside_settles"][i]),
                 "search_critical_distance": None if through else float(found["search_s_star"][i]),
                 "non_monotone": bool(conf["non_monotone"][i]),
                 "research_rounds": int(conf["research_rounds"][i]),
                 "confirmation_outcome": OUTCOMES[int(conf["outcome"][i])],
+                "scanned": bool(conf["scanned"][i]),
+                "crossings_seen": int(conf["crossings_seen"][i]),
+                "nearest_failing_start": (
+                    float(conf["nearest_failing"][i])
+                    if np.isfinite(conf["nearest_failing"][i])
+                    else None
+                ),
             }
         )
     return rows
@@ -651,7 +811,20 @@ def run(
         def ev(idx, s):
             return evaluate(p64, u[idx], s, chunk=width)
 
-        found, conf = research(ev, found, conf, b.confirm_margin, b.confirm_rounds, bar)
+        # the Lyapunov estimate's rounds at s_max / 2^k are starts along the same rays: a
+        # failing one among them is a crossing nearer than the search's
+        extra = [_round(np.full(width, sk), e) for e, sk in zip(small, s_ly, strict=True)]
+        found, conf = research(
+            ev,
+            found,
+            conf,
+            b.confirm_margin,
+            b.confirm_rounds,
+            bar,
+            width=width,
+            s_max=b.distance_max,
+            extra=extra,
+        )
         # the re-search ends early once every direction is confirmed: the bar ends there, full
         bar.total = bar.n
         bar.refresh()
@@ -742,6 +915,7 @@ def run(
         "search_s_star": found["search_s_star"],
         "non_monotone": conf["non_monotone"],
         "research_rounds": conf["research_rounds"],
+        "scanned": conf["scanned"],
         "sample_u": u_v,
         "sample_s": s_v,
         "sample_settled": vol["settled"],
@@ -778,10 +952,15 @@ def _directions_summary(found: dict, conf: dict, rows: list, nd: int) -> dict:
         "confirmed_throughout": int((conf["confirmed"][main] & ~fin).sum()),
         "non_monotone": int(conf["non_monotone"][main].sum()),
         "researched": int((conf["research_rounds"][main] > 0).sum()),
-        "unconfirmed_beyond_range": int(np.sum(outcome == OUTCOMES.index("beyond_range"))),
+        "unconfirmed_settles_beyond": int(np.sum(outcome == OUTCOMES.index("settles_beyond"))),
         "unconfirmed_exhausted": int(np.sum(outcome == OUTCOMES.index("exhausted"))),
         "unconfirmed_rounds_out": int(np.sum(outcome == OUTCOMES.index("rounds_out"))),
         "research_rounds_used": int(conf["rounds_used"]),
+        "scanned": int(conf["scanned"][main].sum()),
+        "confirmed_past_range": int(
+            (conf["confirmed"][main] & fin & (found["s_star"][main] > conf["s_max"])).sum()
+        ),
+        "throughout_failing_nearer": int((~fin & np.isfinite(conf["nearest_failing"][main])).sum()),
         "bounded_by": {c: causes.count(c) for c in CAUSES[1:]},
         "critical_distance_range": (
             [float(found["s_star"][main][fin].min()), float(found["s_star"][main][fin].max())]
