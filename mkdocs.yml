@@ -97,6 +97,7 @@ nav:
           - auvjax.analysis.intervals: api/analysis/intervals.md
           - auvjax.analysis.monitors: api/analysis/monitors.md
           - auvjax.analysis.rare: api/analysis/rare.md
+          - auvjax.analysis.rays: api/analysis/rays.md
           - auvjax.analysis.statistics: api/analysis/statistics.md
           - auvjax.analysis.verification: api/analysis/verification.md
       - auvjax.config:

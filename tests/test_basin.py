@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from auvjax import batch, config
+from auvjax.analysis import rays
 from auvjax.analysis.intervals import binomial_interval
 from auvjax.cli import main
 from auvjax.config import monitor_spec
@@ -87,7 +88,7 @@ def test_bracket_invariant_against_plain_rollouts(run):
     assert np.all(lo < hi) and np.all(lo <= arrays["s_star"][fin])
     # every bisection round halves the bracket (Newton rounds only shrink it further); one the
     # re-search confirmed (or last tried) is narrow relative to the margin instead
-    narrow = np.array([basin.narrow(a, b, 0.02) for a, b in zip(lo, hi, strict=True)])
+    narrow = np.array([rays.narrow(a, b, 0.02) for a, b in zip(lo, hi, strict=True)])
     assert np.all((hi - lo <= 20.0 / 2**8 * (1 + 1e-12)) | narrow)
     assert np.all(arrays["s_star"][fin] <= hi)
     assert np.all(_plain_settled(cfg, p, u, lo))
@@ -353,7 +354,7 @@ def test_research_ends_confirmed_at_a_true_crossing(
     assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
     # a true crossing: settled at lo, not at hi, narrow around s*, confirmed by the indicator
     assert settled(lo) and not settled(hi) and lo <= s_star <= hi
-    assert basin.narrow(lo, hi, margin) and lo <= crossing <= hi
+    assert rays.narrow(lo, hi, margin) and lo <= crossing <= hi
     assert settled((1 - margin) * s_star) and not settled((1 + margin) * s_star)
     # seen non-monotone, one round per call, the search's estimate kept
     assert c["non_monotone"][0] and c["research_rounds"][0] == c["rounds_used"] == len(calls)
@@ -390,34 +391,34 @@ def test_research_bracket_invariant_every_round():
             if island(lo) and not island(hi) and lo < hi and np.isclose(0.5 * (lo + hi), mid)
         ]
         assert brackets, s
-        assert s.size == 1 or any(basin.narrow(lo, hi, 0.02) for lo, hi in brackets)
+        assert s.size == 1 or any(rays.narrow(lo, hi, 0.02) for lo, hi in brackets)
         seen += [float(x) for x in s]
 
 
 def test_candidates_nearest_first_the_scan_grid_and_the_bisection_points():
     s = [0.0, 2.0, 3.5, 4.5, 6.0, 10.0]
     ok = [True, True, False, True, False, False]
-    assert basin.candidates(s, ok) == [(2.0, 3.5), (4.5, 6.0)]
+    assert rays.candidates(s, ok) == [(2.0, 3.5), (4.5, 6.0)]
     # a bracket tried is skipped, and so are the brackets that starts evaluated in it later give
-    assert basin.candidates([*s, 2.5, 2.7], [*ok, True, False], [(2.0, 3.5)]) == [(4.5, 6.0)]
+    assert rays.candidates([*s, 2.5, 2.7], [*ok, True, False], [(2.0, 3.5)]) == [(4.5, 6.0)]
     # once a crossing confirmed, only nearer ones; none starting at or past the scan's end
-    assert basin.candidates(s, ok, below=4.5) == [(2.0, 3.5)]
-    assert basin.candidates(s, ok, upto=4.5) == [(2.0, 3.5)]
-    assert basin.crossings([0.0, 1.0, 1.0, 2.0, 3.0], [True, False, True, False, True]) == [
+    assert rays.candidates(s, ok, below=4.5) == [(2.0, 3.5)]
+    assert rays.candidates(s, ok, upto=4.5) == [(2.0, 3.5)]
+    assert rays.crossings([0.0, 1.0, 1.0, 2.0, 3.0], [True, False, True, False, True]) == [
         (0.0, 1.0),
         (1.0, 2.0),
     ]
-    assert basin.narrow(100.0, 101.0, 0.02) and not basin.narrow(100.0, 101.5, 0.02)
-    assert not basin.narrow(0.0, 1e-9, 0.02)
+    assert rays.narrow(100.0, 101.0, 0.02) and not rays.narrow(100.0, 101.5, 0.02)
+    assert not rays.narrow(0.0, 1e-9, 0.02)
     # the scan: ascending, ratio 1 + 0.75 m (below 1 + m), from s_from up to s_to exactly;
     # neighbouring grid starts are narrow after one bisection
-    g = basin.scan_grid(50.0, 208.0, 0.02)
+    g = rays.scan_grid(50.0, 208.0, 0.02)
     assert g[-1] == 208.0 and 50.0 <= g[0] < 50.0 * 1.015
     np.testing.assert_allclose(g[1:] / g[:-1], 1.015)
-    assert all(basin.narrow(a, 0.5 * (a + b), 0.02) for a, b in zip(g[:-1], g[1:], strict=True))
+    assert all(rays.narrow(a, 0.5 * (a + b), 0.02) for a, b in zip(g[:-1], g[1:], strict=True))
     # the bisection points of a wide bracket: coarsest first, down to narrow sub-brackets
-    assert basin._dyadic(0.0, 8.0, 0.02, 3) == [4.0, 2.0, 6.0]
-    assert basin._dyadic(100.0, 104.0, 0.02, 100) == [102.0, 101.0, 103.0]
+    assert rays.dyadic(0.0, 8.0, 0.02, 3) == [4.0, 2.0, 6.0]
+    assert rays.dyadic(100.0, 104.0, 0.02, 100) == [102.0, 101.0, 103.0]
 
 
 def test_research_reports_settles_beyond_exhausted_and_rounds_out_honestly():
@@ -472,7 +473,7 @@ def test_research_scan_finds_the_one_crossing_that_holds_at_the_margin():
     lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
     assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
     assert c["scanned"][0] and c["non_monotone"][0] and c["nearer_untried"][0] == 0
-    assert band(lo) and not band(hi) and lo <= 80.0 <= hi and basin.narrow(lo, hi, 0.02)
+    assert band(lo) and not band(hi) and lo <= 80.0 <= hi and rays.narrow(lo, hi, 0.02)
     assert band(0.98 * s_star) and not band(1.02 * s_star)
     assert all(idx.size <= 16 for idx, _ in calls) and c["rounds_used"] == len(calls) <= 12
     assert "found by the scan" in basin.confirmation_text(dict(c, lo=f["lo"]), 0, 0.02)
@@ -488,7 +489,7 @@ def test_research_confirms_a_crossing_past_s_max():
     f, c = basin.research(_stub(past), found, conf, 0.02, rounds=24, width=16)
     lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
     assert c["confirmed"][0] and basin.OUTCOMES[c["outcome"][0]] == "confirmed"
-    assert 6.0 < lo <= 6.2 <= hi and basin.narrow(lo, hi, 0.02) and c["scanned"][0]
+    assert 6.0 < lo <= 6.2 <= hi and rays.narrow(lo, hi, 0.02) and c["scanned"][0]
     assert past(0.98 * s_star) and not past(1.02 * s_star)
     text = basin.confirmation_text(dict(c, lo=f["lo"], s_star=f["s_star"]), 0, 0.02)
     assert "past s_max = 6" in text
@@ -505,7 +506,7 @@ def test_research_prefers_the_nearest_crossing_that_confirms():
     extra = [dict(e, s=np.array([3.5]), v_increase_count=np.zeros(1, int))]
     f, c = basin.research(_stub(two), found, conf, 0.02, rounds=16, width=8, extra=extra)
     lo, hi, s_star = f["lo"][0], f["hi"][0], f["s_star"][0]
-    assert c["confirmed"][0] and lo <= 3.0 <= hi and basin.narrow(lo, hi, 0.02)
+    assert c["confirmed"][0] and lo <= 3.0 <= hi and rays.narrow(lo, hi, 0.02)
     assert two(0.98 * s_star) and not two(1.02 * s_star) and c["non_monotone"][0]
     assert c["nearer_untried"][0] == 0 and f["search_s_star"][0] == found["s_star"][0]
     # without it the search's crossing stands, confirmed at once

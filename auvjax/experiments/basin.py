@@ -29,6 +29,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from auvjax import batch, config, controller, kinematics, lyapunov
+from auvjax.analysis import rays
 from auvjax.analysis.intervals import binomial_interval
 from auvjax.analysis.monitors import tail_error_monitor
 from auvjax.config import monitor_spec
@@ -319,68 +320,6 @@ def confirm(p: Programs, u: np.ndarray, found: dict, margin: float, s_max: float
 #: scan starts left (``rounds_out``); or none (a direction settling throughout).
 OUTCOMES = ("confirmed", "settles_beyond", "exhausted", "rounds_out", "none")
 
-#: The scan's grid ratio is ``1 + SCAN_STEP * margin`` (:func:`scan_grid`): below ``1 +
-#: margin``, and one bisection of a bracket of two neighbouring grid starts makes it
-#: :func:`narrow` (``SCAN_STEP <= 1``).
-SCAN_STEP = 0.75
-
-
-def narrow(lo: float, hi: float, margin: float) -> bool:
-    """Whether the bracket [lo, hi] is narrow enough to confirm its midpoint s*: ``hi - lo <=
-    margin lo / 2``. Then s* is within ``margin s* / 4`` of the crossing inside the bracket, and
-    the confirmation pair (1 -+ margin) s* lies outside [lo, hi], at least ``3/4 margin s*``
-    from that crossing: it tests the ray beyond the bracket's ends, not at them, and bisecting
-    further would not change which crossing the pair tests (lo = 0 is never narrow)."""
-    return hi - lo <= 0.5 * margin * lo
-
-
-def crossings(s, ok) -> list[tuple[float, float]]:
-    """The crossings that the starts evaluated along one ray bracket: every pair (lo, hi) of
-    neighbours in the order of ``s`` with lo settling and hi not (``ok``: settled)."""
-    pts = sorted({(float(x), bool(y)) for x, y in zip(s, ok, strict=True)})
-    pairs = zip(pts[:-1], pts[1:], strict=True)
-    return [(a, b) for (a, ya), (b, yb) in pairs if ya and not yb and a < b]
-
-
-def candidates(s, ok, tried=(), below=None, upto=None) -> list[tuple[float, float]]:
-    """The crossings (:func:`crossings`) of the starts ``s`` evaluated along one ray (``ok``:
-    settled) still to be confirmed, nearest first: none inside a bracket of ``tried`` (one
-    whose pair was simulated; starts evaluated inside it later split it, it is not tried
-    again), only those entirely below ``below`` (the lo of the crossing confirmed so far: only
-    a nearer one can replace it) and starting below ``upto`` (the scan's end)."""
-    out = []
-    for a, b in crossings(s, ok):
-        if any(t0 <= a and b <= t1 for t0, t1 in tried):
-            continue
-        if (below is not None and b > below) or (upto is not None and a >= upto):
-            continue
-        out.append((a, b))
-    return out
-
-
-def scan_grid(s_from: float, s_to: float, margin: float) -> np.ndarray:
-    """The scan's starts along a ray, ascending: ``s_to / (1 + SCAN_STEP margin)^j``, j = 0, 1,
-    ..., down to ``s_from``. The ratio is below ``1 + margin``: a crossing c around which the
-    ray is monotone over [(1 - margin) c, (1 + margin) c] (settled below c, not above) has two
-    neighbouring grid starts within that interval, one on each side, so the scan brackets every
-    crossing that holds at the margin's scale, and one bisection makes that bracket
-    :func:`narrow`."""
-    r = 1.0 + SCAN_STEP * margin
-    n = int(math.floor(math.log(s_to / s_from) / math.log(r))) + 1
-    return s_to / r ** np.arange(n - 1, -1, -1, dtype=float)
-
-
-def _dyadic(lo: float, hi: float, margin: float, limit: int) -> list[float]:
-    """Up to ``limit`` points bisecting [lo, hi], coarsest first (the midpoint, the quarters,
-    ...), down to the level whose sub-brackets are :func:`narrow`: however many of them a round
-    takes, they split the bracket evenly."""
-    out, w, level = [], hi - lo, 1
-    while len(out) < limit and not narrow(lo, lo + w / 2 ** (level - 1), margin):
-        step = w / 2**level
-        out += [lo + (2 * j + 1) * step for j in range(2 ** (level - 1))]
-        level += 1
-    return out[:limit]
-
 
 def _histories(found: dict, conf: dict, extra=()) -> list[list[tuple]]:
     """Per direction every (s, settled, cause, settle time) evaluated so far: s = 0 (the target
@@ -412,13 +351,6 @@ def _entry(h: list[tuple], s: float, ok: bool) -> tuple:
     return next(e for e in h if e[0] == s and e[1] == ok)
 
 
-def non_monotone(h: list[tuple]) -> bool:
-    """Whether a failing s was evaluated below a settling s along the ray of history ``h``."""
-    good = [e[0] for e in h if e[1]]
-    bad = [e[0] for e in h if not e[1]]
-    return bool(good and bad and min(bad) < max(good))
-
-
 def research(
     ev,
     found: dict,
@@ -439,14 +371,14 @@ def research(
     float64, padded to the batch's ``width``).
 
     Per direction every (s, settled) evaluated is kept (:func:`_histories`, with the rounds of
-    ``extra``). The crossings they bracket that no pair has tested yet (:func:`candidates`),
-    nearest first, are bisected until :func:`narrow`, then confirmed by the pair (1 -+
+    ``extra``). The crossings they bracket that no pair has tested yet (:func:`rays.candidates`),
+    nearest first, are bisected until :func:`rays.narrow`, then confirmed by the pair (1 -+
     ``margin``) s* at their midpoint s*; a failed pair leaves its bracket tried, and the starts
     of that pair bracket new crossings (below a failing inside start, above a settling outside
     one). Where a crossing confirms, only crossings below it are worked on further: the one
     reported is the nearest crossing that confirms among those the simulated starts bracket.
     Where none is left untried and none confirmed, the ray is scanned: the starts of
-    :func:`scan_grid` from half its nearest failing start up to ``(1 + 2 margin) s_max``,
+    :func:`rays.scan_grid` from half its nearest failing start up to ``(1 + 2 margin) s_max``,
     nearest first (the scan brackets every crossing that holds at the margin's scale there; its
     end lets a crossing whose inside start (1 - margin) s* lies in the range, or just past it,
     be bracketed: the range bounds the search, not the physics). Each round, every open
@@ -458,7 +390,7 @@ def research(
     Returns (``found``, ``conf``) updated: ``lo``, ``hi``, ``s_star``, ``cause_hi``,
     ``settle_time_lo``, ``inside_settles``, ``outside_settles`` and ``confirmed`` those of the
     crossing confirmed or, where none, of the nearest one whose pair failed;
-    ``search_s_star`` (the search's estimate), ``non_monotone`` (:func:`non_monotone`),
+    ``search_s_star`` (the search's estimate), ``non_monotone`` (:func:`rays.non_monotone`),
     ``research_rounds`` (rounds the direction was evaluated in), ``outcome`` (index into
     :data:`OUTCOMES`), ``scanned``, ``nearest_failing`` and ``last_failing`` (the nearest and
     farthest failing start evaluated along the ray, inf and -inf where none), ``last_settling``
@@ -498,7 +430,7 @@ def research(
     def cands(i):
         s, ok = [e[0] for e in hist[i]], [e[1] for e in hist[i]]
         b = best.get(i)
-        return candidates(s, ok, tried[i], None if b is None else b[0], s_end)
+        return rays.candidates(s, ok, tried[i], None if b is None else b[0], s_end)
 
     def scan_left(i):
         if i not in grid:
@@ -515,11 +447,11 @@ def research(
         """Direction i's items for the next round, in order: (bracket or None, points)."""
         items = []
         for lo, hi in cands(i):
-            if narrow(lo, hi, margin):
+            if rays.narrow(lo, hi, margin):
                 mid = 0.5 * (lo + hi)
                 items.append(((lo, hi, mid), [(1.0 - margin) * mid, (1.0 + margin) * mid]))
             else:
-                items += [(None, [x]) for x in _dyadic(lo, hi, margin, limit)]
+                items += [(None, [x]) for x in rays.dyadic(lo, hi, margin, limit)]
             if len(items) >= limit:
                 return items[:limit]
         items += [(None, [x]) for x in scan_left(i)[: limit - len(items)]]
@@ -543,7 +475,7 @@ def research(
             if i not in best and i not in grid and not cands(i):
                 # every crossing seen failed its pair: scan the ray for one it has not seen
                 f = min((e[0] for e in hist[i] if not e[1]), default=s_max)
-                grid[i] = scan_grid(0.5 * f, s_end, margin)
+                grid[i] = rays.scan_grid(0.5 * f, s_end, margin)
         lists = {i: wants(i, max(slots, 1)) for i in open_}
         open_ = [i for i in open_ if lists[i]]
         if not open_:
@@ -600,7 +532,7 @@ def research(
     s_all, ok_all = [[e[0] for e in h] for h in hist], [[e[1] for e in h] for h in hist]
     found["search_s_star"] = search_s
     conf.update(
-        non_monotone=np.array([non_monotone(h) for h in hist]) & fin,
+        non_monotone=np.array([rays.non_monotone(h) for h in hist]) & fin,
         research_rounds=taken,
         outcome=outcome,
         scanned=np.array([i in grid for i in range(n)]),
@@ -608,7 +540,7 @@ def research(
         last_failing=np.array([max(b, default=-np.inf) for b in bad]),
         last_settling=np.array([max(g, default=-np.inf) for g in good]),
         crossings_seen=np.array(
-            [len(crossings(s, ok)) for s, ok in zip(s_all, ok_all, strict=True)]
+            [len(rays.crossings(s, ok)) for s, ok in zip(s_all, ok_all, strict=True)]
         ),
         nearer_untried=untried,
         rounds_used=used,

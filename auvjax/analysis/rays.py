@@ -1,0 +1,80 @@
+"""Crossings along a ray: where the starts evaluated at distances ``s`` along one direction
+change from settling (``ok`` True) to not, which of them to bisect or confirm next, and the
+grids that find them (the re-search of :mod:`auvjax.experiments.basin`, docs/basin.md). Pure
+Python and NumPy on the (s, settled) samples of one ray; no rollouts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: The scan's grid ratio is ``1 + SCAN_STEP * margin`` (:func:`scan_grid`): below ``1 +
+#: margin``, and one bisection of a bracket of two neighbouring grid starts makes it
+#: :func:`narrow` (``SCAN_STEP <= 1``).
+SCAN_STEP = 0.75
+
+
+def narrow(lo: float, hi: float, margin: float) -> bool:
+    """Whether the bracket [lo, hi] is narrow enough to confirm its midpoint s*: ``hi - lo <=
+    margin lo / 2``. Then s* is within ``margin s* / 4`` of the crossing inside the bracket, and
+    the confirmation pair (1 -+ margin) s* lies outside [lo, hi], at least ``3/4 margin s*``
+    from that crossing: it tests the ray beyond the bracket's ends, not at them, and bisecting
+    further would not change which crossing the pair tests (lo = 0 is never narrow)."""
+    return hi - lo <= 0.5 * margin * lo
+
+
+def crossings(s, ok) -> list[tuple[float, float]]:
+    """The crossings that the starts evaluated along one ray bracket: every pair (lo, hi) of
+    neighbours in the order of ``s`` with lo settling and hi not (``ok``: settled)."""
+    pts = sorted({(float(x), bool(y)) for x, y in zip(s, ok, strict=True)})
+    pairs = zip(pts[:-1], pts[1:], strict=True)
+    return [(a, b) for (a, ya), (b, yb) in pairs if ya and not yb and a < b]
+
+
+def candidates(s, ok, tried=(), below=None, upto=None) -> list[tuple[float, float]]:
+    """The crossings (:func:`crossings`) of the starts ``s`` evaluated along one ray (``ok``:
+    settled) still to be confirmed, nearest first: none inside a bracket of ``tried`` (one
+    whose pair was simulated; starts evaluated inside it later split it, it is not tried
+    again), only those entirely below ``below`` (the lo of the crossing confirmed so far: only
+    a nearer one can replace it) and starting below ``upto`` (the scan's end)."""
+    out = []
+    for a, b in crossings(s, ok):
+        if any(t0 <= a and b <= t1 for t0, t1 in tried):
+            continue
+        if (below is not None and b > below) or (upto is not None and a >= upto):
+            continue
+        out.append((a, b))
+    return out
+
+
+def scan_grid(s_from: float, s_to: float, margin: float) -> np.ndarray:
+    """The scan's starts along a ray, ascending: ``s_to / (1 + SCAN_STEP margin)^j``, j = 0, 1,
+    ..., down to ``s_from``. The ratio is below ``1 + margin``: a crossing c around which the
+    ray is monotone over [(1 - margin) c, (1 + margin) c] (settled below c, not above) has two
+    neighbouring grid starts within that interval, one on each side, so the scan brackets every
+    crossing that holds at the margin's scale, and one bisection makes that bracket
+    :func:`narrow`."""
+    r = 1.0 + SCAN_STEP * margin
+    n = int(math.floor(math.log(s_to / s_from) / math.log(r))) + 1
+    return s_to / r ** np.arange(n - 1, -1, -1, dtype=float)
+
+
+def dyadic(lo: float, hi: float, margin: float, limit: int) -> list[float]:
+    """Up to ``limit`` points bisecting [lo, hi], coarsest first (the midpoint, the quarters,
+    ...), down to the level whose sub-brackets are :func:`narrow`: however many of them a round
+    takes, they split the bracket evenly."""
+    out, w, level = [], hi - lo, 1
+    while len(out) < limit and not narrow(lo, lo + w / 2 ** (level - 1), margin):
+        step = w / 2**level
+        out += [lo + (2 * j + 1) * step for j in range(2 ** (level - 1))]
+        level += 1
+    return out[:limit]
+
+
+def non_monotone(h: list[tuple]) -> bool:
+    """Whether a failing s was evaluated below a settling s along the ray of history ``h``."""
+    good = [e[0] for e in h if e[1]]
+    bad = [e[0] for e in h if not e[1]]
+    return bool(good and bad and min(bad) < max(good))
