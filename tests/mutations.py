@@ -406,6 +406,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_survivors.py::test_the_gradient_worst_case_search_climbs",),
         "the worst-case search descends instead of ascending",
     ),
+    M(
+        "basin_crossing_reversed",
+        "auvjax/analysis/rays.py",
+        "return [(a, b) for (a, ya), (b, yb) in pairs if ya and not yb and a < b]",
+        "return [(a, b) for (a, ya), (b, yb) in pairs if yb and not ya and a < b]",
+        ("tests/test_basin.py",),
+        "the basin's re-search brackets a failing start below a settling one",
+    ),
 )
 
 
