@@ -512,3 +512,19 @@ def test_research_prefers_the_nearest_crossing_that_confirms():
     # without it the search's crossing stands, confirmed at once
     f, c = basin.research(_stub(two), found, conf, 0.02, rounds=16, width=8)
     assert c["confirmed"][0] and c["rounds_used"] == 0 and f["s_star"][0] == found["s_star"][0]
+
+
+def test_fill_round_gives_every_open_direction_its_first_item_then_fills_in_turn():
+    pair = (4.0, 5.0, 4.5)
+    lists = {
+        0: [(None, [1.0]), (None, [2.0]), (None, [3.0])],
+        1: [(pair, [4.41, 4.59]), (None, [6.0])],
+        2: [(None, [7.0])],
+    }
+    idx, s, pairs = rays.fill_round(lists, [0, 1, 2], 6)
+    # first items (4 points), then one more each in turn while they fit: 2.0 and 6.0
+    assert idx == [0, 0, 1, 1, 1, 2] and s == [1.0, 2.0, 4.41, 4.59, 6.0, 7.0]
+    assert pairs == [(1, pair, 2)]  # the pair's first point is s[2]
+    # the first items go in even past the slots; nothing more
+    idx, s, pairs = rays.fill_round(lists, [0, 1, 2], 1)
+    assert idx == [0, 1, 1, 2] and s == [1.0, 4.41, 4.59, 7.0] and pairs == [(1, pair, 1)]

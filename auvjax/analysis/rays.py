@@ -78,3 +78,29 @@ def non_monotone(h: list[tuple]) -> bool:
     good = [e[0] for e in h if e[1]]
     bad = [e[0] for e in h if not e[1]]
     return bool(good and bad and min(bad) < max(good))
+
+
+def fill_round(lists: dict, open_: list, slots: int) -> tuple[list, list, list]:
+    """One round's starts from each open direction's wanted items ``lists[i]`` (in order,
+    each ``(bracket or None, points)``; a bracket ``(lo, hi, s*)`` comes with its pair of
+    points): every direction of ``open_`` gets its first item, then the items that still fit in
+    ``slots`` points go round the directions, one more each in turn. Returns the direction of
+    every point, the points, and per pair taken ``(direction, bracket, index of its first
+    point)``."""
+    take = dict.fromkeys(open_, 1)
+    total = sum(len(lists[i][0][1]) for i in open_)
+    grew = True
+    while grew:
+        grew = False
+        for i in open_:
+            k = take[i]
+            if k < len(lists[i]) and total + len(lists[i][k][1]) <= slots:
+                take[i], total, grew = k + 1, total + len(lists[i][k][1]), True
+    idx, s, pairs = [], [], []
+    for i in open_:
+        for br, pts in lists[i][: take[i]]:
+            if br is not None:
+                pairs.append((i, br, len(s)))
+            idx += [i] * len(pts)
+            s += pts
+    return idx, s, pairs

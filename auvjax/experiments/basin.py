@@ -480,22 +480,7 @@ def research(
         open_ = [i for i in open_ if lists[i]]
         if not open_:
             break
-        take = dict.fromkeys(open_, 1)
-        total = sum(len(lists[i][0][1]) for i in open_)
-        grew = True
-        while grew:
-            grew = False
-            for i in open_:
-                k = take[i]
-                if k < len(lists[i]) and total + len(lists[i][k][1]) <= slots:
-                    take[i], total, grew = k + 1, total + len(lists[i][k][1]), True
-        idx, s, pairs = [], [], []
-        for i in open_:
-            for br, pts in lists[i][: take[i]]:
-                if br is not None:
-                    pairs.append((i, br, len(s)))
-                idx += [i] * len(pts)
-                s += pts
+        idx, s, pairs = rays.fill_round(lists, open_, slots)
         e = ev(np.asarray(idx), np.asarray(s, float))
         used += 1
         if bar is not None:
@@ -527,27 +512,34 @@ def research(
             outcome[i] = OUTCOMES.index("settles_beyond")
         else:
             outcome[i] = OUTCOMES.index("exhausted")
-    bad = [[e[0] for e in h if not e[1]] for h in hist]
-    good = [[e[0] for e in h if e[1]] for h in hist]
-    s_all, ok_all = [[e[0] for e in h] for h in hist], [[e[1] for e in h] for h in hist]
     found["search_s_star"] = search_s
     conf.update(
-        non_monotone=np.array([rays.non_monotone(h) for h in hist]) & fin,
+        _ray_summary(hist, fin),
         research_rounds=taken,
         outcome=outcome,
         scanned=np.array([i in grid for i in range(n)]),
-        nearest_failing=np.array([min(b, default=np.inf) for b in bad]),
-        last_failing=np.array([max(b, default=-np.inf) for b in bad]),
-        last_settling=np.array([max(g, default=-np.inf) for g in good]),
-        crossings_seen=np.array(
-            [len(rays.crossings(s, ok)) for s, ok in zip(s_all, ok_all, strict=True)]
-        ),
         nearer_untried=untried,
         rounds_used=used,
         s_max=s_max,
         scan_end=s_end,
     )
     return found, conf
+
+
+def _ray_summary(hist: list[list[tuple]], fin: np.ndarray) -> dict:
+    """Per direction, from every start evaluated along its ray (:func:`_histories`):
+    ``non_monotone``, the nearest and farthest failing start (inf, -inf where none), the
+    farthest settling one and how many crossings the starts bracket."""
+    bad = [[e[0] for e in h if not e[1]] for h in hist]
+    good = [[e[0] for e in h if e[1]] for h in hist]
+    crossings = [rays.crossings([e[0] for e in h], [e[1] for e in h]) for h in hist]
+    return dict(
+        non_monotone=np.array([rays.non_monotone(h) for h in hist]) & fin,
+        nearest_failing=np.array([min(b, default=np.inf) for b in bad]),
+        last_failing=np.array([max(b, default=-np.inf) for b in bad]),
+        last_settling=np.array([max(g, default=-np.inf) for g in good]),
+        crossings_seen=np.array([len(c) for c in crossings]),
+    )
 
 
 def start_lyapunov(p: Programs, eta0: np.ndarray, nu0: np.ndarray) -> np.ndarray:
