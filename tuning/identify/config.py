@@ -24,8 +24,10 @@ from auvjax.config.schema import (
     positive,
     sub,
     table,
+    text,
     vector,
 )
+from tuning.config import COMPILE_EFFORTS
 
 #: The groups of parameters the fit can take (``tuning.identify.model``), in report order.
 GROUPS = (
@@ -154,6 +156,12 @@ class Identify:
     )
     holdout_init_s: float = number(
         1.0, "a held-out log's initial state is fitted on its first seconds", positive
+    )
+    compile_effort: str = text(
+        "fast",
+        "fast (the fit's linearisation and state steps compiled at XLA's backend optimisation "
+        "level 1: sooner, each call a little slower) | full (XLA's default level, for long fits)",
+        one_of(COMPILE_EFFORTS),
     )
     design: Design = sub(Design)
 

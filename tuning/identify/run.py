@@ -243,7 +243,10 @@ def holdout_errors(problem: prob.Problem, values: list, logs) -> list[list[dict]
         s0 = jnp.asarray(np.concatenate([segs.eta[:, 0], segs.nu[:, 0]], axis=1), dtype)
         dsegs = prob.device_segments(segs, dtype)
         if L not in steps:  # one program per window length, for every log and parameter set
-            steps[L] = jax.jit(lambda v, s, dsegs, g, one=one: prob.state_step(one, v, s, dsegs, g))
+            steps[L] = jax.jit(
+                lambda v, s, dsegs, g, one=one: prob.state_step(one, v, s, dsegs, g),
+                **method.compile_options(problem.settings),
+            )
         f = jnp.asarray(force_of(log, problem.allocation), dtype)
         for k, vk in enumerate(values):
             v = jnp.asarray(vk, dtype)

@@ -23,6 +23,7 @@ from tuning import members
 from tuning.identify import model as mdl, problem as prob
 from tuning.methods import solvers
 from tuning.methods.base import Evaluator, Method, Plan, fingerprint_of
+from tuning.problem import COMPILE_OPTIONS
 
 
 class FitState(NamedTuple):
@@ -67,16 +68,25 @@ class Programs(NamedTuple):
 
 
 def programs(problem: prob.Problem) -> Programs:
-    """The jitted :class:`Programs` of ``problem``."""
+    """The jitted :class:`Programs` of ``problem``; the linearisation and the state step at
+    ``identify.compile_effort`` (:data:`tuning.problem.COMPILE_OPTIONS`)."""
+    kw = compile_options(problem.settings)
     return Programs(
         jax.jit(
             lambda x, s, segs, s_pred, s_guess: prob.linearise(
                 problem, x, s, segs, (s_pred, s_guess)
-            )
+            ),
+            **kw,
         ),
-        jax.jit(lambda v, s, segs, s_guess: prob.state_step(problem, v, s, segs, s_guess)),
+        jax.jit(lambda v, s, segs, s_guess: prob.state_step(problem, v, s, segs, s_guess), **kw),
         jax.jit(lambda v, s, segs: prob.simulated(problem, v, s, segs)),
     )
+
+
+def compile_options(settings) -> dict:
+    """``jax.jit``'s keywords for the fit's large programs at ``settings.compile_effort``."""
+    options = COMPILE_OPTIONS[settings.compile_effort]
+    return {} if options is None else dict(compiler_options=options)
 
 
 def compiled(progs: Programs, problem: prob.Problem) -> tuple[Programs, dict[str, float]]:
