@@ -104,3 +104,76 @@ def fill_round(lists: dict, open_: list, slots: int) -> tuple[list, list, list]:
             idx += [i] * len(pts)
             s += pts
     return idx, s, pairs
+
+
+class Ray:
+    """The bookkeeping of one finite direction's re-search: every start evaluated along the
+    ray (``hist``: (s, settled, cause, settle time)), the crossing confirmed so far (``best``,
+    (lo, hi, s*, inside settles, outside settles), nearest wins), the pairs that failed
+    (``failed``), the brackets tried (``tried``) and the scan's grid once started (``grid``).
+    ``margin``: the confirmation's; ``s_end``: the scan's end, past ``s_max``."""
+
+    def __init__(self, hist: list, first: tuple, confirmed: bool, margin: float, s_end: float):
+        self.hist, self.margin, self.s_end = hist, margin, s_end
+        self.best, self.failed, self.tried, self.grid = None, [], [], None
+        lo, hi, s_star = first[:3]
+        if confirmed:
+            self.best = first
+        else:
+            self.failed.append(first)
+            # the search's bracket counts as tried where the pair was that of an s* inside it
+            if lo <= s_star <= hi:
+                self.tried.append((lo, hi))
+
+    def candidates(self) -> list[tuple[float, float]]:
+        """The crossings still to confirm (:func:`candidates`), nearest first."""
+        s, ok = [e[0] for e in self.hist], [e[1] for e in self.hist]
+        below = None if self.best is None else self.best[0]
+        return candidates(s, ok, self.tried, below, self.s_end)
+
+    def scan_left(self) -> list[float]:
+        """The scan's starts not yet evaluated (below the crossing confirmed, if any)."""
+        if self.grid is None:
+            return []
+        seen = {e[0] for e in self.hist}
+        b = self.best
+        return [float(x) for x in self.grid if x not in seen and (b is None or x < b[0])]
+
+    def pending(self) -> bool:
+        """Whether anything is left to evaluate: a crossing, a scan start or a scan not begun
+        on a ray with none confirmed."""
+        scan_due = self.best is None and self.grid is None
+        return bool(self.candidates() or self.scan_left() or scan_due)
+
+    def start_scan(self, s_max: float) -> None:
+        """Where every crossing seen failed its pair and none confirmed: the scan's grid from
+        half the nearest failing start up to ``s_end`` (:func:`scan_grid`)."""
+        if self.best is None and self.grid is None and not self.candidates():
+            f = min((e[0] for e in self.hist if not e[1]), default=s_max)
+            self.grid = scan_grid(0.5 * f, self.s_end, self.margin)
+
+    def wants(self, limit: int) -> list[tuple]:
+        """The next round's items, in order, at most ``limit``: (bracket or None, points); a
+        narrow crossing's pair (1 -+ margin) s* with its bracket (lo, hi, s*), a wide one's
+        bisection points (:func:`dyadic`), then scan starts."""
+        m, items = self.margin, []
+        for lo, hi in self.candidates():
+            if narrow(lo, hi, m):
+                mid = 0.5 * (lo + hi)
+                items.append(((lo, hi, mid), [(1.0 - m) * mid, (1.0 + m) * mid]))
+            else:
+                items += [(None, [x]) for x in dyadic(lo, hi, m, limit)]
+            if len(items) >= limit:
+                return items[:limit]
+        items += [(None, [x]) for x in self.scan_left()[: limit - len(items)]]
+        return items
+
+    def record_pair(self, bracket: tuple, inside_ok: bool, outside_ok: bool) -> None:
+        """A pair's outcome: its bracket tried; confirmed (nearest so far) or failed."""
+        lo, hi, mid = bracket
+        rec = (lo, hi, mid, inside_ok, outside_ok)
+        self.tried.append((lo, hi))
+        if not inside_ok or outside_ok:
+            self.failed.append(rec)
+        elif self.best is None or lo < self.best[0]:
+            self.best = rec

@@ -410,52 +410,22 @@ def research(
     hist = _histories(found, conf, extra)
     taken = np.zeros(n, int)
     lo0, hi0, s0 = found["lo"], found["hi"], found["s_star"]
-    # per direction: the crossing confirmed and the failed ones, each (lo, hi, s*, inside
-    # settles, outside settles); the brackets tried; the scan's grid where it was started
-    best: dict[int, tuple] = {}
-    failed: dict[int, list] = {i: [] for i in range(n)}
-    tried: dict[int, list] = {i: [] for i in range(n)}
-    grid: dict[int, np.ndarray] = {}
-    for i in np.flatnonzero(fin):
-        rec = (lo0[i], hi0[i], s0[i], bool(conf["inside_settles"][i]))
-        rec += (bool(conf["outside_settles"][i]),)
-        if conf["confirmed"][i]:
-            best[i] = rec
-        else:
-            failed[i].append(rec)
-            # the search's bracket counts as tried where the pair was that of an s* inside it
-            if lo0[i] <= s0[i] <= hi0[i]:
-                tried[i].append((lo0[i], hi0[i]))
-
-    def cands(i):
-        s, ok = [e[0] for e in hist[i]], [e[1] for e in hist[i]]
-        b = best.get(i)
-        return rays.candidates(s, ok, tried[i], None if b is None else b[0], s_end)
-
-    def scan_left(i):
-        if i not in grid:
-            return []
-        seen = {e[0] for e in hist[i]}
-        b = best.get(i)
-        return [float(x) for x in grid[i] if x not in seen and (b is None or x < b[0])]
-
-    def pending(i):
-        scan_due = i not in best and i not in grid
-        return bool(cands(i) or scan_left(i) or scan_due)
-
-    def wants(i, limit):
-        """Direction i's items for the next round, in order: (bracket or None, points)."""
-        items = []
-        for lo, hi in cands(i):
-            if rays.narrow(lo, hi, margin):
-                mid = 0.5 * (lo + hi)
-                items.append(((lo, hi, mid), [(1.0 - margin) * mid, (1.0 + margin) * mid]))
-            else:
-                items += [(None, [x]) for x in rays.dyadic(lo, hi, margin, limit)]
-            if len(items) >= limit:
-                return items[:limit]
-        items += [(None, [x]) for x in scan_left(i)[: limit - len(items)]]
-        return items
+    ray = {
+        i: rays.Ray(
+            hist[i],
+            (
+                lo0[i],
+                hi0[i],
+                s0[i],
+                bool(conf["inside_settles"][i]),
+                bool(conf["outside_settles"][i]),
+            ),
+            bool(conf["confirmed"][i]),
+            margin,
+            s_end,
+        )
+        for i in np.flatnonzero(fin)
+    }
 
     def keep(i, lo, hi, s_star, in_ok, out_ok):
         h = hist[i]
@@ -468,15 +438,10 @@ def research(
     used = 0
     slots = int(width or 0)
     while used < rounds:
-        open_ = [i for i in np.flatnonzero(fin) if pending(i)]
-        if not open_:
-            break
+        open_ = [i for i, r in ray.items() if r.pending()]
         for i in open_:
-            if i not in best and i not in grid and not cands(i):
-                # every crossing seen failed its pair: scan the ray for one it has not seen
-                f = min((e[0] for e in hist[i] if not e[1]), default=s_max)
-                grid[i] = rays.scan_grid(0.5 * f, s_end, margin)
-        lists = {i: wants(i, max(slots, 1)) for i in open_}
+            ray[i].start_scan(s_max)
+        lists = {i: ray[i].wants(max(slots, 1)) for i in open_}
         open_ = [i for i in open_ if lists[i]]
         if not open_:
             break
@@ -485,28 +450,21 @@ def research(
         used += 1
         if bar is not None:
             bar.update(1)
-        for i in open_:
-            taken[i] += 1
+        taken[open_] += 1
         for q, i in enumerate(idx):
             row = (s[q], bool(e["settled"][q]), int(e["cause"][q]), float(e["settle_time"][q]))
             hist[i].append(row)
-        for i, (lo, hi, mid), q in pairs:
-            in_ok, out_ok = bool(e["settled"][q]), bool(e["settled"][q + 1])
-            rec = (lo, hi, mid, in_ok, out_ok)
-            tried[i].append((lo, hi))
-            if not in_ok or out_ok:
-                failed[i].append(rec)
-            elif i not in best or lo < best[i][0]:
-                best[i] = rec
+        for i, bracket, q in pairs:
+            ray[i].record_pair(bracket, bool(e["settled"][q]), bool(e["settled"][q + 1]))
     outcome = np.where(fin, OUTCOMES.index("confirmed"), OUTCOMES.index("none"))
     untried = np.zeros(n, int)
-    for i in np.flatnonzero(fin):
-        if i in best:
-            keep(i, *best[i])
-            untried[i] = len(cands(i)) + len(scan_left(i))
+    for i, r in ray.items():
+        if r.best is not None:
+            keep(i, *r.best)
+            untried[i] = len(r.candidates()) + len(r.scan_left())
             continue
-        keep(i, *min(failed[i], key=lambda r: r[0]))
-        if pending(i):
+        keep(i, *min(r.failed, key=lambda rec: rec[0]))
+        if r.pending():
             outcome[i] = OUTCOMES.index("rounds_out")
         elif max(hist[i], key=lambda e: e[0])[1]:
             outcome[i] = OUTCOMES.index("settles_beyond")
@@ -517,7 +475,7 @@ def research(
         _ray_summary(hist, fin),
         research_rounds=taken,
         outcome=outcome,
-        scanned=np.array([i in grid for i in range(n)]),
+        scanned=np.array([i in ray and ray[i].grid is not None for i in range(n)]),
         nearer_untried=untried,
         rounds_used=used,
         s_max=s_max,
