@@ -714,16 +714,8 @@ def run(
         bar.close()
     # the level from every start simulated (the rounds at s_max / 2^k reach the small starts
     # that uniform samples of a 12-D ball almost never do), its volume from the uniform samples
-    small = [dict(ev, s=np.full(width, sk)) for ev, sk in zip(small, s_ly, strict=True)]
-    rounds = found["rounds"] + small
-    pool_u = np.concatenate([u] * len(rounds) + [u_v, u_g])
-    pool_s = np.concatenate([r["s"] for r in rounds] + [s_v, s_g])
-    pool_good = np.concatenate(
-        [r["settled"] & (r["v_increase_count"] == 0) for r in rounds]
-        + [
-            vol["settled"] & (vol["v_increase_count"] == 0),
-            sec["settled"] & (sec["v_increase_count"] == 0),
-        ]
+    pool_u, pool_s, pool_good = _lyapunov_pool(
+        found["rounds"], small, s_ly, u, vol, sec, (u_v, s_v), (u_g, s_g)
     )
     pool_v0 = start_lyapunov(p64, *starts(p.space, pool_u, pool_s))
     lyap = lyapunov_level(pool_v0, pool_good)
@@ -731,18 +723,17 @@ def run(
     wall = time.perf_counter() - t0
 
     nd = b.directions
-    k = int(vol["settled"].sum())
-    n = b.samples
-    box = ball_volume(dim, b.distance_max)
-    scale_prod = float(np.prod(p.space.scale))
-    frac = k / n
-    ray_frac = float(
-        np.mean((np.minimum(found["s_star"][:nd], b.distance_max) / b.distance_max) ** dim)
+    volume = _volume_summary(vol, found["s_star"][:nd], dim, b.distance_max, p.space.scale)
+    lyapunov_ = _lyapunov_summary(
+        lyap,
+        v0,
+        vol,
+        pool_v0.size,
+        volume,
+        sublevel_radius(p64, u[:nd], lyap["level"], b.distance_max),
+        b.distance_max,
+        dim,
     )
-    lyap_k = int(np.sum(v0 <= lyap["level"])) if lyap["level"] is not None else 0
-    lyap_frac = lyap_k / n
-    r_c = sublevel_radius(p64, u[:nd], lyap["level"], b.distance_max)
-    lyap_ray = float(np.mean((r_c / b.distance_max) ** dim))
     rows = _per_direction(u, found, conf, p.space, b.distance_max, b.confirm_margin)
     summary = {
         "settings": config.summary_settings(
@@ -759,45 +750,14 @@ def run(
         ),
         "directions": _directions_summary(found, conf, rows, nd),
         "section_rays": rows[nd:],
-        "volume": {
-            "samples": n,
-            "settled": k,
-            "fraction": frac,
-            "fraction_ci95": list(binomial_interval(k, n)),
-            "search_ball_volume_scaled": box,
-            "volume_scaled": frac * box,
-            "volume_scaled_ci95": [x * box for x in binomial_interval(k, n)],
-            "scale_product": scale_prod,
-            "ray_fraction": ray_frac,
-        },
-        "lyapunov": {
-            **lyap,
-            "simulated_starts": int(pool_v0.size),
-            "samples_below_level": lyap_k,
-            "fraction": lyap_frac,
-            "fraction_ci95": list(binomial_interval(lyap_k, n)),
-            "ratio_to_basin": lyap_frac / frac if k else None,
-            "ray_fraction": lyap_ray,
-            "ray_ratio_to_basin": lyap_ray / ray_frac if ray_frac > 0 else None,
-            "sublevel_radius_range": [float(r_c.min()), float(r_c.max())],
-            "samples_with_v_rise": int((vol["v_increase_count"] > 0).sum()),
-            "settled_with_v_rise": int((vol["settled"] & (vol["v_increase_count"] > 0)).sum()),
-        },
+        "volume": volume,
+        "lyapunov": lyapunov_,
         "wall_time_s": wall,
         "peak_rss_mb": results.peak_rss_mb(),
         "metadata": results.run_metadata(cfg, b.seed, dtype),
     }
     arrays = {
-        "directions": u,
-        "lo": found["lo"],
-        "hi": found["hi"],
-        "s_star": found["s_star"],
-        "throughout": found["throughout"],
-        "confirmed": conf["confirmed"],
-        "search_s_star": found["search_s_star"],
-        "non_monotone": conf["non_monotone"],
-        "research_rounds": conf["research_rounds"],
-        "scanned": conf["scanned"],
+        **_direction_arrays(u, found, conf),
         "sample_u": u_v,
         "sample_s": s_v,
         "sample_settled": vol["settled"],
@@ -816,6 +776,79 @@ def run(
     }
     _write(out, summary, arrays, nd, figures)
     return summary
+
+
+def _lyapunov_pool(rounds, small, s_ly, u, vol, sec, samples, grid):
+    """Every start simulated, for the Lyapunov level: the search's ``rounds``, the ``small``
+    rounds at the distances ``s_ly`` along the directions ``u`` (they reach the small starts
+    that uniform samples of a 12-D ball almost never do), the uniform ``samples`` (u, s) and
+    the section's ``grid`` (u, s); returns their (u, s) and whether each settled with V never
+    rising."""
+    rounds = rounds + [
+        dict(e, s=np.full(u.shape[0], sk)) for e, sk in zip(small, s_ly, strict=True)
+    ]
+    pool_u = np.concatenate([u] * len(rounds) + [samples[0], grid[0]])
+    pool_s = np.concatenate([r["s"] for r in rounds] + [samples[1], grid[1]])
+    good = [r["settled"] & (r["v_increase_count"] == 0) for r in [*rounds, vol, sec]]
+    return pool_u, pool_s, np.concatenate(good)
+
+
+def _direction_arrays(u, found, conf) -> dict:
+    """basin.npz's arrays of the directions (the section's rays after the drawn ones)."""
+    return {
+        "directions": u,
+        "lo": found["lo"],
+        "hi": found["hi"],
+        "s_star": found["s_star"],
+        "throughout": found["throughout"],
+        "confirmed": conf["confirmed"],
+        "search_s_star": found["search_s_star"],
+        "non_monotone": conf["non_monotone"],
+        "research_rounds": conf["research_rounds"],
+        "scanned": conf["scanned"],
+    }
+
+
+def _volume_summary(vol: dict, s_star: np.ndarray, dim: int, s_max: float, scale) -> dict:
+    """basin.json's ``volume``: the settled fraction of the uniform samples ``vol`` with its
+    exact interval, in scaled units of the search ball, and ``ray_fraction`` (the mean of
+    ``(s*/s_max)^dim`` over the directions' ``s_star``)."""
+    k, n = int(vol["settled"].sum()), int(vol["settled"].size)
+    box = ball_volume(dim, s_max)
+    return {
+        "samples": n,
+        "settled": k,
+        "fraction": k / n,
+        "fraction_ci95": list(binomial_interval(k, n)),
+        "search_ball_volume_scaled": box,
+        "volume_scaled": k / n * box,
+        "volume_scaled_ci95": [x * box for x in binomial_interval(k, n)],
+        "scale_product": float(np.prod(scale)),
+        "ray_fraction": float(np.mean((np.minimum(s_star, s_max) / s_max) ** dim)),
+    }
+
+
+def _lyapunov_summary(lyap, v0, vol, simulated, volume, r_c, s_max, dim) -> dict:
+    """basin.json's ``lyapunov``: the level ``lyap`` (:func:`lyapunov_level`) over
+    ``simulated`` starts, the uniform samples below it (their ``v0``) against the basin's
+    ``volume``, and the sublevel set's radius ``r_c`` along each direction."""
+    n, k = int(vol["settled"].size), volume["settled"]
+    lyap_k = int(np.sum(v0 <= lyap["level"])) if lyap["level"] is not None else 0
+    lyap_ray = float(np.mean((r_c / s_max) ** dim))
+    ray_frac = volume["ray_fraction"]
+    return {
+        **lyap,
+        "simulated_starts": int(simulated),
+        "samples_below_level": lyap_k,
+        "fraction": lyap_k / n,
+        "fraction_ci95": list(binomial_interval(lyap_k, n)),
+        "ratio_to_basin": lyap_k / n / volume["fraction"] if k else None,
+        "ray_fraction": lyap_ray,
+        "ray_ratio_to_basin": lyap_ray / ray_frac if ray_frac > 0 else None,
+        "sublevel_radius_range": [float(r_c.min()), float(r_c.max())],
+        "samples_with_v_rise": int((vol["v_increase_count"] > 0).sum()),
+        "settled_with_v_rise": int((vol["settled"] & (vol["v_increase_count"] > 0)).sum()),
+    }
 
 
 def _directions_summary(found: dict, conf: dict, rows: list, nd: int) -> dict:
