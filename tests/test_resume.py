@@ -13,6 +13,7 @@ import json
 import re
 from pathlib import Path
 
+import holding
 import jax
 import montecarlo_files
 import numpy as np
@@ -406,21 +407,18 @@ def _compiling(fn):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [*tuning_cases.METHODS, *tuning_cases.WORST])
 def test_every_method_resumes_after_sigkill_to_the_uninterrupted_results(tmp_path, name):
-    """A run of the method killed (SIGKILL) after its second checkpoint's npz reached the disk
-    and before its readable copy did, then resumed from what the kill left: its result, history
-    and final checkpoint equal the uninterrupted run's bit for bit, and the resumed run (in the
-    same process) compiles next to nothing: its state comes back as the programs saw it (a
-    leaf restored committed to a device where the run's was not made the min-max run compile
-    its steps again, 30 s)."""
-    import subprocess
-    import sys
-
+    """A run of the method stopped after its second checkpoint's npz reached the disk and before
+    its readable copy did, then resumed from what a SIGKILL there leaves (the files on disk then,
+    ``holding.snapshot_at``; a real process is killed so by the command's test below and by the
+    Monte-Carlo ones above): its result, history and final checkpoint equal the uninterrupted
+    run's bit for bit, and the resumed run (in the same process) compiles next to nothing: its
+    state comes back as the programs saw it (a leaf restored committed to a device where the
+    run's was not made the min-max run compile its steps again, 30 s). The stopped run writes
+    into a folder of its own, which the resumed run never reads."""
     full = tuning_cases.run_method(name, tmp_path / "full")
     cut = tmp_path / "cut"
-    proc = subprocess.Popen(
-        [sys.executable, str(CASES), name, str(cut), "2"], stderr=subprocess.PIPE
-    )
-    _kill_when(proc, cut / "held")
+    with holding.snapshot_at(2, cut):
+        tuning_cases.run_method(name, tmp_path / "stopped")
     record, _ = _checkpoint(cut)
     readable = json.loads((cut / "checkpoint.json").read_text())
     assert readable["iteration"] < record["iteration"]  # the kill fell between the two files

@@ -1,11 +1,7 @@
-"""The tuning tests' small problems and one run of each method on them, shared by the tests and
-by the subprocess that ``test_resume.py`` kills (``python tests/tuning_cases.py METHOD DIR N``
-runs METHOD into DIR and holds, never to finish, at the N-th write of ``checkpoint.json``)."""
+"""The tuning tests' small problems and one run of each method on them, shared by the tests
+(``test_resume.py`` stops each run at a checkpoint write and resumes it)."""
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import jax
 
@@ -106,11 +102,3 @@ def run_method(name: str, out=None, resume: bool = False, callback=None, **over)
         resume=resume,
         callback=callback,
     )
-
-
-if __name__ == "__main__":
-    method, folder, hold = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
-    from holding import hold_at
-
-    hold_at(hold)
-    run_method(method, folder)
