@@ -93,3 +93,10 @@ def simulate(
     x0 = (jnp.asarray(eta0), jnp.asarray(nu0))
     _, (eta, nu) = jax.lax.scan(interval, x0, (tau, dt))
     return jnp.concatenate([x0[0][None], eta]), jnp.concatenate([x0[1][None], nu])
+
+
+#: :func:`simulate` compiled, ``substeps`` and ``reverse`` static: one program per shape for
+#: every caller, traced once (a ``jax.jit`` made at each call traced the run again every time).
+#: The one-off runs (a design played, a held-out log) take ``reverse=True``, the stage loop,
+#: whose program compiles in a fraction of the time of the written-out stages.
+simulate_jit = jax.jit(simulate, static_argnums=(5, 6))

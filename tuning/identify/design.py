@@ -63,14 +63,14 @@ def play(vehicle, t, tau, eta0=None, substeps: int = 4, dtype=jnp.float64):
     """The exact motion (eta, nu), (n, 6) each, of ``vehicle`` from rest at ``eta0`` (6,)
     under the force ``tau`` (n, 6) held over each interval of ``t`` (n,)."""
     eta0 = np.zeros(6) if eta0 is None else eta0
-    sim = jax.jit(open_loop.simulate, static_argnums=5)
-    eta, nu = sim(
+    eta, nu = open_loop.simulate_jit(
         vehicle,
         jnp.asarray(eta0, dtype),
         jnp.zeros(6, dtype),
         jnp.asarray(tau[:-1], dtype),
         jnp.asarray(np.diff(t), dtype),
         substeps,
+        True,
     )
     return np.asarray(eta, np.float64), np.asarray(nu, np.float64)
 

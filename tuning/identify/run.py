@@ -232,7 +232,6 @@ def holdout_errors(problem: prob.Problem, values: list, logs) -> list[list[dict]
     set, one entry per log."""
     dtype = problem.s0.dtype
     out = [[] for _ in values]
-    sim = jax.jit(open_loop.simulate, static_argnums=5)
     steps = {}
     for log in logs:
         short = _window(log, problem.settings.holdout_init_s)
@@ -259,13 +258,14 @@ def holdout_errors(problem: prob.Problem, values: list, logs) -> list[list[dict]
                 gains = mdl.thrust_gains(problem.model, v)
                 tau = (f * gains) @ jnp.asarray(problem.allocation, dtype).T
             veh = mdl.apply(problem.model, v)
-            eta, _ = sim(
+            eta, _ = open_loop.simulate_jit(
                 veh,
                 s[:6],
                 s[6:],
                 tau[:-1],
                 jnp.asarray(np.diff(log.t), dtype),
                 problem.settings.substeps,
+                True,
             )
             err = np.asarray(eta, np.float64) - log.eta
             out[k].append(
