@@ -55,6 +55,7 @@ FULL = {
         "N_LOGS": "5",
         "DURATION_S": "60.0",
         "DESIGN": "True",
+        "PATIENCE": "10",
         "TUNE_ITERATIONS": "20",
         "TUNE_HORIZON": "25.0",
         "MC_N": "1000",
