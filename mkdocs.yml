@@ -83,6 +83,7 @@ nav:
           - auvjax.actuators: api/actuators.md
           - auvjax.sensing: api/sensing.md
           - auvjax.currents: api/currents.md
+          - auvjax.disturbances: api/disturbances.md
           - auvjax.mismatch: api/mismatch.md
           - auvjax.compensation: api/compensation.md
           - auvjax.closed_loop: api/closed_loop.md

@@ -6,10 +6,12 @@ mismatch says otherwise). Integration lives in ``integrators``; this module neve
 
 Optional realistic conditions, all off (None) by default, in which case the code path is exactly
 the ideal one of the paper: ``System.actuator`` (saturation, thrusters, lag; ``actuators``),
-``System.sensor`` (noisy, slow pose measurement; ``sensing``) and ``System.current`` (ocean
-current; ``currents``). Their state rides along in ``State``: ``thrust`` (continuous, integrated
-with the rest: the thruster lag) and ``held`` (discrete, updated by the rollout between steps and
-constant within one: the held measurement, the current and the member's PRNG key).
+``System.sensor`` (noisy, slow pose measurement; ``sensing``), ``System.current`` (ocean
+current; ``currents``) and ``System.disturbance`` (a current profile and a body wrench over
+time, unknown to the controller; ``disturbances``). Their state rides along in ``State``:
+``thrust`` (continuous, integrated with the rest: the thruster lag) and ``held`` (discrete,
+updated by the rollout between steps and constant within one: the held measurement, the current
+and the member's PRNG key); the disturbance is a function of the time :func:`rhs` is given.
 """
 
 from __future__ import annotations
@@ -21,11 +23,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import actuators, compensation, controller, currents, dynamics, kinematics
+from auvjax import actuators, compensation, controller, currents, disturbances, dynamics, kinematics
 from auvjax.actuators import Actuator
 from auvjax.controller import Controller
 from auvjax.currents import Current
-from auvjax.layout import block, fence
+from auvjax.disturbances import Disturbance
+from auvjax.layout import block, columns, fence
 from auvjax.sensing import Sensor
 from auvjax.vehicle import Vehicle
 
@@ -77,7 +80,8 @@ class System:
     g(eta) is compensated; differs from the plant under model mismatch).  attitude (static):
     "euler" (the plant integrates the Euler angles, the paper's model) or "quaternion"
     (the plant integrates a unit quaternion; the controller reads the Euler angles derived
-    from it), see ``kinematics.ATTITUDES``.
+    from it), see ``kinematics.ATTITUDES``.  disturbance: a :class:`Disturbance` over time
+    (None: none), evaluated at the time :func:`rhs` is given.
     """
 
     plant: Vehicle
@@ -87,6 +91,7 @@ class System:
     sensor: Sensor | None = None
     current: Current | None = None
     attitude: str = dataclasses.field(default="euler", metadata=dict(static=True))
+    disturbance: Disturbance | None = None
 
 
 def make_system(
@@ -98,15 +103,23 @@ def make_system(
     sensor: Sensor | None = None,
     current: Current | None = None,
     attitude: kinematics.Attitude = "euler",
+    disturbance: Disturbance | None = None,
 ) -> System:
     """Closed loop of ``plant`` under ``ctrl``; ``model`` defaults to the plant (exact g(eta));
-    ``attitude``: see :class:`System`."""
+    ``attitude``, ``disturbance``: see :class:`System`."""
     if attitude not in kinematics.ATTITUDES:
         raise ValueError(
             f"attitude: unknown value {attitude!r} (expected one of {kinematics.ATTITUDES})"
         )
     return System(
-        plant, ctrl, plant if model is None else model, actuator, sensor, current, attitude
+        plant,
+        ctrl,
+        plant if model is None else model,
+        actuator,
+        sensor,
+        current,
+        attitude,
+        disturbance,
     )
 
 
@@ -135,8 +148,8 @@ def needs_held(system: System) -> bool:
 
 
 def is_ideal(system: System) -> bool:
-    """True for the paper's closed loop: no actuator, sensor or current."""
-    return system.actuator is None and not needs_held(system)
+    """True for the paper's closed loop: no actuator, sensor, current or disturbance."""
+    return system.actuator is None and not needs_held(system) and system.disturbance is None
 
 
 def initial_state(
@@ -191,7 +204,11 @@ def with_keys(x: State, keys: jax.Array) -> State:
 
 
 def rhs(
-    system: System, x: State, terms: dynamics.InertiaTerms | None = None, token=None
+    system: System,
+    x: State,
+    terms: dynamics.InertiaTerms | None = None,
+    token=None,
+    t: jax.Array | None = None,
 ) -> tuple[State, jax.Array]:
     """(x', tau): the closed loop's time derivative and the force (6,) acting at x.
 
@@ -205,9 +222,15 @@ def rhs(
     (attitude sines and cosines, feedback and control forces, net force, the derivative)
     computed once per evaluation on CPU (:func:`auvjax.layout.fence`); None leaves the fusion
     to XLA.
+
+    ``t`` () s: the time the disturbance is evaluated at (``System.disturbance``; the rollout
+    passes the step's start, a zero-order hold); its wrench adds to the force on the body, its
+    current to the current, and the returned ``tau`` stays the actuator's force.
     """
     if needs_held(system) and x.held is None:
         raise ValueError("state: this closed loop needs State.held (use initial_state)")
+    if system.disturbance is not None and t is None:
+        raise ValueError("t: this closed loop has a disturbance over time, which needs the time")
     terms = dynamics.inertia_terms(system.plant) if terms is None else terms
     quaternion = system.attitude == "quaternion"
     if quaternion:
@@ -226,11 +249,16 @@ def rhs(
         system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token, xc=x.comp
     )
     tau, thrust_dot = actuators.apply(system.actuator, tau_cmd, x.thrust)
-    if system.current is None:
-        net = dynamics.net_force(system.plant, x.eta, x.nu, tau, terms=terms, tr=tr, token=token)
+    force, v_c = tau, None if system.current is None else x.held.current
+    if system.disturbance is not None:
+        v_d, w_d = disturbances.evaluate(system.disturbance, t)
+        force = tau + columns(w_d, tau)
+        v_c = columns(v_d, tau) if v_c is None else v_c + columns(v_d, v_c)
+    if v_c is None:
+        net = dynamics.net_force(system.plant, x.eta, x.nu, force, terms=terms, tr=tr, token=token)
     else:
-        nu_c = currents.body_velocity(x.eta, x.held.current, tr)
-        force = tau + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
+        nu_c = currents.body_velocity(x.eta, v_c, tr)
+        force = force + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
         net = dynamics.net_force(
             system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token
         )

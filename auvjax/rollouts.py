@@ -13,7 +13,8 @@ Discrete parts of the closed loop (``State.held``: sensor sampling with zero-ord
 draws, Gauss-Markov current increments) are updated here, between integration steps: the sensor
 samples at the start of step k, the integrator then sees the held values as constants, and the
 current advances to its value at step k + 1. Without a sensor or a current there is no ``held``
-and the step is the ideal closed loop's.
+and the step is the ideal closed loop's. A disturbance over time (``System.disturbance``) is
+evaluated at the start of step k and held over it in the same way.
 
 A rollout also runs a whole batch at once: a state with component axis first and the batch last
 (eta (6, N), thrust (n, N), held measurement (6, N), current (3, N), PRNG keys (2, N); see
@@ -229,7 +230,10 @@ def rollout(
         # the fence token (layout.fence): the step's time, a runtime scalar that stays unbatched
         # when one-vehicle rollouts are vmapped, so every layout is fenced alike; by value in
         # the form for gradients (layout.Token)
-        return _rhs(system, x, terms, token=Token(k.astype(dt.dtype) * dt, grad_form))
+        t = k.astype(dt.dtype) * dt
+        # a disturbance over time is held at the step's start (zero-order hold)
+        held_t = {} if system.disturbance is None else {"t": t}
+        return _rhs(system, x, terms, token=Token(t, grad_form), **held_t)
 
     def advance(x, k):
         """(x with this step's measurement, x at k + 1, force at the step's start)."""

@@ -414,6 +414,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_basin.py",),
         "the basin's re-search brackets a failing start below a settling one",
     ),
+    M(
+        "disturbance_wrench_dropped",
+        "auvjax/closed_loop.py",
+        "force = tau + columns(w_d, tau)",
+        "force = tau",
+        ("tests/test_disturbances.py::test_disturbed_derivative_matches_numpy",),
+        "a disturbance's body force and moment never reach the vehicle",
+    ),
 )
 
 

@@ -278,6 +278,33 @@ class Minmax:
 
 
 @table(
+    "The worst case's disturbance over time (auvjax worst --disturbance, docs/worst-case.md"
+    "#disturbances-over-time): an NED current and a body force and moment, piecewise linear "
+    "between knots knot_dt apart over the horizon, each knot in the box +- the bounds."
+)
+class WorstDisturbance:
+    knot_dt: float = number(
+        1.25,
+        "time between the disturbance's knots, s (at least tuning.cost.dt; the knots cover "
+        "tuning.cost.t_final)",
+        positive,
+    )
+    current: tuple = vector(
+        (0.2, 0.2, 0.1),
+        "bound of each knot's NED current [N, E, D], m/s (each in [-x, x])",
+        schema.length(3),
+        nonneg,
+    )
+    wrench: tuple = vector(
+        (100.0, 100.0, 100.0, 10.0, 10.0, 10.0),
+        "bound of each knot's body force and moment [X, Y, Z, K, M, N], N and N m (each in "
+        "[-x, x]; the defaults are a tenth of tuning.cost.torque_scale's)",
+        schema.length(6),
+        nonneg,
+    )
+
+
+@table(
     "The worst-case search's requirement (auvjax worst --objective robustness, docs/worst-case.md"
     "#falsification): within t_reach, enter the [settle] tolerance ball and stay in it to the "
     "horizon's end (tuning.cost.t_final)."
@@ -290,6 +317,7 @@ class Worst:
         "objective is robustness)",
         positive,
     )
+    disturbance: WorstDisturbance = sub(WorstDisturbance)
 
 
 def _was_minmax(every: Any) -> dict:

@@ -4,10 +4,12 @@ one rollout of fixed gains.
 The searched case is a flat vector ``z`` (d,): the initial pose ``eta0`` (6,) (at rest, eps(0) =
 0), then, when searched, the NED current (3,) m/s, then the plant factors (4,) of mass and
 inertia, added mass, damping and volume (``tuning.sampling.FACTORS``, ``[tuning.perturb]``'s
-spreads: each factor in ``[1 - x, 1 + x]``, the controller's model stays nominal). The set
-(:class:`SearchSpace`) is the tuning's pose set (position offset from the target at a distance
-in ``[lo, hi]`` m, each Euler angle within ``+- angle`` rad of the target's), a box of currents
-and the box of factors;
+spreads: each factor in ``[1 - x, 1 + x]``, the controller's model stays nominal), then the
+knots (K, 9) of a disturbance over time, row by row (``auvjax.disturbances``: each knot's NED
+current and body wrench, ``[tuning.worst.disturbance]``). The set (:class:`SearchSpace`) is the
+tuning's pose set (position offset from the target at a distance in ``[lo, hi]`` m, each Euler
+angle within ``+- angle`` rad of the target's), a box of currents, the box of factors and the
+box of knots;
 :func:`project` maps any ``z`` back into it (radially for the position, clipping for the rest).
 
 Objectives of one rollout (:data:`OBJECTIVES`; all of them are computed by monitors in one scan):
@@ -50,12 +52,13 @@ import numpy as np
 from auvjax import batch, rollouts
 from auvjax.closed_loop import System, initial_state
 from auvjax.currents import Current
+from auvjax.disturbances import WIDTH, Disturbance, n_knots
 from auvjax.dynamics import restoring
 from auvjax.layout import sum_rows
 from auvjax.rollouts import Monitor, Sample
 from auvjax.sampling import poses_jax
 from tuning import cost as cost_mod, sampling
-from tuning.config import Perturb, Worst
+from tuning.config import Perturb, Worst, WorstDisturbance
 
 OBJECTIVES = ("cost", "settle", "peak_thrust", "peak_tau", "final_error", "robustness")
 #: Objectives that are minimised: the search maximises their negation.
@@ -74,13 +77,46 @@ DEFAULT_T_C = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
+class DisturbanceSet:
+    """The box of a disturbance over time (static, hashable): ``n_knots`` knots ``knot_dt`` s
+    apart, each within ``+- bound`` (9,) (the NED current, m/s, then the body force and moment,
+    N and N m; ``auvjax.disturbances``)."""
+
+    knot_dt: float
+    n_knots: int
+    bound: tuple
+
+    @property
+    def dim(self) -> int:
+        """Unknowns of the disturbance, ``n_knots * 9``."""
+        return self.n_knots * WIDTH
+
+
+def disturbance_set(table: WorstDisturbance, t_final: float, dt: float) -> DisturbanceSet:
+    """The :class:`DisturbanceSet` of ``[tuning.worst.disturbance]`` over a horizon of
+    ``t_final`` s of steps ``dt``; ValueError naming the key that is wrong."""
+    where = "tuning.worst.disturbance"
+    kd = float(table.knot_dt)
+    if not (math.isfinite(kd) and kd >= dt):
+        raise ValueError(f"{where}.knot_dt: must be >= tuning.cost.dt ({dt:g} s), got {kd!r}")
+    parts = []
+    for name, n in (("current", 3), ("wrench", 6)):
+        b = np.asarray(getattr(table, name), np.float64)
+        if b.shape != (n,) or not np.all(np.isfinite(b)) or np.any(b < 0):
+            raise ValueError(f"{where}.{name}: expected {n} finite bounds >= 0, got {b.tolist()}")
+        parts.append(b)
+    return DisturbanceSet(kd, n_knots(t_final, kd), tuple(np.concatenate(parts).tolist()))
+
+
+@dataclasses.dataclass(frozen=True)
 class SearchSpace:
     """The searched set (static, hashable).
 
     eta_d: (6,) target pose.  distance: (lo, hi) of the start's distance from the target, m.
     angle: half-width of each Euler-angle offset, rad.  current_lo, current_hi: (3,) NED box of
     the current, m/s, or None (not searched).  plant: relative spreads of the plant factors, or
-    None (not searched).
+    None (not searched).  disturbance: the :class:`DisturbanceSet` of the knots of a
+    disturbance over time, or None (not searched).
     """
 
     eta_d: tuple
@@ -89,6 +125,7 @@ class SearchSpace:
     current_lo: tuple | None = None
     current_hi: tuple | None = None
     plant: Perturb | None = None
+    disturbance: DisturbanceSet | None = None
 
     @property
     def search_current(self) -> bool:
@@ -98,7 +135,8 @@ class SearchSpace:
     @property
     def dim(self) -> int:
         """Length d of the searched vector z."""
-        return 6 + 3 * self.search_current + 4 * (self.plant is not None)
+        dist = 0 if self.disturbance is None else self.disturbance.dim
+        return 6 + 3 * self.search_current + 4 * (self.plant is not None) + dist
 
     def box(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) (d,) bounds of the box part of z (the position entries are the target's
@@ -114,6 +152,10 @@ class SearchSpace:
             s = np.asarray(_spreads(self.plant))
             lo.append(1.0 - s)
             hi.append(1.0 + s)
+        if self.disturbance is not None:
+            b = np.tile(np.asarray(self.disturbance.bound, np.float64), self.disturbance.n_knots)
+            lo.append(-b)
+            hi.append(b)
         return np.concatenate(lo), np.concatenate(hi)
 
 
@@ -128,8 +170,10 @@ def make_space(
     current_lo: Sequence[float] | None = None,
     current_hi: Sequence[float] | None = None,
     plant: Perturb | None = None,
+    disturbance: DisturbanceSet | None = None,
 ) -> SearchSpace:
-    """Validated :class:`SearchSpace`; ValueError naming the bound that is wrong."""
+    """Validated :class:`SearchSpace` (``disturbance``: from :func:`disturbance_set`);
+    ValueError naming the bound that is wrong."""
     dlo, dhi = (float(v) for v in distance)
     if not (0 <= dlo <= dhi) or not math.isfinite(dhi):
         raise ValueError(f"tuning.poses.distance: expected 0 <= lo <= hi, got {[dlo, dhi]}")
@@ -152,7 +196,13 @@ def make_space(
             )
         current_lo, current_hi = tuple(lo.tolist()), tuple(hi.tolist())
     return SearchSpace(
-        tuple(float(v) for v in eta_d), (dlo, dhi), float(angle), current_lo, current_hi, plant
+        tuple(float(v) for v in eta_d),
+        (dlo, dhi),
+        float(angle),
+        current_lo,
+        current_hi,
+        plant,
+        disturbance,
     )
 
 
@@ -415,7 +465,7 @@ def noise_key(problem: Problem) -> jax.Array:
 
 
 def system_of(problem: Problem, z: jax.Array, system: System | None = None) -> System:
-    """The closed loop of one case z (d,): its current and plant factors applied."""
+    """The closed loop of one case z (d,): its current, plant factors and disturbance applied."""
     sys = problem.system if system is None else system
     sp = problem.space
     i = 6
@@ -431,6 +481,10 @@ def system_of(problem: Problem, z: jax.Array, system: System | None = None) -> S
         i += 3
     if sp.plant is not None:
         sys = dataclasses.replace(sys, plant=sampling.perturbed_plant(sys.plant, z[i : i + 4]))
+        i += 4
+    if sp.disturbance is not None:
+        knots = z[i : i + sp.disturbance.dim].reshape(sp.disturbance.n_knots, WIDTH)
+        sys = dataclasses.replace(sys, disturbance=Disturbance(knots, sp.disturbance.knot_dt))
     return sys
 
 
@@ -441,7 +495,7 @@ def values(
     for reverse mode (checkpointed segments of ``cs.segment`` steps). ``system``: the closed
     loop to use instead of ``problem.system`` (the same structure; min-max tuning passes the
     gains being tuned). One shared closed loop runs as one batch-last rollout; a searched
-    current or plant as a ``vmap`` of one-vehicle rollouts."""
+    current, plant or disturbance as a ``vmap`` of one-vehicle rollouts."""
     cs = problem.cs
     key = noise_key(problem)
     base = problem.system if system is None else system
@@ -611,7 +665,8 @@ def margin_np(eb: np.ndarray, pos_tol: float, ang_tol: float) -> np.ndarray:
 
 
 def case_dict(problem: Problem, z: np.ndarray) -> dict:
-    """The case z (d,) as named entries: eta0 (6,), and current (3,) and plant factors when
+    """The case z (d,) as named entries: eta0 (6,), and current (3,), plant factors and the
+    disturbance (``knot_dt`` and ``knots`` (K, 9): NED current, body force and moment) when
     searched."""
     z = np.asarray(z, np.float64)
     out = {"eta0": z[:6].tolist()}
@@ -621,4 +676,9 @@ def case_dict(problem: Problem, z: np.ndarray) -> dict:
         i += 3
     if problem.space.plant is not None:
         out["plant"] = dict(zip(sampling.FACTORS, z[i : i + 4].tolist(), strict=True))
+        i += 4
+    dist = problem.space.disturbance
+    if dist is not None:
+        knots = z[i : i + dist.dim].reshape(dist.n_knots, WIDTH)
+        out["disturbance"] = {"knot_dt": dist.knot_dt, "knots": knots.tolist()}
     return out

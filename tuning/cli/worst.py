@@ -9,7 +9,8 @@ or ``--set controller.k_d=...``). Each method's search keeps its checkpoint in `
 and ``--resume`` continues them. Writes into ``--out DIR``:
 
 * ``worst.json``: run metadata; the objective, budget and set; per method
-  ``methods.<name>.worst_cost``, ``.eta0`` (and ``.current``, ``.plant`` when searched),
+  ``methods.<name>.worst_cost``, ``.eta0`` (and ``.current``, ``.plant``, ``.disturbance``
+  when searched),
   ``.rollouts``, ``.wall_s``, every objective at the case (``.values``), the re-simulated
   objective (``.resimulated``, ``.rel_diff``) and the worst-found-vs-budget ``.curve``;
 * ``worst_curve.png``: those curves.
@@ -107,6 +108,12 @@ def register(subparsers) -> None:
         help="search the plant too: mass, added mass, damping and volume within [tuning.perturb]",
     )
     p.add_argument(
+        "--disturbance",
+        action="store_true",
+        help="search a disturbance over time too: an NED current and a body force and moment, "
+        "piecewise linear between knots, each knot in the box of [tuning.worst.disturbance]",
+    )
+    p.add_argument(
         "--resume", action="store_true", help="continue each method's search from DIR/<method>/"
     )
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the one noise draw")
@@ -161,6 +168,10 @@ def problem_from_args(args: argparse.Namespace):
     dtype = scenario.dtype_of(cfg, bool(getattr(args, "x64", False)))
     system = scenario.build_system(cfg, dtype)
     settings = cfg.tuning
+    cs = cost.settings_of(settings.cost, cfg.settle, cfg.sim)
+    dist = None
+    if getattr(args, "disturbance", False):
+        dist = worst.disturbance_set(settings.worst.disturbance, cs.n_steps * cs.dt, cs.dt)
     space = worst.make_space(
         cfg.target.eta_d,
         settings.poses.distance,
@@ -168,8 +179,8 @@ def problem_from_args(args: argparse.Namespace):
         args.current_lo,
         args.current_hi,
         settings.perturb if args.search_plant else None,
+        dist,
     )
-    cs = cost.settings_of(settings.cost, cfg.settle, cfg.sim)
     problem = worst.make_problem(
         system, cs, args.objective, space, args.noise_seed, settings.worst.t_reach
     )
@@ -245,6 +256,7 @@ def _summary(cfg, dtype, args, problem, entries: dict) -> dict:
             current_lo=sp.current_lo,
             current_hi=sp.current_hi,
             plant=None if sp.plant is None else sp.plant,
+            disturbance=None if sp.disturbance is None else sp.disturbance,
         ),
         methods=entries,
         worst_method=pick(entries, key=lambda m: entries[m]["worst_cost"]) if entries else None,
