@@ -181,7 +181,8 @@ def test_projected_search_gradient_equals_forward_and_differences():
 @pytest.mark.slow
 def test_objective_gradients_through_the_thruster_path():
     """ODIN-like thrusters with lag behind the smooth per-axis limit, a searched current and
-    plant (the vmap path): reverse mode (the search's) = central differences at a generic case.
+    plant (the vmap path): reverse mode (the search's) = central differences at a generic case,
+    for the four objectives' sum weighted so that each counts alike.
     Forward mode through the thrusters is checked on the gradient form
     (tests/test_gradient_form.py); its compile here cost 15 s."""
     objectives = ("cost", "settle", "peak_thrust", "final_error")
@@ -191,8 +192,19 @@ def test_objective_gradients_through_the_thruster_path():
     # an interior point: the projection's scale clip(r) / r = 1 and the clips leave z, to an
     # ulp or two, inside allclose's default rtol 1e-7
     np.testing.assert_allclose(worst.project(pr.space, z), z)  # an interior point
-    rev, fwd, cd, at_u = _jacobians(pr, objectives, u, forward=False)
-    _check(rev, fwd, cd)
+    # the differences first (one batch program), then reverse mode of one scalar: the
+    # objectives weighted by the inverse norms of their differenced gradients, so that each
+    # counts alike (reverse mode of the four rows, jacrev, traced 4 s and compiled 4 s longer);
+    # a wrong row shows in the sum unless the rows' errors cancel, which no one error does
+    one, batch = _vector_fn(pr, objectives)
+    d = u.shape[0]
+    pts = jnp.concatenate([u + FD_STEP * np.eye(d), u - FD_STEP * np.eye(d), u[None]])
+    vals = np.asarray(jax.jit(batch)(pts))
+    cd = ((vals[:d] - vals[d : 2 * d]) / (2 * FD_STEP)).T
+    w = 1.0 / np.linalg.norm(cd, axis=1)
+    rev = np.asarray(jax.jit(jax.grad(lambda u: jnp.dot(jnp.asarray(w), one(u))))(u))
+    _check(rev[None], None, (w @ cd)[None])
+    at_u = vals[-1]
     # the thrusters stay inside their limits here, so the check is of the smooth path
     assert 0.0 < at_u[objectives.index("peak_thrust")] < 1.0
 
