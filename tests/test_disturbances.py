@@ -174,22 +174,26 @@ def test_gradient_in_the_knots_matches_central_differences():
         return w @ jnp.concatenate([summ.final.eta, summ.final.nu])
 
     sim = rollouts.Sim(method="euler")
-    grad = np.asarray(jax.jit(jax.grad(lambda k: final(k, sim)))(knots0))
+    # one program for the values and the gradient: the differences reuse it
+    value_and_grad = jax.jit(jax.value_and_grad(lambda k: final(k, sim)))
+    value, grad = value_and_grad(knots0)
+    grad = np.asarray(grad)
     # a knot's unit is its scale: the direction's entries in N, N m and m/s alike
     scale = np.abs(np.asarray(knots0)) + 1e-3
     d = rng.normal(size=knots0.shape) * scale
     d /= np.linalg.norm(d / scale)
-    plain = jax.jit(lambda k: final(k, sim))
-    cd = (plain(knots0 + FD_STEP * d) - plain(knots0 - FD_STEP * d)) / (2 * FD_STEP)
+    up, down = (value_and_grad(knots0 + h * d)[0] for h in (FD_STEP, -FD_STEP))
+    cd = (up - down) / (2 * FD_STEP)
     assert np.all(np.isfinite(grad)) and abs(cd) > 1e-6
     dist = disturbances.Disturbance(knots0, KNOT_DT)
     sys_d, x = dataclasses.replace(system, disturbance=dist), x0
+    f = jax.jit(closed_loop.rhs)
     for k in range(30):
-        dx, _ = closed_loop.rhs(sys_d, x, t=jnp.asarray(k * 0.02))
+        dx, _ = f(sys_d, x, t=jnp.asarray(k * 0.02))
         x = jax.tree.map(lambda a, b: a + 0.02 * b, x, dx)
     # the same float64 arithmetic grouped differently: round-off only
     by_hand = float(w @ jnp.concatenate([x.eta, x.nu]))
-    np.testing.assert_allclose(float(plain(knots0)), by_hand, rtol=1e-10)
+    np.testing.assert_allclose(float(value), by_hand, rtol=1e-10)
     assert abs(np.sum(grad * d) - cd) <= GRAD_RTOL * np.linalg.norm(grad * scale), (grad, cd)
 
 
