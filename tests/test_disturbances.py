@@ -25,6 +25,7 @@ from auvjax import (
     currents,
     disturbances,
     rollouts,
+    sharding,
     vehicle,
 )
 from tuning import cost, report, run, worst
@@ -42,7 +43,8 @@ SHORT = {"cost.t_final": 2.0, "cost.dt": 0.05, "cost.segment": 10}
 KNOT_DT = 0.5
 ROOT = Path(__file__).resolve().parents[1]
 #: Rollouts (float64, 40 steps of 0.05 s from GOLDEN_ETA0) of the scenarios below, written by the
-#: code of commit 090495c, before ``System.disturbance`` existed.
+#: code of commit 090495c, before ``System.disturbance`` existed, with the JAX version and the
+#: vector width that wrote them.
 GOLDEN = ROOT / "tests" / "data" / "disturbance_free_rollouts.npz"
 GOLDEN_SCENARIOS = {
     "ideal": {},
@@ -134,14 +136,27 @@ def test_disturbed_derivative_matches_numpy(remus_params, with_current):
 
 
 def test_no_disturbance_is_bit_for_bit_the_code_before_it():
+    """Bit for bit where the stored runs' JAX and vector width (``sharding.cpu_vector_width``,
+    asked of XLA at import) are this one's; under another, to a stated rounding bound, never
+    skipped."""
     stored = np.load(GOLDEN)
+    same = str(stored["jax_version"]) == jax.__version__ and int(stored["vector_width"]) == (
+        sharding.cpu_vector_width() or 0
+    )
     for name, sections in GOLDEN_SCENARIOS.items():
         system = scenario.build_system(scenario.load_config(sections))
         assert system.disturbance is None
         x0 = closed_loop.initial_state(system, jnp.asarray(GOLDEN_ETA0))
         traj, _ = rollouts.rollout(system, x0, 0.05, 40)
         for f in ("eta", "nu", "tau"):
-            np.testing.assert_array_equal(np.asarray(getattr(traj, f)), stored[f"{name}_{f}"])
+            got, ref_ = np.asarray(getattr(traj, f)), stored[f"{name}_{f}"]
+            if same:
+                np.testing.assert_array_equal(got, ref_, err_msg=f)
+            else:
+                # another compiler or vector width may fuse and order the float64 operations
+                # differently: a few thousand ulps over the 40 steps, relative to the scale
+                scale = float(np.max(np.abs(ref_)))
+                np.testing.assert_allclose(got, ref_, rtol=1e-12, atol=1e-12 * scale, err_msg=f)
 
 
 def _problem(dtype=jnp.float64, objective="cost"):
