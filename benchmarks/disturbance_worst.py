@@ -40,9 +40,11 @@ RESULTS = ROOT / "benchmarks" / "results" / "disturbance_worst"
 #: Wall budget of each method's run, s: CMA-ES's 60 s is the reference; the gradient is asked to
 #: match it in a fifth of that, so half of it shows whether and when it does.
 WALL = {"cmaes": 60.0, "gradient": 30.0, "random": 60.0}
-#: Cases per call: CMA-ES's population, random search's batch, the gradient's starts.
+#: Cases per call: CMA-ES's population, random search's batch, the gradient's starts (16 starts
+#: ended below CMA-ES's 60-s worst on one seed of three, 64 above it on all three:
+#: docs/worst-case.md#disturbances-over-time; ``--starts``).
 BATCH = {"cmaes": 16, "random": 64}
-STARTS = 16
+STARTS = 64
 #: The gradient's calls (its cosine schedule's length); the others run until their budget ends.
 GRADIENT_CALLS = 64
 OPEN_ENDED_CALLS = 100_000
@@ -66,7 +68,7 @@ def _problem():
     return worst_cli.problem_from_args(args)
 
 
-def one(method: str, seed: int, wall: float, spawned: float, out: Path) -> None:
+def one(method: str, seed: int, wall: float, spawned: float, out: Path, starts: int) -> None:
     """One method's run in this (cold) process; ``spawned``: the parent's clock at its start."""
     from auvjax.sharding import configure_host_devices
 
@@ -75,9 +77,9 @@ def one(method: str, seed: int, wall: float, spawned: float, out: Path) -> None:
     from tuning.methods import worst as worst_methods
 
     cfg, dtype, problem = _problem()
-    batch = BATCH.get(method, STARTS)
+    batch = BATCH.get(method, starts)
     calls = GRADIENT_CALLS if method == "gradient" else OPEN_ENDED_CALLS
-    opts = worst_methods.Options(batch=batch, seed=seed, starts=STARTS)
+    opts = worst_methods.Options(batch=batch, seed=seed, starts=starts)
     plan, n_calls = worst_methods.build(problem, method, calls * batch, opts)
     t_loop = time.time() - spawned
     res = loop.run(
@@ -114,7 +116,9 @@ def one(method: str, seed: int, wall: float, spawned: float, out: Path) -> None:
     out.write_text(json.dumps(record))
 
 
-def _fresh(method: str, seed: int, wall: float, cache: str | None = None) -> dict:
+def _fresh(
+    method: str, seed: int, wall: float, cache: str | None = None, starts: int = STARTS
+) -> dict:
     """One run in a fresh process: cold (``cache`` None) or reading the cache folder ``cache``."""
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "run.json"
@@ -127,6 +131,7 @@ def _fresh(method: str, seed: int, wall: float, cache: str | None = None) -> dic
             )
         spawned = repr(time.time())
         argv = [sys.executable, __file__, "one", method, str(seed), str(wall), spawned, str(path)]
+        argv.append(str(starts))
         subprocess.run(argv, check=True, env=env)
         return json.loads(path.read_text())
 
@@ -188,14 +193,15 @@ def summarise(runs: list[dict], seeds) -> dict:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "one":
-        _, method, seed, wall, spawned, out = argv
-        one(method, int(seed), float(wall), float(spawned), Path(out))
+        _, method, seed, wall, spawned, out, starts = argv
+        one(method, int(seed), float(wall), float(spawned), Path(out), int(starts))
         return 0
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--wall", nargs="*", default=[], metavar="METHOD=S", help="budgets, s")
     p.add_argument("--methods", nargs="+", default=list(WALL), choices=list(WALL))
     p.add_argument("--warm", action="store_true", help="programs from a filled cache")
+    p.add_argument("--starts", type=int, default=STARTS, help="the gradient's starts")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     out = a.out or RESULTS / ("disturbance-worst-warm.json" if a.warm else "disturbance-worst.json")
@@ -207,12 +213,12 @@ def main(argv=None) -> int:
 
     cache = tempfile.mkdtemp(prefix="disturbance-worst-cache-") if a.warm else None
     for m in a.methods if a.warm else ():
-        _fresh(m, a.seeds[0], 0.0, cache)  # one call of each program, untimed: fills the cache
+        _fresh(m, a.seeds[0], 0.0, cache, a.starts)  # one call of each program, untimed: fills it
     load0 = [round(v, 2) for v in os.getloadavg()]
     runs = []
     for seed in a.seeds:
         for m in a.methods:
-            r = _fresh(m, seed, wall[m], cache)
+            r = _fresh(m, seed, wall[m], cache, a.starts)
             r["load"] = [round(v, 2) for v in os.getloadavg()]
             runs.append(r)
             print(
@@ -229,6 +235,7 @@ def main(argv=None) -> int:
         if r is not top:
             del r["case"]
     meta = run_metadata(None, None, "float32") | {"load_start": load0, "warm": a.warm}
+    meta["gradient_starts"] = a.starts
     meta["load_end"] = [round(v, 2) for v in os.getloadavg()]
     if cache is not None:
         shutil.rmtree(cache, ignore_errors=True)

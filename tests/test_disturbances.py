@@ -6,6 +6,7 @@ the field existed, bit for bit; the worst disturbance found re-simulates to its 
 bad bounds get one line naming the key."""
 
 import dataclasses
+import os
 import tomllib
 from importlib import metadata
 from pathlib import Path
@@ -135,14 +136,21 @@ def test_disturbed_derivative_matches_numpy(remus_params, with_current):
         closed_loop.rhs(system, x)
 
 
+def _vector_width() -> int:
+    """The vector width XLA was asked for: the user's ``XLA_FLAGS``' where they name one (then
+    ``import auvjax`` leaves it), else the CPU's (``sharding.cpu_vector_width``); 0: XLA's own."""
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        if flag.startswith("--xla_cpu_prefer_vector_width="):
+            return int(flag.split("=", 1)[1])
+    return sharding.cpu_vector_width() or 0
+
+
 def test_no_disturbance_is_bit_for_bit_the_code_before_it():
-    """Bit for bit where the stored runs' JAX and vector width (``sharding.cpu_vector_width``,
-    asked of XLA at import) are this one's; under another, to a stated rounding bound, never
-    skipped."""
+    """Bit for bit where the stored runs' JAX and vector width (:func:`_vector_width`) are this
+    one's; under another, to a stated rounding bound, never skipped."""
     stored = np.load(GOLDEN)
-    same = str(stored["jax_version"]) == jax.__version__ and int(stored["vector_width"]) == (
-        sharding.cpu_vector_width() or 0
-    )
+    same = str(stored["jax_version"]) == jax.__version__
+    same = same and int(stored["vector_width"]) == _vector_width()
     for name, sections in GOLDEN_SCENARIOS.items():
         system = scenario.build_system(scenario.load_config(sections))
         assert system.disturbance is None
