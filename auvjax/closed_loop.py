@@ -203,6 +203,24 @@ def with_keys(x: State, keys: jax.Array) -> State:
     return x._replace(held=x.held._replace(key=jnp.asarray(keys, jnp.uint32)))
 
 
+def _net_force(system: System, x: State, tau, terms, tr, token, t) -> jax.Array:
+    """The net force of :func:`rhs` on the plant: the actuator's ``tau``, the disturbance's
+    wrench at ``t`` and the current (the held one plus the disturbance's) through the relative
+    velocity and the rotation of the body frame."""
+    force, v_c = tau, None if system.current is None else x.held.current
+    if system.disturbance is not None:
+        v_d, w_d = disturbances.evaluate(system.disturbance, t)
+        force = tau + columns(w_d, tau)
+        v_c = columns(v_d, tau) if v_c is None else v_c + columns(v_d, v_c)
+    if v_c is None:
+        return dynamics.net_force(system.plant, x.eta, x.nu, force, terms=terms, tr=tr, token=token)
+    nu_c = currents.body_velocity(x.eta, v_c, tr)
+    force = force + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
+    return dynamics.net_force(
+        system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token
+    )
+
+
 def rhs(
     system: System,
     x: State,
@@ -249,19 +267,7 @@ def rhs(
         system.ctrl, system.model, eta_m, x.zf, nu=nu_m, tr=tr_m, token=token, xc=x.comp
     )
     tau, thrust_dot = actuators.apply(system.actuator, tau_cmd, x.thrust)
-    force, v_c = tau, None if system.current is None else x.held.current
-    if system.disturbance is not None:
-        v_d, w_d = disturbances.evaluate(system.disturbance, t)
-        force = tau + columns(w_d, tau)
-        v_c = columns(v_d, tau) if v_c is None else v_c + columns(v_d, v_c)
-    if v_c is None:
-        net = dynamics.net_force(system.plant, x.eta, x.nu, force, terms=terms, tr=tr, token=token)
-    else:
-        nu_c = currents.body_velocity(x.eta, v_c, tr)
-        force = force + currents.rotation_force(system.plant.m_a, x.nu, nu_c)
-        net = dynamics.net_force(
-            system.plant, x.eta, x.nu, force, nu_c=nu_c, terms=terms, tr=tr, token=token
-        )
+    net = _net_force(system, x, tau, terms, tr, token, t)
 
     # every fence above stands alone (none inside another's function): nested conditionals
     # multiplied the work of tracing and differentiating the program
