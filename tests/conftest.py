@@ -87,6 +87,25 @@ def remus_params():
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture
+def entry_points(monkeypatch):
+    """``auvjax`` commands from the entry points this tree's pyproject.toml declares (the
+    installed metadata may predate them): the tests of ``auvjax worst`` and its relatives run
+    the commands the tree registers."""
+    from importlib import metadata
+
+    from auvjax import cli
+
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
+    eps = declared[cli.ENTRY_POINT_GROUP]
+    assert eps["worst"] == "tuning.cli.worst:register"
+
+    def entry_points(group):
+        return metadata.EntryPoints(metadata.EntryPoint(n, v, group) for n, v in eps.items())
+
+    monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
+
+
 @pytest.fixture(scope="session")
 def site(tmp_path_factory) -> Path:
     """The docs site, built with ``mkdocs build --strict`` (which runs every notebook)."""

@@ -7,8 +7,6 @@ bad bounds get one line naming the key."""
 
 import dataclasses
 import os
-import tomllib
-from importlib import metadata
 from pathlib import Path
 
 import jax
@@ -55,18 +53,6 @@ GOLDEN_SCENARIOS = {
     },
 }
 GOLDEN_ETA0 = [1.5, -0.7, 1.0, 0.1, -0.05, 0.2]
-
-
-@pytest.fixture
-def entry_points(monkeypatch):
-    """``auvjax`` commands from the entry points this tree's pyproject.toml declares."""
-    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
-    eps = declared[cli.ENTRY_POINT_GROUP]
-
-    def entry_points(group):
-        return metadata.EntryPoints(metadata.EntryPoint(n, v, group) for n, v in eps.items())
-
-    monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
 
 
 def _knots(rng, k):

@@ -8,8 +8,6 @@ combinations get one line and exit status 2."""
 
 import json
 import math
-import tomllib
-from importlib import metadata
 from pathlib import Path
 
 import jax
@@ -41,18 +39,6 @@ RESIM_ATOL = 1e-4
 #: t_reach): eta0 = eta_d + offset.
 PASSING = np.array([0.01, -0.005, 0.003, 0.01, -0.01, 0.005])
 FAILING = np.array([3.0, -3.0, 2.0, 0.2, -0.15, 0.25])
-
-
-@pytest.fixture
-def entry_points(monkeypatch):
-    """``auvjax`` commands from this tree's pyproject.toml (installed metadata may predate)."""
-    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
-    eps = declared[cli.ENTRY_POINT_GROUP]
-
-    def entry_points(group):
-        return metadata.EntryPoints(metadata.EntryPoint(n, v, group) for n, v in eps.items())
-
-    monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
 
 
 def _problem(dtype=jnp.float64):

@@ -7,8 +7,6 @@ and exit status 2."""
 import argparse
 import dataclasses
 import json
-import tomllib
-from importlib import metadata
 from pathlib import Path
 
 import jax
@@ -39,20 +37,6 @@ RESIM_RTOL = 1e-4
 SHORT = {"cost.t_final": 2.0, "cost.dt": 0.05, "cost.segment": 10}
 #: The current's box of the worst.json test's search, NED m/s.
 JSON_CURRENT_LO, JSON_CURRENT_HI = [-0.2, -0.2, 0.0], [0.2, 0.2, 0.0]
-
-
-@pytest.fixture
-def entry_points(monkeypatch):
-    """``auvjax`` commands from the entry points this tree's pyproject.toml declares (the
-    installed metadata may predate them)."""
-    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
-    eps = declared[cli.ENTRY_POINT_GROUP]
-    assert eps["worst"] == "tuning.cli.worst:register"
-
-    def entry_points(group):
-        return metadata.EntryPoints(metadata.EntryPoint(n, v, group) for n, v in eps.items())
-
-    monkeypatch.setattr(cli.metadata, "entry_points", entry_points)
 
 
 def _problem(
