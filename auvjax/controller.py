@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import compensation, kinematics, regions
+from auvjax import compensation, kinematics, regions, schedules
 from auvjax.dynamics import restoring
 from auvjax.layout import block, columns, fence, rows
 from auvjax.vehicle import Vehicle
@@ -94,6 +94,8 @@ class Controller:
     printed) or "measured" (paper eq. (12) plus velocity damping, needs nu).
     comp: a :class:`auvjax.compensation.Compensation` ("integral" or "adaptive"), or None (no
     compensation: the nominal g(eta), the paper's controller).
+    schedule: a :class:`auvjax.schedules.Schedule` (K_d, K_v, Lambda, Delta as functions of the
+    pose error; its gains replace those of ``gains``), or None (constant gains).
     """
 
     gains: Gains
@@ -101,17 +103,19 @@ class Controller:
     eta_d: jax.Array
     law: str = dataclasses.field(default="passive", metadata=dict(static=True))
     comp: compensation.Compensation | None = None
+    schedule: schedules.Schedule | None = None
 
 
 def make_controller(
-    gains: Gains, region_set, eta_d, law: Law = "passive", dtype=None, comp=None
+    gains: Gains, region_set, eta_d, law: Law = "passive", dtype=None, comp=None, schedule=None
 ) -> Controller:
     """Validated :class:`Controller`.
 
     gains: :class:`Gains`.  region_set: iterable of regions (``auvjax.regions``).  eta_d: (6,)
     target NED pose, m and rad, |theta| < pi/2.  law: "passive", "printed" or "measured".
     comp: None or a :class:`auvjax.compensation.Compensation`
-    (``compensation.make_compensation``).
+    (``compensation.make_compensation``).  schedule: None or a
+    :class:`auvjax.schedules.Schedule` (``schedules.make_schedule``; not with compensation).
     """
     if law not in LAWS:
         raise ValueError(f"law: unknown control law {law!r} (expected one of {LAWS})")
@@ -121,7 +125,14 @@ def make_controller(
     dt = jnp.result_type(float) if dtype is None else dtype
     if comp is not None and not isinstance(comp, compensation.Compensation):
         raise ValueError(f"compensation: expected a Compensation or None, got {comp!r}")
-    return Controller(gains, tuple(region_set), jnp.asarray(eta_d, dt), law, comp)
+    if schedule is not None:
+        if not isinstance(schedule, schedules.Schedule):
+            raise ValueError(f"schedule: expected a Schedule or None, got {schedule!r}")
+        if comp is not None:
+            # the compensated loops' functions (W, the integral's iota) are not written for gains
+            # that vary with the state (docs/schedules.md)
+            raise ValueError("schedule: gain schedules do not combine with compensation")
+    return Controller(gains, tuple(region_set), jnp.asarray(eta_d, dt), law, comp, schedule)
 
 
 PAPER_TARGET = (8.0, 0.0, 5.0, 0.2, 0.15, 0.2)
@@ -157,19 +168,23 @@ def filtered_error(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> jax.Array
     return zf + columns(ctrl.gains.k_filt, eta) * pose_error(ctrl, eta)
 
 
+def gains_at(ctrl: Controller, eb: jax.Array) -> tuple[jax.Array, ...]:
+    """(K_d, K_v, Lambda, Delta) at the pose error ``eb`` (6, *batch), each broadcasting against
+    it: the constant gains as columns, a scheduled gain (``ctrl.schedule``) evaluated at eb."""
+    g = ctrl.gains
+    sched = {} if ctrl.schedule is None else schedules.gains_at(ctrl.schedule, eb)
+    return tuple(sched.get(n, columns(getattr(g, n), eb)) for n in schedules.SCHEDULED)
+
+
 def feedback(ctrl: Controller, eta: jax.Array, zf: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The three feedback pieces in earth/Euler coordinates: (region force u_r (3, *batch) NED,
     N; the tanh terms K_d tanh(Lambda eb) + K_v tanh(Delta eps) (6, *batch), N and N m). eta:
     (6, *batch) NED pose, m and rad; zf: (6, *batch) filter state."""
-    g = ctrl.gains
     eb = pose_error(ctrl, eta)
     eps = filtered_error(ctrl, eta, zf)
     u_r = regions.force(ctrl.regions, block(eta, 0, 3))
-
-    def c(p):
-        return columns(p, eta)
-
-    return u_r, c(g.k_d) * jnp.tanh(c(g.lam) * eb) + c(g.k_v) * jnp.tanh(c(g.delta) * eps)
+    k_d, k_v, lam, delta = gains_at(ctrl, eb)
+    return u_r, k_d * jnp.tanh(lam * eb) + k_v * jnp.tanh(delta * eps)
 
 
 def update(
@@ -238,7 +253,8 @@ def update(
         def u_fn():
             eb = pose_error(ctrl, eta)
             u_r = regions.force(ctrl.regions, block(eta, 0, 3))
-            tanh_terms = columns(g.k_d, eb) * jnp.tanh(columns(g.lam, eb) * eb)
+            k_d, _, lam, _ = gains_at(ctrl, eb)
+            tanh_terms = k_d * jnp.tanh(lam * eb)
             if integral:
                 tanh_terms = tanh_terms + xc
             return jnp.stack(_add_to_position_rows(u_r, tanh_terms))

@@ -52,16 +52,37 @@ def lyapunov(
     nu: (6, *batch) body velocity, m/s and rad/s; zf: (6, *batch) filter state. m: (6, 6)
     precomputed M = M_RB + M_A (optional)."""
     m = mass_matrix(vehicle) if m is None else m
-    g = ctrl.gains
     eb = controller.pose_error(ctrl, eta)
     eps = controller.filtered_error(ctrl, eta, zf)
+    k_d, k_v, lam, delta = controller.gains_at(ctrl, eb)
     v = rows(nu)
     mnu = matvec(m, v)
     kinetic = 0.5 * sum(v[i] * mnu[i] for i in range(6))
-    pos = sum_rows(columns(g.k_d / g.lam, eb) * log_cosh(columns(g.lam, eb) * eb))
-    filt_gain = g.k_v / (g.k_filt * g.delta)
-    filt = sum_rows(columns(filt_gain, eps) * log_cosh(columns(g.delta, eps) * eps))
+    pos = sum_rows(k_d / lam * log_cosh(lam * eb))
+    filt_gain = k_v / (columns(ctrl.gains.k_filt, eps) * delta)
+    filt = sum_rows(filt_gain * log_cosh(delta * eps))
     return kinetic + pos + filt + regions.potential(ctrl.regions, block(eta, 0, 3))
+
+
+def schedule_terms(
+    ctrl: controller.Controller, eta: jax.Array, zf: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """(g, dV/dg): K_d, K_v, Lambda, Delta at the pose (4, 6, *batch), in the order of
+    ``schedules.SCHEDULED``, and the partial derivatives of :func:`lyapunov` with respect to
+    each at fixed state (4, 6, *batch). With gains that vary along a run V' = (Theorem 1's V' at
+    the frozen gains, <= 0) + sum dV/dg g'; every partial is >= 0 (x tanh x >= ln cosh x), so V
+    cannot rise while no gain grows (docs/schedules.md). eta, zf: (6, *batch)."""
+    eb = controller.pose_error(ctrl, eta)
+    eps = controller.filtered_error(ctrl, eta, zf)
+    k_d, k_v, lam, delta = (jnp.broadcast_to(a, eb.shape) for a in controller.gains_at(ctrl, eb))
+    k = columns(ctrl.gains.k_filt, eps)
+    x, y = lam * eb, delta * eps
+    lx, ly = log_cosh(x), log_cosh(y)
+    d_kd = lx / lam
+    d_lam = k_d / (lam * lam) * (x * jnp.tanh(x) - lx)
+    d_kv = ly / (k * delta)
+    d_delta = k_v / (k * delta * delta) * (y * jnp.tanh(y) - ly)
+    return jnp.stack([k_d, k_v, lam, delta]), jnp.stack([d_kd, d_kv, d_lam, d_delta])
 
 
 def lyapunov_rate(
@@ -71,8 +92,9 @@ def lyapunov_rate(
     in W, shape batch. eta, nu, zf: (6, *batch) as in :func:`lyapunov`."""
     g = ctrl.gains
     eps = controller.filtered_error(ctrl, eta, zf)
+    _, k_v, _, delta = controller.gains_at(ctrl, controller.pose_error(ctrl, eta))
     drag = sum_rows(nu * damping_force(vehicle, nu))
-    filt = sum_rows(columns(g.k_v, eps) * eps * jnp.tanh(columns(g.delta, eps) * eps))
+    filt = sum_rows(k_v * eps * jnp.tanh(delta * eps))
     return -drag - g.alpha * filt
 
 

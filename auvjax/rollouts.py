@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from auvjax import controller, currents, dynamics, integrators, kinematics, sensing
 from auvjax.closed_loop import State, System, project, rhs
 from auvjax.layout import Token, batch_shape
-from auvjax.lyapunov import lyapunov, lyapunov_adaptive
+from auvjax.lyapunov import lyapunov, lyapunov_adaptive, schedule_terms
 
 #: The two ways a rollout is differentiated: reverse mode (``jax.grad`` through the checkpointed
 #: scan) and forward mode (``jax.jacfwd``, one tangent per unknown).
@@ -57,7 +57,9 @@ class Sample(NamedTuple):
     the adaptive loop's W, ``lyapunov.lyapunov_adaptive``); current (3,) the NED ocean current
     acting during the step that starts here, m/s (None without a current); quat (4,) the attitude's
     unit quaternion [w, x, y, z] in quaternion attitude (None in Euler attitude); comp: the
-    compensation state (``closed_loop.State.comp``; None without compensation)."""
+    compensation state (``closed_loop.State.comp``; None without compensation); sched: with a gain
+    schedule, ``lyapunov.schedule_terms`` at this instant, (gains, dV/dgains) each (4, 6) (None
+    without one), which the V check needs (docs/schedules.md)."""
 
     t: jax.Array
     eta: jax.Array
@@ -68,6 +70,7 @@ class Sample(NamedTuple):
     current: jax.Array | None = None
     quat: jax.Array | None = None
     comp: jax.Array | None = None
+    sched: tuple | None = None
 
 
 class Monitor(NamedTuple):
@@ -267,8 +270,18 @@ def rollout(
         else:
             v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
         current = None if x.held is None else x.held.current
+        sched = None if system.ctrl.schedule is None else schedule_terms(system.ctrl, x.eta, x.zf)
         return Sample(
-            jnp.broadcast_to(k * dt, batch), x.eta, x.nu, tau, eps, v, current, x.quat, x.comp
+            jnp.broadcast_to(k * dt, batch),
+            x.eta,
+            x.nu,
+            tau,
+            eps,
+            v,
+            current,
+            x.quat,
+            x.comp,
+            sched,
         )
 
     def step(carry, _):

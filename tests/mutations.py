@@ -422,6 +422,39 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_disturbances.py::test_disturbed_derivative_matches_numpy",),
         "a disturbance's body force and moment never reach the vehicle",
     ),
+    # ---- gain schedules (docs/schedules.md) -----------------------------------------------------
+    M(
+        "schedule_axes_swapped",
+        "auvjax/schedules.py",
+        "return jnp.stack([out[0]] * 3 + [out[1]] * 3)",
+        "return jnp.stack([out[1]] * 3 + [out[0]] * 3)",
+        ("tests/test_schedules.py::test_scheduled_controller_and_v_match_reference",),
+        "the position gains scheduled on the attitude error and the reverse",
+    ),
+    M(
+        "schedule_v_check_without_allowance",
+        "auvjax/analysis/monitors.py",
+        "rise = rise - jnp.sum(0.5 * (d0 + d1) * (g1 - g0))",
+        "rise = rise",
+        ("tests/test_schedules.py::test_v_check_allows_the_schedules_term_and_nothing_more",),
+        "the V check of a scheduled run ignores what the gains' change allows",
+    ),
+    M(
+        "schedule_lam_partial",
+        "auvjax/lyapunov.py",
+        "d_lam = k_d / (lam * lam) * (x * jnp.tanh(x) - lx)",
+        "d_lam = k_d / (lam * lam) * (x * jnp.tanh(x))",
+        ("tests/test_schedules.py::test_schedule_partials_match_finite_differences",),
+        "dV/dLambda of the V check's allowance wrong",
+    ),
+    M(
+        "schedule_members_axes",
+        "tuning/params.py",
+        "given[n] = v if members is None else jnp.moveaxis(v, 0, -1)",
+        "given[n] = v if members is None else jnp.moveaxis(v, 0, -1)[:, :, ::-1]",
+        ("tests/test_schedules.py::test_members_schedules_equal_one_member_at_a_time",),
+        "each tuning member runs another member's schedule",
+    ),
 )
 
 

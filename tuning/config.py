@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from auvjax import config as scenario
+from auvjax import config as scenario, schedules
 from auvjax.config import schema
 from auvjax.config.schema import (
     Invalid,
@@ -45,6 +45,8 @@ TUNABLE = ("k_d", "k_v", "lam", "delta", "alpha", "k_filt", "k1", "k2", "gamma")
 #: per axis, ``gamma`` (the adaptation gains of ``controller.compensation = "adaptive"``) has
 #: one value per restoring parameter (4), the others one per axis (6).
 PER_AXIS_OK = ("k_d", "k_v", "lam", "delta", "k_filt", "gamma")
+#: Parameters that may be tuned as gain schedules (``auvjax.schedules``; docs/schedules.md).
+SCHEDULABLE = schedules.SCHEDULED
 #: The gradient methods (``tuning.methods.gradient``), min-max (``tuning.methods.minmax``) and
 #: the gradient-free searches (``tuning.methods.search``): every one a value of one shape.
 GRADIENT_METHODS = ("lm", "lbfgs", "adam")
@@ -405,6 +407,13 @@ class Tuning:
         one_of(PER_AXIS_OK),
         distinct,
     )
+    schedule: tuple = names(
+        "",
+        "of those, the ones tuned as gain schedules: a value per axis and knot of [schedule] "
+        "(6 x K; docs/schedules.md), not also per_axis",
+        one_of(SCHEDULABLE),
+        distinct,
+    )
     optimizer: str = text(
         "lm",
         "lm (Levenberg-Marquardt on the residuals) | lbfgs (optax, zoom line search) | adam "
@@ -474,6 +483,13 @@ class Tuning:
     def check(self):
         if not self.params:
             raise Invalid("params", "nothing to tune (empty list)")
+        for n in self.schedule:
+            if n not in self.params:
+                raise Invalid("schedule", f"{n} is scheduled but not in tuning.params")
+            if n in self.per_axis:
+                raise Invalid(
+                    "schedule", f"{n} is in tuning.per_axis too (a schedule is per axis already)"
+                )
         if self.grad_mode == "reverse" and self.optimizer != "adam":
             raise Invalid(
                 "grad_mode", "reverse mode is available with tuning.optimizer = adam only"

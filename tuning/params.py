@@ -8,7 +8,9 @@ so positivity and the config's bounds hold by construction (never by clipping), 
 optimiser works on a log scale (gains that span orders of magnitude move by ratios, and one Adam
 step changes ``K_d = 300`` and ``lambda = 1`` by similar factors), and the map is smooth with a
 smooth inverse inside the box. ``theta`` is a dict ``{name: () or (6,) array}``: a scalar entry is
-shared by all six axes, a (6,) entry is one value per axis ``[x, y, z, phi, theta, psi]``.
+shared by all six axes, a (6,) entry is one value per axis ``[x, y, z, phi, theta, psi]``, a
+(6, K) entry a gain schedule (``auvjax.schedules``: one value per axis and knot, each inside the
+gain's bounds; docs/schedules.md).
 ``alpha``, ``k1`` and ``k2`` are scalars by definition (docs/model.md). ``gamma``, the adaptation
 gains Gamma of adaptive compensation (docs/compensation.md), has four entries, one per restoring
 parameter; per axis it is a (4,) entry, else one value shared by the four.
@@ -24,9 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from auvjax import schedules
 from auvjax.closed_loop import System
 from auvjax.compensation import N_THETA
-from tuning.config import PER_AXIS_OK, TUNABLE
+from auvjax.config.sections import Schedule as ScheduleTable
+from tuning.config import PER_AXIS_OK, SCHEDULABLE, TUNABLE
 
 #: Gains that live in :class:`auvjax.controller.Gains` (the rest are region gains).
 GAIN_FIELDS = ("k_d", "k_v", "lam", "delta", "k_filt", "alpha")
@@ -40,20 +44,25 @@ class Space:
     """Which parameters are tuned, their shapes and bounds (static, hashable).
 
     names: tuned parameter names (subset of TUNABLE, in that order).  per_axis: names tuned per
-    axis.  bounds: ((lo, hi), ...) aligned with ``names``.
+    axis.  bounds: ((lo, hi), ...) aligned with ``names``.  scheduled: names tuned as gain
+    schedules at ``knots`` ((6, K) nested tuples, ``schedules.knot_table``).
     """
 
     names: tuple[str, ...]
     per_axis: tuple[str, ...]
     bounds: tuple[tuple[float, float], ...]
+    scheduled: tuple[str, ...] = ()
+    knots: tuple = ()
 
     def bound(self, name: str) -> tuple[float, float]:
         """(lo, hi) bounds of parameter ``name`` in its own units."""
         return self.bounds[self.names.index(name)]
 
     def shape(self, name: str) -> tuple[int, ...]:
-        """(6,) for a per-axis parameter ((4,) for ``gamma``), () for a scalar shared by all
-        axes."""
+        """(6,) for a per-axis parameter ((4,) for ``gamma``), (6, K) for a scheduled one, () for
+        a scalar shared by all axes."""
+        if name in self.scheduled:
+            return (6, len(self.knots[0]))
         if name not in self.per_axis:
             return ()
         return (N_THETA,) if name == "gamma" else (6,)
@@ -68,9 +77,25 @@ def make_space(
     names: Sequence[str],
     per_axis: Sequence[str] = (),
     bounds: Mapping[str, Sequence[float]] | None = None,
+    scheduled: Sequence[str] = (),
+    knots=None,
 ) -> Space:
-    """Validated :class:`Space`; ``bounds`` maps a name to ``(lo, hi)`` with 0 < lo < hi."""
+    """Validated :class:`Space`; ``bounds`` maps a name to ``(lo, hi)`` with 0 < lo < hi;
+    ``scheduled`` names (of ``names``) are tuned as schedules at ``knots`` (6, K)."""
     names = tuple(names)
+    for n in scheduled:
+        if n not in SCHEDULABLE or n not in names or n in per_axis:
+            raise ValueError(
+                f"tuning.schedule: {n!r} cannot be scheduled (allowed: {SCHEDULABLE}, tuned, "
+                "not per_axis)"
+            )
+    if scheduled:
+        kn = np.asarray(knots, np.float64)
+        if kn.ndim != 2 or kn.shape[0] != 6 or kn.shape[1] < 2:
+            raise ValueError(f"tuning.schedule: knots (6, K >= 2) needed, got {knots!r}")
+        knots = tuple(tuple(float(v) for v in row) for row in kn)
+    else:
+        knots = ()
     bounds = dict(bounds or {})
     if not names:
         raise ValueError("tuning.params: nothing to tune (empty list)")
@@ -94,15 +119,26 @@ def make_space(
         b.append((lo, hi))
     order = [n for n in TUNABLE if n in names]
     b = [b[names.index(n)] for n in order]
-    return Space(tuple(order), tuple(n for n in order if n in per_axis), tuple(b))
+    return Space(
+        tuple(order),
+        tuple(n for n in order if n in per_axis),
+        tuple(b),
+        tuple(n for n in order if n in scheduled),
+        knots,
+    )
 
 
-def space_of(settings) -> Space:
-    """The :class:`Space` of a ``[tuning]`` table (:class:`tuning.config.Tuning`)."""
+def space_of(settings, schedule=None) -> Space:
+    """The :class:`Space` of a ``[tuning]`` table (:class:`tuning.config.Tuning`); ``schedule``:
+    the scenario's ``[schedule]`` table, whose knots a ``tuning.schedule`` uses (its defaults
+    when None)."""
+    schedule = ScheduleTable() if schedule is None else schedule
     return make_space(
         settings.params,
         [n for n in settings.per_axis if n in settings.params],
         {n: getattr(settings.bounds, n) for n in settings.params},
+        settings.schedule,
+        schedules.knot_table(schedule.distance, schedule.attitude),
     )
 
 
@@ -136,6 +172,8 @@ def current_values(space: Space, system: System) -> dict[str, np.ndarray]:
             v = np.asarray(system.ctrl.regions[i].k, np.float64)
         elif n == "gamma":
             v = np.asarray(_adaptive(system).gamma, np.float64)
+        elif n in space.scheduled:
+            v = _scheduled_values(space, system, n)
         else:
             v = np.asarray(getattr(g, n), np.float64)
         if space.shape(n) == () and v.ndim == 1:
@@ -147,6 +185,35 @@ def current_values(space: Space, system: System) -> dict[str, np.ndarray]:
             v = v[0]
         out[n] = np.broadcast_to(v, space.shape(n)).astype(np.float64)
     return out
+
+
+def _scheduled_values(space: Space, system: System, n: str) -> np.ndarray:
+    """(6, K) values of the scheduled gain ``n``: the system's schedule's, or its constant gain
+    at every knot (a tuning of a schedule starts from the constant gains)."""
+    sched = system.ctrl.schedule
+    if sched is None or getattr(sched, n) is None:
+        return np.broadcast_to(
+            np.asarray(getattr(system.ctrl.gains, n), np.float64)[:, None], space.shape(n)
+        ).copy()
+    if not np.allclose(np.asarray(sched.knots, np.float64), space.knots, rtol=1e-12, atol=0):
+        raise ValueError("tuning.schedule: the system's schedule has other knots than [schedule]'s")
+    return np.asarray(getattr(sched, n), np.float64)
+
+
+def _with_schedule(space: Space, vals: Mapping[str, jax.Array], ctrl, members: int | None):
+    """``ctrl`` with the scheduled values of ``vals`` in its schedule ((6, K) each, or (M, 6, K)
+    for ``members`` = M, moved to (6, K, M)); its other scheduled gains kept."""
+    if not space.scheduled:
+        return ctrl
+    old = ctrl.schedule
+    dt = ctrl.eta_d.dtype
+    given = {}
+    for n in space.scheduled:
+        v = vals[n].astype(dt)
+        given[n] = v if members is None else jnp.moveaxis(v, 0, -1)
+    kept = {} if old is None else {n: getattr(old, n) for n in old.names if n not in given}
+    sched = schedules.Schedule(jnp.asarray(space.knots, dt), **kept, **given)
+    return dataclasses.replace(ctrl, schedule=sched)
 
 
 def _adaptive(system: System):
@@ -189,7 +256,7 @@ def apply(space: Space, theta: Mapping[str, jax.Array], system: System) -> Syste
     g = ctrl.gains
     new_gains = {}
     for n in GAIN_FIELDS:
-        if n in vals:
+        if n in vals and n not in space.scheduled:
             ref = getattr(g, n)
             new_gains[n] = jnp.broadcast_to(vals[n], ref.shape).astype(ref.dtype)
     regions = list(ctrl.regions)
@@ -199,6 +266,7 @@ def apply(space: Space, theta: Mapping[str, jax.Array], system: System) -> Syste
     ctrl = dataclasses.replace(
         ctrl, gains=dataclasses.replace(g, **new_gains), regions=tuple(regions)
     )
+    ctrl = _with_schedule(space, vals, ctrl, None)
     if "gamma" in vals:
         comp = _adaptive(system)
         gamma = jnp.broadcast_to(vals["gamma"], comp.gamma.shape).astype(comp.gamma.dtype)
@@ -222,7 +290,7 @@ def apply_members(space: Space, theta_m: Mapping[str, jax.Array], system: System
     new_gains = {}
     for f in dataclasses.fields(g):
         ref = getattr(g, f.name)
-        v = vals.get(f.name)
+        v = None if f.name in space.scheduled else vals.get(f.name)
         if f.name == "alpha":
             v = ref if v is None else v
             new_gains[f.name] = jnp.broadcast_to(v.astype(ref.dtype), (n,))
@@ -239,6 +307,7 @@ def apply_members(space: Space, theta_m: Mapping[str, jax.Array], system: System
     ctrl = dataclasses.replace(
         ctrl, gains=dataclasses.replace(g, **new_gains), regions=tuple(regions)
     )
+    ctrl = _with_schedule(space, vals, ctrl, n)
     if "gamma" in vals:
         # (M,) or (M, 4) -> (4, M): one Gamma per member, batch last
         comp = _adaptive(system)
@@ -250,11 +319,15 @@ def apply_members(space: Space, theta_m: Mapping[str, jax.Array], system: System
 
 def as_config(space: Space, theta: Mapping[str, jax.Array], system: System) -> dict[str, dict]:
     """Tuned values in the scenario config's keys: ``{"controller": {k_d, k_v, lam, delta,
-    alpha, k_filt, gamma}, "regions": {k1, k2}}`` (only the tuned ones). Scalars stay scalars,
-    except ``gamma``, which the config holds as 4 values."""
+    alpha, k_filt, gamma}, "regions": {k1, k2}, "schedule": {distance, attitude, and the
+    scheduled gains' 6 K values}}`` (only the tuned ones). Scalars stay scalars, except
+    ``gamma``, which the config holds as 4 values."""
     vals = {n: np.asarray(v, np.float64) for n, v in decode(space, theta).items()}
-    ctrl, reg = {}, {}
+    ctrl, reg, sched = {}, {}, {}
     for n, v in vals.items():
+        if n in space.scheduled:
+            sched[n] = [float(e) for e in v.ravel()]  # axis by axis, as [schedule] holds them
+            continue
         if n == "gamma":
             v = np.broadcast_to(v, (N_THETA,))
         x = float(v) if v.ndim == 0 else [float(e) for e in v]
@@ -262,6 +335,9 @@ def as_config(space: Space, theta: Mapping[str, jax.Array], system: System) -> d
     out = {"controller": ctrl}
     if reg:
         out["regions"] = reg
+    if sched:
+        kn = np.asarray(space.knots)
+        out["schedule"] = {"distance": kn[0].tolist(), "attitude": kn[3].tolist(), **sched}
     return out
 
 
@@ -285,5 +361,8 @@ def describe(space: Space, theta: Mapping[str, jax.Array]) -> str:
     parts = []
     for n, v in decode(space, theta).items():
         a = np.asarray(v, np.float64)
+        if a.ndim == 2:  # a schedule: its range
+            parts.append(f"{n}=[{a.min():.3g}..{a.max():.3g}]")
+            continue
         parts.append(f"{n}={a:.3g}" if a.ndim == 0 else f"{n}=[{' '.join(f'{e:.3g}' for e in a)}]")
     return " ".join(parts)

@@ -71,7 +71,7 @@ def from_config(cfg: scenario.Config, dtype) -> tuple[Problem, Tuning]:
     settings = cfg.tuning
     system = scenario.build_system(cfg, dtype)
     cs = cost_mod.settings_of(settings.cost, cfg.settle, cfg.sim)
-    return make_problem(system, params.space_of(settings), cs), settings
+    return make_problem(system, params.space_of(settings, cfg["schedule"]), cs), settings
 
 
 def thrusters_of(system: System):

@@ -99,16 +99,23 @@ def settle_monitor(
 
 
 class VCheckState(NamedTuple):
-    """v0 () V at t = 0; prev () last V; count () int steps with V(k+1) - V(k) > tolerance."""
+    """v0 () V at t = 0; prev () last V; count () int steps with V(k+1) - V(k) > tolerance;
+    sched: the last sample's ``Sample.sched`` (None without a gain schedule)."""
 
     v0: jax.Array
     prev: jax.Array
     count: jax.Array
+    sched: tuple | None = None
 
 
 @functools.lru_cache(maxsize=16)
 def v_check_monitor(v_rtol: float, v_atol: float = 0.0) -> Monitor:
     """Monitor counting steps whose V increase exceeds ``v_rtol * max(V(0), 1) + v_atol``.
+
+    With a gain schedule (``Sample.sched``) a step's increase is first reduced by what the gains'
+    change allows, sum over gains of dV/dg (g(k+1) - g(k)) with dV/dg the mean of its two ends
+    (the trapezoid in g: exact where dV/dg is linear in g over the step, so a gain's kink at a
+    knot costs nothing); V must not rise beyond that (docs/schedules.md).
 
     Cached on its (float) arguments. Inside a jitted function whose ``v_atol`` depends on traced
     gains use :func:`v_check_monitor_traced` (see :func:`settling_monitors_of`).
@@ -120,12 +127,16 @@ def v_check_monitor_traced(v_rtol: float, v_atol: Any) -> Monitor:
     """:func:`v_check_monitor` with ``v_atol`` any scalar, a tracer included (not cached)."""
 
     def init(s: Sample) -> VCheckState:
-        return VCheckState(s.v, jnp.full_like(s.v, jnp.inf), jnp.zeros((), jnp.int32))
+        return VCheckState(s.v, jnp.full_like(s.v, jnp.inf), jnp.zeros((), jnp.int32), s.sched)
 
     def update(state: VCheckState, s: Sample, w) -> VCheckState:
         tol = v_rtol * jnp.maximum(state.v0, 1.0) + v_atol
-        bad = (s.v - state.prev) > tol
-        return VCheckState(state.v0, s.v, state.count + bad.astype(jnp.int32))
+        rise = s.v - state.prev
+        if s.sched is not None:
+            (g0, d0), (g1, d1) = state.sched, s.sched
+            rise = rise - jnp.sum(0.5 * (d0 + d1) * (g1 - g0))
+        bad = rise > tol
+        return VCheckState(state.v0, s.v, state.count + bad.astype(jnp.int32), s.sched)
 
     return Monitor(init, update)
 
@@ -173,17 +184,30 @@ class MonitorSpec(NamedTuple):
         return (*settling_monitors_of(self, system), *self.extra)
 
 
-def gain_scale(gains) -> jax.Array:
+def gain_scale(gains, schedule=None) -> jax.Array:
     """S = sum(k_d / lam + k_v / (k_filt delta)) of a :class:`~auvjax.controller.Gains` (traced
-    or concrete): the size of V's log-cosh terms, which sets their rounding error."""
-    return jnp.sum(gains.k_d / gains.lam) + jnp.sum(gains.k_v / (gains.k_filt * gains.delta))
+    or concrete): the size of V's log-cosh terms, which sets their rounding error. With a
+    :class:`~auvjax.schedules.Schedule`, a scheduled k_d, k_v at its largest knot value and lam,
+    delta at its smallest (a bound along the run)."""
+
+    def pick(name, reduce):
+        v = None if schedule is None else getattr(schedule, name)
+        return getattr(gains, name) if v is None else reduce(v, axis=1)
+
+    k_d, k_v, lam, delta = (
+        pick("k_d", jnp.max),
+        pick("k_v", jnp.max),
+        pick("lam", jnp.min),
+        pick("delta", jnp.min),
+    )
+    return jnp.sum(k_d / lam) + jnp.sum(k_v / (gains.k_filt * delta))
 
 
 def settling_monitors_of(spec: MonitorSpec, system) -> tuple[Monitor, Monitor]:
     """(settle monitor, V-check monitor) for ``system``, built inside a jitted function: the V
     check's absolute tolerance is computed from the system's (traced) gains, so a new gain set
     of the same shapes reuses the compiled rollout."""
-    atol = spec.v_atol_per_scale * gain_scale(system.ctrl.gains)
+    atol = spec.v_atol_per_scale * gain_scale(system.ctrl.gains, system.ctrl.schedule)
     return settle_monitor(*spec.settle), v_check_monitor_traced(spec.v_rtol, atol)
 
 

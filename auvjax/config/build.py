@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from auvjax import compensation, controller, integrators, regions, vehicle
+from auvjax import compensation, controller, integrators, regions, schedules, vehicle
 from auvjax.analysis import monitors
 from auvjax.closed_loop import make_system
 from auvjax.config.schema import Config, sections, to_table
@@ -90,10 +90,24 @@ def build_controller(cfg: Config, dtype=None):
         ),
         sep=".",
     )
+    sched = schedule_of(cfg["schedule"], dtype)
     return _prefixed(
         "controller",
-        lambda: controller.make_controller(gains, region_set, cfg.target.eta_d, c.law, dtype, comp),
+        lambda: controller.make_controller(
+            gains, region_set, cfg.target.eta_d, c.law, dtype, comp, sched
+        ),
     )
+
+
+def schedule_of(section, dtype=None):
+    """The :class:`auvjax.schedules.Schedule` of a ``[schedule]`` table, None if it schedules no
+    gain."""
+    given = {n: getattr(section, n) for n in schedules.SCHEDULED if getattr(section, n)}
+    if not given:
+        return None
+    kn = schedules.knot_table(section.distance, section.attitude)
+    vals = {n: np.reshape(v, kn.shape) for n, v in given.items()}
+    return _prefixed("schedule", lambda: schedules.make_schedule(kn, dtype, **vals), sep=".")
 
 
 def build_system(cfg: Config, dtype=None):
@@ -170,11 +184,16 @@ def monitor_spec(cfg: Config, dtype, extra: tuple = ()) -> monitors.MonitorSpec:
 
 def v_tolerances_of(cfg: Config, dtype) -> tuple[float, float]:
     """(v_rtol, v_atol) of the V check for ``dtype`` (see :mod:`auvjax.analysis.statistics`)."""
-    st, c = cfg.settle, cfg.controller
+    st, c, sc = cfg.settle, cfg.controller, cfg["schedule"]
     is64 = np.dtype(dtype) == np.float64
     rtol = st.v_rtol64 if is64 else st.v_rtol32
+    # a scheduled gain at its largest (k_d, k_v) or smallest (lam, delta) knot value: a bound on
+    # the size of V's log-cosh terms along the run
+    pick = {"k_d": np.max, "k_v": np.max, "lam": np.min, "delta": np.min}
     g = {
-        k: np.broadcast_to(np.asarray(getattr(c, k), float), (6,))
+        k: pick[k](np.reshape(getattr(sc, k), (6, -1)), axis=1)
+        if k in pick and getattr(sc, k)
+        else np.broadcast_to(np.asarray(getattr(c, k), float), (6,))
         for k in ("k_d", "lam", "k_v", "delta", "k_filt")
     }
     scale = float(np.sum(g["k_d"] / g["lam"]) + np.sum(g["k_v"] / (g["k_filt"] * g["delta"])))

@@ -21,6 +21,7 @@ from auvjax import (
     kinematics,
     regions,
     sampling,
+    schedules,
     sensing,
     vehicle,
 )
@@ -144,6 +145,41 @@ class Controller:
         "integral: anti-windup bound of |iota| per axis, N and N m",
         positive,
     )
+
+
+@table(
+    "Gain schedule (off by default; docs/schedules.md): K_d, K_v, lam, delta as piecewise-linear "
+    "functions of the distance to the target (the position axes) and of the attitude error "
+    "|eb[3:6]| (the attitude axes). A gain given here replaces [controller]'s constant; one left "
+    "empty keeps it."
+)
+class Schedule:
+    distance: tuple = vector(
+        (0.0, 0.5, 1.5, 3.5, 8.0), "knots of the distance to the target, m, increasing from >= 0"
+    )
+    attitude: tuple = vector(
+        (0.0, 0.05, 0.15, 0.35, 0.8),
+        "knots of the attitude error, rad, increasing from >= 0 (as many as distance)",
+    )
+    k_d: tuple = vector(
+        (),
+        "K_d at the knots: 6 x K values axis by axis (x's K knots, then y's, ...); empty: not "
+        "scheduled",
+        positive,
+    )
+    k_v: tuple = vector((), "K_v at the knots, as k_d", positive)
+    lam: tuple = vector((), "lam at the knots, as k_d", positive)
+    delta: tuple = vector((), "delta at the knots, as k_d", positive)
+
+    def check(self):
+        kn = schedules.knot_table(self.distance, self.attitude)  # names schedule.<key>
+        for name in schedules.SCHEDULED:
+            v = getattr(self, name)
+            if v and len(v) != kn.size:
+                raise Invalid(
+                    name,
+                    f"expected {kn.size} values (6 axes x {kn.shape[1]} knots), got {len(v)}",
+                )
 
 
 @table("Regions about the target position (paper eqs. (6)-(11)) plus extra regions.")
@@ -480,6 +516,7 @@ class Mismatch:
 for _name, _cls, _apply in (
     ("vehicle", Vehicle, None),
     ("controller", Controller, None),
+    ("schedule", Schedule, None),
     ("regions", Regions, None),
     ("target", Target, None),
     ("initial", Initial, None),
