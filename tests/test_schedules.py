@@ -15,8 +15,7 @@ import pytest
 import reference
 
 import tuning
-from auvjax import batch, controller, lyapunov, rollouts, schedules
-from auvjax import config as scenario
+from auvjax import batch, config as scenario, controller, lyapunov, rollouts, schedules
 from auvjax.analysis import monitors
 from tuning import params
 
@@ -208,8 +207,7 @@ def _v_check(system, dtype=jnp.float64):
 def test_v_check_allows_the_schedules_term_and_nothing_more():
     """V rises along scheduled runs (by far more than the tolerance), yet never by more than the
     gains' change allows: the V check counts no step. Without the allowance (the same samples
-    with ``sched`` dropped) it counts steps on most members; and on every step where no gain grew, V did not
-    rise (docs/schedules.md)."""
+    with ``sched`` dropped) it counts steps on most members (docs/schedules.md)."""
     cfg = scenario.defaults()
     system = dataclasses.replace(scenario.build_system(cfg, jnp.float64), ctrl=_controller())
     vc = _v_check(system)
