@@ -1,6 +1,8 @@
 """The tuning race: held-out cost against wall time, every run a cold start in a process of its
 own (compilation included), for each gradient method against CMA-ES and random search, on the
-paper's five scalar gains and on 25 per-axis unknowns, nominal and robust, over seeds.
+paper's five scalar gains and on 25 per-axis unknowns, nominal and robust, over seeds; and gain
+schedules (121 unknowns, docs/schedules.md) against the per-axis gains and CMA-ES given five times
+the gradient's time.
 
 One command runs everything and writes the page::
 
@@ -9,6 +11,8 @@ One command runs everything and writes the page::
     python benchmarks/tuning_race.py iteration            # one iteration against one gradient
     python benchmarks/tuning_race.py compile              # what a cold run compiles, per method
     python benchmarks/tuning_race.py page                 # docs/tuning-race.md from stored JSON
+    python benchmarks/tuning_race.py run --problems per_axis-nominal schedule-nominal \
+        --methods lm --long schedule-nominal --out benchmarks/results/tuning_race/schedule.json
 
 Results are stored as JSON in ``benchmarks/results/tuning_race/`` (``tuning-race.json``, one record
 per run, each with the run's metadata: date, commit, JAX version, CPU, device count, load; apart
@@ -32,6 +36,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 RACE_JSON = RESULTS / "tuning_race" / "tuning-race.json"
 ITER_JSON = RESULTS / "tuning_race" / "tuning-iteration.json"
 COMPILE_JSON = RESULTS / "tuning_race" / "tuning-compile.json"
+SCHEDULE_JSON = RESULTS / "tuning_race" / "schedule.json"
 PAGE = ROOT / "docs" / "tuning-race.md"
 FIGURES = ROOT / "docs" / "figures"
 
@@ -45,6 +50,8 @@ PROBLEMS = {
     "scalar-robust": dict(per_axis="", robust=True),
     "per_axis-nominal": dict(per_axis=AXES, robust=False, batch=32, compile_effort="full"),
     "per_axis-robust": dict(per_axis=AXES, robust=True, batch=32, compile_effort="full"),
+    # the same gains as schedules over [schedule]'s default knots (4 x 6 x 5 + alpha = 121)
+    "schedule-nominal": dict(schedule=AXES, robust=False, batch=32, compile_effort="full"),
 }
 #: Gradient methods: ``[tuning]`` overrides (the default optimizer first).
 GRADIENT = {
@@ -57,11 +64,12 @@ GRADIENT = {
 BASELINES = ("cmaes", "pycma", "random")
 BUDGET = 3200
 #: Iterations of the gradient runs (Adam's are set above).
-ITERATIONS = {"scalar": 40, "per_axis": 60}
+ITERATIONS = {"scalar": 40, "per_axis": 60, "schedule": 30}
 #: The race's held-out cadence: every iteration and every generation, so that curves are fine.
 RACE_SETTINGS = {"eval_every": 1, "baseline.eval_every": 1, "patience": 10_000}
-#: The CMA-ES run that gets three times the gradient's wall time (acceptance on 25 unknowns).
-LONG_FACTOR = 3.0
+#: The CMA-ES runs that get a multiple of LM's wall time to its best held-out cost: three times
+#: on 25 unknowns, five times on the schedules.
+LONG_FACTORS = {"per_axis-nominal": 3.0, "schedule-nominal": 5.0}
 
 
 def load_average() -> list[float] | None:
@@ -112,7 +120,12 @@ def one(method: str, problem: str, seed: int, time_limit: float | None) -> dict:
     compile_s, ran = res.compile_s, res.method
     meta = run_metadata(None, seed, jnp.float32)
     meta.pop("config", None)
+    extra = {}
+    if kind == "schedule" and method in GRADIENT:
+        # the tuned schedule's config keys: docs/schedules.md runs them through Monte Carlo
+        extra["gains"] = tuning.gains(pr, res.best_theta)
     return dict(
+        **extra,
         method=method,
         ran=ran,
         problem=problem,
@@ -150,14 +163,15 @@ def reach_time(curve: list[dict], target: float, net: bool = False) -> float | N
     return None
 
 
-def run_races(seeds, problems, methods, out: Path, tqdm) -> list[dict]:
+def run_races(seeds, problems, methods, out: Path, tqdm, long=tuple(LONG_FACTORS)) -> list[dict]:
     """Every (problem, seed, method) as a cold subprocess, methods alternating within a seed;
-    records appended to ``out`` as they finish (a rerun skips those already stored)."""
+    then, for the problems of ``long`` among them, CMA-ES given ``LONG_FACTORS`` times LM's time
+    to its best; records appended to ``out`` as they finish (a rerun skips those already
+    stored)."""
     records = json.loads(out.read_text()) if out.is_file() else []
     done = {(r["problem"], r["seed"], r["method"]) for r in records}
     jobs = [(p, s, m) for p in problems for s in seeds for m in methods]
-    if "per_axis-nominal" in problems:
-        jobs += [("per_axis-nominal", s, "cmaes-long") for s in seeds]
+    jobs += [(p, s, "cmaes-long") for p in problems if p in long for s in seeds]
     bar = tqdm(total=len(jobs), desc="tuning race", unit="run")
     for problem, seed, method in jobs:
         bar.update(1)
@@ -176,7 +190,7 @@ def run_races(seeds, problems, methods, out: Path, tqdm) -> list[dict]:
             if lm is None:
                 continue
             best = min(p["heldout_cost"] for p in lm["curve"])
-            limit = LONG_FACTOR * reach_time(lm["curve"], best)
+            limit = LONG_FACTORS[problem] * reach_time(lm["curve"], best)
             args = ["--problem", problem, "--seed", str(seed), "--method", "cmaes"]
             args += ["--time-limit", f"{limit:.3f}"]
         bar.set_postfix_str(f"{problem} seed {seed} {method}")
@@ -385,7 +399,8 @@ def race_table(recs, problem) -> tuple[list[str], dict]:
         n_c, n_p = to("cmaes", True), to("pycma", True)
         roll = _median([r["curve"][-1]["rollouts"] for r in rs])
         med[m] = dict(compile=comp, wall=wall, final=final, to_cmaes=t_c, to_pycma=t_p)
-        name = {"cmaes-long": f"cmaes, {LONG_FACTOR:g}x the LM run's time"}.get(m, m)
+        factor = LONG_FACTORS.get(problem, 0.0)
+        name = {"cmaes-long": f"cmaes, {factor:g}x the LM run's time"}.get(m, m)
         both = lambda a, b: _fmt(a) if a is None else f"{_fmt(a)} ({_fmt(b)})"  # noqa: E731
         rows.append(
             f"| {name} | {len(rs)} | {_fmt(comp)} | {_fmt(wall)} | {_fmt(final, '{:.4f}')} | "
@@ -396,7 +411,7 @@ def race_table(recs, problem) -> tuple[list[str], dict]:
 
 def long_table(recs, problem, ref: str = "lm") -> list[str]:
     """Markdown rows, per seed, of ``ref``'s best held-out cost and the time it took against
-    the best that the CMA-ES run given ``LONG_FACTOR`` times that time reached."""
+    the best that the CMA-ES run given ``LONG_FACTORS[problem]`` times that time reached."""
     by = {(r["method"], r["seed"]): r for r in recs if r["problem"] == problem}
     rows = [
         f"| seed | {ref} best held-out | {ref} time to it, s | CMA-ES time limit, s "
@@ -518,7 +533,8 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
         ]
         if any(r["problem"] == problem and r["method"] == "cmaes-long" for r in race):
             lines += [
-                f"CMA-ES given {LONG_FACTOR:g} times the time LM took to its best held-out cost "
+                f"CMA-ES given {LONG_FACTORS[problem]:g} times the time LM took to its best "
+                "held-out cost "
                 "(a cold run like every other, stopped after the generation that passes the "
                 "limit):",
                 "",
@@ -586,6 +602,13 @@ def main(argv=None) -> int:
     r.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
     r.add_argument("--methods", nargs="+", default=[*GRADIENT, *BASELINES])
     r.add_argument("--out", type=Path, default=RACE_JSON)
+    r.add_argument(
+        "--long",
+        nargs="*",
+        default=list(LONG_FACTORS),
+        choices=list(LONG_FACTORS),
+        help="the problems whose CMA-ES gets a multiple of LM's time (LONG_FACTORS)",
+    )
     o = sub.add_parser("one", help="one cold run in this process (prints its JSON record)")
     o.add_argument("--method", required=True)
     o.add_argument("--problem", required=True, choices=list(PROBLEMS))
@@ -619,7 +642,8 @@ def main(argv=None) -> int:
         seeds = getattr(args, "seeds", [0, 1, 2])
         problems = getattr(args, "problems", list(PROBLEMS))
         methods = getattr(args, "methods", [*GRADIENT, *BASELINES])
-        run_races(seeds, problems, methods, getattr(args, "out", RACE_JSON), tqdm)
+        long = getattr(args, "long", list(LONG_FACTORS))
+        run_races(seeds, problems, methods, getattr(args, "out", RACE_JSON), tqdm, long)
     if args.cmd in (None, "iteration"):
         print(json.dumps(_subprocess_iteration(getattr(args, "out", ITER_JSON))))
     if args.cmd in (None, "page"):

@@ -146,7 +146,15 @@ def _print(out: Path, settings, summary: dict, baselines) -> None:
     for label, rows in summary["tables"].items():
         print(f"{label.replace('_', ' ')} ({settings.heldout} poses):")
         print(report.format_table(rows))
-    print(f"gains: {json.dumps(summary['gains'])}")
+    gains = dict(summary["gains"])
+    if "schedule" in gains:  # 6 K values a gain: its range here, the values in gains.toml
+        sched = gains.pop("schedule")
+        gains["schedule"] = {
+            n: f"{min(v):.4g}..{max(v):.4g}"
+            for n, v in sched.items()
+            if n not in ("distance", "attitude")
+        }
+    print(f"gains: {json.dumps(gains)}")
     if summary["at_bound"]:
         print(
             "on a bound of its box (widen it under [tuning.bounds] to let it move): "
