@@ -52,6 +52,7 @@ nav:
   - Realistic performance: realistic-performance.md
   - Unknown weight and buoyancy: compensation.md
   - Tuning gains: tuning.md
+  - Gain schedules: schedules.md
   - The tuning race: tuning-race.md
   - Worst case: worst-case.md
   - Adding a vehicle: vehicles.md
@@ -84,6 +85,7 @@ nav:
           - auvjax.sensing: api/sensing.md
           - auvjax.currents: api/currents.md
           - auvjax.disturbances: api/disturbances.md
+          - auvjax.schedules: api/schedules.md
           - auvjax.mismatch: api/mismatch.md
           - auvjax.compensation: api/compensation.md
           - auvjax.closed_loop: api/closed_loop.md

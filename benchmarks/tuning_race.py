@@ -53,12 +53,17 @@ PROBLEMS = {
     # the same gains as schedules over [schedule]'s default knots (4 x 6 x 5 + alpha = 121)
     "schedule-nominal": dict(schedule=AXES, robust=False, batch=32, compile_effort="full"),
 }
+#: The problems of the main race (the schedules have their own file and command, above).
+MAIN_PROBLEMS = tuple(p for p in PROBLEMS if p != "schedule-nominal")
 #: Gradient methods: ``[tuning]`` overrides (the default optimizer first).
 GRADIENT = {
     "lm": dict(optimizer="lm"),
     "lbfgs": dict(optimizer="lbfgs"),
     "adam": dict(optimizer="adam", refresh_every=1, iterations=100),
     "lm-mf": {"optimizer": "lm", "coarse.iterations": 15, "coarse.dt": 0.1, "coarse.t_final": 25.0},
+    # reverse mode: one gradient costs a few rollouts whatever the number of unknowns (LM's
+    # linearisation carries one tangent per unknown), the method for the schedules' 121
+    "adam-rev": dict(optimizer="adam", grad_mode="reverse", refresh_every=1, iterations=300),
 }
 #: Gradient-free baselines (``tuning.baseline``), at the budget below.
 BASELINES = ("cmaes", "pycma", "random")
@@ -67,9 +72,10 @@ BUDGET = 3200
 ITERATIONS = {"scalar": 40, "per_axis": 60, "schedule": 30}
 #: The race's held-out cadence: every iteration and every generation, so that curves are fine.
 RACE_SETTINGS = {"eval_every": 1, "baseline.eval_every": 1, "patience": 10_000}
-#: The CMA-ES runs that get a multiple of LM's wall time to its best held-out cost: three times
-#: on 25 unknowns, five times on the schedules.
+#: The CMA-ES runs that get a multiple of a gradient run's wall time to its best held-out cost:
+#: three times LM's on 25 unknowns, five times reverse-mode Adam's on the schedules.
 LONG_FACTORS = {"per_axis-nominal": 3.0, "schedule-nominal": 5.0}
+LONG_REF = {"per_axis-nominal": "lm", "schedule-nominal": "adam-rev"}
 
 
 def load_average() -> list[float] | None:
@@ -179,11 +185,12 @@ def run_races(seeds, problems, methods, out: Path, tqdm, long=tuple(LONG_FACTORS
             continue
         args = ["--problem", problem, "--seed", str(seed), "--method", method]
         if method == "cmaes-long":
+            ref = LONG_REF[problem]
             lm = next(
                 (
                     r
                     for r in records
-                    if (r["problem"], r["seed"], r["method"]) == (problem, seed, "lm")
+                    if (r["problem"], r["seed"], r["method"]) == (problem, seed, ref)
                 ),
                 None,
             )
@@ -430,6 +437,45 @@ def long_table(recs, problem, ref: str = "lm") -> list[str]:
     return rows
 
 
+def schedule_table(recs) -> list[str]:
+    """Markdown rows, per seed, of the schedules against the per-axis gains (the same seed's
+    held-out set): LM's best per-axis cost, LM's and reverse-mode Adam's best on the schedules
+    with the time each took to it, and the CMA-ES run on the schedules given
+    ``LONG_FACTORS`` times the reference method's (``LONG_REF``) time to its best."""
+    by = {(r["problem"], r["method"], r["seed"]): r for r in recs}
+    ref = LONG_REF["schedule-nominal"]
+    rows = [
+        "| seed | per-axis LM best | schedules, LM best (s to it) "
+        f"| schedules, {ref} best (s to it) | {ref} below per-axis | CMA-ES time limit, s "
+        "| CMA-ES best within it | CMA-ES rollouts |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+
+    def best(key):
+        r = by.get(key)
+        if r is None:
+            return None, "n/a"
+        b = min(p["heldout_cost"] for p in r["curve"])
+        return b, f"{b:.4f} ({reach_time(r['curve'], b):.1f})"
+
+    for s in sorted({k[2] for k in by}):
+        axis, _ = best(("per_axis-nominal", "lm", s))
+        if axis is None:
+            continue
+        _, lm = best(("schedule-nominal", "lm", s))
+        g, grad = best(("schedule-nominal", ref, s))
+        below = "n/a" if g is None else f"{100 * (1 - g / axis):.1f} %"
+        c = by.get(("schedule-nominal", "cmaes-long", s))
+        cm = (
+            "n/a | n/a | n/a"
+            if c is None
+            else f"{c['time_limit_s']:.1f} | {min(p['heldout_cost'] for p in c['curve']):.4f} "
+            f"| {c['curve'][-1]['rollouts']}"
+        )
+        rows.append(f"| {s} | {axis:.4f} | {lm} | {grad} | {below} | {cm} |")
+    return rows
+
+
 def race_figure(recs, path: Path) -> None:
     from matplotlib.figure import Figure
 
@@ -490,7 +536,12 @@ def compile_table(recs: list[dict]) -> list[str]:
     return rows
 
 
-def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None) -> None:
+def write_page(
+    race: list[dict],
+    it: dict | None,
+    comp: list[dict] | None = None,
+    sched: list[dict] | None = None,
+) -> None:
     FIGURES.mkdir(parents=True, exist_ok=True)
     fig_path = FIGURES / "tuning_race.png"
     race_figure(race, fig_path)
@@ -541,6 +592,34 @@ def write_page(race: list[dict], it: dict | None, comp: list[dict] | None = None
                 *long_table(race, problem),
                 "",
             ]
+    if sched:
+        sched_fig = FIGURES / "tuning_race_schedule.png"
+        race_figure(sched, sched_fig)
+        n = next(r["unknowns"] for r in sched if r["problem"] == "schedule-nominal")
+        lines += [
+            f"## Gain schedules ({n} unknowns)",
+            "",
+            f"Runs: {_meta_line(sched)}.",
+            "",
+            "`K_d`, `K_v`, `lambda` and `delta` as schedules over the default knots of "
+            "[`[schedule]`](schedules.md) (5 per axis), `alpha` shared, against the same gains "
+            "per axis (25 unknowns, LM, "
+            f"{ITERATIONS['per_axis']} iterations), from the paper's gains on the nominal "
+            "problem (batch 32), each seed's own held-out set. On the schedules LM "
+            f"({ITERATIONS['schedule']} iterations) and Adam in reverse mode "
+            f"(`{LONG_REF['schedule-nominal']}`: "
+            f"{GRADIENT[LONG_REF['schedule-nominal']]['iterations']} iterations, a fresh batch "
+            "each); CMA-ES on the schedules given "
+            f"{LONG_FACTORS['schedule-nominal']:g} times the time "
+            f"`{LONG_REF['schedule-nominal']}` took to its best held-out cost (a cold run, "
+            "stopped after the generation that passes the limit). Every run a cold process, "
+            "all on one day.",
+            "",
+            *schedule_table(sched),
+            "",
+            f"![schedules against per-axis gains and CMA-ES](figures/{sched_fig.name})",
+            "",
+        ]
     if it is not None:
         im = it["metadata"]
         lines += [
@@ -599,13 +678,13 @@ def main(argv=None) -> int:
     sub = p.add_subparsers(dest="cmd")
     r = sub.add_parser("run", help="run the races (cold subprocesses), store JSON")
     r.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    r.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    r.add_argument("--problems", nargs="+", default=list(MAIN_PROBLEMS), choices=list(PROBLEMS))
     r.add_argument("--methods", nargs="+", default=[*GRADIENT, *BASELINES])
     r.add_argument("--out", type=Path, default=RACE_JSON)
     r.add_argument(
         "--long",
         nargs="*",
-        default=list(LONG_FACTORS),
+        default=["per_axis-nominal"],
         choices=list(LONG_FACTORS),
         help="the problems whose CMA-ES gets a multiple of LM's time (LONG_FACTORS)",
     )
@@ -640,9 +719,9 @@ def main(argv=None) -> int:
         return 0
     if args.cmd in (None, "run"):
         seeds = getattr(args, "seeds", [0, 1, 2])
-        problems = getattr(args, "problems", list(PROBLEMS))
+        problems = getattr(args, "problems", list(MAIN_PROBLEMS))
         methods = getattr(args, "methods", [*GRADIENT, *BASELINES])
-        long = getattr(args, "long", list(LONG_FACTORS))
+        long = getattr(args, "long", ["per_axis-nominal"])
         run_races(seeds, problems, methods, getattr(args, "out", RACE_JSON), tqdm, long)
     if args.cmd in (None, "iteration"):
         print(json.dumps(_subprocess_iteration(getattr(args, "out", ITER_JSON))))
@@ -651,7 +730,8 @@ def main(argv=None) -> int:
         it_path = Path(getattr(args, "iteration", ITER_JSON))
         it = json.loads(it_path.read_text()) if it_path.is_file() else None
         comp = json.loads(COMPILE_JSON.read_text()) if COMPILE_JSON.is_file() else None
-        write_page(race, it, comp)
+        sched = json.loads(SCHEDULE_JSON.read_text()) if SCHEDULE_JSON.is_file() else None
+        write_page(race, it, comp, sched)
         print(f"wrote {PAGE.relative_to(ROOT)}")
     return 0
 

@@ -387,3 +387,13 @@ def test_rollout_gradient_in_the_knot_values_matches_finite_differences():
         fd = (at(h) - at(-h)) / (2 * h)
         assert abs(fd) > 1e-4
         np.testing.assert_allclose(float(jvp(tangent)), fd, rtol=1e-5)
+
+
+def test_summary_settings_record_the_schedule():
+    """A batch command's summary.json says which schedule ran (and says nothing of one where
+    none did)."""
+    table = {"k_d": _flat(SCHEDULE["k_d"]), "distance": list(DISTANCE), "attitude": list(ATTITUDE)}
+    cfg = scenario.merge(scenario.defaults(), {"schedule": table})
+    got = scenario.summary_settings(cfg, jnp.float32)["schedule"]
+    assert list(got["k_d"]) == table["k_d"] and list(got["distance"]) == list(DISTANCE)
+    assert "schedule" not in scenario.summary_settings(scenario.defaults(), jnp.float32)

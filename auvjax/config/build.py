@@ -136,12 +136,18 @@ def initial_pose(cfg: Config):
 
 
 def summary_settings(cfg: Config, dtype: Any, **extra: Any) -> dict[str, Any]:
-    """The settings block of a batch command's ``summary.json``: vehicle, controller, target,
-    pose distribution, time integration, dtype and settling tolerances, plus ``extra``."""
+    """The settings block of a batch command's ``summary.json``: vehicle, controller (and its
+    gain schedule, where it has one), target, pose distribution, time integration, dtype and
+    settling tolerances, plus ``extra``."""
     sim = cfg.sim
     settings = {
         "vehicle": to_table(cfg.vehicle),
         "controller": to_table(cfg.controller),
+        **(
+            {"schedule": to_table(cfg["schedule"])}
+            if any(getattr(cfg["schedule"], n) for n in schedules.SCHEDULED)
+            else {}
+        ),
         "target": to_table(cfg.target),
         "poses": to_table(cfg.poses),
         "dt": sim.dt,
@@ -203,4 +209,7 @@ def v_tolerances_of(cfg: Config, dtype) -> tuple[float, float]:
 def v_rule(cfg: Config, dtype) -> str:
     """The V-check rule in words, with the numbers used."""
     rtol, atol = v_tolerances_of(cfg, dtype)
-    return f"V(k+1) - V(k) <= {rtol:g} * max(V(0), 1) + {atol:.3g} between consecutive steps"
+    rule = f"V(k+1) - V(k) <= {rtol:g} * max(V(0), 1) + {atol:.3g} between consecutive steps"
+    if any(getattr(cfg["schedule"], n) for n in schedules.SCHEDULED):
+        rule += ", less what the scheduled gains' change allows (docs/schedules.md)"
+    return rule
