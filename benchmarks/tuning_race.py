@@ -50,7 +50,7 @@ PROBLEMS = {
     "scalar-robust": dict(per_axis="", robust=True),
     "per_axis-nominal": dict(per_axis=AXES, robust=False, batch=32, compile_effort="full"),
     "per_axis-robust": dict(per_axis=AXES, robust=True, batch=32, compile_effort="full"),
-    # the same gains as schedules over [schedule]'s default knots (4 x 6 x 5 + alpha = 121)
+    # the same gains as schedules over [schedule]'s default knots (4 x 6 x 7 + alpha = 169)
     "schedule-nominal": dict(schedule=AXES, robust=False, batch=32, compile_effort="full"),
 }
 #: The problems of the main race (the schedules have their own file and command, above).
@@ -63,7 +63,15 @@ GRADIENT = {
     "lm-mf": {"optimizer": "lm", "coarse.iterations": 15, "coarse.dt": 0.1, "coarse.t_final": 25.0},
     # reverse mode: one gradient costs a few rollouts whatever the number of unknowns (LM's
     # linearisation carries one tangent per unknown), the method for the schedules' 121
-    "adam-rev": dict(optimizer="adam", grad_mode="reverse", refresh_every=1, iterations=300),
+    # (a cosine decay of the step to 1/20: at a constant 0.2 one seed's run blew up after its
+    # best point and never came back)
+    "adam-rev": {
+        "optimizer": "adam",
+        "grad_mode": "reverse",
+        "refresh_every": 1,
+        "iterations": 300,
+        "adam.decay_to": 0.05,
+    },
 }
 #: Gradient-free baselines (``tuning.baseline``), at the budget below.
 BASELINES = ("cmaes", "pycma", "random")
@@ -602,14 +610,15 @@ def write_page(
             f"Runs: {_meta_line(sched)}.",
             "",
             "`K_d`, `K_v`, `lambda` and `delta` as schedules over the default knots of "
-            "[`[schedule]`](schedules.md) (5 per axis), `alpha` shared, against the same gains "
+            "[`[schedule]`](schedules.md) (7 per axis), `alpha` shared, against the same gains "
             "per axis (25 unknowns, LM, "
             f"{ITERATIONS['per_axis']} iterations), from the paper's gains on the nominal "
             "problem (batch 32), each seed's own held-out set. On the schedules LM "
             f"({ITERATIONS['schedule']} iterations) and Adam in reverse mode "
             f"(`{LONG_REF['schedule-nominal']}`: "
             f"{GRADIENT[LONG_REF['schedule-nominal']]['iterations']} iterations, a fresh batch "
-            "each); CMA-ES on the schedules given "
+            "each, the step size falling by a cosine from 0.2 to 0.01); CMA-ES on the schedules "
+            "given "
             f"{LONG_FACTORS['schedule-nominal']:g} times the time "
             f"`{LONG_REF['schedule-nominal']}` took to its best held-out cost (a cold run, "
             "stopped after the generation that passes the limit). Every run a cold process, "

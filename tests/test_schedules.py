@@ -168,21 +168,29 @@ def _starts(n=12, seed=3):
     return np.asarray(controller.PAPER_TARGET) + rng.uniform(lo, -lo, (n, 6))
 
 
-def _run(system, eta0, n_steps=600, dt=0.05, v_check=None):
-    x0 = batch.initial_states(system, jnp.asarray(eta0))
-    mons = () if v_check is None else (v_check,)
-    return batch.rollout_batch(system, x0, dt, n_steps, monitors=mons, shard=False)
+#: Every rollout of this file: 12 starts, 20 s at dt = 0.05 s, the V check of the defaults; one
+#: compiled program for every scheduled system of these tests (the monitors build themselves
+#: from the traced gains).
+N_RUN, N_STEPS, DT = 12, 400, 0.05
+SPEC = scenario.monitor_spec(scenario.defaults(), jnp.float64)
+
+
+def _run(system):
+    """(trajectory, summary) of ``system`` from the file's 12 starts; ``summary.monitors[1]`` is
+    the V check's state."""
+    x0 = batch.initial_states(system, jnp.asarray(_starts(N_RUN)))
+    return batch.rollout_batch(system, x0, DT, N_STEPS, monitors=SPEC, shard=False)
 
 
 def test_scheduled_rollout_matches_reference_simulation():
     """The batch rollout (RK4, batch last) against the reference's RK4 with the gains
-    re-interpolated at every stage: 10 s of the paper's vehicle from 3 starts. Rounding (1e-14
+    re-interpolated at every stage: 20 s of the paper's vehicle from 3 starts. Rounding (1e-14
     of a stage) grows with the closed loop's sensitivity over the run; 1e-9 relative bounds it
     at these gains (the same bound as the reference vectors' trajectories)."""
     cfg = scenario.defaults()
     system = dataclasses.replace(scenario.build_system(cfg, jnp.float64), ctrl=_controller())
-    eta0 = _starts(3)
-    traj, _ = _run(system, eta0, n_steps=200)
+    eta0 = _starts(N_RUN)
+    traj, _ = _run(system)
     p = reference.odin_params()
 
     def f(x):
@@ -193,15 +201,14 @@ def test_scheduled_rollout_matches_reference_simulation():
         x = np.concatenate(
             [eta0[i], np.zeros(6), -np.asarray(OTHER["k_filt"]) * (eta0[i] - c_target())]
         )
-        for _ in range(200):
-            x = reference.rk4_step(f, x, 0.05)
+        for _ in range(N_STEPS):
+            x = reference.rk4_step(f, x, DT)
         _close(np.asarray(traj.eta)[i, -1], x[:6], rtol=1e-9)
         _close(np.asarray(traj.nu)[i, -1], x[6:12], rtol=1e-9)
 
 
-def _v_check(system, dtype=jnp.float64):
-    cfg = scenario.defaults()
-    return monitors.settling_monitors_of(scenario.monitor_spec(cfg, dtype), system)[1]
+def _v_check(system):
+    return monitors.settling_monitors_of(SPEC, system)[1]
 
 
 def test_v_check_allows_the_schedules_term_and_nothing_more():
@@ -211,15 +218,15 @@ def test_v_check_allows_the_schedules_term_and_nothing_more():
     cfg = scenario.defaults()
     system = dataclasses.replace(scenario.build_system(cfg, jnp.float64), ctrl=_controller())
     vc = _v_check(system)
-    traj, summ = _run(system, _starts(), v_check=vc)
-    count = np.asarray(summ.monitors[0].count)
+    traj, summ = _run(system)
+    count = np.asarray(summ.monitors[1].count)
     assert np.all(count == 0), count
     v = np.asarray(traj.v)
     tol = monitors.v_tolerance(v[:, 0], *scenario.v_tolerances_of(cfg, jnp.float64))
     rise = np.diff(v, axis=1)
     assert np.max(rise - tol[:, None]) > 1e-3  # V does rise, by far more than the tolerance
     # the same samples without the schedule's term: the plain V check fails
-    plain = jax.vmap(lambda s: monitors.fold(vc, s._replace(sched=None), 0.05))(traj)
+    plain = jax.vmap(lambda s: monitors.fold(vc, s._replace(sched=None), DT))(traj)
     assert np.mean(np.asarray(plain.count) > 0) > 0.5, plain.count
 
 
@@ -233,8 +240,8 @@ def test_v_does_not_rise_while_no_gain_grows():
     system = dataclasses.replace(
         scenario.build_system(cfg, jnp.float64), ctrl=dataclasses.replace(ctrl, schedule=sched)
     )
-    traj, summ = _run(system, _starts(), v_check=_v_check(system))
-    assert np.all(np.asarray(summ.monitors[0].count) == 0)
+    traj, summ = _run(system)
+    assert np.all(np.asarray(summ.monitors[1].count) == 0)
     v = np.asarray(traj.v)
     tol = monitors.v_tolerance(v[:, 0], *scenario.v_tolerances_of(cfg, jnp.float64))
     rise = np.diff(v, axis=1)
@@ -257,8 +264,8 @@ def test_constant_schedule_is_the_constant_gains():
         **{n: np.repeat(np.asarray(getattr(g, n))[:, None], 5, 1) for n in schedules.SCHEDULED},
     )
     sched = dataclasses.replace(base, ctrl=dataclasses.replace(base.ctrl, schedule=flat))
-    a, _ = _run(base, _starts(4), n_steps=300)
-    b, _ = _run(sched, _starts(4), n_steps=300)
+    a, _ = _run(base)
+    b, _ = _run(sched)
     _close(b.eta, np.asarray(a.eta), rtol=1e-12)
     _close(b.v, np.asarray(a.v), rtol=1e-12)
 

@@ -187,6 +187,12 @@ class Perturb:
 class Adam:
     learning_rate: float = number(0.2, "Adam's step size", positive)
     clip_norm: float = number(1.0, "Adam's global-norm clip of the gradient", positive)
+    decay_to: float = number(
+        1.0,
+        "Adam's final step size as a fraction of learning_rate, reached by a cosine decay over "
+        "tuning.iterations (1: constant)",
+        positive,
+    )
 
 
 @table("L-BFGS (optax, zoom line search).")
@@ -540,6 +546,21 @@ PRESETS: dict[str, dict[str, Any]] = {
         "baseline.rollouts": 3200,
     },
     "robust": {"robust": True},
+    # K_d, K_v, lambda, delta as schedules over [schedule]'s knots (169 unknowns with the default
+    # knots) by Adam in reverse mode, one gradient a few rollouts whatever the unknowns, its step
+    # falling by a cosine to 1/20; the problem and settings of
+    # docs/tuning-race.md#gain-schedules-169-unknowns
+    "schedule": {
+        "robust": False,
+        "schedule": "k_d k_v lam delta",
+        "optimizer": "adam",
+        "grad_mode": "reverse",
+        "refresh_every": 1,
+        "iterations": 300,
+        "adam.decay_to": 0.05,
+        "batch": 32,
+        "compile_effort": "full",
+    },
     # min-max: the pool refreshed by 8 ascent steps every 5 Adam steps; the gains descend the
     # CVaR of the pool (the mean of its worst quarter) at weight 0.65 and the fresh batch's mean
     # at 0.35 (measured against 0.2 and 0.5, softmax, a mean over pool and batch, 3 and 5 ascent

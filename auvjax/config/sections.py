@@ -155,10 +155,11 @@ class Controller:
 )
 class Schedule:
     distance: tuple = vector(
-        (0.0, 0.5, 1.5, 3.5, 8.0), "knots of the distance to the target, m, increasing from >= 0"
+        (0.0, 0.25, 0.75, 1.5, 3.0, 5.0, 8.0),
+        "knots of the distance to the target, m, increasing from >= 0",
     )
     attitude: tuple = vector(
-        (0.0, 0.05, 0.15, 0.35, 0.8),
+        (0.0, 0.025, 0.075, 0.15, 0.3, 0.5, 0.8),
         "knots of the attitude error, rad, increasing from >= 0 (as many as distance)",
     )
     k_d: tuple = vector(

@@ -50,8 +50,9 @@ def register(subparsers) -> None:
         "try; compare: with the CMA-ES baseline; nominal: on the nominal plant alone (the "
         "default tunes over perturbed plants, as robust does); minmax: against an adversarial "
         "pool of starts; vehicle: thrusters, noisy 50 Hz sensing and perturbed vehicles, from "
-        "per-axis starting gains that a --config file's gains replace; docs/worst-case.md); "
-        "--set still wins",
+        "per-axis starting gains that a --config file's gains replace; docs/worst-case.md; "
+        "schedule: K_d, K_v, lambda, delta as gain schedules by reverse-mode Adam, "
+        "docs/schedules.md); --set still wins",
     )
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.npz")
     p.add_argument(

@@ -82,10 +82,19 @@ class Solver(NamedTuple):
     host: bool = False
 
 
-def make_adam(learning_rate: float, clip_norm: float) -> optax.GradientTransformation:
-    """Adam after global-norm clipping; a step with a non-finite gradient is skipped."""
+def make_adam(
+    learning_rate: float, clip_norm: float, decay_to: float = 1.0, steps: int = 1
+) -> optax.GradientTransformation:
+    """Adam after global-norm clipping; a step with a non-finite gradient is skipped. With
+    ``decay_to`` < 1 the step size falls by a cosine from ``learning_rate`` to ``decay_to``
+    times it over ``steps`` updates (then stays there); 1: constant (the step size as given)."""
+    lr = (
+        learning_rate
+        if decay_to >= 1.0
+        else optax.cosine_decay_schedule(learning_rate, max(steps, 1), alpha=decay_to)
+    )
     return optax.apply_if_finite(
-        optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate)),
+        optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr)),
         max_consecutive_errors=5,
     )
 
@@ -100,9 +109,10 @@ def _info(lin, grad, cost=None) -> dict:
     )
 
 
-def adam(learning_rate: float, clip_norm: float) -> Solver:
-    """Adam (optax) on the batch gradient; ``fresh`` plays no part (it keeps no costs)."""
-    opt = make_adam(learning_rate, clip_norm)
+def adam(learning_rate: float, clip_norm: float, decay_to: float = 1.0, steps: int = 1) -> Solver:
+    """Adam (optax) on the batch gradient (:func:`make_adam`); ``fresh`` plays no part (it keeps
+    no costs)."""
+    opt = make_adam(learning_rate, clip_norm, decay_to, steps)
 
     def update(state, lin, fresh, fresh_next):
         x, opt_state = state
@@ -388,7 +398,8 @@ def make(name: str, problem, unravel, settings) -> Solver:
     """The solver ``name`` (one of :data:`GRADIENT_METHODS`) with the ``[tuning]`` table's
     settings (``[tuning.adam]``, ``[tuning.lbfgs]``, ``[tuning.lm]``)."""
     if name == "adam":
-        return adam(settings.adam.learning_rate, settings.adam.clip_norm)
+        a = settings.adam
+        return adam(a.learning_rate, a.clip_norm, a.decay_to, settings.iterations)
     if name == "lbfgs":
         return lbfgs(problem, unravel, settings.lbfgs.memory)
     if name == "lm":
