@@ -46,7 +46,7 @@ def tuned_schedule(seed: int = 0, method: str = "adam-rev") -> dict:
 def run(name: str, gains: dict | None, n: int, seed: int, work: Path) -> dict:
     """One ``auvjax montecarlo`` run; its summary plus the V counts."""
     out = work / name
-    cmd = [sys.executable, "-m", "auvjax", "montecarlo", "--n", str(n), "--seed", str(seed)]
+    cmd = [sys.executable, "-m", "auvjax.cli", "montecarlo", "--n", str(n), "--seed", str(seed)]
     cmd += ["--out", str(out), "--quiet", "--no-figures"]
     if gains is not None:
         cfg = work / f"{name}.toml"
@@ -70,6 +70,11 @@ def run(name: str, gains: dict | None, n: int, seed: int, work: Path) -> dict:
         members_v_rose=int(np.sum(res["v_max_increase"] > tol)),
         v_max_rise=float(np.max(res["v_max_increase"])),
         members_v_check_counted=int(np.sum(res["v_increase_count"] > 0)),
+        # the verification's causes (docs/attitude.md): a step's rotation, the pitch margin
+        flagged_fast=int(np.sum(res["rate_max"] * cfg.sim.dt > cfg.montecarlo.verify.max_rotation)),
+        flagged_pitch=int(
+            np.sum(res["pitch_max"] >= np.pi / 2 - cfg.montecarlo.verify.pitch_margin)
+        ),
         v_rule=scenario.v_rule(cfg, jnp.float32),
     )
 

@@ -447,16 +447,15 @@ def long_table(recs, problem, ref: str = "lm") -> list[str]:
 
 def schedule_table(recs) -> list[str]:
     """Markdown rows, per seed, of the schedules against the per-axis gains (the same seed's
-    held-out set): LM's best per-axis cost, LM's and reverse-mode Adam's best on the schedules
-    with the time each took to it, and the CMA-ES run on the schedules given
-    ``LONG_FACTORS`` times the reference method's (``LONG_REF``) time to its best."""
+    held-out set): LM's best per-axis cost, reverse-mode Adam's best on the schedules with the
+    time it took to it, and the CMA-ES run on the schedules given ``LONG_FACTORS`` times that
+    time (``LONG_REF``)."""
     by = {(r["problem"], r["method"], r["seed"]): r for r in recs}
     ref = LONG_REF["schedule-nominal"]
     rows = [
-        "| seed | per-axis LM best | schedules, LM best (s to it) "
-        f"| schedules, {ref} best (s to it) | {ref} below per-axis | CMA-ES time limit, s "
-        "| CMA-ES best within it | CMA-ES rollouts |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| seed | per-axis LM best | schedules, {ref} best (s to it) | below per-axis "
+        "| CMA-ES time limit, s | CMA-ES best within it | CMA-ES rollouts |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
 
     def best(key):
@@ -470,7 +469,6 @@ def schedule_table(recs) -> list[str]:
         axis, _ = best(("per_axis-nominal", "lm", s))
         if axis is None:
             continue
-        _, lm = best(("schedule-nominal", "lm", s))
         g, grad = best(("schedule-nominal", ref, s))
         below = "n/a" if g is None else f"{100 * (1 - g / axis):.1f} %"
         c = by.get(("schedule-nominal", "cmaes-long", s))
@@ -480,7 +478,7 @@ def schedule_table(recs) -> list[str]:
             else f"{c['time_limit_s']:.1f} | {min(p['heldout_cost'] for p in c['curve']):.4f} "
             f"| {c['curve'][-1]['rollouts']}"
         )
-        rows.append(f"| {s} | {axis:.4f} | {lm} | {grad} | {below} | {cm} |")
+        rows.append(f"| {s} | {axis:.4f} | {grad} | {below} | {cm} |")
     return rows
 
 
@@ -613,9 +611,8 @@ def write_page(
             "[`[schedule]`](schedules.md) (7 per axis), `alpha` shared, against the same gains "
             "per axis (25 unknowns, LM, "
             f"{ITERATIONS['per_axis']} iterations), from the paper's gains on the nominal "
-            "problem (batch 32), each seed's own held-out set. On the schedules LM "
-            f"({ITERATIONS['schedule']} iterations) and Adam in reverse mode "
-            f"(`{LONG_REF['schedule-nominal']}`: "
+            "problem (batch 32), each seed's own held-out set. On the schedules Adam in reverse "
+            f"mode (`{LONG_REF['schedule-nominal']}`: "
             f"{GRADIENT[LONG_REF['schedule-nominal']]['iterations']} iterations, a fresh batch "
             "each, the step size falling by a cosine from 0.2 to 0.01); CMA-ES on the schedules "
             "given "

@@ -34,6 +34,8 @@ SCHEDULE = {
 }
 # The rest of the controller at non-unit, per-axis values too.
 OTHER = dict(k_filt=[0.3, 0.45, 0.2, 0.7, 1.4, 1.15], alpha=0.83)
+#: The knots above as a [schedule] table's keys.
+KNOTS = {"distance": list(DISTANCE), "attitude": list(ATTITUDE)}
 # float64 rounding of a few dozen operations on terms up to the largest entry (test_stages.py)
 RTOL = 1e-12
 
@@ -299,10 +301,13 @@ def test_config_schedule_builds_the_controllers_schedule():
 @pytest.mark.parametrize(
     "table, message",
     [
-        ({"k_d": [300.0] * 29}, "schedule.k_d: expected 30 values"),
-        ({"distance": [0.0, 2.0, 1.0, 3.0, 4.0]}, "schedule.distance: knots must increase"),
-        ({"attitude": [0.0, 0.1]}, "schedule: distance and attitude need as many knots"),
-        ({"k_v": [-1.0] + [1.0] * 29}, "schedule.k_v"),
+        ({**KNOTS, "k_d": [300.0] * 29}, "schedule.k_d: expected 30 values"),
+        (
+            {**KNOTS, "distance": [0.0, 2.0, 1.0, 3.0, 4.0]},
+            "schedule.distance: knots must increase",
+        ),
+        ({**KNOTS, "attitude": [0.0, 0.1]}, "schedule: distance and attitude need as many knots"),
+        ({**KNOTS, "k_v": [-1.0] + [1.0] * 29}, "schedule.k_v"),
     ],
 )
 def test_config_schedule_errors_name_the_key(table, message):
@@ -311,7 +316,7 @@ def test_config_schedule_errors_name_the_key(table, message):
 
 
 def test_schedule_with_compensation_is_refused():
-    table = {"schedule": {"k_d": [300.0] * 30}, "controller": {"compensation": "integral"}}
+    table = {"schedule": {**KNOTS, "k_d": [300.0] * 30}, "controller": {"compensation": "integral"}}
     with pytest.raises(ValueError, match="gain schedules do not combine with compensation"):
         scenario.build_system(scenario.merge(scenario.defaults(), table))
 
@@ -329,7 +334,8 @@ def test_tuned_schedule_round_trips_through_the_config():
     """A tuning of schedules starts from the constant gains at every knot; the tuned values
     written as config keys build the same schedule."""
     pr, _ = _problem()
-    assert pr.space.shape("k_d") == (6, 5) and pr.space.size == 6 * 5 * 2 + 3
+    k = len(scenario.defaults()["schedule"].distance)
+    assert pr.space.shape("k_d") == (6, k) and pr.space.size == 6 * k * 2 + 3
     vals = params.current_values(pr.space, pr.system)
     np.testing.assert_allclose(vals["k_d"], 300.0)
     rng = np.random.default_rng(1)
@@ -366,6 +372,7 @@ def test_members_schedules_equal_one_member_at_a_time():
         _close(np.asarray(tanh_m)[:, i], np.asarray(tanh_i))
 
 
+@pytest.mark.slow
 def test_rollout_gradient_in_the_knot_values_matches_finite_differences():
     """d(final squared error)/d(theta of one knot value) by forward mode (what LM's
     linearisation uses) against central differences (float64; h = 1e-5 in theta: truncation
