@@ -151,6 +151,7 @@ def test_none_is_the_paper_run_bit_for_bit():
 # ---- the estimates stay in their box; the integral inside its bound -----------------------------
 
 
+@pytest.mark.slow
 def test_estimates_stay_inside_their_bounds():
     """A plant far outside the box (50 % heavier: W - B off by 600 N against a 200 N box) drives
     the estimate into the box's edge; the applied estimate stays inside [lo, hi] and the
@@ -213,6 +214,7 @@ def test_w_never_increases_with_true_parameters_256_poses():
     assert np.median(np.linalg.norm(eb[:, :3], axis=1)) < 0.05
 
 
+@pytest.mark.slow
 def test_w_never_increases_under_mismatch_inside_the_box():
     """W with the plant's true theta also falls when the plant differs from the model (10 %
     spread, vmap over plants), and it rises once beta breaks the stated condition."""
@@ -337,6 +339,7 @@ def test_gradient_in_gamma_forward_reverse_differences():
 # ---- leakage (controller.leak_rate) ------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_sigma_zero_is_the_law_without_leakage_bit_for_bit():
     """sigma = 0 (the default) reproduces the stored run of the adaptive law written before
     leakage existed (tests/data/make_adaptive_run.py), bit for bit where the same JAX runs, and
@@ -454,6 +457,7 @@ def test_leakage_rate_matches_an_independent_numpy_law(leakage):
     np.testing.assert_allclose(compensation.restoring(n, jnp.asarray(eta_d)), 0.0, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_leakage_stops_the_noise_driven_drift_along_the_unexcited_direction():
     """Noisy 50 Hz pose sensing (2 cm, 0.02 rad), nominal plant, at rest at the target: without
     leakage the estimate at the target along n (compensation.unexcited_direction) drifts

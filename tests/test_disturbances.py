@@ -164,6 +164,7 @@ def _problem(dtype=jnp.float64, objective="cost"):
     return worst.make_problem(scenario.build_system(cfg, dtype), cs, objective, space)
 
 
+@pytest.mark.slow
 def test_gradient_in_the_knots_matches_central_differences():
     """Reverse mode through a rollout (explicit Euler: the integrator is not what is tested,
     and its reverse pass compiles fastest) along a random direction of the knots, against

@@ -744,6 +744,7 @@ def _within_the_differentiators_error(model, v_true, logs, accelerations) -> flo
     return eps
 
 
+@pytest.mark.slow
 def test_equation_error_fit_recovers_within_the_differentiators_error():
     """Logs whose force is held over each logged interval (open_loop's reading of a log):
     within the differentiator's error on the accelerations it can see (the mean of those

@@ -42,6 +42,7 @@ BASELINE_RUN = {"iterations": 8, "eval_every": 1, "baseline.batch": 2}
 BASELINE_GAIN = 0.03
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["cmaes", "pycma", "random"])
 def test_each_baseline_lowers_its_best_heldout_cost_below_the_start(name):
     """Mutations: ``tuning/methods/search.py``, ``_evosax``'s tell given ``-fs``; ``_pycma``'s
@@ -59,6 +60,7 @@ def test_each_baseline_lowers_its_best_heldout_cost_below_the_start(name):
         assert scores[-1] < (1.0 - BASELINE_GAIN) * start, (name, start, scores)
 
 
+@pytest.mark.slow
 def test_the_gradient_worst_case_search_climbs():
     """Mutation: ``tuning/methods/worst.py``, the ascent given ``+g`` (so descending). Measured
     (float64): the worst cost of the small search's two starts, 77.43, climbs at each of its
@@ -140,6 +142,7 @@ def test_robust_costs_follow_the_members_plants():
     _differ(res["heavier"], res["drawn"], "residuals of the drawn vs the heavier plants")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("residual_form", [True, False], ids=["residuals", "costs"])
 def test_robust_linearisation_follows_the_members_plants(residual_form):
     """The forward-mode linearisation of the gradient methods (``members.linearise``: in
@@ -247,6 +250,7 @@ OVERSHOOT = {"optimizer": "adam", "iterations": 9, "eval_every": 1, "adam.learni
 OVERSHOOT_CUT = 7
 
 
+@pytest.mark.slow
 def test_a_resumed_adam_run_that_overshot_returns_its_best_gains(tmp_path):
     """The same for a real method: an Adam run interrupted after it passed its best step and
     resumed returns the uninterrupted run's best gains and held-out cost, not its last.
