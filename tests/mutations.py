@@ -448,6 +448,16 @@ MUTATIONS: tuple[Mutation, ...] = (
         "dV/dLambda of the V check's allowance wrong",
     ),
     M(
+        "adam_decay_ignored",
+        "tuning/methods/solvers.py",
+        "if decay_to >= 1.0",
+        "if True",
+        (
+            "tests/test_tuning_solvers.py::test_adam_decays_its_step_by_a_cosine_to_the_fraction_asked",
+        ),
+        "tuning.adam.decay_to has no effect: the schedules' Adam keeps its first step size",
+    ),
+    M(
         "schedule_members_axes",
         "tuning/params.py",
         "given[n] = v if members is None else jnp.moveaxis(v, 0, -1)",

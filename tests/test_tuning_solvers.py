@@ -334,3 +334,22 @@ def test_heldout_set_is_evaluated_once_per_point(monkeypatch):
     for a, b, ca, cb in zip(values, values[1:], costs, costs[1:], strict=False):
         if a == b:
             assert ca == cb
+
+
+def test_adam_decays_its_step_by_a_cosine_to_the_fraction_asked():
+    """``tuning.adam.decay_to``: on a constant gradient (Adam's step is then the step size, to
+    its epsilon) the step at update k is lr (f + (1 - f) (1 + cos(pi k / n)) / 2), reaching f lr
+    after n updates; decay_to = 1 keeps lr. Bound: Adam's eps (1e-8) over a unit gradient."""
+    lr, f, n = 0.2, 0.05, 10
+    grad = jnp.full(3, 0.5)
+    for decay_to in (f, 1.0):
+        opt = solvers.make_adam(lr, clip_norm=10.0, decay_to=decay_to, steps=n)
+        x = jnp.zeros(3)
+        state = opt.init(x)
+        steps = []
+        for _ in range(n + 2):
+            upd, state = opt.update(grad, state, x)
+            steps.append(-float(upd[0]))
+        k = np.arange(n + 2)
+        want = lr * (decay_to + (1 - decay_to) * 0.5 * (1 + np.cos(np.pi * np.minimum(k, n) / n)))
+        np.testing.assert_allclose(steps, want, rtol=1e-6)
