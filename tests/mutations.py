@@ -379,7 +379,10 @@ MUTATIONS: tuple[Mutation, ...] = (
         "auvjax/sharding.py",
         'for w in os.environ.get("XLA_FLAGS", "").split() if w not in _ADDED)',
         'for w in os.environ.get("XLA_FLAGS", "").split())',
-        ("tests/test_sharding.py::test_configure_host_devices",),
+        (
+            "tests/test_sharding.py::test_configure_host_devices",
+            "tests/test_sharding.py::test_a_flag_added_at_import_is_not_the_users",
+        ),
         "the vector width asked for at import reads as the user's XLA_FLAGS: one host device",
     ),
     M(

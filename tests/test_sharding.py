@@ -193,6 +193,20 @@ def test_configure_host_devices(user_flags):
         assert info["got"] is None and info["devices"] == 1
 
 
+def test_a_flag_added_at_import_is_not_the_users(monkeypatch):
+    """The vector width asked for at import (AVX-512 CPUs only, so a CPU without it never takes
+    this path in ``test_configure_host_devices``) does not count as the user's XLA_FLAGS, which
+    would leave the commands one host device."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_user_flag=1")
+    monkeypatch.setattr(sharding, "_ADDED", [])
+    sharding._add_flag("--xla_cpu_prefer_vector_width=512")
+    assert os.environ["XLA_FLAGS"].split() == [
+        "--xla_user_flag=1",
+        "--xla_cpu_prefer_vector_width=512",
+    ]
+    assert sharding._user_flags() == "--xla_user_flag=1"
+
+
 def test_configure_rejects_a_bad_count(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     monkeypatch.setattr(sharding, "backend_initialised", lambda: False)
