@@ -182,6 +182,47 @@ def _per_member(mon: Monitor, n_batch: int) -> Monitor:
     return Monitor(init, update)
 
 
+def _sample(system: System, m: jax.Array, t: jax.Array, batch, x: State, tau) -> Sample:
+    """The :class:`Sample` of state ``x`` at time ``t`` with the force ``tau`` at it; ``m`` the
+    plant's M, ``batch`` the batch shape ``t`` is broadcast to."""
+    eps = controller.filtered_error(system.ctrl, x.eta, x.zf)
+    if system.ctrl.comp is not None and system.ctrl.comp.mode == "adaptive":
+        # the adaptive loop's function W (V plus the estimation and cross terms)
+        v = lyapunov_adaptive(
+            system.plant, system.model, system.ctrl, x.eta, x.nu, x.zf, x.comp, m=m
+        )
+    else:
+        v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
+    current = None if x.held is None else x.held.current
+    sched = None if system.ctrl.schedule is None else schedule_terms(system.ctrl, x.eta, x.zf)
+    return Sample(
+        jnp.broadcast_to(t, batch), x.eta, x.nu, tau, eps, v, current, x.quat, x.comp, sched
+    )
+
+
+def _segment(inner: Callable, save_every: int, store: bool) -> Callable:
+    """One scan step of a rollout: ``save_every`` calls of ``inner`` (one step, checkpointed or
+    not), giving the segment's first sample where ``store``."""
+
+    def segment(carry, _):
+        if save_every == 1:
+            carry, s = inner(carry, None)
+            return carry, (s if store else None)
+        if not store:
+            # one loop over the segment: half the code of first-step-then-the-rest, which
+            # roughly halves compile time under autodiff (same steps, same results)
+            carry, _ = jax.lax.scan(lambda c, u: (inner(c, u)[0], None), carry, length=save_every)
+            return carry, None
+        carry, s = inner(carry, None)
+        if save_every > 1:
+            carry, _ = jax.lax.scan(
+                lambda c, u: (inner(c, u)[0], None), carry, length=save_every - 1
+            )
+        return carry, (s if store else None)
+
+    return segment
+
+
 def rollout(
     system: System,
     x0: State,
@@ -261,28 +302,7 @@ def rollout(
         return x, x_next._replace(held=held), tau
 
     def sample_of(k, x, tau):
-        eps = controller.filtered_error(system.ctrl, x.eta, x.zf)
-        if system.ctrl.comp is not None and system.ctrl.comp.mode == "adaptive":
-            # the adaptive loop's function W (V plus the estimation and cross terms)
-            v = lyapunov_adaptive(
-                system.plant, system.model, system.ctrl, x.eta, x.nu, x.zf, x.comp, m=m
-            )
-        else:
-            v = lyapunov(system.plant, system.ctrl, x.eta, x.nu, x.zf, m=m)
-        current = None if x.held is None else x.held.current
-        sched = None if system.ctrl.schedule is None else schedule_terms(system.ctrl, x.eta, x.zf)
-        return Sample(
-            jnp.broadcast_to(k * dt, batch),
-            x.eta,
-            x.nu,
-            tau,
-            eps,
-            v,
-            current,
-            x.quat,
-            x.comp,
-            sched,
-        )
+        return _sample(system, m, k * dt, batch, x, tau)
 
     def step(carry, _):
         x, k, div, div_k, ms = carry
@@ -304,21 +324,7 @@ def rollout(
     # (docs/performance.md#reverse-mode-components-by-unstack-steps-checkpointed).
     inner = jax.checkpoint(step) if checkpoint and save_every > 1 else step
 
-    def segment(carry, _):
-        if save_every == 1:
-            carry, s = inner(carry, None)
-            return carry, (s if store else None)
-        if not store:
-            # one loop over the segment: half the code of first-step-then-the-rest, which
-            # roughly halves compile time under autodiff (same steps, same results)
-            carry, _ = jax.lax.scan(lambda c, u: (inner(c, u)[0], None), carry, length=save_every)
-            return carry, None
-        carry, s = inner(carry, None)
-        if save_every > 1:
-            carry, _ = jax.lax.scan(
-                lambda c, u: (inner(c, u)[0], None), carry, length=save_every - 1
-            )
-        return carry, (s if store else None)
+    segment = _segment(inner, save_every, store)
 
     if checkpoint:
         segment = jax.checkpoint(segment)
