@@ -223,6 +223,35 @@ def _segment(inner: Callable, save_every: int, store: bool) -> Callable:
     return segment
 
 
+def _advancer(system: System, step_fn: Callable, f: Callable, dt: jax.Array) -> Callable:
+    """``advance(x, k)`` of a rollout: one integration step of ``step_fn`` on the closed loop
+    ``f(x, k)``, with the discrete parts (sensor hold, current increment) updated around it."""
+
+    def advance(x, k):
+        """(x with this step's measurement, x at k + 1, force at the step's start)."""
+        if x.held is None:
+            return (x, *step_fn(lambda y: f(y, k), x, dt, has_aux=True))
+        held = x.held
+        if system.sensor is not None:
+            eta_m, nu_m = sensing.sample(
+                system.sensor, held.key, k, dt, x.eta, x.nu, held.eta, held.nu
+            )
+            held = held._replace(eta=eta_m, nu=nu_m)
+        x_next, tau = step_fn(
+            lambda y: f(y._replace(held=held), k),
+            x._replace(held=None),
+            dt,
+            True,
+        )
+        x = x._replace(held=held)
+        if system.current is not None:
+            v_next = currents.step(system.current, held.key, k, dt, held.current)
+            held = held._replace(current=v_next)
+        return x, x_next._replace(held=held), tau
+
+    return advance
+
+
 def rollout(
     system: System,
     x0: State,
@@ -279,27 +308,7 @@ def rollout(
         held_t = {} if system.disturbance is None else {"t": t}
         return _rhs(system, x, terms, token=Token(t, grad_form), **held_t)
 
-    def advance(x, k):
-        """(x with this step's measurement, x at k + 1, force at the step's start)."""
-        if x.held is None:
-            return (x, *step_fn(lambda y: f(y, k), x, dt, has_aux=True))
-        held = x.held
-        if system.sensor is not None:
-            eta_m, nu_m = sensing.sample(
-                system.sensor, held.key, k, dt, x.eta, x.nu, held.eta, held.nu
-            )
-            held = held._replace(eta=eta_m, nu=nu_m)
-        x_next, tau = step_fn(
-            lambda y: f(y._replace(held=held), k),
-            x._replace(held=None),
-            dt,
-            True,
-        )
-        x = x._replace(held=held)
-        if system.current is not None:
-            v_next = currents.step(system.current, held.key, k, dt, held.current)
-            held = held._replace(current=v_next)
-        return x, x_next._replace(held=held), tau
+    advance = _advancer(system, step_fn, f, dt)
 
     def sample_of(k, x, tau):
         return _sample(system, m, k * dt, batch, x, tau)
