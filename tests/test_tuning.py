@@ -384,9 +384,8 @@ def test_tune_command_writes_loadable_gains_and_figures(tmp_path, capsys):
     )
     history = json.loads((out / "history.json").read_text())
     assert history["metadata"]["seed"] == 0 and len(history["iterations"]) >= 1
-    # the run resumes from its checkpoint to the same gains
-    assert main(argv + ["--resume"]) == 0
-    assert json.loads((out / "gains.json").read_text()) == gains
+    # the command's resume from its checkpoint: tests/test_resume.py (a real process killed
+    # between the checkpoint's files, then resumed)
 
 
 def _encoded(gains: dict) -> dict:

@@ -88,32 +88,27 @@ def _vector_fn(pr, objectives):
     return (lambda u: batch(u[None])[0]), batch
 
 
-def _jacobians(pr, objectives, u, forward=True):
-    """(reverse, forward, central differences) Jacobians (k, d) of the objectives at u, and the
-    objectives (k,) at u; ``forward`` False: the forward Jacobian is None (not computed)."""
+def _jacobians(pr, objectives, u):
+    """(reverse, central differences) Jacobians (k, d) of the objectives at u, and the
+    objectives (k,) at u. Reverse mode is the search's; forward mode of the rollout is checked
+    on the gradient form (tests/test_gradient_form.py)."""
     one, batch = _vector_fn(pr, objectives)
     rev = jax.jit(jax.jacrev(one))(u)
-    fwd = jax.jit(jax.jacfwd(one))(u) if forward else None
     eye = np.eye(u.shape[0])
     # the differences' points and u itself, in one call: the objectives at u come for free
     pts = jnp.concatenate([u + FD_STEP * eye, u - FD_STEP * eye, u[None]])
     vals = np.asarray(jax.jit(batch)(pts))
     d = u.shape[0]
     cd = ((vals[:d] - vals[d : 2 * d]) / (2 * FD_STEP)).T
-    return np.asarray(rev), None if fwd is None else np.asarray(fwd), cd, vals[-1]
+    return np.asarray(rev), cd, vals[-1]
 
 
-def _check(rev, fwd, cd):
-    """Row by row (one objective each), relative to that row's norm (``fwd`` None: reverse
-    against the differences only)."""
+def _check(rev, cd):
+    """Row by row (one objective each), relative to that row's norm: differences at GRAD_RTOL."""
     assert np.all(np.isfinite(rev))
-    for i, (r, c) in enumerate(zip(rev, cd, strict=True)):
+    for r, c in zip(rev, cd, strict=True):
         scale = np.linalg.norm(r)
         assert scale > 0
-        # forward against reverse: one float64 derivative accumulated in two orders, rounding
-        # ~1e-16 times the steps' terms, far under GRAD_RTOL; differences: GRAD_RTOL above
-        if fwd is not None:
-            np.testing.assert_allclose(fwd[i], r, rtol=0, atol=GRAD_RTOL * scale)
         np.testing.assert_allclose(c, r, rtol=0, atol=GRAD_RTOL * scale)
 
 
@@ -145,15 +140,16 @@ def test_projection_keeps_cases_in_the_set():
 
 
 @pytest.mark.slow
-def test_projected_search_gradient_equals_forward_and_differences():
-    """The gradient of the ascent's step, through the projection (the start lies outside the
-    shell: the radial projection is active), at a generic point, for three objectives."""
+def test_projected_search_gradient_equals_central_differences():
+    """The gradient of the ascent's step (reverse mode, as the search takes it), through the
+    projection (the start lies outside the shell: the radial projection is active), at a
+    generic point, for three objectives."""
     objectives = ("cost", "settle", "final_error")
     pr = _problem("cost")
     u = jnp.asarray([1.1, -0.45, 0.6, 0.37, -0.52, 0.21])
     assert np.linalg.norm(worst.from_unit(pr.space, u)[:3] - np.asarray(pr.space.eta_d[:3])) > 8
-    rev, fwd, cd, _ = _jacobians(pr, objectives, u)
-    _check(rev, fwd, cd)
+    rev, cd, _ = _jacobians(pr, objectives, u)
+    _check(rev, cd)
     # the radial component is projected away: no gradient along the offset outside the shell
     radial = np.asarray(u[:3]) / np.linalg.norm(u[:3])
     for r in rev:
@@ -187,7 +183,7 @@ def test_objective_gradients_through_the_thruster_path():
     cd = ((vals[:d] - vals[d : 2 * d]) / (2 * FD_STEP)).T
     w = 1.0 / np.linalg.norm(cd, axis=1)
     rev = np.asarray(jax.jit(jax.grad(lambda u: jnp.dot(jnp.asarray(w), one(u))))(u))
-    _check(rev[None], None, (w @ cd)[None])
+    _check(rev[None], (w @ cd)[None])
     at_u = vals[-1]
     # the thrusters stay inside their limits here, so the check is of the smooth path
     assert 0.0 < at_u[objectives.index("peak_thrust")] < 1.0
