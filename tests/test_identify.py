@@ -859,7 +859,7 @@ HOLDOUT_FACTOR = 2.0
 RESIDUAL_RANGE = (0.85, 1.1)
 
 
-@pytest.mark.slow  # the held-out run's programs compile for some 15 s
+@pytest.mark.slow  # the held-out run's open-loop simulation compiles (its state step is the fit's)
 @pytest.mark.xdist_group("identify-fit")
 def test_identify_command_writes_the_fitted_vehicle_and_its_report(
     synthetic, tmp_path, capsys, reuse_programs
@@ -910,6 +910,28 @@ def test_identify_command_writes_the_fitted_vehicle_and_its_report(
     assert ATTITUDE_STD * lo <= h["attitude_rms"] <= HOLDOUT_FACTOR * ATTITUDE_STD, h
     for name in ("pose_run0.png", "pose_run1.png", "pose_holdout_held.png", "residuals.png"):
         assert (out / name).stat().st_size > 0, name
+
+
+@pytest.mark.slow  # the held-out window's own state step compiles for some 15 s
+@pytest.mark.xdist_group("identify-fit")
+def test_holdout_through_the_fits_programs_equals_its_own_program(synthetic, fitted):
+    """A held-out log's initial state fitted through the fit's compiled state step (its window
+    as one zero-padded segment, copied to the fit's segment count) gives the same open-loop
+    run as the window's own program, for the fitted values and the start."""
+    problem, fit = fitted
+    held, _, _ = _log(synthetic["truth"], 9)
+    sets = [fit.values, mdl.start(problem.model)]
+    own = ident.holdout_errors(problem, sets, [held])
+    shared = ident.holdout_errors(problem, sets, [held], fit.programs)
+    for a, b in zip(own, shared, strict=True):
+        (ea,), (eb,) = a, b
+        # the same least squares per segment, the padding's rows zero: float64 rounding of the
+        # two QR factorisations (~1e-16 times the window's condition, ~1e4), carried through 8
+        # contracting steps and a 10-s open-loop run: 1e-10 m and rad
+        np.testing.assert_allclose(eb["eta"], ea["eta"], rtol=0, atol=1e-10)
+        assert eb["position_rms"] == pytest.approx(ea["position_rms"], rel=1e-8)
+    # the start is far from the truth: the comparison covers a state fit that moves
+    assert shared[1][0]["position_rms"] > 10 * shared[0][0]["position_rms"]
 
 
 @pytest.mark.slow

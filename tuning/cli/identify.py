@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     warnings = [runs.convergence_warning(problem, fitted)]
     warnings.append(runs.undetermined_warning(problem.model, fitted))
     sets = [fitted.values] + ([baseline["values"]] if baseline else [])
-    held_fit, *rest = runs.holdout_errors(problem, sets, held)
+    held_fit, *rest = runs.holdout_errors(problem, sets, held, fitted.programs)
     held_base = rest[0] if rest else []
     summary = dict(
         metadata=run_metadata(cfg, None, dtype),

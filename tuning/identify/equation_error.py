@@ -85,9 +85,14 @@ def noise_std(logs, window_s: float = NOISE_WINDOW_S) -> np.ndarray:
     return np.sqrt(sq / max(n, 1))
 
 
+#: J(eta) of every sample in one program (op by op, the vmap dispatched and compiled each of
+#: its many small operations on its own).
+_jacobians = jax.jit(jax.vmap(kinematics.jacobian))
+
+
 def body_velocity(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
     """nu = J(eta)^-1 eta' (n, 6), float64 (J in the float JAX has: x64 or not)."""
-    jac = np.asarray(jax.vmap(kinematics.jacobian)(jnp.asarray(eta)), np.float64)
+    jac = np.asarray(_jacobians(jnp.asarray(eta)), np.float64)
     return np.linalg.solve(jac, eta_dot[..., None])[..., 0]
 
 
@@ -135,8 +140,14 @@ def fit(model: mdl.Model, logs, forces, allocation=None, window_s: float = WINDO
     eta, nu, nu_dot, force = (jnp.asarray(np.concatenate(p)) for p in rows)
     v0 = jnp.asarray(mdl.start(model), eta.dtype)
     e = lambda v, *s: _residual(model, allocation, v, *s)  # noqa: E731
-    e0 = jax.vmap(lambda *s: e(v0, *s))(eta, nu, nu_dot, force)
-    jac = jax.vmap(lambda *s: jax.jacfwd(e)(v0, *s))(eta, nu, nu_dot, force)
+
+    @jax.jit  # one program for the residuals and their Jacobian (op by op: some 10 s)
+    def linear(v, *samples):
+        return jax.vmap(lambda *s: e(v, *s))(*samples), jax.vmap(lambda *s: jax.jacfwd(e)(v, *s))(
+            *samples
+        )
+
+    e0, jac = linear(v0, eta, nu, nu_dot, force)
     tau = force if allocation is None else force @ np.asarray(allocation).T  # (jnp array)
     scale = np.maximum(np.std(np.asarray(tau), axis=0), 1e-9)
     a = (np.asarray(jac) / scale[None, :, None]).reshape(-1, model.size)

@@ -223,35 +223,53 @@ def _window(log, seconds: float):
     )
 
 
-def holdout_errors(problem: prob.Problem, values: list, logs) -> list[list[dict]]:
+def holdout_errors(
+    problem: prob.Problem, values: list, logs, programs: method.Programs | None = None
+) -> list[list[dict]]:
     """Each held-out log simulated open-loop over its whole length, for each parameter set of
     ``values`` ((P,) each): its state at the first sample fitted to the first
     ``holdout_init_s`` seconds (pose and velocity from the log and smoothed differences, then
     Gauss-Newton steps with the parameters); the RMS position error (m, over the 3 axes) and
     attitude error (rad, over the 3 angles), and the simulated poses. One list per parameter
-    set, one entry per log."""
+    set, one entry per log.
+
+    ``programs``: the fit's (:class:`~tuning.methods.identify.Programs`, compiled for
+    ``problem``'s segments). Where the window fits in one of the fit's segments (and brings no
+    velocities the fit left out), it goes through the fit's state step as such a segment, the
+    rest of it weighted zero with zero time steps (the state stays), copied to the fit's
+    segment count: nothing compiles for it (a state step of its own compiled for some 15 s).
+    Otherwise, or without ``programs``, one state step is compiled per window length."""
     dtype = problem.s0.dtype
     out = [[] for _ in values]
     steps = {}
+    n_fit, L_fit = problem.segs.eta.shape[0], problem.segs.eta.shape[1] - 1
     for log in logs:
         short = _window(log, problem.settings.holdout_init_s)
         guess = equation_error.velocities(short, equation_error.GUESS_WINDOW_S)[0]
         L = short.t.shape[0] - 1
-        segs = prob.cut([short], [force_of(short, problem.allocation)], [guess], L)
-        one = problem._replace(segs=segs, velocities=short.nu is not None)
+        force = [force_of(short, problem.allocation)]
+        shared = programs is not None and L <= L_fit and (problem.velocities or short.nu is None)
+        if shared:
+            seg = prob.cut([short], force, [guess], L_fit)  # one segment, padded to L_fit
+            segs = prob.Segments(*(np.repeat(a[:1], n_fit, axis=0) for a in seg))
+            step = programs.state_step
+        else:
+            segs = prob.cut([short], force, [guess], L)
+            if L not in steps:  # one program per window length, for every log and parameter set
+                one = problem._replace(segs=segs, velocities=short.nu is not None)
+                steps[L] = jax.jit(
+                    lambda v, s, dsegs, g, one=one: prob.state_step(one, v, s, dsegs, g),
+                    **method.compile_options(problem.settings),
+                )
+            step = steps[L]
         s0 = jnp.asarray(np.concatenate([segs.eta[:, 0], segs.nu[:, 0]], axis=1), dtype)
         dsegs = prob.device_segments(segs, dtype)
-        if L not in steps:  # one program per window length, for every log and parameter set
-            steps[L] = jax.jit(
-                lambda v, s, dsegs, g, one=one: prob.state_step(one, v, s, dsegs, g),
-                **method.compile_options(problem.settings),
-            )
         f = jnp.asarray(force_of(log, problem.allocation), dtype)
         for k, vk in enumerate(values):
             v = jnp.asarray(vk, dtype)
             s = s0
             for _ in range(HOLDOUT_STEPS):
-                s = steps[L](v, s, dsegs, s0)
+                s = step(v, s, dsegs, s0)
             s = s[0]
             tau = f
             if problem.allocation is not None:
