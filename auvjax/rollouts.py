@@ -252,6 +252,47 @@ def _advancer(system: System, step_fn: Callable, f: Callable, dt: jax.Array) -> 
     return advance
 
 
+def _closed_loop(system: System, terms, dt: jax.Array, grad_form: bool) -> Callable:
+    """``f(x, k) -> (x', tau)``: the closed loop's right-hand side at step ``k``."""
+
+    def f(x, k):
+        # the fence token (layout.fence): the step's time, a runtime scalar that stays unbatched
+        # when one-vehicle rollouts are vmapped, so every layout is fenced alike; by value in
+        # the form for gradients (layout.Token)
+        t = k.astype(dt.dtype) * dt
+        # a disturbance over time is held at the step's start (zero-order hold)
+        held_t = {} if system.disturbance is None else {"t": t}
+        return _rhs(system, x, terms, token=Token(t, grad_form), **held_t)
+
+    return f
+
+
+def _stepper(
+    system: System, advance: Callable, sample_of: Callable, monitors: tuple, dt: jax.Array
+) -> Callable:
+    """``step(carry, _)`` of a rollout's scan: one step advanced (:func:`_advancer`), its start
+    sampled and folded into the monitors (trapezoid weights), and a member whose next state is
+    not finite (or, in Euler angles, near the singularity) frozen at its last good state, its
+    step recorded. The carry: (x, k, diverged, step of divergence, monitor states)."""
+
+    def step(carry, _):
+        x, k, div, div_k, ms = carry
+        x, x_next, tau = advance(x, k)
+        x_next = project(system, x_next)
+        s = sample_of(k, x, tau)
+        w = jnp.where(k == 0, 0.5 * dt, dt)
+        ms = tuple(mon.update(st, s, w) for mon, st in zip(monitors, ms, strict=True))
+        bad = ~_finite(x_next)
+        if system.attitude == "euler":
+            bad = bad | kinematics.near_singular(x_next.eta)
+        keep = bad | div
+        x_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), x, x_next)
+        div_k = jnp.where(bad & ~div, k + 1, div_k)
+        return (x_next, k + 1, div | bad, div_k, ms), s
+
+    return step
+
+
 def rollout(
     system: System,
     x0: State,
@@ -299,34 +340,13 @@ def rollout(
     all_monitors = (_v_increase_monitor(), _peak_tau_monitor()) + tuple(monitors)
     all_monitors = tuple(_per_member(mon, len(batch)) for mon in all_monitors)
 
-    def f(x, k):
-        # the fence token (layout.fence): the step's time, a runtime scalar that stays unbatched
-        # when one-vehicle rollouts are vmapped, so every layout is fenced alike; by value in
-        # the form for gradients (layout.Token)
-        t = k.astype(dt.dtype) * dt
-        # a disturbance over time is held at the step's start (zero-order hold)
-        held_t = {} if system.disturbance is None else {"t": t}
-        return _rhs(system, x, terms, token=Token(t, grad_form), **held_t)
-
+    f = _closed_loop(system, terms, dt, grad_form)
     advance = _advancer(system, step_fn, f, dt)
 
     def sample_of(k, x, tau):
         return _sample(system, m, k * dt, batch, x, tau)
 
-    def step(carry, _):
-        x, k, div, div_k, ms = carry
-        x, x_next, tau = advance(x, k)
-        x_next = project(system, x_next)
-        s = sample_of(k, x, tau)
-        w = jnp.where(k == 0, 0.5 * dt, dt)
-        ms = tuple(mon.update(st, s, w) for mon, st in zip(all_monitors, ms, strict=True))
-        bad = ~_finite(x_next)
-        if system.attitude == "euler":
-            bad = bad | kinematics.near_singular(x_next.eta)
-        keep = bad | div
-        x_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), x, x_next)
-        div_k = jnp.where(bad & ~div, k + 1, div_k)
-        return (x_next, k + 1, div | bad, div_k, ms), s
+    step = _stepper(system, advance, sample_of, all_monitors, dt)
 
     # Checkpoint each step inside a checkpointed segment: otherwise the segment's recomputation
     # stacks every step's intermediates for the backward pass
@@ -345,6 +365,7 @@ def rollout(
     div0, div_k0 = jnp.zeros(batch, bool), jnp.full(batch, -1, jnp.int32)
     carry0 = (x0, k0, div0, div_k0, ms0)
     (x_f, k_f, div, div_k, ms), traj = jax.lax.scan(segment, carry0, length=n_steps // save_every)
+    # the final sample: the monitors' last trapezoid half-weight, the trajectory's last entry
     _, tau_f = f(x_f, k_f)
     s_f = sample_of(k_f, x_f, tau_f)
     ms = tuple(mon.update(st, s_f, 0.5 * dt) for mon, st in zip(all_monitors, ms, strict=True))
