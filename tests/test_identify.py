@@ -926,8 +926,9 @@ def test_holdout_through_the_fits_programs_equals_its_own_program(synthetic, fit
     for a, b in zip(own, shared, strict=True):
         (ea,), (eb,) = a, b
         # the same least squares per segment, the padding's rows zero: float64 rounding of the
-        # two QR factorisations (~1e-16 times the window's condition, ~1e4), carried through 8
-        # contracting steps and a 10-s open-loop run: 1e-10 m and rad
+        # two QR factorisations (~1e-16 times the window's condition), carried through 8
+        # contracting steps and a 10-s open-loop run; 1e-10 m and rad admits a condition up to
+        # ~1e6 (measured: 4.4e-16 apart; a padding weighted one instead of zero: 1.5e-4)
         np.testing.assert_allclose(eb["eta"], ea["eta"], rtol=0, atol=1e-10)
         assert eb["position_rms"] == pytest.approx(ea["position_rms"], rel=1e-8)
     # the start is far from the truth: the comparison covers a state fit that moves
