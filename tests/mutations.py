@@ -468,6 +468,27 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/test_schedules.py::test_members_schedules_equal_one_member_at_a_time",),
         "each tuning member runs another member's schedule",
     ),
+    # ---- traced programs kept between runs (auvjax.io.traced) -----------------------------------
+    M(
+        "traced_key_without_identity",
+        "auvjax/io/traced.py",
+        "self._base = (name, digest(identity), source_digest(packages), repr(jit_kwargs))",
+        "self._base = (name, source_digest(packages), repr(jit_kwargs))",
+        (
+            "tests/test_traced.py::test_a_second_build_reads_the_program_back_and_any_change_builds_anew",
+        ),
+        "a program stored for one closed-over value is read back for another",
+    ),
+    M(
+        "traced_linearisation_without_cost",
+        "tuning/methods/gradient.py",
+        "        problem.cs,\n        settings,\n        (solver.name",
+        "        settings,\n        (solver.name",
+        (
+            "tests/test_traced.py::test_a_tuning_run_reads_its_linearisation_back_with_the_same_results",
+        ),
+        "a tuning run reads back the linearisation of another cost",
+    ),
 )
 
 

@@ -31,12 +31,14 @@ def test_a_folder_that_cannot_be_made_turns_the_cache_off(tmp_path, capsys):
     assert "compilation cache off" in err and cache.ENV in err
 
 
-def test_clear_deletes_the_entries_and_nothing_below(tmp_path):
+def test_clear_deletes_the_entries_and_the_traced_programs_and_nothing_else(tmp_path):
     (tmp_path / "a").write_bytes(b"12345")
+    (tmp_path / cache.TRACED).mkdir()
+    (tmp_path / cache.TRACED / "p.jaxexport").write_bytes(b"123")
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "kept").write_text("x")
-    assert cache.size(tmp_path) == (1, 5)
-    assert cache.clear(tmp_path) == (1, 5)
+    assert cache.size(tmp_path) == (2, 8)
+    assert cache.clear(tmp_path) == (2, 8)
     assert cache.size(tmp_path) == (0, 0) and (tmp_path / "sub" / "kept").exists()
 
 

@@ -28,6 +28,9 @@ from tuning.cost import CostSettings
 #: runs a little slower; a short run is over before the slower calls add up to the compile
 #: time saved (docs/tuning-race.md#compile-time).
 COMPILE_OPTIONS = {"full": None, "fast": {"xla_backend_optimization_level": 1}}
+#: The packages whose code the tuning programs run: part of the key of a program kept between
+#: runs (auvjax.io.traced), so that an edit to either builds it anew.
+CODE = ("auvjax", "tuning")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -26,6 +26,7 @@ import matplotlib
 from auvjax.cli import cache
 from auvjax.cli.common import add_common_arguments as add_common_arguments
 from auvjax.config import RenamedKey
+from auvjax.io.traced import NotStored
 from auvjax.sharding import configure_host_devices
 
 #: Modules of this package that add a subcommand (each has ``register(subparsers)``).
@@ -39,6 +40,9 @@ COMMAND_MODULES: tuple[str, ...] = (
     "auvjax.cli.bench",
     "auvjax.cli.cache",
 )
+
+#: Warnings shown as one ``auvjax: note:`` line each.
+NOTES = (RenamedKey, NotStored)
 
 #: Entry-point group through which other packages add subcommands.
 ENTRY_POINT_GROUP = "auvjax.commands"
@@ -98,20 +102,22 @@ def use_file_backend() -> None:
 
 @contextlib.contextmanager
 def _notes():
-    """A key renamed since an earlier version (:class:`auvjax.config.RenamedKey`) is reported as
-    one line ``auvjax: note: ...`` on stderr, once; other warnings as Python shows them."""
+    """A key renamed since an earlier version (:class:`auvjax.config.RenamedKey`) and a program
+    not kept between runs (:class:`auvjax.io.traced.NotStored`) are reported as one line
+    ``auvjax: note: ...`` on stderr, once; other warnings as Python shows them."""
     seen: set[str] = set()
     show = warnings.showwarning
 
     def note(message, category, *args, **kwargs):
-        if not issubclass(category, RenamedKey):
+        if not issubclass(category, NOTES):
             return show(message, category, *args, **kwargs)
         if str(message) not in seen:
             seen.add(str(message))
             print(f"{PROG}: note: {message}", file=sys.stderr)
 
     with warnings.catch_warnings():
-        warnings.simplefilter("always", RenamedKey)
+        for category in NOTES:
+            warnings.simplefilter("always", category)
         warnings.showwarning = note
         yield
 

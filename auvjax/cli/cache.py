@@ -31,10 +31,14 @@ from pathlib import Path
 
 import jax
 
+from auvjax.io import traced
+
 #: The variable that moves (a folder) or disables (``off``) the cache.
 ENV = "AUVJAX_CACHE_DIR"
 #: Values of :data:`ENV` that disable the cache.
 OFF = frozenset({"", "off", "0", "false", "no", "none"})
+#: The subfolder of the traced programs (:mod:`auvjax.io.traced`).
+TRACED = "traced"
 #: Programs compiling faster than this (seconds) are not stored; 0: every one is.
 MIN_COMPILE_S = 0.0
 
@@ -78,26 +82,33 @@ def configure(env: dict[str, str] | None = None) -> Path | None:
         return None
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
+    traced.configure(folder / TRACED)
     return folder
+
+
+def _files(folder: Path) -> list[Path]:
+    """The cache's files: those directly in ``folder`` (JAX keeps its entries there, flat) and in
+    its :data:`TRACED` subfolder; no other subfolder, so a folder set by mistake loses none."""
+    found = []
+    for d in (folder, folder / TRACED):
+        if d.is_dir():
+            found += [p for p in d.iterdir() if p.is_file() and not p.is_symlink()]
+    return found
 
 
 def size(folder: Path) -> tuple[int, int]:
     """(files, bytes) of the cache in ``folder`` (0, 0 where it does not exist)."""
-    if not folder.is_dir():
-        return 0, 0
-    files = [p for p in folder.iterdir() if p.is_file() and not p.is_symlink()]
+    files = _files(folder)
     return len(files), sum(p.stat().st_size for p in files)
 
 
 def clear(folder: Path) -> tuple[int, int]:
-    """Delete the files directly in ``folder`` (JAX keeps its entries there, flat; nothing else is
-    touched, so a folder set by mistake loses no subfolder); (files, bytes) deleted."""
+    """Delete the cache's files in ``folder`` (:func:`_files`); (files, bytes) deleted."""
     n = b = 0
-    for p in folder.iterdir() if folder.is_dir() else ():
-        if p.is_file() and not p.is_symlink():
-            b += p.stat().st_size
-            p.unlink()
-            n += 1
+    for p in _files(folder):
+        b += p.stat().st_size
+        p.unlink()
+        n += 1
     return n, b
 
 
