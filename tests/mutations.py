@@ -480,14 +480,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         "a program stored for one closed-over value is read back for another",
     ),
     M(
-        "traced_linearisation_without_cost",
+        "traced_linearisation_without_system",
         "tuning/methods/gradient.py",
-        "        problem.cs,\n        settings,\n        (solver.name",
-        "        settings,\n        (solver.name",
+        "    identity = (\n        problem.system,\n",
+        "    identity = (\n",
         (
             "tests/test_traced.py::test_a_tuning_run_reads_its_linearisation_back_with_the_same_results",
         ),
-        "a tuning run reads back the linearisation of another cost",
+        "a tuning run reads back the linearisation of another plant",
     ),
 )
 

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import tuning_cases
 
+import tuning
+from auvjax import mismatch
 from auvjax.io import traced
 from tuning import run
 
@@ -155,7 +157,11 @@ def test_a_tuning_run_reads_its_linearisation_back_with_the_same_results(folder,
         assert [h["heldout_cost"] for h in res.history] == [
             h["heldout_cost"] for h in plain.history
         ]
-    # another cost weight is another program
+    # another cost weight, another plant: programs of their own
     traced.configure(folder)
     run.tune(*tuning_cases.problem(**over, **{"cost.w_torque": 0.5}), progress=False)
     assert len(_stored(folder)) == 2
+    pr, settings = tuning_cases.problem(**over)
+    heavier = dataclasses.replace(pr.system, plant=mismatch.perturb(pr.system.plant, mass=1.1))
+    run.tune(tuning.make_problem(heavier, pr.space, pr.cs), settings, progress=False)
+    assert len(_stored(folder)) == 3
