@@ -6,14 +6,21 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from matplotlib.figure import Figure
+
+
+def _figure(**kw):
+    # matplotlib is imported when a figure is drawn, not with the package: a tuning run's
+    # start does not wait for it
+    from matplotlib.figure import Figure
+
+    return Figure(**kw)
 
 
 def curve_figure(history: Sequence[Mapping], baselines: Sequence = ()):
     """Tuning curves: train and held-out cost vs iteration (left); held-out cost vs training
     rollouts spent (middle) and vs wall time from the start, compilation included (right), for
     the gradient run and each baseline."""
-    fig = Figure(figsize=(16, 4))
+    fig = _figure(figsize=(16, 4))
     ax1, ax2, ax3 = fig.subplots(1, 3)
     tr = [(h["iteration"], h["train_cost"]) for h in history if h.get("train_cost") is not None]
     ho = [(h["iteration"], h["heldout_cost"]) for h in history if h.get("heldout_cost") is not None]
@@ -55,7 +62,7 @@ def before_after_figure(rows: Mapping[str, Mapping], title: str = "held-out set"
         ("peak_moment_Nm", "peak moment [N m]"),
         ("success_rate", "success rate"),
     ]
-    fig = Figure(figsize=(2.2 * len(keys) + 1, 3.4))
+    fig = _figure(figsize=(2.2 * len(keys) + 1, 3.4))
     axes = fig.subplots(1, len(keys))
     names = list(rows)
     colors = [f"C{i}" for i in range(len(names))]
@@ -91,7 +98,7 @@ def before_after_figure(rows: Mapping[str, Mapping], title: str = "held-out set"
 def worst_figure(curves: dict, objective: str, title: str = ""):
     """Worst objective found against rollouts spent, one line per method (``curves``: name ->
     [[rollouts, worst], ...], or name -> list of such curves, one per seed)."""
-    fig = Figure(figsize=(6.4, 3.8))
+    fig = _figure(figsize=(6.4, 3.8))
     ax = fig.subplots()
     for i, (name, cs) in enumerate(curves.items()):
         runs = cs if cs and isinstance(cs[0][0], (list, tuple)) else [cs]
@@ -120,7 +127,7 @@ def rare_figure(estimate: Mapping, brute_values=None, title: str = ""):
     """The failure probability's ladder: ``P(robustness <= b)`` against ``b`` at each subset
     level's threshold (``p0^j``) and at 0 (the estimate, with its 95 % interval), beside the
     empirical distribution of plain Monte Carlo's robustness where it was run."""
-    fig = Figure(figsize=(7, 4.5))
+    fig = _figure(figsize=(7, 4.5))
     ax = fig.subplots()
     p, ladder = 1.0, []
     for row in estimate["levels"]:
