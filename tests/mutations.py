@@ -480,13 +480,11 @@ MUTATIONS: tuple[Mutation, ...] = (
         "a program stored for one closed-over value is read back for another",
     ),
     M(
-        "traced_linearisation_without_system",
-        "tuning/methods/gradient.py",
-        "    identity = (\n        problem.system,\n",
-        "    identity = (\n",
-        (
-            "tests/test_traced.py::test_a_tuning_run_reads_its_linearisation_back_with_the_same_results",
-        ),
+        "traced_program_without_system",
+        "tuning/problem.py",
+        "key = (problem.system, problem.space, problem.cs, identity)",
+        "key = (problem.space, problem.cs, identity)",
+        ("tests/test_traced.py::test_a_tuning_run_reads_its_programs_back_with_the_same_results",),
         "a tuning run reads back the linearisation of another plant",
     ),
 )

@@ -139,13 +139,13 @@ def test_the_source_digest_follows_the_code(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_a_tuning_run_reads_its_linearisation_back_with_the_same_results(folder, monkeypatch):
-    """LM on the small problem: the first run stores its linearisation; a run of a problem
-    built anew reads it back (exporting is made to fail) and retraces nothing of it; both give
-    the plain program's history bit for bit."""
+def test_a_tuning_run_reads_its_programs_back_with_the_same_results(folder, monkeypatch):
+    """LM on the small problem: the first run stores its programs (the linearisation, the
+    held-out evaluation); a run of a problem built anew reads them back (exporting is made to
+    fail) and retraces neither; both give the plain programs' history bit for bit."""
     over = dict(optimizer="lm", iterations=2, eval_every=1)
     a = run.tune(*tuning_cases.problem(**over), progress=False)
-    assert [n.split("-")[0] for n in _stored(folder)] == ["linearisation"]
+    assert [n.split("-")[0] for n in _stored(folder)] == ["evaluate", "linearisation"]
     monkeypatch.setattr(jax.export, "export", _no_tracing)
     b = run.tune(*tuning_cases.problem(**over), progress=False)
     monkeypatch.undo()
@@ -160,8 +160,8 @@ def test_a_tuning_run_reads_its_linearisation_back_with_the_same_results(folder,
     # another cost weight, another plant: programs of their own
     traced.configure(folder)
     run.tune(*tuning_cases.problem(**over, **{"cost.w_torque": 0.5}), progress=False)
-    assert len(_stored(folder)) == 2
+    assert len(_stored(folder)) == 4
     pr, settings = tuning_cases.problem(**over)
     heavier = dataclasses.replace(pr.system, plant=mismatch.perturb(pr.system.plant, mass=1.1))
     run.tune(tuning.make_problem(heavier, pr.space, pr.cs), settings, progress=False)
-    assert len(_stored(folder)) == 3
+    assert len(_stored(folder)) == 6

@@ -19,6 +19,7 @@ from jax.flatten_util import ravel_pytree
 
 from auvjax import config as scenario, sharding
 from auvjax.closed_loop import System
+from auvjax.io import traced
 from tuning import cost as cost_mod, members, params, sampling
 from tuning.config import Tuning
 from tuning.cost import CostSettings
@@ -158,6 +159,16 @@ def jit_placed(fn, where, compiler_options=None):
     return jax.jit(fn, **kw) if where is None else jax.jit(fn, out_shardings=where, **kw)
 
 
+def jit_kept(problem: Problem, name: str, fn, identity=(), where=None, compiler_options=None):
+    """:func:`jit_placed` of a program of ``problem``, its traced form kept between runs
+    (``auvjax.io.traced``) under a key of the problem's system, space and cost settings,
+    ``identity`` (whatever else ``fn`` is built from) and the code of :data:`CODE`."""
+    kw = {} if compiler_options is None else dict(compiler_options=compiler_options)
+    kw.update({} if where is None else dict(out_shardings=where))
+    key = (problem.system, problem.space, problem.cs, identity)
+    return traced.jit(fn, name=name, identity=key, packages=CODE, **kw)
+
+
 def host_parts(m: int) -> int:
     """Into how many calls ``m`` members split on a CPU host: one per device where the members
     would be split over the devices (``sharding.use_mesh``) and they divide evenly, else 1 (one
@@ -221,12 +232,17 @@ class Programs(NamedTuple):
             return members.results(problem, th, e, p)
 
         member_programs = {
-            (in_parts, effort): jit_placed(part if in_parts else split, None, opts)
+            (in_parts, effort): jit_kept(
+                problem, "members", part if in_parts else split, in_parts, None, opts
+            )
             for in_parts in (False, True)
             for effort, opts in COMPILE_OPTIONS.items()
         }
-        gradient = {"forward": _forward_gradient(problem), "reverse": _reverse_gradient(problem)}
-        return cls(jax.jit(evaluate), member_programs, gradient)
+        gradient = {
+            mode: jit_kept(problem, f"gradient_{mode}", make(problem))
+            for mode, make in (("forward", _forward_gradient), ("reverse", _reverse_gradient))
+        }
+        return cls(jit_kept(problem, "evaluate", evaluate), member_programs, gradient)
 
 
 def _forward_gradient(problem: Problem) -> Callable:
@@ -237,7 +253,7 @@ def _forward_gradient(problem: Problem) -> Callable:
         res = members.results(problem, members.broadcast(theta, eta0.shape[0]), eta0, plants)
         return lin.cost, unravel(lin.grad), res
 
-    return jax.jit(run)
+    return run
 
 
 def _reverse_gradient(problem: Problem) -> Callable:
@@ -266,4 +282,4 @@ def _reverse_gradient(problem: Problem) -> Callable:
         mean = lambda x: jnp.mean(x, axis=0)  # noqa: E731
         return jnp.mean(res.cost), jax.tree.map(mean, grads), res
 
-    return jax.jit(run)
+    return run

@@ -12,9 +12,10 @@ arrays by their bytes, dataclasses and named tuples field by field; anything els
 say, is refused and the program is simply not stored), the source files of the packages whose
 code it runs, the versions of JAX, jaxlib and NumPy, JAX's numerics flags, the backend and its
 devices, ``jax.jit``'s options and the arguments' shapes, dtypes and placements. A change to any
-of them builds and stores a new program beside the old one. :func:`configure` sets the folder
-(the console command puts it inside its compilation cache's folder); no folder, no storing. What
-it saves: docs/configuration.md#the-compilation-cache.
+of them builds and stores a new program beside the old one. A program spread over several
+devices is not stored (its call would need the mesh it was built on). :func:`configure` sets
+the folder (the console command puts it inside its compilation cache's folder); no folder, no
+storing. What it saves: docs/configuration.md#the-compilation-cache.
 """
 
 from __future__ import annotations
@@ -185,8 +186,13 @@ class Stored:
             out_tree_box.append(out_tree)
             return out_leaves
 
+        jitted = jax.jit(flat, **self._jit_kwargs)
         try:
-            exp = jax.export.export(jax.jit(flat, **self._jit_kwargs))(*jax.tree.leaves(args))
+            exp = jax.export.export(jitted)(*jax.tree.leaves(args))
+            if exp.nr_devices != 1:
+                # its call would need the mesh it was built on: not stored, and run as traced
+                # (the export's trace is the jitted function's own, so it is not traced again)
+                return jax.jit(_flat_call(jitted, out_tree_box[-1]), **self._jit_kwargs)
             blob = pickle.dumps((bytes(exp.serialize()), out_tree_box[-1]))
         except Exception as e:  # noqa: BLE001 - not exportable (a host callback, say): not stored
             first = (str(e).splitlines() or [""])[0]
@@ -200,19 +206,26 @@ class Stored:
         return jax.jit(_flat_call(exp, out_tree_box[-1]), **self._jit_kwargs)
 
     def __call__(self, *args):
+        if self._base is None or folder() is None:
+            return self._plain(*args)
         prog, leaves = self._program(args)
         return self._plain(*args) if prog is None else prog(*leaves)
 
     def lower(self, *args):
         """The lowered program: ``.compile()`` readies the calls with these arguments ahead of
         the first (a stored program's takes the arguments' leaves)."""
+        if self._base is None or folder() is None:
+            return self._plain.lower(*args)
         prog, leaves = self._program(args)
         return self._plain.lower(*args) if prog is None else prog.lower(*leaves)
 
 
 def _flat_call(exp, out_tree):
+    """The call of ``exp`` (an Exported, or a jitted function of leaves), its output unflattened."""
+    call_leaves = exp.call if isinstance(exp, jax.export.Exported) else exp
+
     def call(*leaves):
-        return jax.tree.unflatten(out_tree, exp.call(*leaves))
+        return jax.tree.unflatten(out_tree, call_leaves(*leaves))
 
     return call
 

@@ -38,19 +38,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from auvjax.io import traced
 from tuning import members, params
 from tuning.config import Tuning
 from tuning.methods import solvers
 from tuning.methods.base import Evaluator, Method, Plan, fingerprint_of
 from tuning.problem import (
-    CODE,
     COMPILE_OPTIONS,
     Problem,
     coarse_problem,
     heldout_draw,
     host_parts,
     initial_theta,
+    jit_kept,
     jit_placed,
     place,
     placement,
@@ -225,21 +224,16 @@ def _lin_program(problem, settings, solver, unravel, layout):
                 shard="auto" if parts == 1 else False,
             )
 
-    # kept between runs (auvjax.io.traced): a warm start calls it without tracing it again
+    # kept between runs: a warm start calls it without tracing it again
     shapes = jax.eval_shape(unravel, jax.ShapeDtypeStruct((p,), problem.dtype))
     identity = (
-        problem.system,
-        problem.space,
-        problem.cs,
         settings,
         (solver.name, solver.residual_form, solver.host),
         layout,
         jax.tree.map(lambda s: (s.shape, str(s.dtype)), shapes),
     )
-    kw = {} if layout.where is None else dict(out_shardings=layout.where)
     options = COMPILE_OPTIONS[settings.compile_effort]
-    kw.update({} if options is None else dict(compiler_options=options))
-    return traced.jit(lin, name="linearisation", identity=identity, packages=CODE, **kw)
+    return jit_kept(problem, "linearisation", lin, identity, layout.where, options)
 
 
 def _update_program(solver, layout, batch: int):
