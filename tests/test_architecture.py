@@ -66,8 +66,9 @@ TUNING_FLOORS = {
 EXTERNAL_FROM = {"argparse": "cli", "matplotlib": "io", "tqdm": "experiments", "tuning": "tuning"}
 #: The only imports allowed inside functions: outside libraries of one path, which every other
 #: command's cold start would otherwise import (docs/configuration.md#the-compilation-cache):
-#: the optional CMA-ES packages, and diffrax with optimistix for the adaptive integrators.
-DEFERRED_OK: set[str] = {"cma", "evosax", "diffrax", "optimistix"}
+#: the optional CMA-ES packages, diffrax with optimistix for the adaptive integrators, and
+#: matplotlib for the tuning's figures (drawn at a run's end, not before its first step).
+DEFERRED_OK: set[str] = {"cma", "evosax", "diffrax", "optimistix", "matplotlib"}
 #: The longest a function of ``tuning`` may be, in lines.
 MAX_FUNCTION_LINES = 80
 

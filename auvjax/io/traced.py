@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jaxlib
 import numpy as np
 
 #: The folder of the stored programs (:func:`configure`); None: nothing is stored.
@@ -114,8 +115,6 @@ def source_digest(packages: tuple[str, ...]) -> str:
 
 
 def _environment() -> tuple:
-    import jaxlib
-
     devs = jax.devices()
     return (
         sys.version_info[:2],
