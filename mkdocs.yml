@@ -112,6 +112,7 @@ nav:
           - auvjax.io.results: api/io/results.md
           - auvjax.io.plots: api/io/plots.md
           - auvjax.io.presets: api/io/presets.md
+          - auvjax.io.traced: api/io/traced.md
       - auvjax.experiments:
           - auvjax.experiments.paper: api/experiments/paper.md
           - auvjax.experiments.montecarlo: api/experiments/montecarlo.md

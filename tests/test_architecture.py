@@ -17,6 +17,7 @@ from __future__ import annotations
 import ast
 import importlib.metadata
 import inspect
+import os
 import re
 import subprocess
 import sys
@@ -230,6 +231,42 @@ def test_importing_the_core_loads_no_upper_floor():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_a_command_builds_its_own_parser_and_imports_no_other_commands_modules():
+    """``auvjax tune ...`` registers the tune command alone (and ``auvjax`` with no known
+    command every one); its process imports neither matplotlib nor another command's module
+    before it runs."""
+    from auvjax import cli
+
+    def names(parser):
+        return set(next(a for a in parser._actions if a.dest == "command").choices)
+
+    every = names(cli.build_parser())
+    assert {"tune", "paper", "sensing", "mismatch", "cache"} <= every
+    assert names(cli.build_parser("tune")) == {"tune"}
+    assert names(cli.build_parser("mismatch")) == {"sensing", "mismatch"}  # one module, both
+    assert names(cli.build_parser("nonsense")) == every == names(cli.build_parser(None))
+    code = (
+        "import os, sys\n"
+        "from auvjax.cli import main\n"
+        "sys.argv = ['auvjax', *sys.argv[1:]]\n"
+        "try:\n    main()\nexcept SystemExit:\n    pass\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] == 'matplotlib' or m in "
+        "('auvjax.cli.paper', 'auvjax.experiments.paper', 'auvjax.io.plots', 'tuning.cli.worst'))\n"
+        "print(bad, os.environ.get('MPLBACKEND'), file=sys.stderr)\n"
+    )
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("MPLBACKEND", "JAX_COMPILATION_CACHE_DIR")
+    }
+    env["AUVJAX_CACHE_DIR"] = "off"
+    for words, backend in ((["tune", "--help"], "None"), (["cache"], "Agg")):
+        out = subprocess.run(
+            [sys.executable, "-c", code, *words], capture_output=True, text=True, env=env
+        )
+        assert f"auvjax {words[0]}" in out.stdout or "compilation cache" in out.stdout
+        # no figure module imported, and the file backend chosen for when one is
+        assert out.stderr.strip().splitlines()[-1] == f"[] {backend}", out.stderr
 
 
 # ---- the curated API ----------------------------------------------------------------------------

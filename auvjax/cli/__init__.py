@@ -15,13 +15,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import sys
 import warnings
 from collections.abc import Sequence
 from importlib import metadata
 
 import jax
-import matplotlib
 
 from auvjax.cli import cache
 from auvjax.cli.common import add_common_arguments as add_common_arguments
@@ -44,17 +44,23 @@ COMMAND_MODULES: tuple[str, ...] = (
 #: Warnings shown as one ``auvjax: note:`` line each.
 NOTES = (RenamedKey, NotStored)
 
+#: The commands of a module of :data:`COMMAND_MODULES` whose names are not the module's.
+COMMANDS_OF = {"auvjax.cli.studies": ("sensing", "mismatch")}
+
 #: Entry-point group through which other packages add subcommands.
 ENTRY_POINT_GROUP = "auvjax.commands"
 
 PROG = "auvjax"
 
 
-def _register_entry_points(subparsers) -> None:
+def _entry_points() -> list:
     try:
-        eps = metadata.entry_points(group=ENTRY_POINT_GROUP)
+        return list(metadata.entry_points(group=ENTRY_POINT_GROUP))
     except Exception:  # noqa: BLE001 - a broken foreign distribution must not break the CLI
-        return
+        return []
+
+
+def _register_entry_points(subparsers, eps) -> None:
     for ep in eps:
         try:
             obj = ep.load()
@@ -66,8 +72,15 @@ def _register_entry_points(subparsers) -> None:
             register(subparsers)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with every registered subcommand."""
+def _commands(module: str) -> tuple[str, ...]:
+    return COMMANDS_OF.get(module, (module.rsplit(".", 1)[1],))
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser with every registered subcommand; ``command`` given and known (a
+    command of :data:`COMMAND_MODULES` or an entry point's name), with that one alone: a run
+    then imports its own command's modules, not every command's (half a second of a warm
+    start, most of it matplotlib through the paper's figures)."""
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="Differentiable JAX simulator of autonomous underwater vehicles "
@@ -79,9 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
         version = "unknown"
     parser.add_argument("--version", action="version", version=f"{PROG} {version}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    modules = [m for m in COMMAND_MODULES if command in _commands(m)]
+    eps = _entry_points()
+    chosen = [ep for ep in eps if ep.name == command]
+    if not (modules or chosen):  # no command, or one not known by name: every one
+        modules, chosen = list(COMMAND_MODULES), eps
+    for name in modules:
         importlib.import_module(name).register(subparsers)
-    _register_entry_points(subparsers)
+    _register_entry_points(subparsers, chosen)
     return parser
 
 
@@ -91,11 +109,18 @@ def enable_x64(on: bool = True) -> None:
         jax.config.update("jax_enable_x64", True)
 
 
-def use_file_backend() -> None:
+def use_file_backend(console: bool = False) -> None:
     """Select Matplotlib's non-interactive Agg backend: the commands only write figure files.
 
     Only the command line does this (never an import of the package), so notebooks and other
-    programs keep their own backend. A no-op once pyplot has picked a backend."""
+    programs keep their own backend. A no-op once pyplot has picked a backend. ``console`` (the
+    ``auvjax`` process itself) and matplotlib not imported yet: through ``MPLBACKEND``, so that a
+    command that draws no figure before its work (a tuning run) does not wait for the import."""
+    if console and "matplotlib" not in sys.modules:
+        os.environ["MPLBACKEND"] = "Agg"
+        return
+    import matplotlib
+
     if "matplotlib.pyplot" not in sys.modules:
         matplotlib.use("Agg")
 
@@ -131,7 +156,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``auvjax`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     if argv is None:  # the console command (not a caller that set JAX up itself)
         configure_host_devices()  # one host device per core; must precede JAX's backend start
-    parser = build_parser()
+    words = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(words[0] if words and not words[0].startswith("-") else None)
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse: usage errors exit 2, --help/--version exit 0
@@ -145,7 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cache.configure()  # compiled programs kept between runs; before the first compile
     try:
         enable_x64(bool(getattr(args, "x64", False)))
-        use_file_backend()
+        use_file_backend(console=argv is None)
         with _notes():
             status = args.func(args)
     except ValueError as e:

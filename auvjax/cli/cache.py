@@ -3,8 +3,9 @@
 A fresh ``auvjax`` process traces and compiles every program it runs; XLA's persistent cache
 stores each compiled executable on disk under a key of its lowered program, the compiler's
 version and its flags, so the next process that builds the same program loads it instead of
-compiling it again (the executable is the same, so results are unchanged). Tracing still happens
-in every process: the key is computed from the traced program.
+compiling it again (the executable is the same, so results are unchanged). That key is computed
+from the traced program, so the tuning's programs are also kept traced, in the subfolder
+:data:`TRACED` (:mod:`auvjax.io.traced`): a later run calls them without tracing them again.
 
 :func:`configure` (the console command calls it once its arguments are parsed, before any
 compilation; not for ``auvjax bench``, which times compilation) turns the cache on in the
@@ -13,7 +14,8 @@ user's cache folder, ``$XDG_CACHE_HOME/auvjax/xla`` (default ``~/.cache/auvjax/x
 
 - ``AUVJAX_CACHE_DIR=/some/folder``: use that folder;
 - ``AUVJAX_CACHE_DIR=off`` (or ``0``, ``false``, ``no``, or empty): no persistent cache;
-- ``JAX_COMPILATION_CACHE_DIR``, JAX's own variable, set: JAX's choice, left as it is.
+- ``JAX_COMPILATION_CACHE_DIR``, JAX's own variable, set: JAX's choice, left as it is (and no
+  traced programs are kept).
 
 Every program is stored (:data:`MIN_COMPILE_S` = 0: a tuning run's start compiles some thirty
 small programs, 0.35 s together, that a load beats). The folder is not pruned (JAX's size
@@ -117,10 +119,11 @@ def register(subparsers) -> None:
         "cache",
         help="where compiled programs are kept between runs, and how much",
         description="Print the persistent compilation cache's folder and size (every auvjax "
-        f"command keeps its compiled programs there); {ENV}=FOLDER moves it, {ENV}=off "
+        "command keeps its compiled programs there, and the tuning its traced ones in the "
+        f"subfolder {TRACED}/); {ENV}=FOLDER moves it, {ENV}=off "
         "disables it, a JAX_COMPILATION_CACHE_DIR of your own is used as it is.",
     )
-    p.add_argument("--clear", action="store_true", help="delete the cached programs")
+    p.add_argument("--clear", action="store_true", help="delete the cached programs (traced too)")
     p.set_defaults(func=run)
 
 
