@@ -94,7 +94,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = [m for m in COMMAND_MODULES if command in _commands(m)]
     eps = _entry_points()
-    chosen = [ep for ep in eps if ep.name == command]
+    chosen = [ep for ep in eps if getattr(ep, "name", None) == command]
     if not (modules or chosen):  # no command, or one not known by name: every one
         modules, chosen = list(COMMAND_MODULES), eps
     for name in modules:
