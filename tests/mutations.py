@@ -472,8 +472,8 @@ MUTATIONS: tuple[Mutation, ...] = (
     M(
         "traced_key_without_identity",
         "auvjax/io/traced.py",
-        "self._base = (name, digest(identity), source_digest(packages), repr(jit_kwargs))",
-        "self._base = (name, source_digest(packages), repr(jit_kwargs))",
+        "return (self._name, digest(self._identity), code, repr(self._jit_kwargs))",
+        "return (self._name, code, repr(self._jit_kwargs))",
         (
             "tests/test_traced.py::test_a_second_build_reads_the_program_back_and_any_change_builds_anew",
         ),

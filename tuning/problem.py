@@ -152,20 +152,23 @@ def strong(tree):
     return jax.tree.map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
 
 
+def _jit_options(where, compiler_options) -> dict:
+    kw = {} if compiler_options is None else dict(compiler_options=compiler_options)
+    return kw if where is None else dict(kw, out_shardings=where)
+
+
 def jit_placed(fn, where, compiler_options=None):
     """``jax.jit`` whose outputs are put at ``where`` (a :func:`placement`), compiled with XLA's
     ``compiler_options`` (None: its defaults)."""
-    kw = {} if compiler_options is None else dict(compiler_options=compiler_options)
-    return jax.jit(fn, **kw) if where is None else jax.jit(fn, out_shardings=where, **kw)
+    return jax.jit(fn, **_jit_options(where, compiler_options))
 
 
 def jit_kept(problem: Problem, name: str, fn, identity=(), where=None, compiler_options=None):
     """:func:`jit_placed` of a program of ``problem``, its traced form kept between runs
     (``auvjax.io.traced``) under a key of the problem's system, space and cost settings,
     ``identity`` (whatever else ``fn`` is built from) and the code of :data:`CODE`."""
-    kw = {} if compiler_options is None else dict(compiler_options=compiler_options)
-    kw.update({} if where is None else dict(out_shardings=where))
     key = (problem.system, problem.space, problem.cs, identity)
+    kw = _jit_options(where, compiler_options)
     return traced.jit(fn, name=name, identity=key, packages=CODE, **kw)
 
 

@@ -163,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as e:  # argparse: usage errors exit 2, --help/--version exit 0
         return int(e.code or 0)
     # the words after ``auvjax``, so a command can print how to rerun or resume itself
-    args.argv = list(sys.argv[1:] if argv is None else argv)
+    args.argv = words
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2

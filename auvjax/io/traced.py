@@ -2,10 +2,10 @@
 
 XLA's persistent compilation cache (:mod:`auvjax.cli.cache`) stores compiled executables, but its
 key is computed from the traced program, so every process still traces: for a tuning run's
-linearisation that is most of a warm start. :func:`jit` is ``jax.jit`` whose traced and lowered
-program (``jax.export``, StableHLO) is written to a file the first time it is built and read
-back by every later process that builds the same program, which then calls it without tracing
-(and loads its executable from the compilation cache).
+linearisation that is about half of a warm start. :func:`jit` is ``jax.jit`` whose traced and
+lowered program (``jax.export``, StableHLO) is written to a file the first time it is built and
+read back by every later process that builds the same program, which then calls it without
+tracing (and loads its executable from the compilation cache).
 
 The file's key holds everything the program is built from: the caller's ``identity`` (data:
 arrays by their bytes, dataclasses and named tuples field by field; anything else, a function
@@ -140,14 +140,21 @@ class Stored:
 
     def __init__(self, fn, name: str, identity, packages: tuple[str, ...], jit_kwargs: dict):
         self._fn, self._name, self._jit_kwargs = fn, name, jit_kwargs
+        self._identity, self._packages = identity, packages
         self._plain = jax.jit(fn, **jit_kwargs)
         self._lock = threading.Lock()
         self._programs: dict = {}
         self.loaded = self.stored = 0  # programs read back, programs written (for the tests)
+
+    @functools.cached_property
+    def _base(self) -> tuple | None:
+        # the key's part common to every argument signature, hashed at the first build only (a
+        # process that stores nothing hashes nothing); None where the identity is not data
         try:
-            self._base = (name, digest(identity), source_digest(packages), repr(jit_kwargs))
+            code = source_digest(self._packages)
+            return (self._name, digest(self._identity), code, repr(self._jit_kwargs))
         except Unhashable:
-            self._base = None
+            return None
 
     def _program(self, args) -> tuple:
         leaves, in_tree = jax.tree.flatten(args)
@@ -205,7 +212,7 @@ class Stored:
         return jax.jit(_flat_call(exp, out_tree_box[-1]), **self._jit_kwargs)
 
     def __call__(self, *args):
-        if self._base is None or folder() is None:
+        if folder() is None:
             return self._plain(*args)
         prog, leaves = self._program(args)
         return self._plain(*args) if prog is None else prog(*leaves)
@@ -213,7 +220,7 @@ class Stored:
     def lower(self, *args):
         """The lowered program: ``.compile()`` readies the calls with these arguments ahead of
         the first (a stored program's takes the arguments' leaves)."""
-        if self._base is None or folder() is None:
+        if folder() is None:
             return self._plain.lower(*args)
         prog, leaves = self._program(args)
         return self._plain.lower(*args) if prog is None else prog.lower(*leaves)
